@@ -1,0 +1,36 @@
+# usview: every target sets up its own environment (PyTorch 2.13.0 for tch, outside the repo,
+# created on first use by scripts/env.sh) so a fresh clone needs nothing but `make <target>`.
+SHELL := /bin/bash
+ENV := source scripts/env.sh
+BIN := target/release/usview
+
+.PHONY: setup build test lint fmt phantom-previews clean-env
+
+## setup: create the PyTorch 2.13.0 environment (~/.cache/usview/torch-2.13.0) if missing
+setup:
+	@$(ENV) && python3 -c 'import torch; print("usview: libtorch", torch.__version__, "at", torch.__path__[0])'
+
+## build: release build of the usview binary (rpath to libtorch embedded)
+build:
+	@$(ENV) && cargo build --release
+
+## test: the whole test suite (unit, integration, Python cross-checks), release profile
+test:
+	@$(ENV) && cargo build --release && cargo test --release
+
+## lint: formatting and clippy
+lint:
+	@$(ENV) && cargo fmt --check && cargo clippy --release --all-targets -- -D warnings
+
+fmt:
+	@$(ENV) && cargo fmt
+
+## phantom-previews: label previews of the training and test phantoms under docs/images/phantoms/
+phantom-previews: build
+	@mkdir -p docs/images/phantoms data/generated
+	@for s in 1 2 3 4 5 6 7 8 9 10 11 12 101 102 103 104; do \
+	  $(BIN) phantom --seed $$s --out data/generated/phantom-$$s.nii.gz --preview docs/images/phantoms/seed-$$s.png || exit 1; done
+
+## clean-env: remove the PyTorch environment (the next target recreates it)
+clean-env:
+	rm -rf $${USVIEW_TORCH_ENV:-$$HOME/.cache/usview/torch-2.13.0}

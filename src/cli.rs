@@ -1,0 +1,34 @@
+//! Command-line interface: the clap types. Each subcommand's arguments live beside its
+//! implementation in `commands/<cmd>.rs`.
+use crate::commands;
+use clap::{Parser, Subcommand};
+
+/// usview: autonomous robotic cardiac ultrasound. Teaches a robot-held probe to find the apical
+/// four-chamber (A4C) view from anatomical priors.
+///
+/// Pipeline: phantom/simulate → train-seg / fit-priors / train-rl → acquire --robot-sim → replay.
+#[derive(Parser, Debug)]
+#[command(name = "usview", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Generate one procedural adult heart label volume (MM-WHS label codes) as NIfTI.
+    Phantom(commands::phantom::Args),
+    /// Render views (B-mode image + class map + pose) of phantoms or NIfTI volumes into a dataset MCAP.
+    Simulate(commands::simulate::Args),
+    /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
+    ExportYolo(commands::export_yolo::Args),
+}
+
+/// Dispatch a parsed command line.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Phantom(a) => commands::phantom::run(a),
+        Command::Simulate(a) => commands::simulate::run(a),
+        Command::ExportYolo(a) => commands::export_yolo::run(a),
+    }
+}

@@ -1,0 +1,414 @@
+//! `usview simulate`: render views of label volumes (generated phantoms or NIfTI files) into a
+//! dataset MCAP: B-mode image, ground-truth class map, outlines, probe pose and a sample record.
+use crate::anatomy::{a4c, code, FeatureConfig, NUM_CLASSES};
+use crate::logs::polygon::{self, PolygonOptions};
+use crate::logs::{self, topics, LogWriter, SampleRecord, Stamp, UsviewMetadata, ViewKind, WriterOptions};
+use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
+use crate::util;
+use crate::volume::phantom::{self, PhantomConfig};
+use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
+use crate::volume::LabelVolume;
+use anyhow::{bail, Context, Result};
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use rand::RngExt;
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// Which views to draw (`--views`).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Views {
+    /// Reference A4C pose composed with a random rotation of at most 3 deg.
+    A4c,
+    /// Reference pose composed with a random rotation of at most 30 deg.
+    NearA4c,
+    /// Uniformly random orientation about the apical window, redrawn until at least 2 of
+    /// LV/RV/LA/RA are visible (SPEC Sec. 6).
+    Random,
+}
+
+impl Views {
+    fn kind(self) -> ViewKind {
+        match self {
+            Views::A4c => ViewKind::A4c,
+            Views::NearA4c => ViewKind::NearA4c,
+            Views::Random => ViewKind::Random,
+        }
+    }
+    fn default_max_angle_deg(self) -> f64 {
+        match self {
+            Views::A4c => 3.0,
+            Views::NearA4c => 30.0,
+            Views::Random => 180.0,
+        }
+    }
+}
+
+/// Render a dataset of B-mode views with ground truth into an MCAP file.
+///
+/// Per sample (k = 0, 1, ...): volume k mod (number of volumes), a pose drawn for `--views`, the
+/// label slice (-> /us/labels, 0 background / 1 + class id), the rendered image (-> /us/image),
+/// the outlines (/us/annotations), /tf + /probe/pose, and the /dataset/sample record. Everything
+/// random comes from `--seed` and k: the same command gives a byte-identical file.
+#[derive(clap::Args, Debug, serde::Serialize)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["phantom_seeds", "volumes"])))]
+pub struct Args {
+    /// Generated phantoms: a range `A..B` (inclusive) or a list `A,B,C`.
+    #[arg(long)]
+    pub phantom_seeds: Option<String>,
+    /// A folder of NIfTI label volumes (*.nii, *.nii.gz; MM-WHS label codes).
+    #[arg(long)]
+    pub volumes: Option<PathBuf>,
+    /// Which views to draw.
+    #[arg(long, value_enum)]
+    pub views: Views,
+    /// Number of samples.
+    #[arg(long)]
+    pub count: usize,
+    /// Special-case difficulties (lung shadow, low contrast, dropout, clutter, gain): at least
+    /// one per frame.
+    #[arg(long)]
+    pub special_case: bool,
+    /// Seed of every random choice (poses, speckle, artifacts).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Image size (H = W) in pixels.
+    #[arg(long, default_value_t = 256)]
+    pub size: usize,
+    /// Largest rotation from the reference pose (deg); default 3 for a4c, 30 for near-a4c,
+    /// 180 (any orientation) for random.
+    #[arg(long)]
+    pub max_angle_deg: Option<f64>,
+    /// Simulator config ([render] table); the built-in defaults when the default path is absent.
+    #[arg(long, default_value = "configs/sim.toml")]
+    pub config: PathBuf,
+    /// Voxel size of generated phantoms (mm).
+    #[arg(long, default_value_t = 1.0)]
+    pub spacing_mm: f64,
+    /// Close a chunk (survives a crash) every this many messages.
+    #[arg(long, default_value_t = 64)]
+    pub flush_every: usize,
+    /// Output MCAP.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Write a JSON summary here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// A volume with its reference A4C geometry.
+pub struct SimVolume {
+    pub name: String,
+    pub phantom_seed: Option<u64>,
+    pub vol: LabelVolume,
+    pub reference: ReferenceA4c,
+}
+
+/// Uniform random unit vector.
+fn random_axis(rng: &mut util::Rng) -> Unit<Vector3<f64>> {
+    let z: f64 = rng.random_range(-1.0..=1.0);
+    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let s = (1.0 - z * z).max(0.0).sqrt();
+    Unit::new_normalize(Vector3::new(s * phi.cos(), s * phi.sin(), z))
+}
+
+/// Uniform random rotation (Shoemake).
+fn random_rotation(rng: &mut util::Rng) -> UnitQuaternion<f64> {
+    let (u1, u2, u3): (f64, f64, f64) = (rng.random(), rng.random(), rng.random());
+    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+    let t = std::f64::consts::TAU;
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        b * (t * u3).cos(),
+        a * (t * u2).sin(),
+        a * (t * u2).cos(),
+        b * (t * u3).sin(),
+    ))
+}
+
+/// `reference` composed (in the probe frame, pivoting about the probe origin) with a rotation
+/// about a uniform random axis by an angle uniform in `[0, max_angle_rad]`.
+pub fn perturbed_pose(reference: &ProbePose, max_angle_rad: f64, rng: &mut util::Rng) -> ProbePose {
+    let axis = random_axis(rng);
+    let angle = rng.random_range(0.0..=max_angle_rad.max(0.0));
+    let mut iso = reference.world_from_probe;
+    iso.rotation *= UnitQuaternion::from_axis_angle(&axis, angle);
+    ProbePose::new(iso)
+}
+
+/// Class map of a label slice in place: entity codes (1 + class id) kept, everything else 0.
+fn to_class_map(labels: &mut [u8]) {
+    for c in labels.iter_mut() {
+        if *c as usize > NUM_CLASSES {
+            *c = code::BACKGROUND;
+        }
+    }
+}
+
+/// Entities of `c_in` visible in a class map (pixel count >= the SPEC Sec. 3 threshold).
+fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
+    let mut counts = [0usize; 256];
+    for &c in map {
+        counts[c as usize] += 1;
+    }
+    a4c::C_IN.iter().filter(|e| counts[e.code() as usize] as f64 >= threshold_px).map(|e| e.name()).collect()
+}
+
+/// Most redraws of a random view before giving up on a volume.
+const MAX_RANDOM_TRIES: usize = 20_000;
+
+/// Draw the pose of one sample; for random views, redraw until at least 2 of `c_in` are visible.
+/// Returns the pose, the class map of its label slice and the number of draws.
+fn draw_view(
+    v: &SimVolume,
+    views: Views,
+    max_angle_rad: f64,
+    slicer: &Slicer,
+    threshold_px: f64,
+    rng: &mut util::Rng,
+) -> Result<(ProbePose, Vec<u8>, usize)> {
+    let g = slicer.geometry();
+    let mut map = vec![0u8; g.height * g.width];
+    for tries in 1..=MAX_RANDOM_TRIES {
+        let pose = match views {
+            Views::Random if max_angle_rad >= std::f64::consts::PI => {
+                let mut iso = v.reference.pose.world_from_probe;
+                iso.rotation = random_rotation(rng);
+                ProbePose::new(iso)
+            }
+            _ => perturbed_pose(&v.reference.pose, max_angle_rad, rng),
+        };
+        slicer.slice_into(&v.vol, &pose, &mut map);
+        to_class_map(&mut map);
+        if views != Views::Random || visible_in(&map, threshold_px).len() >= 2 {
+            return Ok((pose, map, tries));
+        }
+    }
+    bail!("{}: no random view with 2 of LV/RV/LA/RA visible in {MAX_RANDOM_TRIES} draws", v.name)
+}
+
+/// One rendered sample, ready to write.
+struct Sample {
+    pose: ProbePose,
+    image: Vec<u8>,
+    labels: Vec<u8>,
+    outlines: Vec<(usize, polygon::Polygon)>,
+    record: SampleRecord,
+    tries: usize,
+}
+
+fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
+    let rcfg = ReferenceConfig::default();
+    let reference = |name: &str, vol: &LabelVolume| {
+        reference_a4c(vol, &rcfg).with_context(|| format!("{name}: placing the reference A4C pose"))
+    };
+    let mut out = Vec::new();
+    if let Some(spec) = &a.phantom_seeds {
+        let seeds = util::parse_seeds(spec)?;
+        let pcfg =
+            PhantomConfig { spacing_mm: a.spacing_mm, window_offset_mm: rcfg.window_offset_mm, ..Default::default() };
+        pcfg.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
+        let seeds = &seeds[..seeds.len().min(n_needed.max(1))];
+        let pb = util::progress(seeds.len() as u64, "phantoms");
+        for &s in seeds {
+            let vol = phantom::generate(s, &pcfg);
+            let name = format!("phantom-{s}");
+            let reference = reference(&name, &vol)?;
+            out.push(SimVolume { name, phantom_seed: Some(s), vol, reference });
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+    } else if let Some(dir) = &a.volumes {
+        let rd = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+        let mut files: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let n = p.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+                n.ends_with(".nii") || n.ends_with(".nii.gz")
+            })
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            bail!("{}: no .nii or .nii.gz volumes", dir.display());
+        }
+        files.truncate(n_needed.max(1));
+        let pb = util::progress(files.len() as u64, "volumes");
+        for f in &files {
+            let vol = crate::volume::nifti::load_label_nifti(f)?;
+            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
+            let reference = reference(&name, &vol)?;
+            out.push(SimVolume { name, phantom_seed: None, vol, reference });
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+    }
+    Ok(out)
+}
+
+fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
+    let cfg = if path.exists() {
+        RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
+    } else if path == Path::new("configs/sim.toml") {
+        eprintln!("simulate: configs/sim.toml not found here, using the built-in renderer defaults");
+        RenderConfig::default()
+    } else {
+        bail!("{}: no such config file", path.display());
+    };
+    Ok(if special { cfg.with_special_case(true) } else { cfg })
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let geom = SectorGeometry::with_size(a.size, a.size);
+    geom.validate().map_err(anyhow::Error::msg).context("--size")?;
+    let max_angle_deg = a.max_angle_deg.unwrap_or(a.views.default_max_angle_deg());
+    if !(max_angle_deg.is_finite() && (0.0..=180.0).contains(&max_angle_deg)) {
+        bail!("--max-angle-deg must be in [0, 180], got {max_angle_deg}");
+    }
+    let rcfg = load_render_config(&a.config, a.special_case)?;
+    let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
+    util::install_ctrlc();
+    let t0 = std::time::Instant::now();
+    let volumes = load_volumes(&a, a.count)?;
+    let slicer = Slicer::new(geom);
+    let threshold_px = FeatureConfig::default().min_visible_px * geom.area_scale();
+
+    let config = serde_json::json!({
+        "args": &a,
+        "max_angle_deg": max_angle_deg,
+        "render": &rcfg,
+        "phantom": PhantomConfig { spacing_mm: a.spacing_mm, ..Default::default() },
+        "reference": ReferenceConfig::default(),
+        "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
+        "min_visible_px": threshold_px,
+    });
+    let meta = UsviewMetadata::new("simulate", geom, config);
+    let opts = WriterOptions { flush_every_messages: a.flush_every.max(1), ..Default::default() };
+    let mut w = LogWriter::with_options(&a.out, &meta, opts)?;
+
+    let threads = rayon::current_num_threads().max(1);
+    let pool: Vec<Mutex<Renderer>> = (0..threads).map(|_| Mutex::new(renderer.clone())).collect();
+    let max_angle_rad = max_angle_deg.to_radians();
+    let make = |k: usize| -> Result<Sample> {
+        let v = &volumes[k % volumes.len()];
+        let mut rng = util::rng(a.seed, k as u64);
+        let (pose, labels, tries) = draw_view(v, a.views, max_angle_rad, &slicer, threshold_px, &mut rng)?;
+        let render_seed: u64 = rng.random();
+        let mut image = vec![0u8; geom.height * geom.width];
+        let slot = rayon::current_thread_index().unwrap_or(0) % pool.len();
+        let artifacts = {
+            let mut r = pool[slot].lock().unwrap_or_else(|p| p.into_inner());
+            r.render_with_artifacts(&v.vol, &pose, render_seed, &mut image)
+        };
+        let outlines =
+            polygon::class_polygons(&labels, geom.width, geom.height, NUM_CLASSES, &PolygonOptions::default());
+        let r = &v.reference.pose;
+        let record = SampleRecord {
+            index: u32::try_from(k).context("more than 2^32 samples")?,
+            phantom_seed: v.phantom_seed,
+            volume: v.name.clone(),
+            view: a.views.kind(),
+            pose_mm_xyzw: pose.to_array(),
+            angle_from_reference_deg: pose.angle_to(r).to_degrees(),
+            plane_angle_from_reference_deg: pose.plane_angle_to(r).to_degrees(),
+            in_plane_angle_from_reference_deg: pose.in_plane_angle_to(r).to_degrees(),
+            render_seed,
+            special_case: rcfg.special_case,
+            artifacts: serde_json::to_value(artifacts)?,
+            visible: visible_in(&labels, threshold_px).into_iter().map(String::from).collect(),
+        };
+        Ok(Sample { pose, image, labels, outlines, record, tries })
+    };
+
+    let pb = util::progress(a.count as u64, "simulate");
+    let batch = 4 * threads;
+    let (mut written, mut tries, mut visible_all, mut with_artifacts) = (0usize, 0usize, 0usize, 0usize);
+    let mut interrupted = false;
+    for start in (0..a.count).step_by(batch) {
+        let end = (start + batch).min(a.count);
+        let samples: Vec<Sample> = (start..end).into_par_iter().map(make).collect::<Result<_>>()?;
+        for s in samples {
+            let st = Stamp::periodic(s.record.index, 100_000_000);
+            w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
+            w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
+            w.write_proto(topics::US_ANNOTATIONS, st, &logs::mask_outlines(st.log_time_ns, &s.outlines))?;
+            w.write_pose(st, &s.pose)?;
+            w.write_sample(st, &s.record)?;
+            written += 1;
+            tries += s.tries;
+            visible_all += usize::from(s.record.visible.len() == a4c::C_IN.len());
+            with_artifacts +=
+                usize::from(s.record.artifacts.as_object().is_some_and(|o| {
+                    o.iter().any(|(k, v)| k != "dropout_side" && v.as_f64().is_some_and(|x| x != 0.0))
+                }));
+        }
+        pb.set_position(written as u64);
+        if util::interrupted() {
+            interrupted = true;
+            break;
+        }
+    }
+    pb.finish_and_clear();
+    let summary = w.finish()?;
+    let secs = t0.elapsed().as_secs_f64();
+    let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "simulate: {written} {} views of {} volumes at {}x{} -> {} ({:.1} MB, {} messages, {} chunks) in {secs:.1} s",
+        a.views.kind(),
+        volumes.len(),
+        geom.width,
+        geom.height,
+        a.out.display(),
+        size as f64 / 1e6,
+        summary.messages,
+        summary.chunks
+    );
+    println!(
+        "simulate: all of LV/RV/LA/RA visible in {visible_all}, artifacts in {with_artifacts}{}",
+        if a.views == Views::Random {
+            format!(", {:.1} draws per random view", tries as f64 / written.max(1) as f64)
+        } else {
+            String::new()
+        }
+    );
+    if let Some(j) = &a.json {
+        let s = serde_json::json!({
+            "out": a.out, "samples": written, "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
+            "views": a.views, "all_c_in_visible": visible_all, "with_artifacts": with_artifacts,
+            "draws_per_view": tries as f64 / written.max(1) as f64, "messages": summary.messages,
+            "chunks": summary.chunks, "bytes": size, "seconds": secs, "interrupted": interrupted,
+        });
+        util::write_atomic(j, serde_json::to_string_pretty(&s)?.as_bytes())?;
+    }
+    if interrupted {
+        bail!("interrupted after {written} of {} samples ({} is finished and readable)", a.count, a.out.display());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn perturbation_stays_within_the_angle() {
+        let r = ProbePose::new(nalgebra::Isometry3::identity());
+        let mut rng = util::rng(1, 2);
+        for _ in 0..200 {
+            let p = perturbed_pose(&r, 3f64.to_radians(), &mut rng);
+            assert!(p.angle_to(&r) <= 3f64.to_radians() + 1e-12);
+            assert_eq!(p.origin(), r.origin());
+        }
+        let q = random_rotation(&mut rng);
+        assert!((q.norm() - 1.0).abs() < 1e-12);
+    }
+    #[test]
+    fn class_map_keeps_entities_only() {
+        let mut m = vec![0, 1, 7, 8, 9, 20, 25, 4];
+        to_class_map(&mut m);
+        assert_eq!(m, vec![0, 1, 7, 0, 0, 0, 0, 4]);
+        assert_eq!(visible_in(&[2u8; 50], 40.0), vec!["LV"]);
+    }
+}

@@ -1,0 +1,13 @@
+//! usview: autonomous robotic acquisition of the apical four-chamber echocardiography view,
+//! driven by anatomical priors (SRG-YOLO segmentation, Gaussian priors, Double DQN).
+//!
+//! Modules follow the pipeline: [`volume`] (label volumes, phantoms, reference pose) →
+//! [`sim`] (probe, slicer, renderer) → [`anatomy`] (features, priors, reward) → [`logs`] (MCAP).
+pub mod anatomy;
+pub mod cli;
+pub mod commands;
+pub mod logs;
+pub mod seg;
+pub mod sim;
+pub mod util;
+pub mod volume;

@@ -1,0 +1,248 @@
+//! Behaviour of the writer and readers together: round trip, recovery of cut files, errors.
+
+use super::*;
+use crate::sim::{ProbePose, SectorGeometry};
+use nalgebra::{Point3, Vector3};
+
+fn geom() -> SectorGeometry {
+    SectorGeometry::with_size(32, 40)
+}
+
+fn pose(i: u32) -> ProbePose {
+    let a = f64::from(i) * 0.1;
+    ProbePose::from_axes(
+        Point3::new(1.0 + a, -2.0, 30.0),
+        Vector3::new(a.cos(), a.sin(), 0.0),
+        Vector3::new(0.0, 0.0, 1.0),
+    )
+}
+
+fn sample(i: u32) -> SampleRecord {
+    SampleRecord {
+        index: i,
+        phantom_seed: Some(7),
+        volume: "phantom-7".into(),
+        view: ViewKind::NearA4c,
+        pose_mm_xyzw: pose(i).to_array(),
+        angle_from_reference_deg: 1.5,
+        plane_angle_from_reference_deg: 1.0,
+        in_plane_angle_from_reference_deg: 0.5,
+        render_seed: 99,
+        special_case: false,
+        artifacts: serde_json::json!({"gain_db": 1.0}),
+        visible: vec!["LV".into()],
+    }
+}
+
+/// Write `n` synthetic frames (image, labels, pose, sample) with a flush every `every` messages.
+fn write_file(path: &std::path::Path, n: u32, every: usize) -> WriteSummary {
+    let g = geom();
+    let md = UsviewMetadata::new("test", g, serde_json::json!({"n": n}));
+    let mut w =
+        LogWriter::with_options(path, &md, WriterOptions { flush_every_messages: every, compress: true }).unwrap();
+    for i in 0..n {
+        let st = Stamp::periodic(i, 100_000_000);
+        let img: Vec<u8> = (0..g.width * g.height).map(|p| (p as u32 * 7 + i) as u8).collect();
+        let lbl: Vec<u8> = (0..g.width * g.height).map(|p| ((p as u32 + i) % 8) as u8).collect();
+        w.write_mono8(topics::US_IMAGE, st, g.width, g.height, &img).unwrap();
+        w.write_mono8(topics::US_LABELS, st, g.width, g.height, &lbl).unwrap();
+        w.write_pose(st, &pose(i)).unwrap();
+        w.write_sample(st, &sample(i)).unwrap();
+    }
+    w.finish().unwrap()
+}
+
+#[test]
+fn frames_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("a.mcap");
+    let s = write_file(&p, 5, 12);
+    assert_eq!((s.messages, s.frames), (30, 5));
+    assert!(s.chunks >= 2, "{s:?}");
+    let (md, frames) = read_frames(&p).unwrap();
+    assert_eq!(md.geometry, geom());
+    assert_eq!(md.command, "test");
+    assert_eq!(frames.len(), 5);
+    for (i, f) in frames.iter().enumerate() {
+        let i = i as u32;
+        assert_eq!(f.index, i);
+        assert_eq!(f.log_time_ns, u64::from(i) * 100_000_000);
+        assert_eq!((f.width, f.height), (40, 32));
+        assert_eq!(f.image[3], (3 * 7 + i) as u8);
+        assert_eq!(f.labels.as_ref().unwrap()[5], ((5 + i) % 8) as u8);
+        let (got, want) = (f.pose.unwrap(), pose(i).to_array());
+        assert!(got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{got:?} vs {want:?}");
+        assert_eq!(f.phantom_seed, Some(7));
+        assert_eq!(f.view, Some(ViewKind::NearA4c));
+        assert_eq!(f.artifacts["gain_db"], 1.0);
+    }
+    let r = DatasetReader::open(&p).unwrap();
+    let n = r.count();
+    assert_eq!(n, 5);
+}
+
+#[test]
+fn pose_in_frame_is_in_metres_and_reads_back_in_mm() {
+    let p = pose(3);
+    let m = probe_pose_in_frame(0, &p);
+    let pos = m.pose.as_ref().unwrap().position.as_ref().unwrap();
+    assert!((pos.x - p.origin().x / 1000.0).abs() < 1e-15);
+    let back = pose_array_mm(&m).unwrap();
+    for (a, b) in back.iter().zip(p.to_array()) {
+        assert!((a - b).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn cut_file_recovers_whole_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("a.mcap");
+    write_file(&p, 20, 6); // one chunk per frame
+    let bytes = std::fs::read(&p).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let mut r = DatasetReader::open(&cut).unwrap().quiet();
+    let frames: Vec<_> = r.by_ref().collect::<Result<_, _>>().unwrap();
+    assert!(frames.len() >= 5 && frames.len() < 20, "{} frames", frames.len());
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f.index as usize, i);
+        assert!(f.labels.is_some() && f.sample.is_some(), "frame {i} is whole");
+    }
+    let t = r.truncation().expect("truncation reported");
+    assert_eq!(t.messages_recovered, 6 * frames.len() as u64);
+    assert_eq!(t.frames_recovered, frames.len() as u64);
+}
+
+#[test]
+fn unfinished_file_keeps_what_was_flushed() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("crash.mcap");
+    let g = geom();
+    let md = UsviewMetadata::new("test", g, serde_json::Value::Null);
+    let mut w =
+        LogWriter::with_options(&p, &md, WriterOptions { flush_every_messages: 1000, compress: false }).unwrap();
+    let img = vec![1u8; g.width * g.height];
+    for i in 0..3 {
+        w.write_mono8(topics::US_IMAGE, Stamp::new(i, u64::from(i)), g.width, g.height, &img).unwrap();
+    }
+    w.flush().unwrap();
+    w.write_mono8(topics::US_IMAGE, Stamp::new(3, 3), g.width, g.height, &img).unwrap();
+    std::mem::forget(w); // a crash: no finish, no drop
+    let mut r = DatasetReader::open(&p).unwrap().quiet();
+    let n = r.by_ref().count();
+    assert_eq!(n, 3, "{:?}", r.truncation());
+    // The last frame's chunk is partly on disk (or not at all): either way it is dropped.
+    assert_eq!(r.truncation().unwrap().messages_recovered, 3);
+}
+
+#[test]
+fn bad_inputs_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let garbage = dir.path().join("g.mcap");
+    std::fs::write(&garbage, b"this is not an mcap file at all, just text\n".repeat(50)).unwrap();
+    let e = DatasetReader::open(&garbage).err().expect("garbage is an error");
+    assert!(matches!(e, LogError::NotMcap { .. }), "{e}");
+    let empty = dir.path().join("e.mcap");
+    std::fs::write(&empty, b"").unwrap();
+    assert!(matches!(DatasetReader::open(&empty), Err(LogError::NotMcap { .. })));
+    // Valid magic, garbage after it.
+    let mut bytes = mcap::MAGIC.to_vec();
+    bytes.extend((0..4000u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8));
+    let half = dir.path().join("h.mcap");
+    std::fs::write(&half, bytes).unwrap();
+    let e = DatasetReader::open(&half).err().expect("damaged is an error");
+    assert!(!e.to_string().contains('\n'), "{e}");
+    assert!(matches!(DatasetReader::open(dir.path().join("missing.mcap")), Err(LogError::Io { .. })));
+
+    // A valid MCAP without the usview record.
+    let plain = dir.path().join("plain.mcap");
+    {
+        let f = std::io::BufWriter::new(std::fs::File::create(&plain).unwrap());
+        let mut w = mcap::Writer::new(f).unwrap();
+        w.finish().unwrap();
+    }
+    let e = DatasetReader::open(&plain).err().unwrap();
+    assert!(matches!(e, LogError::MissingMetadata { .. }), "{e}");
+    assert!(e.to_string().contains("usview"));
+}
+
+#[test]
+fn writer_refuses_unknown_topics_and_wrong_schemas() {
+    let dir = tempfile::tempdir().unwrap();
+    let md = UsviewMetadata::new("test", geom(), serde_json::Value::Null);
+    let mut w = LogWriter::create(dir.path().join("w.mcap"), &md).unwrap();
+    let st = Stamp::new(0, 0);
+    assert!(matches!(w.write_json("/made/up", st, &1), Err(LogError::UnknownTopic(_))));
+    assert!(matches!(w.write_json(topics::US_IMAGE, st, &1), Err(LogError::WrongSchema { .. })));
+    let tf = probe_image_transform(0);
+    assert!(matches!(w.write_proto(topics::US_IMAGE, st, &tf), Err(LogError::WrongSchema { .. })));
+    assert!(w.write_mono8(topics::US_IMAGE, st, 4, 4, &[0; 15]).is_err());
+    w.write_json(topics::RL_STEP, st, &serde_json::json!({"step": 0})).unwrap();
+    w.finish().unwrap();
+    assert!(matches!(w.write_json(topics::RL_STEP, st, &1), Err(LogError::Finished { .. })));
+}
+
+#[test]
+fn deterministic_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"));
+    write_file(&a, 4, 10);
+    write_file(&b, 4, 10);
+    assert_eq!(std::fs::read(a).unwrap(), std::fs::read(b).unwrap());
+}
+
+/// Heart-like class blobs: overlapping ellipses drawn in class order, as in a label slice.
+fn blob_map(w: usize, h: usize, seed: u64) -> Vec<u8> {
+    use rand::RngExt;
+    let mut rng = crate::util::rng(seed, 0);
+    let mut m = vec![0u8; w * h];
+    for class in 0..7u8 {
+        let (cx, cy) = (rng.random_range(0.25..0.75) * w as f64, rng.random_range(0.25..0.75) * h as f64);
+        let (a, b) = (rng.random_range(0.08..0.2) * w as f64, rng.random_range(0.08..0.2) * h as f64);
+        let th: f64 = rng.random_range(0.0..std::f64::consts::PI);
+        for r in 0..h {
+            for c in 0..w {
+                let (x, y) = (c as f64 + 0.5 - cx, r as f64 + 0.5 - cy);
+                let (u, v) = (x * th.cos() + y * th.sin(), -x * th.sin() + y * th.cos());
+                if (u / a).powi(2) + (v / b).powi(2) <= 1.0 {
+                    m[r * w + c] = class + 1;
+                }
+            }
+        }
+    }
+    m
+}
+
+#[test]
+fn yolo_export_round_trip_iou() {
+    let dir = tempfile::tempdir().unwrap();
+    let (w, h) = (128, 112);
+    let mut yw = yolo::YoloWriter::new(dir.path(), polygon::PolygonOptions::default()).unwrap();
+    let maps: Vec<Vec<u8>> = (0..4).map(|s| blob_map(w, h, s)).collect();
+    for (i, m) in maps.iter().enumerate() {
+        let split = if i == 3 { "val" } else { "train" };
+        let img: Vec<u8> = m.iter().map(|&c| c * 30).collect();
+        yw.add(split, &format!("s_{i:03}"), w, h, &img, m).unwrap();
+    }
+    let yaml = yw.finish().unwrap();
+    let text = std::fs::read_to_string(&yaml).unwrap();
+    assert!(text.contains("train: images/train") && text.contains("val: images/val") && !text.contains("test:"));
+    assert!(text.contains("0: RV") && text.contains("6: AO"), "{text}");
+    let samples = yolo::read_dataset(&yaml).unwrap();
+    assert_eq!(samples.len(), 4);
+    for s in &samples {
+        let i: usize = s.image_path.file_stem().unwrap().to_str().unwrap()[2..].parse().unwrap();
+        assert_eq!((s.width, s.height), (w, h));
+        assert_eq!(s.image, maps[i].iter().map(|&c| c * 30).collect::<Vec<_>>());
+        for code in 1..=7u8 {
+            let a = maps[i].iter().filter(|&&c| c == code).count();
+            if a < 30 {
+                continue;
+            }
+            let inter = maps[i].iter().zip(&s.class_map).filter(|(x, y)| **x == code && **y == code).count();
+            let union = maps[i].iter().zip(&s.class_map).filter(|(x, y)| **x == code || **y == code).count();
+            let iou = inter as f64 / union as f64;
+            assert!(iou > 0.9, "sample {i} class {} IoU {iou:.3}", code - 1);
+        }
+    }
+}

@@ -1,0 +1,144 @@
+//! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
+//! PyTorch-default initialisers (tch's defaults differ: see `reference/yolo11-seg.md` Sec. 8).
+use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
+use tch::nn::{self, Init};
+use tch::Tensor;
+
+/// PyTorch's default conv weight init, `kaiming_uniform_(a = sqrt(5))` = U(±1/sqrt(fan_in)).
+pub const TORCH_CONV_WEIGHT_INIT: Init = Init::Kaiming {
+    dist: NormalOrUniform::Uniform,
+    fan: FanInOut::FanIn,
+    non_linearity: NonLinearity::ExplicitGain(0.577_350_269_189_625_8), // 1/sqrt(3)
+};
+
+/// PyTorch's default conv bias init, U(±1/sqrt(fan_in)), `fan_in = c_in/groups * k*k`.
+pub fn torch_conv_bias_init(fan_in: i64) -> Init {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    Init::Uniform { lo: -bound, up: bound }
+}
+
+/// BatchNorm as Ultralytics sets it: eps 1e-3, momentum 0.03 (PyTorch meaning), weight 1, bias 0.
+pub fn yolo_batch_norm_config() -> nn::BatchNormConfig {
+    nn::BatchNormConfig {
+        eps: 1e-3,
+        momentum: 0.03,
+        ws_init: Init::Const(1.0),
+        bs_init: Init::Const(0.0),
+        ..Default::default()
+    }
+}
+
+/// A plain biased `nn.Conv2d(c1, c2, 1)` (the heads' prediction convs) with PyTorch's default
+/// init; `bias` replaces the default bias init.
+pub fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> nn::Conv2D {
+    nn::conv2d(
+        p,
+        c1,
+        c2,
+        1,
+        nn::ConvConfig {
+            ws_init: TORCH_CONV_WEIGHT_INIT,
+            bs_init: bias.unwrap_or_else(|| torch_conv_bias_init(c1)),
+            ..Default::default()
+        },
+    )
+}
+
+/// Ultralytics `Conv`: Conv2d(k, stride s, padding k/2, groups g, no bias) → BN → SiLU (or identity).
+///
+/// Paths: `conv.weight`, `bn.{weight,bias,running_mean,running_var}`.
+#[derive(Debug)]
+pub struct Conv {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+    act: bool,
+}
+
+impl Conv {
+    /// Conv with SiLU and no grouping.
+    pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64) -> Self {
+        Self::with_options(p, c1, c2, k, s, 1, true)
+    }
+
+    /// Conv with groups `g`; `act = false` leaves out the SiLU.
+    pub fn with_options(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, g: i64, act: bool) -> Self {
+        let cfg = nn::ConvConfig {
+            stride: s,
+            padding: k / 2,
+            groups: g,
+            bias: false,
+            ws_init: TORCH_CONV_WEIGHT_INIT,
+            ..Default::default()
+        };
+        Self {
+            conv: nn::conv2d(p / "conv", c1, c2, k, cfg),
+            bn: nn::batch_norm2d(p / "bn", c2, yolo_batch_norm_config()),
+            act,
+        }
+    }
+}
+
+impl nn::ModuleT for Conv {
+    /// `(B, c1, H, W) → (B, c2, H/s, W/s)`.
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        let ys = xs.apply(&self.conv).apply_t(&self.bn, train);
+        if self.act {
+            ys.silu()
+        } else {
+            ys
+        }
+    }
+}
+
+/// Ultralytics `DWConv`: a [`Conv`] with `groups = gcd(c1, c2)` (depthwise when c1 == c2).
+/// Same paths as [`Conv`].
+#[derive(Debug)]
+pub struct DwConv(Conv);
+
+impl DwConv {
+    pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, act: bool) -> Self {
+        Self(Conv::with_options(p, c1, c2, k, s, gcd(c1, c2), act))
+    }
+}
+
+impl nn::ModuleT for DwConv {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        self.0.forward_t(xs, train)
+    }
+}
+
+fn gcd(a: i64, b: i64) -> i64 {
+    if b == 0 {
+        a.abs()
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn::ModuleT, Device, Kind};
+
+    #[test]
+    fn conv_init_matches_pytorch_default_bounds() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let _c = Conv::new(&vs.root(), 64, 128, 3, 1);
+        let w = vs.variables()["conv.weight"].shallow_clone();
+        let bound = 1.0 / ((64 * 9) as f64).sqrt();
+        let max = w.abs().max().double_value(&[]);
+        assert!(max <= bound && max > 0.9 * bound, "max |w| {max} vs bound {bound}");
+        let bn_w = vs.variables()["bn.weight"].shallow_clone();
+        assert_eq!(bn_w.sum(Kind::Float).double_value(&[]), 128.0);
+    }
+
+    #[test]
+    fn dwconv_groups_and_shape() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let c = DwConv::new(&vs.root(), 32, 32, 3, 2, true);
+        assert_eq!(vs.variables()["conv.weight"].size(), vec![32, 1, 3, 3]);
+        let y = c.forward_t(&Tensor::zeros([1, 32, 16, 12], (Kind::Float, Device::Cpu)), false);
+        assert_eq!(y.size(), vec![1, 32, 8, 6]);
+        assert_eq!(gcd(12, 18), 6);
+    }
+}

@@ -1,0 +1,19 @@
+//! SRG-YOLO segmentation: YOLO11-seg blocks, the model graph and its config, and output decoding.
+//! (The SRG module plugs into [`YoloSeg::with_neck_modules`] between neck and head.)
+mod attention;
+mod blocks;
+mod config;
+mod conv;
+mod decode;
+mod head;
+mod model;
+
+pub use attention::{Attention, C2Psa, PsaBlock};
+pub use blocks::{Bottleneck, C3k, C3k2, Sppf};
+pub use config::{Multiples, Scale, SegConfigError, SegModelConfig, DEFAULT_IMGSZ};
+pub use conv::{torch_conv2d_1x1, torch_conv_bias_init, yolo_batch_norm_config, Conv, DwConv, TORCH_CONV_WEIGHT_INIT};
+pub use decode::{anchor_points, decode_predictions, dfl_expectation, dist_to_xyxy, xyxy_to_xywh};
+pub use head::{
+    class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
+};
+pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};

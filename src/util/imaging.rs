@@ -1,0 +1,62 @@
+//! Small imaging helpers: label colours, side-by-side panels, PNG output.
+use crate::anatomy::code;
+use anyhow::{Context, Result};
+use image::{GrayImage, RgbImage};
+use std::path::Path;
+
+/// Display colour of a compact label code (entities first, then tissue).
+pub fn label_rgb(c: u8) -> [u8; 3] {
+    match c {
+        code::RV => [66, 135, 245],
+        code::LV => [230, 57, 70],
+        code::RA => [72, 201, 176],
+        code::LA => [244, 162, 97],
+        code::MV => [255, 255, 255],
+        code::TV => [255, 230, 0],
+        code::AO => [155, 89, 182],
+        code::MYO => [120, 40, 40],
+        code::PA => [90, 60, 160],
+        code::CARDIAC_WALL => [110, 70, 60],
+        code::PERICARDIUM => [200, 190, 150],
+        code::CHEST_WALL => [90, 80, 70],
+        code::LUNG => [40, 40, 60],
+        code::SOFT_TISSUE => [55, 50, 45],
+        code::RIB => [230, 230, 230],
+        _ => [0, 0, 0],
+    }
+}
+
+/// Colour image of a row-major class / label map.
+pub fn colorize(map: &[u8], height: usize, width: usize) -> RgbImage {
+    RgbImage::from_fn(width as u32, height as u32, |x, y| image::Rgb(label_rgb(map[y as usize * width + x as usize])))
+}
+
+/// Grey image of a row-major mono8 buffer.
+pub fn gray(buf: &[u8], height: usize, width: usize) -> GrayImage {
+    GrayImage::from_raw(width as u32, height as u32, buf.to_vec()).expect("buffer size matches dims")
+}
+
+/// Paste panels left to right with a 4 px black gutter.
+pub fn hstack(panels: &[RgbImage]) -> RgbImage {
+    let h = panels.iter().map(|p| p.height()).max().unwrap_or(0);
+    let w: u32 = panels.iter().map(|p| p.width()).sum::<u32>() + 4 * panels.len().saturating_sub(1) as u32;
+    let mut out = RgbImage::new(w, h);
+    let mut x0 = 0;
+    for p in panels {
+        image::imageops::replace(&mut out, p, x0 as i64, 0);
+        x0 += p.width() + 4;
+    }
+    out
+}
+
+/// Grey → RGB.
+pub fn to_rgb(g: &GrayImage) -> RgbImage {
+    image::DynamicImage::ImageLuma8(g.clone()).to_rgb8()
+}
+
+/// Save a PNG atomically.
+pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
+    let mut bytes = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).context("encoding PNG")?;
+    super::write_atomic(path, &bytes)
+}

@@ -1,0 +1,102 @@
+//! Small shared utilities: seeded RNGs, seed ranges, atomic writes, Ctrl-C flag.
+pub mod imaging;
+
+use anyhow::{bail, Context, Result};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// The one RNG type for every stochastic part (reproducible across rand versions).
+pub type Rng = ChaCha8Rng;
+
+/// RNG for `seed`, decorrelated per `stream` (e.g. one stream per phantom part or per episode).
+pub fn rng(seed: u64, stream: u64) -> Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(stream);
+    r
+}
+
+/// Parse `A..B` (inclusive) or `A,B,C` or `N`.
+pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let s = s.trim();
+    if let Some((a, b)) = s.split_once("..") {
+        let a: u64 = a.trim().parse().with_context(|| format!("bad seed range start in {s:?}"))?;
+        let b: u64 = b.trim().trim_start_matches('=').parse().with_context(|| format!("bad seed range end in {s:?}"))?;
+        if b < a {
+            bail!("empty seed range {s:?} (end before start)");
+        }
+        return Ok((a..=b).collect());
+    }
+    s.split(',')
+        .map(|t| t.trim().parse::<u64>().with_context(|| format!("bad seed {t:?} in {s:?}")))
+        .collect()
+}
+
+/// Write a file atomically: temporary file in the same folder, then rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp{}",
+        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+static INTERRUPTED: AtomicBool = AtomicBool::new(false);
+
+/// Install the Ctrl-C handler once: long jobs poll [`interrupted`] and finish their logs.
+pub fn install_ctrlc() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = ctrlc::set_handler(|| {
+            if INTERRUPTED.swap(true, Ordering::SeqCst) {
+                eprintln!("\nusview: second interrupt, exiting now");
+                std::process::exit(130);
+            }
+            eprintln!("\nusview: interrupted, finishing logs (Ctrl-C again to abort)");
+        });
+    });
+}
+
+/// True once Ctrl-C was pressed.
+pub fn interrupted() -> bool {
+    INTERRUPTED.load(Ordering::SeqCst)
+}
+
+/// A progress bar with the house style (hidden when stderr is not a terminal).
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {prefix}")
+            .unwrap()
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn seeds() {
+        assert_eq!(parse_seeds("1..3").unwrap(), vec![1, 2, 3]);
+        assert_eq!(parse_seeds("4, 7").unwrap(), vec![4, 7]);
+        assert!(parse_seeds("3..1").is_err());
+        assert!(parse_seeds("x").is_err());
+    }
+    #[test]
+    fn rng_is_reproducible() {
+        use rand::RngExt;
+        let a: Vec<u32> = (0..4).map({ let mut r = rng(7, 1); move |_| r.random() }).collect();
+        let b: Vec<u32> = (0..4).map({ let mut r = rng(7, 1); move |_| r.random() }).collect();
+        let c: Vec<u32> = (0..4).map({ let mut r = rng(7, 2); move |_| r.random() }).collect();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+    }
+}

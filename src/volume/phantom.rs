@@ -1,0 +1,453 @@
+//! Procedural adult heart phantoms with MM-WHS label codes.
+//!
+//! A heart is built in its own frame H (mm): origin at the mitral annulus centre, `+z_H` along the LV
+//! long axis from base to apex, `+x_H` from the RV side to the LV lateral wall (within the A4C plane),
+//! `+y_H = z_H x x_H` pointing anterior (towards the aorta). Chambers are smooth implicit solids
+//! (ellipsoids with seeded low-frequency shape irregularity); sizes are drawn within the normal
+//! adult ranges of ASE/EACVI 2015 (see `shared/reference/cardiac-anatomy.md`):
+//! - LV cavity: truncated prolate ellipsoid, cavity length 72-90 mm (long axis incl. wall and
+//!   base 80-100 mm), short-axis diameter 40-54 mm, inside a myocardial shell 8-11 mm thick (apex
+//!   thinner); the septum is the part of the shell facing the RV.
+//! - RV: an ellipsoid wrapping the septum anteriorly and to the right, minus the LV epicardium,
+//!   shorter than the LV, basal width 30-42 mm (measured in the A4C slice it reads 25-40 mm), with a 3-5 mm free wall.
+//! - LA behind the mitral annulus (posterior, towards the base), RA behind the tricuspid annulus,
+//!   which sits a few mm apical of the mitral annulus (as in real hearts).
+//! - Aorta leaves the LV outflow anterior to the mitral valve towards the base, right and anterior;
+//!   the pulmonary artery leaves the RV outflow and crosses it.
+//! - Surroundings (codes >= 20, not MM-WHS): pericardium, chest wall under the skin at the apical
+//!   window, lungs lateral to both ventricles, soft tissue elsewhere inside the body.
+//!
+//! H is placed in the LPS world with the long axis pointing left-anterior-inferior (azimuth and
+//! elevation drawn per seed), so different seeds are different anatomies, not rigid copies.
+//! Same seed and config → byte-identical volume.
+
+use super::{valves, LabelVolume};
+use crate::anatomy::code;
+use crate::util::rng;
+use nalgebra::{Matrix3, Matrix4, Point3, Rotation3, Unit, Vector3};
+use rand::RngExt;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Generator settings (not the anatomy: that comes from the seed).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhantomConfig {
+    /// Isotropic voxel size (mm).
+    pub spacing_mm: f64,
+    /// Margin around the heart and apical window (mm).
+    pub margin_mm: f64,
+    /// Distance of the skin (apical window) beyond the LV apex (mm); matches `ReferenceConfig`.
+    pub window_offset_mm: f64,
+    /// Valve band half width (SPEC Sec. 1).
+    pub valve_half_width_mm: f64,
+    /// Amplitude scale of the smooth shape irregularity (1 = default).
+    pub irregularity: f64,
+}
+
+impl Default for PhantomConfig {
+    fn default() -> Self {
+        Self { spacing_mm: 1.0, margin_mm: 10.0, window_offset_mm: 25.0, valve_half_width_mm: 2.5, irregularity: 1.0 }
+    }
+}
+
+impl PhantomConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.spacing_mm >= 0.2 && self.spacing_mm <= 5.0) {
+            return Err(format!("spacing_mm must be in [0.2, 5], got {}", self.spacing_mm));
+        }
+        if !(self.margin_mm >= 0.0 && self.margin_mm.is_finite()) {
+            return Err(format!("margin_mm must be >= 0, got {}", self.margin_mm));
+        }
+        if !(self.window_offset_mm > 5.0 && self.window_offset_mm < 80.0) {
+            return Err(format!("window_offset_mm must be in (5, 80), got {}", self.window_offset_mm));
+        }
+        if !(self.valve_half_width_mm > 0.0 && self.valve_half_width_mm < 10.0) {
+            return Err(format!("valve_half_width_mm must be in (0, 10), got {}", self.valve_half_width_mm));
+        }
+        if !(self.irregularity >= 0.0 && self.irregularity <= 3.0) {
+            return Err(format!("irregularity must be in [0, 3], got {}", self.irregularity));
+        }
+        Ok(())
+    }
+}
+
+/// The anatomical parameters drawn for one seed (mm, radians). Kept for provenance and tests.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PhantomParams {
+    pub seed: u64,
+    pub lv_length_mm: f64,
+    pub lv_diameter_mm: f64,
+    pub wall_mm: f64,
+    pub rv_width_mm: f64,
+    pub la_axes_mm: [f64; 3],
+    pub ra_axes_mm: [f64; 3],
+    pub tv_offset_mm: f64,
+    pub aorta_radius_mm: f64,
+    pub azimuth_deg: f64,
+    pub elevation_deg: f64,
+    pub roll_deg: f64,
+}
+
+/// Smooth radial perturbation of an implicit solid: `1 + sum a_k sin(w_k . u + phi_k)` over
+/// directions `u` from the solid's centre.
+#[derive(Debug, Clone)]
+struct Wobble {
+    terms: Vec<(Vector3<f64>, f64, f64)>,
+}
+
+impl Wobble {
+    fn new(r: &mut crate::util::Rng, amplitude: f64) -> Self {
+        let terms = (0..3)
+            .map(|_| {
+                let dir = random_unit(r);
+                let freq = r.random_range(1.5..3.2);
+                let amp = amplitude * r.random_range(0.3..1.0);
+                let phase = r.random_range(0.0..std::f64::consts::TAU);
+                (dir * freq, amp, phase)
+            })
+            .collect();
+        Self { terms }
+    }
+    #[inline]
+    fn at(&self, u: &Vector3<f64>) -> f64 {
+        1.0 + self.terms.iter().map(|(w, a, p)| a * (w.dot(u) + p).sin()).sum::<f64>()
+    }
+}
+
+/// An ellipsoid with a wobble; `level(p) < 1` inside.
+#[derive(Debug, Clone)]
+struct Blob {
+    center: Vector3<f64>,
+    inv_axes: Vector3<f64>,
+    wobble: Wobble,
+    /// Squared radius of a sphere that contains the blob (fast rejection).
+    bound_sq: f64,
+}
+
+impl Blob {
+    fn new(center: Vector3<f64>, axes: Vector3<f64>, wobble: Wobble) -> Self {
+        let max_wobble = 1.0 + wobble.terms.iter().map(|t| t.1.abs()).sum::<f64>();
+        let r = axes.max() * max_wobble + 1e-6;
+        Self { center, inv_axes: axes.map(|a| 1.0 / a), wobble, bound_sq: r * r }
+    }
+    /// Normalised radius divided by the wobble: < 1 inside.
+    #[inline]
+    fn level(&self, p: &Vector3<f64>) -> f64 {
+        if (p - self.center).norm_squared() > self.bound_sq {
+            return f64::INFINITY;
+        }
+        let q = (p - self.center).component_mul(&self.inv_axes);
+        let n = q.norm();
+        if n < 1e-12 {
+            return 0.0;
+        }
+        n / self.wobble.at(&(q / n))
+    }
+    /// The same blob grown by `d` mm along every axis.
+    fn grown(&self, d: f64) -> Blob {
+        Blob::new(self.center, self.inv_axes.map(|i| 1.0 / i + d), self.wobble.clone())
+    }
+    #[inline]
+    fn inside(&self, p: &Vector3<f64>) -> bool {
+        self.level(p) < 1.0
+    }
+}
+
+/// A straight tube of radius `radius` around the segment `a..b`.
+#[derive(Debug, Clone)]
+struct Tube {
+    a: Vector3<f64>,
+    b: Vector3<f64>,
+    radius: f64,
+}
+
+impl Tube {
+    #[inline]
+    fn distance(&self, p: &Vector3<f64>) -> f64 {
+        let ab = self.b - self.a;
+        let t = ((p - self.a).dot(&ab) / ab.norm_squared()).clamp(0.0, 1.0);
+        (p - (self.a + ab * t)).norm()
+    }
+    #[inline]
+    fn inside(&self, p: &Vector3<f64>) -> bool {
+        self.distance(p) < self.radius
+    }
+}
+
+/// The heart model in frame H.
+struct Heart {
+    lv_cavity: Blob,
+    lv_outer: Blob,
+    rv: Blob,
+    rv_outer: Blob,
+    la: Blob,
+    la_outer: Blob,
+    ra: Blob,
+    ra_outer: Blob,
+    aorta: Tube,
+    pa: Tube,
+    tv_z: f64,
+    myo_base_z: f64,
+    lungs: [Blob; 2],
+    /// LV and RV epicardium grown by the pericardium thickness.
+    pericardium: [Blob; 2],
+    /// Skin plane: points with `z_H > skin_z` are outside the body (beyond the apical window).
+    skin_z: f64,
+    chest_wall_mm: f64,
+}
+
+impl Heart {
+    /// Label code at heart-frame point `p` (mm).
+    fn label(&self, p: &Vector3<f64>) -> u8 {
+        let z = p.z;
+        if z > self.skin_z {
+            return code::BACKGROUND;
+        }
+        // Aorta and PA first: they sit on top of the outflow tracts.
+        if self.aorta.inside(p) && z < 6.0 {
+            return code::AO;
+        }
+        let in_lv_cavity = self.lv_cavity.inside(p);
+        if in_lv_cavity && z >= 0.0 {
+            return code::LV;
+        }
+        let in_lv_outer = self.lv_outer.inside(p);
+        if in_lv_outer && !in_lv_cavity && z >= self.myo_base_z {
+            return code::MYO;
+        }
+        if self.pa.inside(p) && z < self.tv_z + 12.0 && !in_lv_outer {
+            return code::PA;
+        }
+        if z >= self.tv_z && self.rv.inside(p) && !in_lv_outer {
+            return code::RV;
+        }
+        if z < 0.0 && self.la.inside(p) {
+            return code::LA;
+        }
+        if z < self.tv_z && self.ra.inside(p) && !self.la.inside(p) {
+            return code::RA;
+        }
+        // Walls: aortic / pulmonary wall, RV free wall, atrial walls.
+        let vessel_wall = self.aorta.distance(p) < self.aorta.radius + 2.0 || self.pa.distance(p) < self.pa.radius + 1.5;
+        if vessel_wall
+            || (z >= self.tv_z - 3.0 && self.rv_outer.inside(p) && !in_lv_outer)
+            || (z < 1.0 && self.la_outer.inside(p))
+            || (z < self.tv_z + 1.0 && self.ra_outer.inside(p))
+        {
+            return code::CARDIAC_WALL;
+        }
+        if self.pericardium.iter().any(|b| b.inside(p)) {
+            return code::PERICARDIUM;
+        }
+        if self.lungs.iter().any(|l| l.inside(p)) {
+            return code::LUNG;
+        }
+        if z > self.skin_z - self.chest_wall_mm {
+            return code::CHEST_WALL;
+        }
+        code::SOFT_TISSUE
+    }
+}
+
+fn random_unit(r: &mut crate::util::Rng) -> Vector3<f64> {
+    loop {
+        let v = Vector3::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0), r.random_range(-1.0..1.0));
+        let n = v.norm();
+        if n > 1e-3 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+/// Draw the anatomy of `seed` and build the heart model plus its placement in the world.
+fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64>) {
+    let mut r = rng(seed, 0x9ea7);
+    let irr = 0.045 * cfg.irregularity;
+    // LV
+    let lv_len = r.random_range(72.0..90.0);
+    let lv_d = r.random_range(40.0..54.0);
+    let wall = r.random_range(8.0..11.0);
+    let rr = lv_d / 2.0;
+    let c = 0.58 * lv_len;
+    let zc = lv_len - c;
+    let lv_cavity = Blob::new(Vector3::new(0.0, 0.0, zc), Vector3::new(rr, rr * r.random_range(0.92..1.05), c), Wobble::new(&mut r, irr * 0.6));
+    let lv_outer = Blob::new(
+        lv_cavity.center,
+        Vector3::new(rr + wall, 1.0 / lv_cavity.inv_axes.y + wall, c + 0.8 * wall),
+        lv_cavity.wobble.clone(),
+    );
+    let outer = rr + wall;
+    // RV: ellipsoid wrapping the septum anteriorly and to the right, minus the LV epicardium.
+    let tv_z = r.random_range(4.0..10.0);
+    let rv_w = r.random_range(30.0..42.0);
+    let rv_apex_z = r.random_range(0.62..0.78) * lv_len;
+    let rv_zc = tv_z + 0.3 * (rv_apex_z - tv_z);
+    let rv_c = rv_apex_z - rv_zc;
+    let rv_ax = rv_w / 2.0 + 0.5 * outer;
+    let rv_xc = -0.5 * outer - rv_w / 2.0;
+    let rv_yc = r.random_range(3.0..8.0);
+    let rv_ay = r.random_range(30.0..38.0);
+    let rv = Blob::new(Vector3::new(rv_xc, rv_yc, rv_zc), Vector3::new(rv_ax, rv_ay, rv_c), Wobble::new(&mut r, irr));
+    let rv_outer = rv.grown(r.random_range(3.0..5.0));
+    // LA behind the mitral annulus: posterior, towards the base.
+    let la_axes = Vector3::new(r.random_range(18.0..23.0), r.random_range(15.0..20.0), r.random_range(22.0..28.0));
+    let la = Blob::new(
+        Vector3::new(r.random_range(-2.0..4.0), r.random_range(-7.0..-3.0), -0.78 * la_axes.z),
+        la_axes,
+        Wobble::new(&mut r, irr),
+    );
+    let la_outer = la.grown(2.5);
+    // RA behind the tricuspid annulus.
+    let ra_axes = Vector3::new(r.random_range(17.0..22.0), r.random_range(15.0..20.0), r.random_range(19.0..25.0));
+    let ra = Blob::new(
+        Vector3::new(-outer - r.random_range(11.0..16.0), r.random_range(-3.0..3.0), tv_z - 0.74 * ra_axes.z),
+        ra_axes,
+        Wobble::new(&mut r, irr),
+    );
+    let ra_outer = ra.grown(2.5);
+    // Aorta: from the LV outflow anterior to the MV towards base, right and anterior.
+    let ao_r = r.random_range(12.0..15.5);
+    let ao_start = Vector3::new(-0.25 * rr, ao_r + r.random_range(6.0..9.0), 2.0);
+    let ao_dir = Vector3::new(-0.35, r.random_range(0.3..0.5), -0.87).normalize();
+    let aorta = Tube { a: ao_start, b: ao_start + ao_dir * 60.0, radius: ao_r };
+    // Pulmonary artery: from the RV outflow (anterior, basal), crossing in front of the aorta.
+    let pa_start = Vector3::new(rv_xc * 0.4, rv_yc + 0.75 * rv_ay, tv_z + 4.0);
+    let pa_dir = Vector3::new(0.5, 0.15, -0.85).normalize();
+    let pa = Tube { a: pa_start, b: pa_start + pa_dir * 45.0, radius: r.random_range(10.0..12.5) };
+    // Lungs lateral to both ventricles.
+    let gap_l = r.random_range(14.0..22.0);
+    let gap_r = r.random_range(14.0..22.0);
+    let lung_axes = Vector3::new(35.0, 70.0, 90.0);
+    let lungs = [
+        Blob::new(Vector3::new(outer + gap_l + lung_axes.x, -10.0, 0.2 * lv_len), lung_axes, Wobble::new(&mut r, 0.05)),
+        Blob::new(Vector3::new(rv_xc - rv_ax - gap_r - lung_axes.x, -10.0, 0.0), lung_axes, Wobble::new(&mut r, 0.05)),
+    ];
+    let apex_z = lv_len + 0.8 * wall;
+    let skin_z = lv_len + cfg.window_offset_mm;
+    let pericardium = [lv_outer.grown(2.0), rv_outer.grown(2.0)];
+    let heart = Heart {
+        lv_cavity,
+        lv_outer,
+        rv,
+        rv_outer,
+        la,
+        la_outer,
+        ra,
+        ra_outer,
+        aorta,
+        pa,
+        tv_z,
+        myo_base_z: -0.5 * wall,
+        lungs,
+        pericardium,
+        skin_z,
+        chest_wall_mm: r.random_range(10.0..(skin_z - apex_z - 4.0).max(11.0)),
+    };
+    // Placement: long axis left-anterior-inferior in LPS (+x left, +y posterior, +z superior).
+    let az = r.random_range(35f64..55.0).to_radians();
+    let el = r.random_range(22f64..38.0).to_radians();
+    let roll = r.random_range(-15f64..15.0).to_radians();
+    let z_h = Vector3::new(el.cos() * az.cos(), -el.cos() * az.sin(), -el.sin());
+    let anterior = Vector3::new(0.0, -1.0, 0.0);
+    let y0 = (anterior - z_h * anterior.dot(&z_h)).normalize();
+    let y_h = Rotation3::from_axis_angle(&Unit::new_normalize(z_h), roll) * y0;
+    let x_h = y_h.cross(&z_h);
+    let world_from_heart = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_h, y_h, z_h]));
+    let params = PhantomParams {
+        seed,
+        lv_length_mm: lv_len,
+        lv_diameter_mm: lv_d,
+        wall_mm: wall,
+        rv_width_mm: rv_w,
+        la_axes_mm: la_axes.into(),
+        ra_axes_mm: ra_axes.into(),
+        tv_offset_mm: tv_z,
+        aorta_radius_mm: ao_r,
+        azimuth_deg: az.to_degrees(),
+        elevation_deg: el.to_degrees(),
+        roll_deg: roll.to_degrees(),
+    };
+    (heart, params, world_from_heart)
+}
+
+/// Generate the phantom of `seed`: label volume (LPS world, heart-frame origin = mitral annulus
+/// centre at world origin) with valves derived, plus the drawn parameters.
+pub fn generate_with_params(seed: u64, cfg: &PhantomConfig) -> (LabelVolume, PhantomParams) {
+    let (heart, params, world_from_heart) = build(seed, cfg);
+    let heart_from_world = world_from_heart.inverse();
+    // Heart-frame box that holds the heart, the atria and the apical window.
+    let lo_h = Vector3::new(heart.ra.center.x - 1.0 / heart.ra.inv_axes.x - 8.0, -45.0, -62.0);
+    let hi_h = Vector3::new(heart.lv_outer.center.x + 1.0 / heart.lv_outer.inv_axes.x + 12.0, 55.0, heart.skin_z + 4.0);
+    let mut lo = Vector3::repeat(f64::MAX);
+    let mut hi = Vector3::repeat(f64::MIN);
+    for cx in [lo_h.x, hi_h.x] {
+        for cy in [lo_h.y, hi_h.y] {
+            for cz in [lo_h.z, hi_h.z] {
+                let w = world_from_heart * Vector3::new(cx, cy, cz);
+                lo = lo.inf(&w);
+                hi = hi.sup(&w);
+            }
+        }
+    }
+    let s = cfg.spacing_mm;
+    let lo = (lo - Vector3::repeat(cfg.margin_mm)).map(|v| (v / s).floor() * s);
+    let hi = hi + Vector3::repeat(cfg.margin_mm);
+    let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / s).ceil() as usize + 1);
+    let mut data = vec![0u8; dims[0] * dims[1] * dims[2]];
+    let slab = dims[0] * dims[1];
+    data.par_chunks_mut(slab).enumerate().for_each(|(k, plane)| {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                let w = Vector3::new(lo.x + i as f64 * s, lo.y + j as f64 * s, lo.z + k as f64 * s);
+                plane[i + dims[0] * j] = heart.label(&(heart_from_world * w));
+            }
+        }
+    });
+    let mut aff = Matrix4::identity();
+    for a in 0..3 {
+        aff[(a, a)] = s;
+        aff[(a, 3)] = lo[a];
+    }
+    let mut vol = LabelVolume::new(dims, data, aff).expect("phantom dims and affine are valid by construction");
+    valves::derive_valves(&mut vol, cfg.valve_half_width_mm);
+    (vol, params)
+}
+
+/// Generate the phantom of `seed` (see [`generate_with_params`]).
+pub fn generate(seed: u64, cfg: &PhantomConfig) -> LabelVolume {
+    generate_with_params(seed, cfg).0
+}
+
+/// The heart-frame axes of a seed in world coordinates `(x_H, y_H, z_H)`: y_H is anterior,
+/// z_H the long axis towards the apex (for tests and scene drawing).
+pub fn heart_axes(seed: u64, cfg: &PhantomConfig) -> [Vector3<f64>; 3] {
+    let (_, _, w) = build(seed, cfg);
+    let m = w.matrix();
+    [m.column(0).into(), m.column(1).into(), m.column(2).into()]
+}
+
+/// Origin of the heart frame (mitral annulus centre) in the world: always the world origin.
+pub fn heart_origin() -> Point3<f64> {
+    Point3::origin()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn same_seed_same_volume_and_seeds_differ() {
+        let cfg = PhantomConfig { spacing_mm: 3.0, ..Default::default() };
+        let a = generate(3, &cfg);
+        let b = generate(3, &cfg);
+        let c = generate(4, &cfg);
+        assert_eq!(a, b);
+        assert_ne!(a.data, c.data);
+    }
+    #[test]
+    fn config_validation() {
+        assert!(PhantomConfig::default().validate().is_ok());
+        assert!(PhantomConfig { spacing_mm: 0.0, ..Default::default() }.validate().is_err());
+        assert!(PhantomConfig { irregularity: f64::NAN, ..Default::default() }.validate().is_err());
+    }
+}
