@@ -9,6 +9,12 @@ use usview::sim::{Action, RenderConfig, Renderer, SectorGeometry};
 use usview::volume::phantom::{generate, PhantomConfig};
 use usview::volume::reference::{reference_a4c, ReferenceConfig};
 
+/// CPU time of the calling thread (ns) from `/proc/thread-self/schedstat` (Linux), so that the
+/// figure excludes time the thread waited for a core on a shared machine.
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let frames: usize = args.iter().find_map(|a| a.parse().ok()).unwrap_or(200);
@@ -18,11 +24,13 @@ fn main() -> Result<()> {
     let g = SectorGeometry::default();
     let mut r = Renderer::new(g, RenderConfig::default().with_special_case(special))?;
     let mut out = vec![0u8; g.height * g.width];
-    let poses: Vec<_> = (0..frames).map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians())).collect();
+    let poses: Vec<_> =
+        (0..frames).map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians())).collect();
     for p in poses.iter().take(10) {
         r.render(&vol, p, 1, &mut out);
     }
     let mut ms: Vec<f64> = Vec::with_capacity(frames);
+    let (wall0, cpu0) = (Instant::now(), thread_cpu_ns());
     let mut checksum = 0u64;
     for (k, p) in poses.iter().enumerate() {
         let t = Instant::now();
@@ -30,10 +38,15 @@ fn main() -> Result<()> {
         ms.push(t.elapsed().as_secs_f64() * 1e3);
         checksum = checksum.wrapping_add(out.iter().map(|&v| v as u64).sum::<u64>());
     }
+    let wall_total = wall0.elapsed().as_secs_f64() * 1e3;
+    let cpu_ms = match (cpu0, thread_cpu_ns()) {
+        (Some(a), Some(b)) => format!("{:.2} ms", (b - a) as f64 / 1e6 / frames as f64),
+        _ => "n/a".into(),
+    };
     ms.sort_by(f64::total_cmp);
     let mean = ms.iter().sum::<f64>() / ms.len() as f64;
     println!(
-        "render {}x{} polar {}x{}: mean {:.2} ms, median {:.2} ms, p95 {:.2} ms over {} frames (one thread, special_case={special}, checksum {checksum})",
+        "render {}x{} polar {}x{}: thread CPU {cpu_ms} per frame; wall mean {:.2} ms, median {:.2} ms, p95 {:.2} ms ({:.0} ms total) over {} frames (one thread, special_case={special}, checksum {checksum})",
         g.height,
         g.width,
         r.config().beams,
@@ -41,6 +54,7 @@ fn main() -> Result<()> {
         mean,
         ms[ms.len() / 2],
         ms[(ms.len() * 95 / 100).min(ms.len() - 1)],
+        wall_total,
         ms.len()
     );
     Ok(())

@@ -49,7 +49,12 @@ fn save_pair(path: &std::path::Path, g: &SectorGeometry, bmode: &[u8], labels: &
     }
     let scale: u32 = std::env::var("GALLERY_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
     if scale > 1 {
-        img = image::imageops::resize(&img, img.width() * scale, img.height() * scale, image::imageops::FilterType::Nearest);
+        img = image::imageops::resize(
+            &img,
+            img.width() * scale,
+            img.height() * scale,
+            image::imageops::FilterType::Nearest,
+        );
     }
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }

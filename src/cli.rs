@@ -18,6 +18,10 @@ pub struct Cli {
 pub enum Command {
     /// Generate one procedural adult heart label volume (MM-WHS label codes) as NIfTI.
     Phantom(commands::phantom::Args),
+    /// Fit the Gaussian anatomical priors of the A4C features from standard views.
+    FitPriors(commands::fit_priors::Args),
+    /// Benchmark hot paths against baselines in the same run (slicer vs scipy/numpy, renderer).
+    Bench(commands::bench::Args),
     /// Render views (B-mode image + class map + pose) of phantoms or NIfTI volumes into a dataset MCAP.
     Simulate(commands::simulate::Args),
     /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
@@ -28,6 +32,8 @@ pub enum Command {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Phantom(a) => commands::phantom::run(a),
+        Command::Bench(a) => commands::bench::run(a),
+        Command::FitPriors(a) => commands::fit_priors::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
         Command::ExportYolo(a) => commands::export_yolo::run(a),
     }

@@ -7,6 +7,7 @@ pub mod anatomy;
 pub mod cli;
 pub mod commands;
 pub mod logs;
+pub mod rl;
 pub mod seg;
 pub mod sim;
 pub mod util;

@@ -170,3 +170,96 @@ fn garbage_is_an_error_not_a_panic() {
     assert!(r.truncation().is_some());
     let _ = logs::read_frames(&garbage); // either a clean error or the frames before the damage
 }
+
+fn usview(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_usview")).args(args).output().expect("run usview")
+}
+
+/// `simulate` -> independent reader, our reader, `export-yolo` -> YOLO reader: the exported
+/// polygons rasterise back to the logged class maps.
+#[test]
+fn simulate_then_export_yolo_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("sim.mcap");
+    let m = mcap.to_str().unwrap();
+    let out = usview(&[
+        "simulate",
+        "--phantom-seeds",
+        "1..2",
+        "--views",
+        "near-a4c",
+        "--count",
+        "5",
+        "--size",
+        "96",
+        "--spacing-mm",
+        "2",
+        "--seed",
+        "4",
+        "--out",
+        m,
+    ]);
+    assert!(out.status.success(), "simulate failed: {}", String::from_utf8_lossy(&out.stderr));
+
+    if let Ok(python) = std::env::var("USVIEW_PYTHON") {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_mcap.py");
+        let o = Command::new(python).arg(script).arg(&mcap).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        for t in ["/us/image", "/us/labels", "/us/annotations", "/probe/pose", "/dataset/sample"] {
+            assert_eq!(v["counts"][t], 5, "{t}");
+        }
+        assert_eq!(v["metadata"]["usview"]["command"], "simulate");
+        assert_eq!(v["image_sizes"]["/us/image"], serde_json::json!([[96, 96, "mono8"]]));
+    }
+
+    let (md, frames) = logs::read_frames(&mcap).unwrap();
+    assert_eq!((md.geometry.width, md.geometry.height), (96, 96));
+    assert_eq!(frames.len(), 5);
+    for (k, f) in frames.iter().enumerate() {
+        let s = f.sample.as_ref().unwrap();
+        assert_eq!(f.phantom_seed, Some(1 + k as u64 % 2), "round-robin volumes");
+        assert!(s.angle_from_reference_deg <= 30.0 + 1e-9);
+        assert!(f.image.iter().any(|&p| p > 0) && f.labels.as_ref().unwrap().iter().all(|&c| c <= 7));
+    }
+
+    let yolo_dir = dir.path().join("yolo");
+    let out = usview(&["export-yolo", "--data", m, "--out", yolo_dir.to_str().unwrap(), "--val-fraction", "0.2"]);
+    assert!(out.status.success(), "export-yolo failed: {}", String::from_utf8_lossy(&out.stderr));
+    let samples = logs::yolo::read_dataset(yolo_dir.join("data.yaml")).unwrap();
+    assert_eq!(samples.len(), 5);
+    assert_eq!(samples.iter().filter(|s| s.split == "val").count(), 1);
+    for s in &samples {
+        let idx: usize =
+            s.image_path.file_stem().unwrap().to_str().unwrap().rsplit('_').next().unwrap().parse().unwrap();
+        let f = &frames[idx];
+        assert_eq!(s.image, f.image, "PNG holds the logged image");
+        let labels = f.labels.as_ref().unwrap();
+        for code in 1..=7u8 {
+            let area = labels.iter().filter(|&&c| c == code).count();
+            if area < 150 {
+                continue; // thin valve bands and slivers lose more to simplification
+            }
+            let inter = labels.iter().zip(&s.class_map).filter(|(a, b)| **a == code && **b == code).count();
+            let union = labels.iter().zip(&s.class_map).filter(|(a, b)| **a == code || **b == code).count();
+            let iou = inter as f64 / union as f64;
+            assert!(iou > 0.9, "frame {idx} class {}: IoU {iou:.3} (area {area})", code - 1);
+        }
+    }
+}
+
+#[test]
+fn commands_fail_with_one_line_on_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let garbage = dir.path().join("garbage.mcap");
+    std::fs::write(&garbage, b"\x00\x01 definitely not an mcap").unwrap();
+    let out =
+        usview(&["export-yolo", "--data", garbage.to_str().unwrap(), "--out", dir.path().join("y").to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    assert!(err.contains("not an MCAP file"), "{err}");
+    let out = usview(&["simulate", "--phantom-seeds", "3..1", "--views", "a4c", "--count", "2", "--out", "x.mcap"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(String::from_utf8_lossy(&out.stderr).trim_end().lines().count(), 1);
+}

@@ -32,7 +32,7 @@ pub fn run(a: Args) -> Result<()> {
     let cfg = PhantomConfig { spacing_mm: a.spacing_mm, ..Default::default() };
     cfg.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
     let (vol, params) = generate_with_params(a.seed, &cfg);
-    // NIFTI-PENDING crate::volume::nifti::save_label_nifti(&vol, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    crate::volume::nifti::save_label_nifti(&vol, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
     println!(
         "phantom seed {}: {}x{}x{} voxels at {} mm, LV length {:.1} mm, LV diameter {:.1} mm, wall {:.1} mm -> {}",
         a.seed,

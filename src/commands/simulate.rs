@@ -80,7 +80,7 @@ pub struct Args {
     /// 180 (any orientation) for random.
     #[arg(long)]
     pub max_angle_deg: Option<f64>,
-    /// Simulator config ([render] table); the built-in defaults when the default path is absent.
+    /// Simulator config (its `[render]` table); the built-in defaults when the default path is absent.
     #[arg(long, default_value = "configs/sim.toml")]
     pub config: PathBuf,
     /// Voxel size of generated phantoms (mm).

@@ -11,6 +11,7 @@ mod metadata;
 pub mod polygon;
 mod reader;
 mod records;
+mod source;
 pub mod topics;
 mod writer;
 pub mod yolo;
@@ -20,6 +21,7 @@ pub use fox::*;
 pub use metadata::{apex_pixel, UsviewMetadata, FORMAT};
 pub use reader::{read_frames, DatasetFrame, DatasetReader, McapScan, RawMessage, ScanItem, Truncation};
 pub use records::{SampleRecord, ViewKind};
+pub use source::DatasetSource;
 pub use writer::{LogWriter, Stamp, WriteSummary, WriterOptions};
 
 #[cfg(test)]

@@ -246,10 +246,14 @@ pub fn fill_spans(poly: &[(f64, f64)], w: usize, h: usize, mut span: impl FnMut(
     }
 }
 
-/// Class map (`1 + class id`, 0 background) of polygons filled in order (later ones win).
+/// Class map (`1 + class id`, 0 background) of polygons. Outer outlines fill the holes of their
+/// regions, so polygons are painted largest first: a region enclosed by another one (a chamber
+/// inside a ring-shaped neighbour) stays on top. Equal areas keep their order.
 pub fn rasterize(polys: &[(usize, Polygon)], w: usize, h: usize) -> Vec<u8> {
     let mut map = vec![0u8; w * h];
-    for (class, poly) in polys {
+    let mut order: Vec<(f64, &(usize, Polygon))> = polys.iter().map(|p| (polygon_area(&p.1), p)).collect();
+    order.sort_by(|a, b| b.0.total_cmp(&a.0));
+    for (_, (class, poly)) in order {
         let code = u8::try_from(class + 1).unwrap_or(u8::MAX);
         fill_spans(poly, w, h, |row, c0, c1| map[row * w + c0..row * w + c1].fill(code));
     }

@@ -246,3 +246,29 @@ fn yolo_export_round_trip_iou() {
         }
     }
 }
+
+#[test]
+fn dataset_source_reads_mcap_and_yolo_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("a.mcap");
+    write_file(&p, 3, 100);
+    let src = DatasetSource::open(&p).unwrap();
+    assert_eq!(src.geometry(), Some(geom()));
+    let frames: Vec<DatasetFrame> = src.collect::<Result<_, _>>().unwrap();
+    assert_eq!(frames.len(), 3);
+
+    let mut yw = yolo::YoloWriter::new(dir.path().join("y"), polygon::PolygonOptions::default()).unwrap();
+    for (i, f) in frames.iter().enumerate() {
+        let split = if i == 0 { "val" } else { "train" };
+        let map = blob_map(f.width, f.height, i as u64);
+        yw.add(split, &format!("f{i}"), f.width, f.height, &f.image, &map).unwrap();
+    }
+    let yaml = yw.finish().unwrap();
+    let mut src = DatasetSource::open_split(&yaml, Some("train")).unwrap();
+    assert_eq!(src.len_hint(), Some(2));
+    let a = src.next().unwrap().unwrap();
+    assert_eq!(src.geometry(), Some(SectorGeometry::with_size(32, 40)));
+    assert_eq!(a.image, frames[1].image);
+    assert!(a.labels.unwrap().iter().any(|&c| c > 0));
+    assert_eq!(src.count(), 1);
+}

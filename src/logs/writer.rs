@@ -34,7 +34,7 @@ impl Stamp {
 #[derive(Debug, Clone, Copy)]
 pub struct WriterOptions {
     /// Close the chunk (and flush to disk) once this many messages were written since the last
-    /// flush, at the next frame boundary. A crash loses at most this many messages.
+    /// flush, at the next frame boundary. A crash loses at most about this many messages.
     pub flush_every_messages: usize,
     /// zstd chunk compression (single-threaded, so the bytes are reproducible).
     pub compress: bool,
@@ -272,6 +272,7 @@ impl LogWriter {
     }
 
     /// Close the current chunk and flush it to disk: everything written so far survives a crash.
+    /// Call it between frames (a flush inside a frame splits the frame across chunks).
     pub fn flush(&mut self) -> Result<(), LogError> {
         if self.since_flush == 0 {
             return Ok(());

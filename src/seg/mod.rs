@@ -1,12 +1,16 @@
-//! SRG-YOLO segmentation: YOLO11-seg blocks, the model graph and its config, and output decoding.
+//! SRG-YOLO segmentation: YOLO11-seg blocks, the model graph and its config, output decoding,
+//! the training loss (assigner, targets), post-processing (NMS, masks, class maps) and metrics.
 //! (The SRG module plugs into [`YoloSeg::with_neck_modules`] between neck and head.)
+mod assigner;
 mod attention;
 mod blocks;
 mod config;
 mod conv;
 mod decode;
 mod head;
+mod loss;
 mod model;
+mod targets;
 
 pub use attention::{Attention, C2Psa, PsaBlock};
 pub use blocks::{Bottleneck, C3k, C3k2, Sppf};
@@ -17,3 +21,6 @@ pub use head::{
     class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
 };
 pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};
+pub use assigner::{bbox_ciou, candidates_in_gts, Assignment, TaskAlignedAssigner};
+pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
+pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};

@@ -30,7 +30,7 @@ use super::{ProbePose, SectorGeometry};
 use crate::anatomy::code;
 use crate::volume::LabelVolume;
 use nalgebra::Vector3;
-use noise::{complex_value_noise, complex_white, mix64, smooth_noise_1d, smooth_value_noise};
+use noise::{complex_value_noise, complex_white, fast_floor, mix64, smooth_noise_1d, smooth_value_noise};
 
 /// ln(10) / 20: dB to natural-log amplitude.
 const DB_TO_NP: f32 = std::f32::consts::LN_10 / 20.0;
@@ -254,7 +254,13 @@ impl Renderer {
     ///
     /// # Panics
     /// When `out.len() != H * W`.
-    pub fn render_with_artifacts(&mut self, vol: &LabelVolume, pose: &ProbePose, seed: u64, out: &mut [u8]) -> Artifacts {
+    pub fn render_with_artifacts(
+        &mut self,
+        vol: &LabelVolume,
+        pose: &ProbePose,
+        seed: u64,
+        out: &mut [u8],
+    ) -> Artifacts {
         assert_eq!(out.len(), self.geom.height * self.geom.width, "output buffer must be H x W");
         let art = artifacts::draw(&self.cfg.artifacts, self.cfg.special_case, seed, self.geom.half_angle_deg);
         let specular_gain = self.build_lut(&art);
@@ -276,11 +282,13 @@ impl Renderer {
         let s = art.low_contrast as f64;
         for c in 0..=255u8 {
             let (p, blood) = tissue_of(t, c);
-            let echo_db = if blood { p.echo_db + s * lc.blood_raise_db } else { p.echo_db * (1.0 - s * lc.tissue_compress) };
+            let echo_db =
+                if blood { p.echo_db + s * lc.blood_raise_db } else { p.echo_db * (1.0 - s * lc.tissue_compress) };
             let i = c as usize;
             self.lut.amp[i] = 10f64.powf(echo_db / 20.0) as f32;
             self.lut.texture_np[i] = p.texture_db as f32 * DB_TO_NP;
-            self.lut.att_db_per_sample[i] = (2.0 * p.atten_db_cm_mhz * self.cfg.frequency_mhz * self.dr_mm / 10.0) as f32;
+            self.lut.att_db_per_sample[i] =
+                (2.0 * p.atten_db_cm_mhz * self.cfg.frequency_mhz * self.dr_mm / 10.0) as f32;
             self.lut.z_mrayl[i] = p.impedance_mrayl as f32;
             self.lut.blood[i] = blood;
         }
@@ -302,16 +310,17 @@ impl Renderer {
         let (sy, sz) = (vol.dims[0], vol.dims[0] * vol.dims[1]);
         let data = &vol.data[..];
         let b_n = self.beams;
-        for (s, row) in self.labels.chunks_exact_mut(b_n).enumerate() {
-            let r = self.r_mm[s];
-            for (px, d) in row.iter_mut().zip(&self.beam_dir_vox) {
-                let (a, b, c) = (
-                    (o.x + r * d[0]).floor() as i64,
-                    (o.y + r * d[1]).floor() as i64,
-                    (o.z + r * d[2]).floor() as i64,
+        // Beam by beam: consecutive samples read neighbouring voxels (cache friendly); the writes
+        // stride through the small polar label buffer.
+        for (b, d) in self.beam_dir_vox.iter().enumerate() {
+            for (s, &r) in self.r_mm.iter().enumerate() {
+                let (a, bb, c) = (
+                    fast_floor(o.x + r * d[0]) as i64,
+                    fast_floor(o.y + r * d[1]) as i64,
+                    fast_floor(o.z + r * d[2]) as i64,
                 );
-                *px = if (0..nx).contains(&a) && (0..ny).contains(&b) && (0..nz).contains(&c) {
-                    data[a as usize + sy * b as usize + sz * c as usize]
+                self.labels[s * b_n + b] = if (0..nx).contains(&a) && (0..ny).contains(&bb) && (0..nz).contains(&c) {
+                    data[a as usize + sy * bb as usize + sz * c as usize]
                 } else {
                     code::BACKGROUND
                 };
@@ -380,11 +389,9 @@ impl Renderer {
                 let c = labels[b] as usize;
                 let d = &self.beam_dir_cell[b];
                 let (nr, ni) = complex_value_noise([t.x + r * d[0], t.y + r * d[1], t.z + r * d[2]], speckle_seed);
-                let mut a = lut.amp[c];
-                let tnp = lut.texture_np[c];
-                if tnp != 0.0 {
-                    a *= (tnp * (tex0[b] + (tex1[b] - tex0[b]) * frac)).exp();
-                }
+                // exp(x) for |x| <= texture depth (a few dB): cubic Taylor, < 1 % off at 6 dB.
+                let x = lut.texture_np[c] * (tex0[b] + (tex1[b] - tex0[b]) * frac);
+                let a = lut.amp[c] * (1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0))));
                 re[b] = a * nr;
                 im[b] = a * ni;
             }
@@ -472,7 +479,11 @@ impl Renderer {
             }
         }
         let floor_amp = 10f32.powf(self.cfg.noise_floor_db as f32 / 20.0);
-        let clutter_amp = if art.clutter > 0.0 { art.clutter * 10f32.powf(self.cfg.artifacts.clutter.level_db as f32 / 20.0) } else { 0.0 };
+        let clutter_amp = if art.clutter > 0.0 {
+            art.clutter * 10f32.powf(self.cfg.artifacts.clutter.level_db as f32 / 20.0)
+        } else {
+            0.0
+        };
         let clutter_decay = 1.0 / self.cfg.artifacts.clutter.decay_mm as f32;
         let noise_seed = mix64(seed ^ 0x0E1E_C000_0000_0004);
         let clutter_seed = mix64(seed ^ 0xC100_0000_0000_0005);
@@ -558,7 +569,7 @@ impl Renderer {
         let lo_db = self.cfg.white_db as f32 - dr;
         let scale = 255.0 / dr;
         // 10 log10(x) = (10 log10 2) log2(x)
-        const TEN_LOG10_2: f32 = 3.010_299_9;
+        const TEN_LOG10_2: f32 = 3.010_3;
         for ((e, &a), &b) in self.tmp_im.iter_mut().zip(&self.re).zip(&self.im) {
             *e = a * a + b * b;
         }
@@ -566,7 +577,8 @@ impl Renderer {
             let offset = self.tgc_db[s] + self.cfg.gain_db as f32 + extra_gain_db - lo_db;
             let (up, dn) = (s.saturating_sub(1), (s + 1).min(s_n - 1));
             let e = &self.tmp_im;
-            let (e_up, e_mid, e_dn) = (&e[up * b_n..(up + 1) * b_n], &e[s * b_n..(s + 1) * b_n], &e[dn * b_n..(dn + 1) * b_n]);
+            let (e_up, e_mid, e_dn) =
+                (&e[up * b_n..(up + 1) * b_n], &e[s * b_n..(s + 1) * b_n], &e[dn * b_n..(dn + 1) * b_n]);
             for (((d, &u), &m), &n) in self.tmp_re[s * b_n..(s + 1) * b_n].iter_mut().zip(e_up).zip(e_mid).zip(e_dn) {
                 let db = TEN_LOG10_2 * (0.25 * (u + n) + 0.5 * m + 1e-30).log2() + offset;
                 *d = (db * scale).clamp(0.0, 255.0);

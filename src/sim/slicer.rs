@@ -40,9 +40,14 @@ impl Slicer {
         let ez = Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]);
         let step = ex * g.sx_mm();
         let step_fx = [0, 1, 2].map(|a| (step[a] * ONE).round() as i64);
-        let [nx, ny, nz] = vol.dims.map(|d| d as u64);
         let data = &vol.data[..];
         let (sx, sxy) = (vol.dims[0], vol.dims[0] * vol.dims[1]);
+        // The run maths is in i32: fixed-point coordinates and flat indices must fit.
+        assert!(
+            vol.dims.iter().all(|&d| (d as i64) << FRAC_BITS < i32::MAX as i64 / 2) && vol.data.len() < i32::MAX as usize,
+            "volume {:?} too large for the fixed-point slicer",
+            vol.dims
+        );
         for (i, &(j0, j1)) in self.spans.iter().enumerate() {
             let row = &mut out[i * g.width..(i + 1) * g.width];
             row[..j0].fill(0);
@@ -52,19 +57,27 @@ impl Slicer {
             }
             // +0.5 turns the floor of the shift into round-to-nearest.
             let start = o + ez * g.z_of_row(i as f64) + ex * g.x_of_col(j0 as f64) + Vector3::repeat(0.5);
-            let mut v = [0, 1, 2].map(|a| (start[a] * ONE).floor() as i64);
-            for px in &mut row[j0..j1] {
-                let (a, b, c) = ((v[0] >> FRAC_BITS) as u64, (v[1] >> FRAC_BITS) as u64, (v[2] >> FRAC_BITS) as u64);
-                *px = if a < nx && b < ny && c < nz {
-                    // SAFETY-free indexing: bounds established just above.
-                    data[a as usize + sx * b as usize + sxy * c as usize]
-                } else {
-                    0
-                };
-                v[0] += step_fx[0];
-                v[1] += step_fx[1];
-                v[2] += step_fx[2];
+            let v0 = [0, 1, 2].map(|a| (start[a] * ONE).floor() as i64);
+            // Columns t (relative to j0) whose voxel lies inside the volume: solve
+            // 0 <= v0 + t * step < n << FRAC_BITS exactly per axis, so the loop needs no test.
+            let n_cols = (j1 - j0) as i64;
+            let (mut lo, mut hi) = (0i64, n_cols);
+            for a in 0..3 {
+                let (l, h) = inside_range(v0[a], step_fx[a], (vol.dims[a] as i64) << FRAC_BITS);
+                lo = lo.max(l);
+                hi = hi.min(h);
             }
+            let span = &mut row[j0..j1];
+            if hi <= lo {
+                span.fill(0);
+                continue;
+            }
+            let (lo, hi) = (lo as usize, hi as usize);
+            span[..lo].fill(0);
+            span[hi..].fill(0);
+            let v = [0, 1, 2].map(|a| (v0[a] + lo as i64 * step_fx[a]) as i32);
+            let st = step_fx.map(|x| x as i32);
+            gather_row(&mut span[lo..hi], data, v, st, sx as i32, sxy as i32);
         }
     }
 
@@ -80,6 +93,78 @@ impl Slicer {
         let (x, z) = self.geom.pixel_to_probe(row, col);
         pose.world_from_probe * Point3::new(x, 0.0, z)
     }
+}
+
+/// Gather one row run whose voxels are all inside the volume: voxel `k` of the run is at fixed-point
+/// `v + k * step`. Two passes per chunk of 64 pixels (SIMD index maths, then scalar loads); the
+/// index pass is compiled for AVX2 when the CPU has it (runtime detection, portable binary).
+#[inline]
+fn gather_row(out: &mut [u8], data: &[u8], v: [i32; 3], step: [i32; 3], sx: i32, sxy: i32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { gather_row_avx2(out, data, v, step, sx, sxy) };
+            return;
+        }
+    }
+    gather_row_generic(out, data, v, step, sx, sxy)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn gather_row_avx2(out: &mut [u8], data: &[u8], v: [i32; 3], step: [i32; 3], sx: i32, sxy: i32) {
+    gather_row_generic(out, data, v, step, sx, sxy)
+}
+
+#[inline(always)]
+fn gather_row_generic(out: &mut [u8], data: &[u8], v: [i32; 3], step: [i32; 3], sx: i32, sxy: i32) {
+    const CHUNK: usize = 64;
+    let mut idx = [0u32; CHUNK];
+    for (c, chunk) in out.chunks_mut(CHUNK).enumerate() {
+        let base = (c * CHUNK) as i32;
+        for (k, slot) in idx.iter_mut().enumerate().take(chunk.len()) {
+            let t = base + k as i32;
+            let x = (v[0] + t * step[0]) >> FRAC_BITS;
+            let y = (v[1] + t * step[1]) >> FRAC_BITS;
+            let z = (v[2] + t * step[2]) >> FRAC_BITS;
+            *slot = (x + sx * y + sxy * z) as u32;
+        }
+        for (px, &i) in chunk.iter_mut().zip(&idx) {
+            *px = data[i as usize];
+        }
+    }
+}
+
+/// Integer range `[lo, hi)` of `t >= 0` with `0 <= v0 + t * s < limit` (unbounded above as i64::MAX).
+fn inside_range(v0: i64, s: i64, limit: i64) -> (i64, i64) {
+    if s == 0 {
+        return if (0..limit).contains(&v0) { (0, i64::MAX) } else { (0, 0) };
+    }
+    // t_first = smallest t with v >= 0 (s > 0) or v < limit (s < 0); t_end = first t beyond.
+    if s > 0 {
+        let lo = div_ceil(-v0, s).max(0);
+        let hi = div_ceil(limit - v0, s);
+        (lo, hi)
+    } else {
+        let sp = -s; // v0 - t sp >= 0  and  v0 - t sp < limit
+        let lo = (div_floor(v0 - limit, sp) + 1).max(0);
+        let hi = div_floor(v0, sp) + 1;
+        (lo, hi)
+    }
+}
+
+fn div_floor(a: i64, b: i64) -> i64 {
+    let q = a / b;
+    if (a % b != 0) && ((a < 0) != (b < 0)) {
+        q - 1
+    } else {
+        q
+    }
+}
+
+fn div_ceil(a: i64, b: i64) -> i64 {
+    -div_floor(-a, b)
 }
 
 /// The straightforward per-pixel reference (float maths per pixel); the fast path is tested
@@ -115,6 +200,20 @@ mod tests {
         let rot = Rotation3::from_euler_angles(0.3, -0.2, 0.5).to_homogeneous();
         let aff: Matrix4<f64> = rot * axis_aligned_affine([1.7, 1.3, 2.1], [-30.0, -40.0, -10.0]);
         LabelVolume::new(dims, data, aff).unwrap()
+    }
+
+    #[test]
+    fn inside_range_is_exact() {
+        for v0 in -40i64..40 {
+            for s in -7i64..=7 {
+                let (lo, hi) = inside_range(v0, s, 23);
+                for t in 0..60i64 {
+                    let v = v0 + t * s;
+                    let expect = (0..23).contains(&v);
+                    assert_eq!(t >= lo && t < hi, expect, "v0 {v0} s {s} t {t}");
+                }
+            }
+        }
     }
 
     #[test]

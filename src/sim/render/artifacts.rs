@@ -33,7 +33,13 @@ pub const ARTIFACT_TAGS: [&str; 5] = ["lung_shadow", "low_contrast", "dropout", 
 impl Artifacts {
     /// Tags of the applied artifacts (subset of [`ARTIFACT_TAGS`], in that order).
     pub fn tags(&self) -> Vec<&'static str> {
-        let on = [self.lung_shadow > 0.0, self.low_contrast > 0.0, self.dropout > 0.0, self.clutter > 0.0, self.gain_db != 0.0];
+        let on = [
+            self.lung_shadow > 0.0,
+            self.low_contrast > 0.0,
+            self.dropout > 0.0,
+            self.clutter > 0.0,
+            self.gain_db != 0.0,
+        ];
         ARTIFACT_TAGS.iter().zip(on).filter(|(_, o)| *o).map(|(t, _)| *t).collect()
     }
     /// True when at least one artifact was applied.
@@ -65,14 +71,16 @@ pub fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64
         // Pass 0 draws with the probabilities; pass 1 (special only, nothing drawn) forces one.
         let force = |k: u64| pass == 1 && forced == Some(k);
         let mut rng = rng.clone();
-        let mut next = |k: u64, (p, r): (f64, [f64; 2])| draw_one(&mut rng, if pass == 1 { 0.0 } else { p }, r, force(k));
+        let mut next =
+            |k: u64, (p, r): (f64, [f64; 2])| draw_one(&mut rng, if pass == 1 { 0.0 } else { p }, r, force(k));
 
         let l = &cfg.lung_shadow;
         let (s, a, b) = next(0, pick(l.probability, l.special_probability, l.strength, l.special_strength));
         if s > 0.0 {
             out.lung_shadow = s;
             out.lung_angle_deg = (s as f64 * l.max_angle_deg).min(2.0 * half_angle_deg) as f32;
-            out.lung_pleura_depth_mm = (l.pleura_depth_mm[0] + (l.pleura_depth_mm[1] - l.pleura_depth_mm[0]) * a) as f32;
+            out.lung_pleura_depth_mm =
+                (l.pleura_depth_mm[0] + (l.pleura_depth_mm[1] - l.pleura_depth_mm[0]) * a) as f32;
         }
         let _ = b;
         let c = &cfg.low_contrast;

@@ -22,7 +22,8 @@ pub const SHIPPED_SIM_TOML: &str = include_str!("../../../configs/sim.toml");
 pub struct TissueParams {
     /// Mean diffuse backscatter level relative to myocardium (dB; myocardium = 0).
     pub echo_db: f64,
-    /// Peak depth of the coarse echogenicity modulation fixed to the anatomy (dB, 0 = uniform).
+    /// Peak depth of the coarse echogenicity modulation fixed to the anatomy (dB, 0 = uniform,
+    /// at most 12).
     pub texture_db: f64,
     /// Attenuation coefficient (dB per cm per MHz, one way; applied round trip).
     pub atten_db_cm_mhz: f64,
@@ -36,7 +37,7 @@ impl TissueParams {
     }
     fn validate(&self, name: &str) -> Result<(), RenderConfigError> {
         finite(&format!("render.tissue.{name}.echo_db"), self.echo_db)?;
-        in_range(&format!("render.tissue.{name}.texture_db"), self.texture_db, 0.0, 40.0)?;
+        in_range(&format!("render.tissue.{name}.texture_db"), self.texture_db, 0.0, 12.0)?;
         in_range(&format!("render.tissue.{name}.atten_db_cm_mhz"), self.atten_db_cm_mhz, 0.0, 200.0)?;
         positive(&format!("render.tissue.{name}.impedance_mrayl"), self.impedance_mrayl)
     }
@@ -64,16 +65,16 @@ pub struct TissueTable {
 impl Default for TissueTable {
     fn default() -> Self {
         Self {
-            blood: TissueParams::new(-34.0, 0.0, 0.18, 1.61),
+            blood: TissueParams::new(-32.0, 0.0, 0.18, 1.61),
             myocardium: TissueParams::new(0.0, 4.0, 0.6, 1.67),
-            valve: TissueParams::new(5.0, 6.0, 0.6, 1.75),
+            valve: TissueParams::new(2.0, 6.0, 0.6, 1.75),
             cardiac_wall: TissueParams::new(-2.0, 4.0, 0.6, 1.67),
-            pericardium: TissueParams::new(8.0, 4.0, 0.6, 1.45),
-            chest_wall: TissueParams::new(-5.0, 6.0, 0.8, 1.55),
+            pericardium: TissueParams::new(12.0, 4.0, 0.6, 1.45),
+            chest_wall: TissueParams::new(-6.0, 6.0, 0.8, 1.55),
             lung: TissueParams::new(6.0, 0.0, 40.0, 0.0004),
-            soft_tissue: TissueParams::new(-7.0, 4.0, 0.5, 1.63),
+            soft_tissue: TissueParams::new(-10.0, 5.0, 0.5, 1.63),
             rib: TissueParams::new(8.0, 2.0, 20.0, 7.8),
-            background: TissueParams::new(-7.0, 4.0, 0.5, 1.63),
+            background: TissueParams::new(-10.0, 5.0, 0.5, 1.63),
         }
     }
 }
@@ -141,8 +142,8 @@ impl Default for LungShadowConfig {
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             max_angle_deg: 32.0,
-            pleura_depth_mm: [25.0, 45.0],
-            depth_spread_mm: 45.0,
+            pleura_depth_mm: [20.0, 40.0],
+            depth_spread_mm: 10.0,
         }
     }
 }
@@ -204,7 +205,7 @@ impl Default for DropoutConfig {
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             max_loss_db: 35.0,
-            width_deg: 16.0,
+            width_deg: 30.0,
             side: DropoutSide::Random,
             patch_mm: 25.0,
         }
@@ -232,8 +233,8 @@ impl Default for ClutterConfig {
             special_probability: 0.5,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
-            level_db: -4.0,
-            decay_mm: 28.0,
+            level_db: -6.0,
+            decay_mm: 20.0,
         }
     }
 }
@@ -252,7 +253,13 @@ pub struct GainConfig {
 
 impl Default for GainConfig {
     fn default() -> Self {
-        Self { probability: 0.1, special_probability: 0.5, strength: [0.4, 0.8], special_strength: [0.6, 1.0], max_db: 12.0 }
+        Self {
+            probability: 0.1,
+            special_probability: 0.5,
+            strength: [0.4, 0.8],
+            special_strength: [0.6, 1.0],
+            max_db: 12.0,
+        }
     }
 }
 
@@ -317,15 +324,15 @@ impl Default for RenderConfig {
             speckle_cell_mm: 0.45,
             texture_cell_mm: 2.5,
             psf_axial_sigma_mm: 0.35,
-            psf_lateral_sigma_mm: 0.6,
-            psf_lateral_widening: 0.01,
+            psf_lateral_sigma_mm: 0.5,
+            psf_lateral_widening: 0.008,
             specular_gain_db: 30.0,
-            specular_exponent: 2.0,
+            specular_exponent: 4.0,
             noise_floor_db: -62.0,
-            tgc_db_per_cm: 2.0,
+            tgc_db_per_cm: 1.8,
             gain_db: 0.0,
             dynamic_range_db: 60.0,
-            white_db: 14.0,
+            white_db: 24.0,
             tissue: TissueTable::default(),
             artifacts: ArtifactsConfig::default(),
             special_case: false,

@@ -20,6 +20,14 @@ pub fn mix64(mut h: u64) -> u64 {
     h ^ (h >> 33)
 }
 
+/// One multiply-xorshift round: enough mixing for lattice values whose inputs are already
+/// products with large odd constants (the per-sample hot path; [`mix64`] elsewhere).
+#[inline(always)]
+fn mix_fast(v: u64) -> u64 {
+    let h = (v ^ (v >> 32)).wrapping_mul(0xD6E8_FEB8_6659_FD93);
+    h ^ (h >> 32)
+}
+
 /// Two independent uniform values in [-1, 1) from one hash.
 #[inline(always)]
 fn unit_pair(h: u64) -> (f32, f32) {
@@ -33,11 +41,20 @@ pub fn complex_white(index: u64, seed: u64) -> (f32, f32) {
     (a * UNIFORM_TO_HALF_VAR, b * UNIFORM_TO_HALF_VAR)
 }
 
+/// `floor(x)` as an integer without a libm call (the SSE2 baseline has no rounding instruction).
+/// Exact for |x| < 2^31; saturates beyond (callers bound-check the result).
+#[inline(always)]
+pub fn fast_floor(x: f32) -> i32 {
+    let i = x as i32;
+    i - ((i as f32) > x) as i32
+}
+
 #[inline(always)]
 fn lattice_base(p: [f32; 3]) -> ([u64; 3], [f32; 3]) {
-    let f = [p[0].floor(), p[1].floor(), p[2].floor()];
-    let i = [f[0] as i64 as u64, f[1] as i64 as u64, f[2] as i64 as u64];
-    ([i[0].wrapping_mul(PX), i[1].wrapping_mul(PY), i[2].wrapping_mul(PZ)], [p[0] - f[0], p[1] - f[1], p[2] - f[2]])
+    let i = [fast_floor(p[0]), fast_floor(p[1]), fast_floor(p[2])];
+    let f = [p[0] - i[0] as f32, p[1] - i[1] as f32, p[2] - i[2] as f32];
+    let i = i.map(|v| v as i64 as u64);
+    ([i[0].wrapping_mul(PX), i[1].wrapping_mul(PY), i[2].wrapping_mul(PZ)], f)
 }
 
 /// Complex value noise at lattice coordinates `p` (position / cell size): trilinear interpolation
@@ -56,7 +73,7 @@ pub fn complex_value_noise(p: [f32; 3], seed: u64) -> (f32, f32) {
             let hyz = hy.wrapping_add(PY.wrapping_mul(dy as u64)) ^ hz;
             let w_yz = w_y * w_z;
             for (dx, &w_x) in wx.iter().enumerate() {
-                let (a, b) = unit_pair(mix64(hx.wrapping_add(PX.wrapping_mul(dx as u64)) ^ hyz));
+                let (a, b) = unit_pair(mix_fast(hx.wrapping_add(PX.wrapping_mul(dx as u64)) ^ hyz));
                 let w = w_x * w_yz;
                 re += w * a;
                 im += w * b;
@@ -93,8 +110,8 @@ pub fn smooth_value_noise(p: [f32; 3], seed: u64) -> f32 {
 /// Smooth 1D value noise in [-1, 1] at lattice coordinate `t`.
 #[inline]
 pub fn smooth_noise_1d(t: f32, seed: u64) -> f32 {
-    let f = t.floor();
-    let s = t - f;
+    let f = fast_floor(t);
+    let s = t - f as f32;
     let s = s * s * (3.0 - 2.0 * s);
     let i = f as i64 as u64;
     let a = unit_pair(mix64(i.wrapping_mul(PX) ^ seed)).0;
@@ -142,6 +159,13 @@ mod tests {
         let b = complex_value_noise([10.3001, -4.2, 7.7], 3);
         assert!((a.0 - b.0).abs() < 0.01 && (a.1 - b.1).abs() < 0.01);
         assert_ne!(complex_value_noise([10.3, -4.2, 7.7], 4), a, "seed selects the realisation");
+    }
+
+    #[test]
+    fn fast_floor_matches_floor() {
+        for x in [-3.5f32, -3.0, -0.2, 0.0, 0.7, 2.0, 2.999, 1e6 + 0.5, -1e6 - 0.5] {
+            assert_eq!(fast_floor(x), x.floor() as i32, "{x}");
+        }
     }
 
     #[test]

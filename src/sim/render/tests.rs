@@ -206,15 +206,23 @@ fn dropout_darkens_the_chosen_edge() {
 
 #[test]
 fn clutter_hazes_the_near_field() {
-    let (on, off, art) = with_and_without(|c| {
-        let k = &mut c.artifacts.clutter;
-        k.probability = 1.0;
-        k.strength = [1.0, 1.0];
-    });
+    let mut cfg = clean_config();
+    let k = &mut cfg.artifacts.clutter;
+    k.probability = 1.0;
+    k.strength = [1.0, 1.0];
+    // Probe 25 mm deeper: the LV apex cavity lies in the first centimetres.
+    let g = SectorGeometry::default();
+    let vol = heart_volume();
+    let pose = ProbePose::from_axes(Point3::new(0.0, 0.0, 25.0), Vector3::x(), Vector3::z());
+    let labels = Slicer::new(g).slice(&vol, &pose);
+    let (mut on, mut off) = (vec![0u8; 256 * 256], vec![0u8; 256 * 256]);
+    let art = Renderer::new(g, cfg).expect("valid").render_with_artifacts(&vol, &pose, 4, &mut on);
+    Renderer::new(g, clean_config()).expect("valid").render(&vol, &pose, 4, &mut off);
     assert!(art.clutter > 0.0);
-    let near = |i: usize, _: usize| i < 32; // first 20 mm
+    let near_blood = |i: usize, j: usize| i < 64 && labels[i * 256 + j] == code::LV; // < 40 mm
     let deep = |i: usize, _: usize| i > 200;
-    assert!(mean_where(&on, 256, near) > mean_where(&off, 256, near) + 8.0);
+    let (n_on, n_off) = (mean_where(&on, 256, near_blood), mean_where(&off, 256, near_blood));
+    assert!(n_on > n_off + 25.0, "near-field blood {n_on:.1} with clutter vs {n_off:.1}");
     assert!((mean_where(&on, 256, deep) - mean_where(&off, 256, deep)).abs() < 2.0);
 }
 
@@ -227,7 +235,11 @@ fn gain_and_low_contrast_change_levels() {
     });
     let all = |_: usize, _: usize| true;
     let delta = mean_where(&on, 256, all) - mean_where(&off, 256, all);
-    assert!(art.gain_db.abs() > 11.0 && delta * art.gain_db as f64 > 0.0, "gain {} dB moved the mean by {delta:.1}", art.gain_db);
+    assert!(
+        art.gain_db.abs() > 11.0 && delta * art.gain_db as f64 > 0.0,
+        "gain {} dB moved the mean by {delta:.1}",
+        art.gain_db
+    );
 
     let (on, off, art) = with_and_without(|c| {
         let l = &mut c.artifacts.low_contrast;
@@ -248,7 +260,8 @@ fn special_case_applies_an_artifact_to_every_frame() {
         let a = artifacts::draw(&RenderConfig::special_case().artifacts, true, seed, 40.0);
         assert!(a.any(), "seed {seed}");
     }
-    let n_plain = (0..200).filter(|&s| artifacts::draw(&RenderConfig::default().artifacts, false, s, 40.0).any()).count();
+    let n_plain =
+        (0..200).filter(|&s| artifacts::draw(&RenderConfig::default().artifacts, false, s, 40.0).any()).count();
     assert!(n_plain < 120, "{n_plain} of 200 plain frames have artifacts");
 }
 

@@ -1,0 +1,207 @@
+//! `usview bench`: the hot paths against baselines measured in the same run (ratios, not lone
+//! absolute times). Run on an idle machine; every figure in docs/benchmarks.md names this command.
+use crate::sim::{ProbePose, SectorGeometry, Slicer};
+use crate::volume::phantom::{generate, PhantomConfig};
+use crate::volume::reference::{reference_a4c, ReferenceConfig};
+use crate::volume::{axis_aligned_affine, LabelVolume};
+use anyhow::{bail, Context, Result};
+use nalgebra::Point3;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Benchmark the slicer (vs scipy / numpy), the renderer, and more as they land.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// What to measure.
+    #[arg(value_enum, default_value = "all")]
+    pub what: Which,
+    /// Repetitions per measurement (median reported).
+    #[arg(long, default_value_t = 300)]
+    pub repeats: usize,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+pub enum Which {
+    All,
+    Slice,
+    Render,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.repeats == 0 {
+        bail!("--repeats must be >= 1");
+    }
+    let mut out = serde_json::Map::new();
+    if matches!(a.what, Which::All | Which::Slice) {
+        out.insert("slice".into(), bench_slice(a.repeats)?);
+    }
+    if matches!(a.what, Which::All | Which::Render) {
+        out.insert("render".into(), bench_render(a.repeats.min(200))?);
+    }
+    if let Some(p) = &a.json {
+        crate::util::write_atomic(p, serde_json::to_string_pretty(&out)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+fn median_ms(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// A 160³ u8 volume: phantom seed 1 resampled at 1.4 mm around the heart, and its reference pose
+/// (oblique to the voxel axes).
+pub fn bench_volume() -> Result<(LabelVolume, ProbePose)> {
+    let src = generate(1, &PhantomConfig::default());
+    let pose = reference_a4c(&src, &ReferenceConfig::default())?.pose;
+    let n = 160usize;
+    let s = 1.4;
+    let c = src.voxel_to_world(&Point3::new(src.dims[0] as f64 / 2.0, src.dims[1] as f64 / 2.0, src.dims[2] as f64 / 2.0));
+    let origin = [c.x - s * n as f64 / 2.0, c.y - s * n as f64 / 2.0, c.z - s * n as f64 / 2.0];
+    let aff = axis_aligned_affine([s; 3], origin);
+    let mut data = vec![0u8; n * n * n];
+    for k in 0..n {
+        for j in 0..n {
+            for i in 0..n {
+                let w = aff.transform_point(&Point3::new(i as f64, j as f64, k as f64));
+                data[i + n * (j + n * k)] = src.sample_world(&w);
+            }
+        }
+    }
+    Ok((LabelVolume::new([n; 3], data, aff)?, pose))
+}
+
+fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
+    tch::set_num_threads(1);
+    let (vol, pose) = bench_volume()?;
+    let dir = tempfile_dir()?;
+    let vol_path = dir.join("vol.raw");
+    std::fs::write(&vol_path, &vol.data)?;
+    let mut results = Vec::new();
+    for size in [256usize, 128] {
+        let g = SectorGeometry::with_size(size, size);
+        let slicer = Slicer::new(g);
+        let mut buf = vec![0u8; size * size];
+        for _ in 0..20 {
+            slicer.slice_into(&vol, &pose, &mut buf);
+        }
+        let ts: Vec<f64> = (0..repeats)
+            .map(|_| {
+                let t = Instant::now();
+                slicer.slice_into(&vol, &pose, &mut buf);
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        let ours = median_ms(ts);
+        let checksum: u64 = buf.iter().map(|&v| v as u64).sum();
+        // Same plane, voxel coordinates per pixel for the Python baselines.
+        let m = vol.voxel_from_world * pose.world_from_probe.to_homogeneous();
+        let mut coords = Vec::with_capacity(size * size * 3);
+        for i in 0..size {
+            for j in 0..size {
+                let (x, z) = g.pixel_to_probe(i, j);
+                let v = m.transform_point(&Point3::new(x, 0.0, z));
+                let inside = g.inside_probe(x, z);
+                for a in 0..3 {
+                    coords.push(if inside { v[a] } else { f64::NAN });
+                }
+            }
+        }
+        let coords_path = dir.join(format!("coords{size}.f64"));
+        std::fs::write(&coords_path, coords.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())?;
+        let py = std::env::var("USVIEW_PYTHON").unwrap_or_else(|_| "python3".into());
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/bench_slice.py");
+        let o = std::process::Command::new(&py)
+            .args([script, vol_path.to_str().unwrap_or_default(), "160", "160", "160"])
+            .arg(&coords_path)
+            .args([size.to_string(), size.to_string(), repeats.to_string()])
+            .env("OMP_NUM_THREADS", "1")
+            .env("OPENBLAS_NUM_THREADS", "1")
+            .output()
+            .with_context(|| format!("running {py} {script}"))?;
+        let baseline: Option<serde_json::Value> =
+            if o.status.success() { serde_json::from_slice(&o.stdout).ok() } else { None };
+        let take_coords = baseline.as_ref().and_then(|b| b["numpy_take_coords"]["median_ms"].as_f64());
+        let (scipy, take) = match &baseline {
+            Some(b) => {
+                for k in ["scipy_map_coordinates", "numpy_take"] {
+                    let cs = b[k]["checksum"].as_u64().unwrap_or(0);
+                    if cs != checksum {
+                        eprintln!("warning: {k} checksum {cs} differs from ours {checksum} (boundary rounding)");
+                    }
+                }
+                (b["scipy_map_coordinates"]["median_ms"].as_f64(), b["numpy_take"]["median_ms"].as_f64())
+            }
+            None => {
+                eprintln!(
+                    "warning: Python baselines unavailable ({}); source scripts/env.sh first",
+                    String::from_utf8_lossy(&o.stderr).lines().last().unwrap_or("no output")
+                );
+                (None, None)
+            }
+        };
+        println!(
+            "slice {size}x{size} (160^3 u8, oblique plane, 1 thread): usview {:.4} ms | scipy map_coordinates {} | \
+             numpy take, flat indices {} | numpy take, integer coordinates {}",
+            ours,
+            scipy.map(|s| format!("{s:.4} ms ({:.1}x ours)", s / ours)).unwrap_or("n/a".into()),
+            take.map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours)).unwrap_or("n/a".into()),
+            take_coords.map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours)).unwrap_or("n/a".into()),
+        );
+        results.push(json!({"size": size, "usview_ms": ours, "scipy_ms": scipy, "numpy_take_ms": take,
+            "numpy_take_coords_ms": take_coords,
+            "speedup_vs_scipy": scipy.map(|s| s / ours), "speedup_vs_numpy_take": take.map(|s| s / ours),
+            "speedup_vs_numpy_take_coords": take_coords.map(|s| s / ours)}));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(json!(results))
+}
+
+fn bench_render(frames: usize) -> Result<serde_json::Value> {
+    use crate::sim::{Action, RenderConfig, Renderer};
+    let vol = generate(1, &PhantomConfig::default());
+    let pose0 = reference_a4c(&vol, &ReferenceConfig::default())?.pose;
+    let g = SectorGeometry::default();
+    let slicer = Slicer::new(g);
+    let mut r = Renderer::new(g, RenderConfig::default())?;
+    let mut out = vec![0u8; g.height * g.width];
+    let poses: Vec<_> =
+        (0..frames).map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians())).collect();
+    for p in poses.iter().take(10) {
+        r.render(&vol, p, 1, &mut out);
+    }
+    let ts: Vec<f64> = poses
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let t = Instant::now();
+            r.render(&vol, p, k as u64, &mut out);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    let ms = median_ms(ts);
+    // Baseline in the same run: the label slice alone at the same size.
+    let ts: Vec<f64> = poses
+        .iter()
+        .map(|p| {
+            let t = Instant::now();
+            slicer.slice_into(&vol, p, &mut out);
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    let slice_ms = median_ms(ts);
+    println!(
+        "render 256x256 B-mode (1 thread): {ms:.3} ms median over {frames} frames (target <= 10 ms); label slice alone {slice_ms:.4} ms"
+    );
+    Ok(json!({"size": 256, "render_ms": ms, "label_slice_ms": slice_ms, "frames": frames}))
+}
+
+fn tempfile_dir() -> Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("usview-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&d)?;
+    Ok(d)
+}

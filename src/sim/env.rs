@@ -1,0 +1,556 @@
+//! The probe-adjustment MDP over label slices (SPEC Sec. 5-6): state = the 7 anatomical values,
+//! reward = SPEC Sec. 5, episodes from the apical window (`apex`) or a shifted window
+//! (`phantom-like`), truncation at `T` (bootstrapped), the `K`-holds stop rule when acquiring,
+//! the success test and the deviation level of the initial view.
+//!
+//! The interface is burn-rl's: [`ProbeEnv::reset`] and [`ProbeEnv::step`] returning a
+//! [`StepResult`] `{ next_state, reward, terminated, truncated }`. Truncation bootstraps,
+//! termination does not. In [`EpisodeMode::Train`] nothing terminates (SPEC: hold does not end a
+//! training episode); in [`EpisodeMode::Acquire`] `K` consecutive holds terminate.
+//! [`VecEnv`] steps many environments at once, on a rayon pool or in a plain loop, with the same
+//! results either way (every environment owns its RNG).
+
+use super::{Action, ProbePose, SectorGeometry, Slicer};
+use crate::anatomy::{self, DeviationLevel, FeatureConfig, FeatureExtractor, Priors, RewardConfig, ViewFeatures};
+use crate::util::{self, Rng};
+use crate::volume::phantom::{self, PhantomConfig};
+use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
+use crate::volume::LabelVolume;
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use rand::RngExt;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Length of the environment state (SPEC Sec. 5).
+pub const STATE_DIM: usize = anatomy::STATE_DIM;
+
+/// The 7 anatomical values `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]`.
+pub type State = [f32; STATE_DIM];
+
+/// How an episode starts (SPEC Sec. 6).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InitMode {
+    /// Origin at the apical window, orientation = reference composed with a random rotation.
+    Apex,
+    /// As `apex`, with the origin also shifted in the skin tangent plane by up to
+    /// `init_shift_mm` (the paper's phantom trials randomise the position).
+    PhantomLike,
+}
+
+impl InitMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            InitMode::Apex => "apex",
+            InitMode::PhantomLike => "phantom-like",
+        }
+    }
+}
+
+/// Whether `K` consecutive holds end the episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EpisodeMode {
+    /// Training: only the horizon `T` ends an episode (truncation).
+    Train,
+    /// Acquisition / evaluation: `K` consecutive holds terminate, `T` truncates.
+    Acquire,
+}
+
+/// Errors from the environment's settings or volumes.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("env config: {field}: {message}")]
+    Invalid { field: &'static str, message: String },
+    #[error("volume {name}: {message}")]
+    Volume { name: String, message: String },
+    #[error("volume {name}: no initial view with {need} of LV/RV/LA/RA visible in {tries} draws")]
+    NoInitialView { name: String, need: usize, tries: usize },
+    #[error("the environment has no volumes")]
+    NoVolumes,
+}
+
+/// Settings of the MDP (SPEC Sec. 5-6). Defaults: SPEC / the paper's table; 128x128 label slices.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Label slice size H = W (pixels); depth and opening angle are SPEC Sec. 2's defaults.
+    pub image_size: usize,
+    /// Rotation per action (deg, paper: 1).
+    pub delta_deg: f64,
+    /// Horizon `T` (steps): episodes are truncated there.
+    pub horizon: usize,
+    /// Stop rule `K`: consecutive holds that end an acquisition.
+    pub stop_holds: usize,
+    /// Smallest initial rotation from the reference (deg).
+    pub init_min_deg: f64,
+    /// Largest initial rotation from the reference (deg).
+    pub init_max_deg: f64,
+    /// Largest shift of the origin in the skin tangent plane for `phantom-like` (mm).
+    pub init_shift_mm: f64,
+    /// Initial views are redrawn while fewer than this many of `c_in` are visible.
+    pub init_min_visible: usize,
+    /// Feature extraction (visibility threshold).
+    pub features: FeatureConfig,
+    /// Reward weights and success / deviation thresholds.
+    pub reward: RewardConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            image_size: 128,
+            delta_deg: 1.0,
+            horizon: 100,
+            stop_holds: 3,
+            init_min_deg: 5.0,
+            init_max_deg: 30.0,
+            init_shift_mm: 10.0,
+            init_min_visible: 2,
+            features: FeatureConfig::default(),
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+impl EnvConfig {
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let bad = |field, message: String| Err(EnvError::Invalid { field, message });
+        self.geometry().validate().map_err(|message| EnvError::Invalid { field: "image_size", message })?;
+        if !(self.delta_deg.is_finite() && self.delta_deg > 0.0 && self.delta_deg <= 45.0) {
+            return bad("delta_deg", format!("must be in (0, 45], got {}", self.delta_deg));
+        }
+        if self.horizon == 0 {
+            return bad("horizon", "must be >= 1".into());
+        }
+        if self.stop_holds == 0 {
+            return bad("stop_holds", "must be >= 1".into());
+        }
+        if !(self.init_min_deg >= 0.0 && self.init_min_deg <= self.init_max_deg && self.init_max_deg <= 180.0) {
+            return bad(
+                "init_min_deg/init_max_deg",
+                format!("need 0 <= min <= max <= 180, got {} and {}", self.init_min_deg, self.init_max_deg),
+            );
+        }
+        if !(self.init_shift_mm.is_finite() && self.init_shift_mm >= 0.0) {
+            return bad("init_shift_mm", format!("must be finite and >= 0, got {}", self.init_shift_mm));
+        }
+        if self.init_min_visible > anatomy::a4c::C_IN.len() {
+            return bad("init_min_visible", format!("must be <= 4, got {}", self.init_min_visible));
+        }
+        self.features.validate().map_err(|e| EnvError::Invalid { field: "features", message: e.to_string() })?;
+        self.reward.validate().map_err(|e| EnvError::Invalid { field: "reward", message: e.to_string() })?;
+        Ok(())
+    }
+
+    /// The sector geometry of the label slices.
+    pub fn geometry(&self) -> SectorGeometry {
+        SectorGeometry::with_size(self.image_size, self.image_size)
+    }
+
+    pub fn delta_rad(&self) -> f64 {
+        self.delta_deg.to_radians()
+    }
+}
+
+/// A volume the environment scans, with its reference A4C geometry.
+#[derive(Debug, Clone)]
+pub struct EnvVolume {
+    /// `phantom-<seed>` or a file name.
+    pub name: String,
+    pub phantom_seed: Option<u64>,
+    pub vol: LabelVolume,
+    pub reference: ReferenceA4c,
+}
+
+impl EnvVolume {
+    /// A volume and its reference pose.
+    pub fn new(name: String, phantom_seed: Option<u64>, vol: LabelVolume, rc: &ReferenceConfig) -> Result<Self, EnvError> {
+        let reference =
+            reference_a4c(&vol, rc).map_err(|e| EnvError::Volume { name: name.clone(), message: e.to_string() })?;
+        Ok(Self { name, phantom_seed, vol, reference })
+    }
+
+    /// The generated phantom of `seed` and its reference pose.
+    pub fn phantom(seed: u64, pc: &PhantomConfig, rc: &ReferenceConfig) -> Result<Self, EnvError> {
+        Self::new(format!("phantom-{seed}"), Some(seed), phantom::generate(seed, pc), rc)
+    }
+}
+
+/// Generate the phantoms of `seeds` (in parallel; same order as `seeds`).
+pub fn phantom_volumes(seeds: &[u64], pc: &PhantomConfig, rc: &ReferenceConfig) -> Result<Vec<EnvVolume>, EnvError> {
+    seeds.par_iter().map(|&s| EnvVolume::phantom(s, pc, rc)).collect()
+}
+
+/// What one step returned (burn-rl's `StepResult`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepResult {
+    /// State after the action.
+    pub next_state: State,
+    /// Reward of the view after the action (SPEC Sec. 5).
+    pub reward: f64,
+    /// The episode ended in a terminal state (stop rule): do not bootstrap.
+    pub terminated: bool,
+    /// The horizon was reached: the episode ends, but the value is bootstrapped.
+    pub truncated: bool,
+}
+
+impl StepResult {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// Initial condition of one episode: which volume, which pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Initial {
+    pub volume: usize,
+    pub pose: ProbePose,
+}
+
+/// Uniform random unit vector.
+fn random_axis(rng: &mut Rng) -> Unit<Vector3<f64>> {
+    let z: f64 = rng.random_range(-1.0..=1.0);
+    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let s = (1.0 - z * z).max(0.0).sqrt();
+    Unit::new_normalize(Vector3::new(s * phi.cos(), s * phi.sin(), z))
+}
+
+/// Most redraws of an initial view before giving up on a volume.
+const MAX_INIT_TRIES: usize = 10_000;
+
+/// One environment: a shared set of volumes, one slicer and feature extractor, one episode.
+#[derive(Debug, Clone)]
+pub struct ProbeEnv {
+    volumes: Arc<[EnvVolume]>,
+    priors: Arc<Priors>,
+    cfg: EnvConfig,
+    mode: EpisodeMode,
+    init: InitMode,
+    slicer: Slicer,
+    extractor: FeatureExtractor,
+    buf: Vec<u8>,
+    rng: Rng,
+    // episode
+    volume: usize,
+    pose: ProbePose,
+    t: usize,
+    holds: usize,
+    features: ViewFeatures,
+    terms: anatomy::RewardTerms,
+    state: State,
+}
+
+impl ProbeEnv {
+    /// An environment over `volumes`; `rng` drives its resets (volume choice and initial pose).
+    pub fn new(
+        volumes: Arc<[EnvVolume]>,
+        priors: Arc<Priors>,
+        cfg: &EnvConfig,
+        mode: EpisodeMode,
+        init: InitMode,
+        rng: Rng,
+    ) -> Result<Self, EnvError> {
+        cfg.validate()?;
+        if volumes.is_empty() {
+            return Err(EnvError::NoVolumes);
+        }
+        let geom = cfg.geometry();
+        let extractor = FeatureExtractor::new(&geom, &cfg.features)
+            .map_err(|e| EnvError::Invalid { field: "features", message: e.to_string() })?;
+        let pose = volumes[0].reference.pose;
+        let mut env = Self {
+            slicer: Slicer::new(geom),
+            extractor,
+            buf: vec![0; geom.height * geom.width],
+            priors,
+            cfg: *cfg,
+            mode,
+            init,
+            rng,
+            volume: 0,
+            pose,
+            t: 0,
+            holds: 0,
+            features: ViewFeatures::default(),
+            terms: anatomy::RewardTerms { r_in: 0.0, r_ex: 0.0, phi_term: 0.0, s_position: 0.0, total: 0.0 },
+            state: [0.0; STATE_DIM],
+            volumes,
+        };
+        env.observe();
+        Ok(env)
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+    pub fn volumes(&self) -> &Arc<[EnvVolume]> {
+        &self.volumes
+    }
+    pub fn priors(&self) -> &Priors {
+        &self.priors
+    }
+    pub fn init_mode(&self) -> InitMode {
+        self.init
+    }
+    pub fn set_init_mode(&mut self, init: InitMode) {
+        self.init = init;
+    }
+    /// The environment's reset RNG (its word position is part of a training checkpoint).
+    pub fn rng(&self) -> &Rng {
+        &self.rng
+    }
+    pub fn rng_mut(&mut self) -> &mut Rng {
+        &mut self.rng
+    }
+
+    /// Draw a new episode's volume (uniformly) and initial pose from the environment's RNG.
+    pub fn reset(&mut self) -> Result<State, EnvError> {
+        let volume = self.rng.random_range(0..self.volumes.len());
+        let mut rng = std::mem::replace(&mut self.rng, util::rng(0, 0));
+        let drawn = self.draw_initial(volume, self.init, &mut rng);
+        self.rng = rng;
+        Ok(self.reset_to(drawn?))
+    }
+
+    /// Draw an initial pose on `volume` (SPEC Sec. 6): origin at the apical window (shifted in
+    /// the skin tangent plane for `phantom-like`), orientation = reference composed with a
+    /// rotation about a uniform axis by an angle uniform in `[init_min_deg, init_max_deg]`;
+    /// redrawn while fewer than `init_min_visible` of `c_in` are visible.
+    pub fn draw_initial(&mut self, volume: usize, init: InitMode, rng: &mut Rng) -> Result<Initial, EnvError> {
+        let v = &self.volumes[volume];
+        let reference = v.reference.pose;
+        let (lo, hi) = (self.cfg.init_min_deg.to_radians(), self.cfg.init_max_deg.to_radians());
+        for _ in 0..MAX_INIT_TRIES {
+            let mut iso = reference.world_from_probe;
+            if init == InitMode::PhantomLike && self.cfg.init_shift_mm > 0.0 {
+                // area-uniform in the disc of radius init_shift_mm, in the plane normal to z_P
+                let r = self.cfg.init_shift_mm * rng.random_range(0.0f64..=1.0).sqrt();
+                let a = rng.random_range(0.0..std::f64::consts::TAU);
+                iso.translation.vector += reference.axis(0) * (r * a.cos()) + reference.axis(1) * (r * a.sin());
+            }
+            let axis = random_axis(rng);
+            let angle = if hi > lo { rng.random_range(lo..=hi) } else { lo };
+            iso.rotation *= UnitQuaternion::from_axis_angle(&axis, angle);
+            let pose = ProbePose::new(iso);
+            self.slicer.slice_into(&v.vol, &pose, &mut self.buf);
+            let f = self.features_of_buf();
+            if f.n_visible_in() >= self.cfg.init_min_visible {
+                return Ok(Initial { volume, pose });
+            }
+        }
+        Err(EnvError::NoInitialView { name: v.name.clone(), need: self.cfg.init_min_visible, tries: MAX_INIT_TRIES })
+    }
+
+    /// Start an episode from a given initial condition.
+    pub fn reset_to(&mut self, initial: Initial) -> State {
+        self.volume = initial.volume.min(self.volumes.len() - 1);
+        self.pose = initial.pose;
+        self.t = 0;
+        self.holds = 0;
+        self.observe();
+        self.state
+    }
+
+    /// Apply one action: rotate by `delta` (or hold), observe, reward the new view.
+    pub fn step(&mut self, action: Action) -> StepResult {
+        self.pose = self.pose.apply(action, self.cfg.delta_rad());
+        self.t += 1;
+        self.holds = if action.is_hold() { self.holds + 1 } else { 0 };
+        if !action.is_hold() {
+            self.observe();
+        }
+        let terminated = self.mode == EpisodeMode::Acquire && self.holds >= self.cfg.stop_holds;
+        let truncated = !terminated && self.t >= self.cfg.horizon;
+        StepResult { next_state: self.state, reward: self.terms.total, terminated, truncated }
+    }
+
+    /// Reward the view after `action` would get, without taking it (the greedy baseline's
+    /// one-step look-ahead in the simulator).
+    pub fn peek_reward(&mut self, action: Action) -> f64 {
+        if action.is_hold() {
+            return self.terms.total;
+        }
+        let pose = self.pose.apply(action, self.cfg.delta_rad());
+        let v = &self.volumes[self.volume];
+        self.slicer.slice_into(&v.vol, &pose, &mut self.buf);
+        let f = self.features_of_buf();
+        anatomy::reward(&f, &self.priors, &self.cfg.reward).total
+    }
+
+    fn features_of_buf(&self) -> ViewFeatures {
+        // The buffer has the size of the geometry by construction.
+        self.extractor.from_class_map(&self.buf).unwrap_or_default()
+    }
+
+    fn observe(&mut self) {
+        let v = &self.volumes[self.volume];
+        self.slicer.slice_into(&v.vol, &self.pose, &mut self.buf);
+        self.features = self.features_of_buf();
+        self.terms = anatomy::reward(&self.features, &self.priors, &self.cfg.reward);
+        self.state = anatomy::state_with_s_position(&self.features, self.terms.s_position);
+    }
+
+    /// Current state.
+    pub fn state(&self) -> State {
+        self.state
+    }
+    /// Features of the current view.
+    pub fn features(&self) -> &ViewFeatures {
+        &self.features
+    }
+    /// Reward terms of the current view.
+    pub fn reward_terms(&self) -> &anatomy::RewardTerms {
+        &self.terms
+    }
+    pub fn pose(&self) -> &ProbePose {
+        &self.pose
+    }
+    /// Index of the episode's volume.
+    pub fn volume_index(&self) -> usize {
+        self.volume
+    }
+    pub fn volume(&self) -> &EnvVolume {
+        &self.volumes[self.volume]
+    }
+    /// Steps taken in this episode.
+    pub fn steps(&self) -> usize {
+        self.t
+    }
+    /// Consecutive holds at the end of the episode so far.
+    pub fn holds(&self) -> usize {
+        self.holds
+    }
+    /// SPEC Sec. 6 success test on the current view.
+    pub fn is_success(&self) -> bool {
+        self.cfg.reward.is_success(&self.features)
+    }
+    /// Deviation level of the current view (meaningful on the initial view).
+    pub fn deviation_level(&self) -> DeviationLevel {
+        self.cfg.reward.deviation_level(&self.features)
+    }
+    /// Angle between the current and the reference image planes (rad).
+    pub fn plane_error_rad(&self) -> f64 {
+        self.pose.plane_angle_to(&self.volume().reference.pose)
+    }
+    /// In-plane rotation error against the reference (rad).
+    pub fn in_plane_error_rad(&self) -> f64 {
+        self.pose.in_plane_angle_to(&self.volume().reference.pose)
+    }
+
+    /// Restore an episode in progress (checkpoints): pose, step and hold counters.
+    pub fn restore(&mut self, volume: usize, pose: ProbePose, t: usize, holds: usize) {
+        self.reset_to(Initial { volume, pose });
+        self.t = t;
+        self.holds = holds;
+    }
+}
+
+/// Many environments stepped together. Environment `i` only ever uses its own RNG, so the
+/// results are identical whether [`VecEnv::step`] runs on a pool or in a loop.
+pub struct VecEnv {
+    envs: Vec<ProbeEnv>,
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl VecEnv {
+    /// `threads <= 1` steps in a plain loop; otherwise on a private rayon pool of that size.
+    pub fn new(envs: Vec<ProbeEnv>, threads: usize) -> Result<Self, EnvError> {
+        if envs.is_empty() {
+            return Err(EnvError::Invalid { field: "num_envs", message: "must be >= 1".into() });
+        }
+        let pool = if threads > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .map_err(|e| EnvError::Invalid { field: "threads", message: e.to_string() })?,
+            )
+        } else {
+            None
+        };
+        Ok(Self { envs, pool })
+    }
+
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+    pub fn envs(&self) -> &[ProbeEnv] {
+        &self.envs
+    }
+    pub fn envs_mut(&mut self) -> &mut [ProbeEnv] {
+        &mut self.envs
+    }
+
+    /// `f(i, env_i)` for every environment, in order, on the pool or in a loop.
+    fn map<R, F>(&mut self, f: F) -> Vec<R>
+    where
+        R: Send,
+        F: Fn(usize, &mut ProbeEnv) -> R + Sync + Send,
+    {
+        let envs = &mut self.envs;
+        match &self.pool {
+            Some(pool) => pool.install(|| envs.par_iter_mut().enumerate().map(|(i, e)| f(i, e)).collect()),
+            None => envs.iter_mut().enumerate().map(|(i, e)| f(i, e)).collect(),
+        }
+    }
+
+    /// Reset every environment.
+    pub fn reset(&mut self) -> Result<Vec<State>, EnvError> {
+        self.map(|_, e| e.reset()).into_iter().collect()
+    }
+
+    /// Step environment `i` with `actions[i]`; an environment whose episode ends is reset at once
+    /// and its new initial state returned beside the step's result (auto-reset).
+    pub fn step(&mut self, actions: &[Action]) -> Result<Vec<(StepResult, Option<State>)>, EnvError> {
+        if actions.len() != self.envs.len() {
+            return Err(EnvError::Invalid {
+                field: "actions",
+                message: format!("{} actions for {} environments", actions.len(), self.envs.len()),
+            });
+        }
+        self.map(|i, e| {
+            let r = e.step(actions[i]);
+            if r.done() {
+                e.reset().map(|s| (r, Some(s)))
+            } else {
+                Ok((r, None))
+            }
+        })
+        .into_iter()
+        .collect()
+    }
+}
+
+/// Environment throughput: `steps` random actions on each of `num_envs` environments over the
+/// phantom of `seed`, at `image_size`, on `threads` threads. Returns steps per second (all
+/// threads together) — divide by `threads` for the per-core figure.
+pub fn bench_throughput(
+    seed: u64,
+    image_size: usize,
+    num_envs: usize,
+    steps: usize,
+    threads: usize,
+    priors: Arc<Priors>,
+) -> Result<f64, EnvError> {
+    let cfg = EnvConfig { image_size, ..Default::default() };
+    let vols: Arc<[EnvVolume]> = vec![EnvVolume::phantom(seed, &PhantomConfig::default(), &ReferenceConfig::default())?].into();
+    let envs = (0..num_envs.max(1))
+        .map(|i| ProbeEnv::new(vols.clone(), priors.clone(), &cfg, EpisodeMode::Train, InitMode::Apex, util::rng(seed, i as u64)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut venv = VecEnv::new(envs, threads)?;
+    venv.reset()?;
+    let mut rng = util::rng(seed, 1 << 32);
+    let actions: Vec<Vec<Action>> =
+        (0..steps).map(|_| (0..venv.len()).map(|_| Action(rng.random_range(0..6u8))).collect()).collect();
+    let t0 = std::time::Instant::now();
+    for a in &actions {
+        venv.step(a)?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    Ok((steps * venv.len()) as f64 / secs.max(1e-9))
+}
