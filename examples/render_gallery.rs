@@ -59,6 +59,23 @@ fn save_pair(path: &std::path::Path, g: &SectorGeometry, bmode: &[u8], labels: &
     img.save(path).with_context(|| format!("writing {}", path.display()))
 }
 
+/// `code:mean` of the image over each label's pixels inside the sector.
+fn grey_by_label(bmode: &[u8], labels: &[u8], mask: &[u8]) -> String {
+    let mut sum = [0u64; 256];
+    let mut n = [0u64; 256];
+    for ((&v, &c), &m) in bmode.iter().zip(labels).zip(mask) {
+        if m == 1 {
+            sum[c as usize] += v as u64;
+            n[c as usize] += 1;
+        }
+    }
+    (0..256)
+        .filter(|&c| n[c] > 50)
+        .map(|c| format!("{c}:{:.0}", sum[c] as f64 / n[c] as f64))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 struct Case {
     name: &'static str,
     set: fn(&mut RenderConfig),
@@ -98,7 +115,7 @@ fn main() -> Result<()> {
         r.render(vol, pose, *seed, &mut bmode);
         let path = out.join(format!("a4c_seed{seed}.png"));
         save_pair(&path, &g, &bmode, &labels, &mask)?;
-        println!("{}", path.display());
+        println!("{} mean grey per label: {}", path.display(), grey_by_label(&bmode, &labels, &mask));
     }
     let cases = [
         Case {
@@ -149,6 +166,14 @@ fn main() -> Result<()> {
         let path = out.join(format!("special_{}_seed{seed}.png", case.name));
         save_pair(&path, &g, &bmode, &labels, &mask)?;
         println!("{} {}", path.display(), serde_json::to_string(&art)?);
+    }
+    // The special-case preset as the benchmark set uses it: artifacts drawn from the render seed.
+    let mut r = Renderer::new(g, base.clone().with_special_case(true))?;
+    for k in 0..3u64 {
+        let art = r.render_with_artifacts(vol, pose, 1000 + k, &mut bmode);
+        let path = out.join(format!("special_preset_seed{seed}_r{k}.png"));
+        save_pair(&path, &g, &bmode, &labels, &mask)?;
+        println!("{} {}", path.display(), art.tags().join(","));
     }
     Ok(())
 }

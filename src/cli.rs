@@ -20,10 +20,16 @@ pub enum Command {
     Phantom(commands::phantom::Args),
     /// Fit the Gaussian anatomical priors of the A4C features from standard views.
     FitPriors(commands::fit_priors::Args),
+    /// Plot the reward landscape around the reference A4C pose for phantom seeds.
+    PlotReward(commands::plot_reward::Args),
     /// Benchmark hot paths against baselines in the same run (slicer vs scipy/numpy, renderer).
     Bench(commands::bench::Args),
     /// Render views (B-mode image + class map + pose) of phantoms or NIfTI volumes into a dataset MCAP.
     Simulate(commands::simulate::Args),
+    /// Train the probe-adjustment agent (Double DQN) in the voxel-slicing simulator.
+    TrainRl(commands::train_rl::Args),
+    /// Evaluate a trained agent (success, steps, plane error, per deviation level) vs baselines.
+    EvalRl(commands::eval_rl::Args),
     /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
     ExportYolo(commands::export_yolo::Args),
 }
@@ -33,8 +39,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Phantom(a) => commands::phantom::run(a),
         Command::Bench(a) => commands::bench::run(a),
+        Command::PlotReward(a) => commands::plot_reward::run(a),
         Command::FitPriors(a) => commands::fit_priors::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
         Command::ExportYolo(a) => commands::export_yolo::run(a),
+        Command::TrainRl(a) => commands::train_rl::run(a),
+        Command::EvalRl(a) => commands::eval_rl::run(a),
     }
 }

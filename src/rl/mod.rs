@@ -1,5 +1,33 @@
-//! Double DQN for probe adjustment (paper Sec. II-C): Q-network, replay buffer, exploration, the
-//! Double-DQN update, the trainer and the evaluator, over the label-slice MDP of [`crate::sim::env`].
+//! Double DQN for probe adjustment (paper Sec. II-C) over the label-slice MDP of
+//! [`crate::sim::env`]: the Q-network ([`QNet`], [`QAgent`]), the observation ([`ObsBuilder`]),
+//! replay ([`ReplayBuffer`]), exploration ([`EpsilonSchedule`]), the Double-DQN maths
+//! ([`double_dqn_target`], [`td_loss`], [`clip_grad_norm`], [`Adam`]) and learner
+//! ([`DqnLearner`]), the trainer ([`train`]), the evaluator with its baselines ([`EvalSet`],
+//! [`DqnPolicy`], [`RandomPolicy`], [`GreedyPolicy`]), the shipped agent files and priors fitted
+//! from phantoms.
+mod agent;
+mod config;
+mod dqn;
+mod eval;
+mod explore;
+mod obs;
+mod plot;
 mod priors;
+mod qnet;
+mod replay;
+mod trainer;
 
+pub use agent::{config_path_of, load_agent, resolve_weights, save_agent, AgentConfig, TrainedInfo, AGENT_FORMAT};
+pub use config::{DqnConfig, QNetConfig, RlConfig, TrainConfig};
+pub use dqn::{clip_grad_norm, double_dqn_target, td_loss, Adam, DqnLearner, UpdateStats};
+pub use eval::{
+    run_episode, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary, Policy, RandomPolicy,
+    Stats,
+};
+pub use explore::EpsilonSchedule;
+pub use obs::{obs_dim, ObsBuilder};
+pub use plot::learning_curves;
 pub use priors::{priors_from_phantoms, priors_from_volumes, StandardViews};
+pub use qnet::{argmax, save_tensors, QAgent, QNet};
+pub use replay::{Batch, ReplayBuffer};
+pub use trainer::{train, Curve, EpisodePoint, TrainOptions, TrainSummary, ValPoint, VAL_SALT};

@@ -202,6 +202,21 @@ impl StepResult {
     }
 }
 
+/// Summary of an episode that [`VecEnv::step`] ended (and reset).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeEnd {
+    pub volume: usize,
+    pub steps: usize,
+    /// SPEC Sec. 6 success test on the last view.
+    pub success: bool,
+    /// Deviation level of the episode's initial view.
+    pub initial_level: DeviationLevel,
+    pub plane_error_deg: f64,
+    pub in_plane_error_deg: f64,
+    /// First state of the next episode (the environment was reset).
+    pub next_initial: State,
+}
+
 /// Initial condition of one episode: which volume, which pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Initial {
@@ -240,6 +255,7 @@ pub struct ProbeEnv {
     features: ViewFeatures,
     terms: anatomy::RewardTerms,
     state: State,
+    initial_level: DeviationLevel,
 }
 
 impl ProbeEnv {
@@ -276,6 +292,7 @@ impl ProbeEnv {
             features: ViewFeatures::default(),
             terms: anatomy::RewardTerms { r_in: 0.0, r_ex: 0.0, phi_term: 0.0, s_position: 0.0, total: 0.0 },
             state: [0.0; STATE_DIM],
+            initial_level: DeviationLevel::Moderate,
             volumes,
         };
         env.observe();
@@ -350,6 +367,7 @@ impl ProbeEnv {
         self.t = 0;
         self.holds = 0;
         self.observe();
+        self.initial_level = self.deviation_level();
         self.state
     }
 
@@ -426,9 +444,13 @@ impl ProbeEnv {
     pub fn is_success(&self) -> bool {
         self.cfg.reward.is_success(&self.features)
     }
-    /// Deviation level of the current view (meaningful on the initial view).
+    /// Deviation level of the current view.
     pub fn deviation_level(&self) -> DeviationLevel {
         self.cfg.reward.deviation_level(&self.features)
+    }
+    /// Deviation level of the episode's initial view.
+    pub fn initial_level(&self) -> DeviationLevel {
+        self.initial_level
     }
     /// Angle between the current and the reference image planes (rad).
     pub fn plane_error_rad(&self) -> f64 {
@@ -439,11 +461,12 @@ impl ProbeEnv {
         self.pose.in_plane_angle_to(&self.volume().reference.pose)
     }
 
-    /// Restore an episode in progress (checkpoints): pose, step and hold counters.
-    pub fn restore(&mut self, volume: usize, pose: ProbePose, t: usize, holds: usize) {
+    /// Restore an episode in progress (checkpoints): pose, step and hold counters, initial level.
+    pub fn restore(&mut self, volume: usize, pose: ProbePose, t: usize, holds: usize, initial_level: DeviationLevel) {
         self.reset_to(Initial { volume, pose });
         self.t = t;
         self.holds = holds;
+        self.initial_level = initial_level;
     }
 }
 
@@ -504,9 +527,9 @@ impl VecEnv {
         self.map(|_, e| e.reset()).into_iter().collect()
     }
 
-    /// Step environment `i` with `actions[i]`; an environment whose episode ends is reset at once
-    /// and its new initial state returned beside the step's result (auto-reset).
-    pub fn step(&mut self, actions: &[Action]) -> Result<Vec<(StepResult, Option<State>)>, EnvError> {
+    /// Step environment `i` with `actions[i]`. An environment whose episode ends is reset at
+    /// once (auto-reset); the summary of the ended episode comes beside the step's result.
+    pub fn step(&mut self, actions: &[Action]) -> Result<Vec<(StepResult, Option<EpisodeEnd>)>, EnvError> {
         if actions.len() != self.envs.len() {
             return Err(EnvError::Invalid {
                 field: "actions",
@@ -515,11 +538,16 @@ impl VecEnv {
         }
         self.map(|i, e| {
             let r = e.step(actions[i]);
-            if r.done() {
-                e.reset().map(|s| (r, Some(s)))
-            } else {
-                Ok((r, None))
+            if !r.done() {
+                return Ok((r, None));
             }
+            let (volume, steps, success, initial_level) = (e.volume, e.t, e.is_success(), e.initial_level);
+            let (plane_error_deg, in_plane_error_deg) =
+                (e.plane_error_rad().to_degrees(), e.in_plane_error_rad().to_degrees());
+            let next_initial = e.reset()?;
+            let end =
+                EpisodeEnd { volume, steps, success, initial_level, plane_error_deg, in_plane_error_deg, next_initial };
+            Ok((r, Some(end)))
         })
         .into_iter()
         .collect()

@@ -7,8 +7,9 @@
 //! 2. diffuse scatterers: complex value noise hashed from the *world* position (mm / `speckle_cell_mm`)
 //!    and the seed, times the tissue's echo amplitude and an anatomy-fixed coarse texture, so speckle
 //!    moves with the anatomy under small probe motions and `seed` selects the realisation;
-//! 3. specular echoes at impedance jumps, `gain * |r| * cos^n(incidence)`, with the boundary normal
-//!    taken from the in-plane gradient of the impedance field against the beam direction;
+//! 3. specular echoes at impedance jumps, `gain * |r| * cos^n(incidence)`, the incidence angle
+//!    between the beam and the in-plane boundary normal (from where the same boundary crosses the
+//!    neighbouring beams);
 //! 4. round-trip attenuation (dB/cm/MHz) and transmission loss `1 - r^2` accumulated along each beam
 //!    (lung and rib therefore cast shadows), receiver noise, near-field clutter, edge dropout;
 //! 5. point-spread function: separable Gaussians on the complex (baseband) field, axial fixed,
@@ -71,8 +72,6 @@ struct TissueLut {
     att_db_per_sample: [f32; 256],
     /// Acoustic impedance (MRayl).
     z_mrayl: [f32; 256],
-    /// Renderer tissue class of the code is blood.
-    blood: [bool; 256],
 }
 
 /// Tissue parameters of a label code (see [`TissueTable`] for the mapping).
@@ -201,7 +200,6 @@ impl Renderer {
             texture_np: [0.0; 256],
             att_db_per_sample: [0.0; 256],
             z_mrayl: [1.0; 256],
-            blood: [false; 256],
         });
         Ok(Self {
             geom,
@@ -290,7 +288,6 @@ impl Renderer {
             self.lut.att_db_per_sample[i] =
                 (2.0 * p.atten_db_cm_mhz * self.cfg.frequency_mhz * self.dr_mm / 10.0) as f32;
             self.lut.z_mrayl[i] = p.impedance_mrayl as f32;
-            self.lut.blood[i] = blood;
         }
         10f64.powf((self.cfg.specular_gain_db - s * lc.specular_drop_db) / 20.0) as f32
     }

@@ -1,5 +1,6 @@
 //! Small shared utilities: seeded RNGs, seed ranges, atomic writes, Ctrl-C flag.
 pub mod imaging;
+pub mod plot;
 
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;

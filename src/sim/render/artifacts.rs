@@ -48,77 +48,65 @@ impl Artifacts {
     }
 }
 
-/// One artifact's draw: `(strength, u1, u2)` with strength 0 when not drawn; `u1`, `u2` are spare
-/// uniforms for its geometry. Always consumes the same number of values so the artifacts are
-/// independent of each other's probabilities.
-fn draw_one(rng: &mut SplitMix64, p: f64, range: [f64; 2], forced: bool) -> (f32, f64, f64) {
-    let (u, v, a, b) = (rng.next_f64(), rng.next_f64(), rng.next_f64(), rng.next_f64());
-    let s = range[0] + (range[1] - range[0]) * v;
-    // A drawn strength of exactly 0 would read as "off": keep it visible.
-    let s = if u < p || forced { s.max(1e-3) } else { 0.0 };
-    (s as f32, a, b)
-}
-
 /// Draw the frame's artifacts from `seed`. With `special`, the special probabilities and strength
 /// ranges are used and, when nothing was drawn, one artifact (chosen from the seed) is forced.
+///
+/// Every artifact always consumes the same three uniforms (on/off, strength, geometry), so each
+/// one's draw does not depend on the other artifacts' settings.
 pub fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64) -> Artifacts {
+    let (l, c, d, k, g) = (&cfg.lung_shadow, &cfg.low_contrast, &cfg.dropout, &cfg.clutter, &cfg.gain);
+    // (probability, strength range) per artifact, in ARTIFACT_TAGS order.
+    let chances = [
+        (l.probability, l.special_probability, l.strength, l.special_strength),
+        (c.probability, c.special_probability, c.strength, c.special_strength),
+        (d.probability, d.special_probability, d.strength, d.special_strength),
+        (k.probability, k.special_probability, k.strength, k.special_strength),
+        (g.probability, g.special_probability, g.strength, g.special_strength),
+    ]
+    .map(|(p, sp, s, ss)| if special { (sp, ss) } else { (p, s) });
     let mut rng = SplitMix64::new(seed ^ 0x5EC1_A1CA_5E00_0001);
-    let forced = if special { Some(rng.next_u64() % 5) } else { None };
-    let pick = |p: f64, sp: f64, s: [f64; 2], ss: [f64; 2]| if special { (sp, ss) } else { (p, s) };
-    let mut any = false;
+    let forced = (rng.next_u64() % 5) as usize;
+    let uniforms: [[f64; 3]; 5] = std::array::from_fn(|_| [rng.next_f64(), rng.next_f64(), rng.next_f64()]);
+    let strength = |a: usize, force: bool| {
+        let ((p, [lo, hi]), [u, v, _]) = (chances[a], uniforms[a]);
+        // A drawn strength of exactly 0 would read as "off": keep it just above.
+        (u < p || force).then(|| (lo + (hi - lo) * v).max(1e-3))
+    };
+    let mut on: [Option<f64>; 5] = std::array::from_fn(|a| strength(a, false));
+    if special && on.iter().all(Option::is_none) {
+        on[forced] = strength(forced, true);
+    }
     let mut out = Artifacts::default();
-    for pass in 0..2 {
-        // Pass 0 draws with the probabilities; pass 1 (special only, nothing drawn) forces one.
-        let force = |k: u64| pass == 1 && forced == Some(k);
-        let mut rng = rng.clone();
-        let mut next =
-            |k: u64, (p, r): (f64, [f64; 2])| draw_one(&mut rng, if pass == 1 { 0.0 } else { p }, r, force(k));
-
-        let l = &cfg.lung_shadow;
-        let (s, a, b) = next(0, pick(l.probability, l.special_probability, l.strength, l.special_strength));
-        if s > 0.0 {
-            out.lung_shadow = s;
-            out.lung_angle_deg = (s as f64 * l.max_angle_deg).min(2.0 * half_angle_deg) as f32;
-            out.lung_pleura_depth_mm =
-                (l.pleura_depth_mm[0] + (l.pleura_depth_mm[1] - l.pleura_depth_mm[0]) * a) as f32;
-        }
-        let _ = b;
-        let c = &cfg.low_contrast;
-        let (s, _, _) = next(1, pick(c.probability, c.special_probability, c.strength, c.special_strength));
-        if s > 0.0 {
-            out.low_contrast = s;
-        }
-        let d = &cfg.dropout;
-        let (s, a, _) = next(2, pick(d.probability, d.special_probability, d.strength, d.special_strength));
-        if s > 0.0 {
-            out.dropout = s;
-            out.dropout_side = match d.side {
-                DropoutSide::Random if a < 0.5 => DropoutSide::Right,
-                DropoutSide::Random if a < 0.75 => DropoutSide::Left,
-                DropoutSide::Random => DropoutSide::Both,
-                side => side,
-            };
-        }
-        let k = &cfg.clutter;
-        let (s, _, _) = next(3, pick(k.probability, k.special_probability, k.strength, k.special_strength));
-        if s > 0.0 {
-            out.clutter = s;
-        }
-        let g = &cfg.gain;
-        let (s, a, _) = next(4, pick(g.probability, g.special_probability, g.strength, g.special_strength));
-        if s > 0.0 {
-            let sign = if a < 0.5 { -1.0 } else { 1.0 };
-            out.gain_db = (sign * s as f64 * g.max_db) as f32;
-            if out.gain_db == 0.0 {
-                out.gain_db = sign as f32 * 1e-3;
-            }
-        }
-        any = out.any();
-        if any || !special {
-            break;
+    if let Some(s) = on[0] {
+        out.lung_shadow = s as f32;
+        out.lung_angle_deg = (s * l.max_angle_deg).min(2.0 * half_angle_deg) as f32;
+        let [d0, d1] = l.pleura_depth_mm;
+        out.lung_pleura_depth_mm = (d0 + (d1 - d0) * uniforms[0][2]) as f32;
+    }
+    if let Some(s) = on[1] {
+        out.low_contrast = s as f32;
+    }
+    if let Some(s) = on[2] {
+        out.dropout = s as f32;
+        let a = uniforms[2][2];
+        out.dropout_side = match d.side {
+            DropoutSide::Random if a < 0.5 => DropoutSide::Right,
+            DropoutSide::Random if a < 0.75 => DropoutSide::Left,
+            DropoutSide::Random => DropoutSide::Both,
+            side => side,
+        };
+    }
+    if let Some(s) = on[3] {
+        out.clutter = s as f32;
+    }
+    if let Some(s) = on[4] {
+        let sign = if uniforms[4][2] < 0.5 { -1.0 } else { 1.0 };
+        out.gain_db = (sign * s * g.max_db) as f32;
+        if out.gain_db == 0.0 {
+            // max_db = 0: keep the tag, the change itself is nil.
+            out.gain_db = sign as f32 * 1e-3;
         }
     }
-    debug_assert!(any || !special);
     out
 }
 

@@ -138,7 +138,7 @@ impl Default for LungShadowConfig {
     fn default() -> Self {
         Self {
             probability: 0.05,
-            special_probability: 0.5,
+            special_probability: 0.35,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             max_angle_deg: 32.0,
@@ -168,7 +168,7 @@ impl Default for LowContrastConfig {
     fn default() -> Self {
         Self {
             probability: 0.05,
-            special_probability: 0.5,
+            special_probability: 0.35,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             blood_raise_db: 24.0,
@@ -201,7 +201,7 @@ impl Default for DropoutConfig {
     fn default() -> Self {
         Self {
             probability: 0.1,
-            special_probability: 0.5,
+            special_probability: 0.35,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             max_loss_db: 35.0,
@@ -230,7 +230,7 @@ impl Default for ClutterConfig {
     fn default() -> Self {
         Self {
             probability: 0.1,
-            special_probability: 0.5,
+            special_probability: 0.35,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             level_db: -6.0,
@@ -255,7 +255,7 @@ impl Default for GainConfig {
     fn default() -> Self {
         Self {
             probability: 0.1,
-            special_probability: 0.5,
+            special_probability: 0.35,
             strength: [0.4, 0.8],
             special_strength: [0.6, 1.0],
             max_db: 12.0,
@@ -326,10 +326,10 @@ impl Default for RenderConfig {
             psf_axial_sigma_mm: 0.35,
             psf_lateral_sigma_mm: 0.5,
             psf_lateral_widening: 0.008,
-            specular_gain_db: 30.0,
+            specular_gain_db: 26.0,
             specular_exponent: 4.0,
             noise_floor_db: -62.0,
-            tgc_db_per_cm: 1.8,
+            tgc_db_per_cm: 1.5,
             gain_db: 0.0,
             dynamic_range_db: 60.0,
             white_db: 24.0,

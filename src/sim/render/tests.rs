@@ -175,12 +175,12 @@ fn lung_shadow_darkens_the_left() {
         l.pleura_depth_mm = [20.0, 20.0];
     });
     assert_eq!(art.tags(), vec!["lung_shadow"]);
-    let w = 256;
-    let deep_left = |i: usize, j: usize| i > 110 && j < 80;
-    let deep_right = |i: usize, j: usize| i > 110 && j > 176;
+    let (w, mask) = (256, SectorGeometry::default().sector_mask());
+    let deep_left = |i: usize, j: usize| i > 110 && j < 80 && mask[i * w + j] == 1;
+    let deep_right = |i: usize, j: usize| i > 110 && j > 176 && mask[i * w + j] == 1;
     let (l_on, l_off) = (mean_where(&on, w, deep_left), mean_where(&off, w, deep_left));
     let (r_on, r_off) = (mean_where(&on, w, deep_right), mean_where(&off, w, deep_right));
-    assert!(l_on + 40.0 < l_off, "left: {l_on:.1} with shadow vs {l_off:.1}");
+    assert!(l_off > 40.0 && l_on < 0.25 * l_off, "left: {l_on:.1} with shadow vs {l_off:.1}");
     assert!((r_on - r_off).abs() < 3.0, "right: {r_on:.1} vs {r_off:.1}");
 }
 

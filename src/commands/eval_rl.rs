@@ -1,0 +1,119 @@
+//! `usview eval-rl`: success rate, steps and plane error of a trained agent with the stop rule,
+//! per deviation level, beside the `random` and `greedy` baselines on the same initial poses.
+use crate::rl::{self, DqnPolicy, EvalSet, EvalSummary, GreedyPolicy, RandomPolicy};
+use crate::sim::env::phantom_volumes;
+use crate::sim::InitMode;
+use crate::util;
+use crate::volume::phantom::PhantomConfig;
+use crate::volume::reference::ReferenceConfig;
+use anyhow::{bail, Result};
+use serde_json::{json, Value};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// Evaluate an agent (SPEC Sec. 6): episodes start on the phantoms in turn, from initial poses
+/// drawn with `--seed`; each ends after K consecutive holds or at T steps. Steps count every
+/// action, the final holds included. The `random` (uniform actions) and `greedy` (one-step
+/// look-ahead on the reward) baselines run on the same initial poses.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Weights file (config beside it: same stem, .toml or .json) or a run folder (its best).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Test phantoms: `A..B` (inclusive) or `A,B,C`.
+    #[arg(long, default_value = "106..120")]
+    pub phantom_seeds: String,
+    /// Number of episodes (phantoms in turn).
+    #[arg(long, default_value_t = 200)]
+    pub episodes: usize,
+    /// Initial pose: at the apical window, or also shifted in the skin plane.
+    #[arg(long, value_enum, default_value = "apex")]
+    pub init: InitMode,
+    /// Seed of the initial poses and of the random baseline.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Skip the random and greedy baselines.
+    #[arg(long)]
+    pub no_baselines: bool,
+    /// Threads for libtorch.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn line(name: &str, s: &EvalSummary) -> String {
+    let lv = |k: &str| {
+        s.by_level
+            .get(k)
+            .map(|l| match (l.success_rate, l.mean_steps) {
+                (Some(r), Some(m)) => format!("{k} {:.3}/{:.1} (n={})", r, m, l.count),
+                _ => format!("{k} -"),
+            })
+            .unwrap_or_default()
+    };
+    format!(
+        "{name:>7}: success {:.3}  mean steps {:5.1}  plane error mean/median/p90 {:.1}/{:.1}/{:.1} deg  stopped {:.2}  | {}  {}  {}",
+        s.success_rate,
+        s.mean_steps,
+        s.plane_error_deg.mean,
+        s.plane_error_deg.median,
+        s.plane_error_deg.p90,
+        s.stop_rate,
+        lv("mild"),
+        lv("moderate"),
+        lv("severe")
+    )
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be >= 1");
+    }
+    if a.threads == 0 {
+        bail!("--threads must be >= 1");
+    }
+    tch::set_num_threads(a.threads as i32);
+    let (agent, cfg) = rl::load_agent(&a.weights)?;
+    let seeds = util::parse_seeds(&a.phantom_seeds)?;
+    let vols: Arc<[_]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();
+    let priors = Arc::new(cfg.priors.clone());
+    let mut set = EvalSet::new(vols, priors, &cfg.env, a.init, a.episodes, a.seed)?;
+    let dqn = EvalSummary::of(&set.run(&mut DqnPolicy::new(&agent))?);
+    println!(
+        "eval-rl: {} episodes on phantoms {} (init {}, seed {}), weights {}",
+        a.episodes,
+        a.phantom_seeds,
+        a.init.name(),
+        a.seed,
+        a.weights.display()
+    );
+    println!("{}", line("dqn", &dqn));
+    let mut out = serde_json::to_value(&dqn)?;
+    if let Value::Object(m) = &mut out {
+        m.insert(
+            "setup".into(),
+            json!({
+                "weights": a.weights.display().to_string(),
+                "phantom_seeds": seeds,
+                "init": a.init.name(),
+                "seed": a.seed,
+                "stop_holds": cfg.env.stop_holds,
+                "horizon": cfg.env.horizon,
+            }),
+        );
+        if !a.no_baselines {
+            let random = EvalSummary::of(&set.run(&mut RandomPolicy::new(util::rng(a.seed, 0xBA5E)))?);
+            let greedy = EvalSummary::of(&set.run(&mut GreedyPolicy)?);
+            println!("{}", line("random", &random));
+            println!("{}", line("greedy", &greedy));
+            m.insert("random".into(), serde_json::to_value(&random)?);
+            m.insert("greedy".into(), serde_json::to_value(&greedy)?);
+        }
+    }
+    if let Some(p) = &a.json {
+        util::write_atomic(p, serde_json::to_string_pretty(&out)?.as_bytes())?;
+    }
+    Ok(())
+}

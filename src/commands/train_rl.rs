@@ -1,0 +1,106 @@
+//! `usview train-rl`: Double DQN in the voxel-slicing simulator (label slices → features →
+//! reward), on the training phantoms, validated on the validation phantoms; writes a run folder.
+use crate::anatomy::Priors;
+use crate::rl::{self, RlConfig, StandardViews, TrainOptions};
+use crate::util;
+use crate::volume::phantom::PhantomConfig;
+use crate::volume::reference::ReferenceConfig;
+use anyhow::{bail, Context, Result};
+use std::path::PathBuf;
+
+/// Train the probe-adjustment agent (Double DQN, SPEC Sec. 5-6).
+///
+/// The run folder gets: config.toml, priors.toml, best.safetensors/.toml (best validation success,
+/// then fewest steps), last.safetensors/.toml, checkpoint/ (every `train.checkpoint_every`
+/// transitions and on exit), train.mcap (/rl/step sampled, /episode per episode), curve.json,
+/// curves.png and summary.json. Ctrl-C finishes the log and writes a checkpoint; `--resume`
+/// continues exactly where it stopped.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// RL config (TOML; unknown keys rejected).
+    #[arg(long, default_value = "configs/rl.toml")]
+    pub config: PathBuf,
+    /// Anatomical priors (TOML, SPEC Sec. 4). Without it, priors are fitted on the standard views
+    /// of the training phantoms (reference A4C + 19 perturbations within 3 deg each).
+    #[arg(long)]
+    pub priors: Option<PathBuf>,
+    /// Run folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from the run folder's checkpoint (same config required).
+    #[arg(long)]
+    pub resume: bool,
+    /// Override the config's seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Override `train.total_steps`.
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Threads for libtorch and for stepping the environments.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Device: the Q-network is tiny, so only `cpu` is supported.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Write the training summary here as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.device != "cpu" {
+        bail!("--device {}: train-rl runs on the CPU only (a 7-input MLP gains nothing from a GPU)", a.device);
+    }
+    if a.threads == 0 {
+        bail!("--threads must be >= 1");
+    }
+    let mut cfg = if a.config.is_file() || a.config != PathBuf::from("configs/rl.toml") {
+        RlConfig::load(&a.config)?
+    } else {
+        RlConfig::default()
+    };
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(n) = a.steps {
+        cfg.train.total_steps = n;
+    }
+    cfg.validate()?;
+    tch::set_num_threads(a.threads as i32);
+    let priors = match &a.priors {
+        Some(p) => Priors::load(p)?,
+        None => {
+            let seeds = cfg.train_seed_list()?;
+            let opts = StandardViews { image_size: cfg.env.image_size, features: cfg.env.features, ..Default::default() };
+            let (priors, report) =
+                rl::priors_from_phantoms(&seeds, &PhantomConfig::default(), &ReferenceConfig::default(), &opts)
+                    .context("fitting priors from the training phantoms")?;
+            eprintln!("{report}");
+            priors
+        }
+    };
+    util::install_ctrlc();
+    let opts = TrainOptions { out: a.out.clone(), resume: a.resume, threads: a.threads, progress: true, stop_after: None };
+    let s = rl::train(&cfg, &priors, &opts)?;
+    let best = s.best.as_ref().map(|b| {
+        format!("best at {} transitions: val success {:.3}, mean steps {:.1}", b.step, b.success_rate, b.mean_steps)
+    });
+    println!(
+        "train-rl: {} transitions, {} updates, {} episodes in {:.0} s ({:.0} transitions/s); {}; training success (last 100) {:.3} -> {}",
+        s.steps,
+        s.updates,
+        s.episodes,
+        s.wall_secs,
+        s.steps_per_sec,
+        best.unwrap_or_else(|| "no validation".into()),
+        s.train_success_last100,
+        a.out.display()
+    );
+    if let Some(p) = &a.json {
+        util::write_atomic(p, serde_json::to_string_pretty(&s)?.as_bytes())?;
+    }
+    if s.interrupted {
+        bail!("interrupted at {} transitions: log finished, checkpoint written; continue with --resume", s.steps);
+    }
+    Ok(())
+}

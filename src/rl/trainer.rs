@@ -1,0 +1,607 @@
+//! The Double-DQN trainer: vectorised epsilon-greedy collection on the training phantoms, replay,
+//! updates, periodic validation with the stop rule (best weights kept), checkpoints every N
+//! transitions and `--resume`, the training MCAP (`/rl/step` sampled, `/episode` per episode),
+//! the learning curves (JSON + PNG) and a progress bar. Ctrl-C stops at the next vector step
+//! with the log finished and a checkpoint written.
+//!
+//! Everything random derives from the config's seed: network init (`tch::manual_seed`), the
+//! environments' resets (`util::rng(seed, 1000 + i)`), exploration and replay sampling
+//! (`util::rng(seed, 1)`), validation starts (`util::rng(seed ^ VAL_SALT, i)`). A checkpoint holds
+//! every piece of state (networks, Adam moments, replay, RNG positions, episodes in progress), so
+//! a resumed run continues exactly as the uninterrupted one would have.
+
+use super::agent::{save_agent, AgentConfig, TrainedInfo};
+use super::config::RlConfig;
+use super::dqn::DqnLearner;
+use super::eval::{DqnPolicy, EvalSet, EvalSummary};
+use super::explore::EpsilonSchedule;
+use super::obs::{obs_dim, ObsBuilder};
+use super::plot;
+use super::qnet::{argmax, QAgent};
+use super::replay::{Batch, ReplayBuffer};
+use crate::anatomy::{DeviationLevel, Priors};
+use crate::logs::{topics, LogWriter, Stamp, UsviewMetadata};
+use crate::sim::env::{phantom_volumes, EnvVolume};
+use crate::sim::{Action, EpisodeMode, InitMode, ProbeEnv, ProbePose, VecEnv, NUM_ACTIONS};
+use crate::util::{self, Rng};
+use crate::volume::phantom::PhantomConfig;
+use crate::volume::reference::ReferenceConfig;
+use anyhow::{bail, Context, Result};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use rand::RngExt;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Salt of the validation episodes' seed.
+pub const VAL_SALT: u64 = 0x5641_4c49_4441_5445;
+/// Format tag of checkpoint states.
+const CHECKPOINT_FORMAT: &str = "usview-rl-checkpoint/1";
+
+/// How to run a training (not part of the config: it does not change the result).
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Run folder.
+    pub out: PathBuf,
+    /// Continue from `out/checkpoint`.
+    pub resume: bool,
+    /// Threads for the environments (libtorch's are set by the caller).
+    pub threads: usize,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Stop after this many transitions in this invocation (tests of `--resume`); `None` = run
+    /// to `train.total_steps`.
+    pub stop_after: Option<usize>,
+}
+
+/// One finished training episode (a point of the learning curve).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodePoint {
+    /// Completion index.
+    pub episode: usize,
+    /// Transitions collected when it ended.
+    pub step: usize,
+    pub env: usize,
+    pub volume: usize,
+    #[serde(rename = "return")]
+    pub episode_return: f64,
+    pub success: bool,
+    pub steps: usize,
+    pub epsilon: f64,
+    /// Mean TD loss of the updates since the previous episode ends (`None` before learning).
+    pub loss: Option<f64>,
+    pub initial_level: DeviationLevel,
+    pub plane_error_deg: f64,
+}
+
+/// One validation (greedy policy, stop rule, validation seeds).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValPoint {
+    pub step: usize,
+    pub success_rate: f64,
+    pub mean_steps: f64,
+    pub plane_error_deg: f64,
+    pub mean_return: f64,
+}
+
+impl ValPoint {
+    /// Better: higher success, then fewer steps.
+    fn better_than(&self, other: &ValPoint) -> bool {
+        self.success_rate > other.success_rate + 1e-12
+            || ((self.success_rate - other.success_rate).abs() <= 1e-12 && self.mean_steps < other.mean_steps)
+    }
+}
+
+/// The learning curves.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Curve {
+    pub episodes: Vec<EpisodePoint>,
+    pub evals: Vec<ValPoint>,
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub out: PathBuf,
+    pub steps: usize,
+    pub updates: usize,
+    pub episodes: usize,
+    pub wall_secs: f64,
+    /// Transitions per second of this invocation.
+    pub steps_per_sec: f64,
+    pub interrupted: bool,
+    pub best: Option<ValPoint>,
+    pub last: Option<ValPoint>,
+    /// Training success rate of the last 100 episodes.
+    pub train_success_last100: f64,
+    pub resumed_from: Option<usize>,
+}
+
+/// One environment's episode in progress, as saved in a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct EnvSnapshot {
+    volume: usize,
+    /// `[x, y, z, qi, qj, qk, qw]` exactly as held (no renormalisation on restore).
+    pose: [f64; 7],
+    t: usize,
+    holds: usize,
+    initial_level: DeviationLevel,
+    rng_word_pos: String,
+    obs: ObsBuilder,
+    episode_return: f64,
+    env_episode: usize,
+}
+
+/// Everything of a run that is not in a tensor file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct CheckpointState {
+    format: String,
+    config: RlConfig,
+    step: usize,
+    updates: usize,
+    episodes: usize,
+    rng_word_pos: String,
+    envs: Vec<EnvSnapshot>,
+    loss_sum: f64,
+    loss_n: usize,
+    best: Option<ValPoint>,
+    curve: Curve,
+}
+
+fn pose_raw(p: &ProbePose) -> [f64; 7] {
+    let t = p.world_from_probe.translation.vector;
+    let q = p.world_from_probe.rotation.quaternion();
+    [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
+}
+
+fn pose_from_raw(a: [f64; 7]) -> ProbePose {
+    let q = UnitQuaternion::new_unchecked(Quaternion::new(a[6], a[3], a[4], a[5]));
+    ProbePose::new(Isometry3::from_parts(Translation3::new(a[0], a[1], a[2]), q))
+}
+
+fn word_pos(rng: &Rng) -> String {
+    rng.get_word_pos().to_string()
+}
+
+fn set_word_pos(rng: &mut Rng, s: &str) -> Result<()> {
+    rng.set_word_pos(s.parse::<u128>().with_context(|| format!("bad RNG position {s:?} in checkpoint"))?);
+    Ok(())
+}
+
+/// The `/rl/step` record.
+#[derive(Serialize)]
+struct StepRecord<'a> {
+    global_step: usize,
+    env: usize,
+    env_episode: usize,
+    step: usize,
+    action: u8,
+    explored: bool,
+    q_values: &'a [f32],
+    reward: f64,
+    epsilon: f64,
+    state: [f32; 7],
+}
+
+/// The `/episode` record.
+#[derive(Serialize)]
+struct EpisodeRecord<'a> {
+    #[serde(flatten)]
+    point: &'a EpisodePoint,
+    env_episode: usize,
+    phase: &'static str,
+}
+
+/// Training state of one run.
+struct Run<'a> {
+    cfg: &'a RlConfig,
+    opts: &'a TrainOptions,
+    priors: Arc<Priors>,
+    venv: VecEnv,
+    obs: Vec<ObsBuilder>,
+    ep_return: Vec<f64>,
+    env_episode: Vec<usize>,
+    learner: DqnLearner,
+    replay: ReplayBuffer,
+    rng: Rng,
+    val: EvalSet,
+    step: usize,
+    episodes: usize,
+    loss_sum: f64,
+    loss_n: usize,
+    best: Option<ValPoint>,
+    curve: Curve,
+    log: LogWriter,
+}
+
+/// Train per `cfg` into `opts.out` with `priors`. See the module documentation.
+pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let t0 = Instant::now();
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let ckpt_dir = checkpoint_dir(&opts.out);
+    let resume_state = if opts.resume {
+        let dir = ckpt_dir.as_ref().with_context(|| format!("--resume: no checkpoint in {}", opts.out.display()))?;
+        let text = std::fs::read_to_string(dir.join("state.json"))
+            .with_context(|| format!("reading {}", dir.join("state.json").display()))?;
+        let st: CheckpointState = serde_json::from_str(&text).context("parsing the checkpoint state")?;
+        if st.format != CHECKPOINT_FORMAT {
+            bail!("checkpoint format {:?} is not {CHECKPOINT_FORMAT}", st.format);
+        }
+        if &st.config != cfg {
+            bail!("--resume: the config differs from the checkpoint's (see {}/config.toml)", opts.out.display());
+        }
+        Some((dir.clone(), st))
+    } else {
+        None
+    };
+    util::write_atomic(&opts.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
+    let priors_text = priors.to_toml_string()?;
+    util::write_atomic(&opts.out.join("priors.toml"), priors_text.as_bytes())?;
+
+    let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
+    let train_vols: Arc<[EnvVolume]> = phantom_volumes(&cfg.train_seed_list()?, &pc, &rc)?.into();
+    let val_vols: Arc<[EnvVolume]> = phantom_volumes(&cfg.val_seed_list()?, &pc, &rc)?.into();
+    let priors = Arc::new(priors.clone());
+
+    let n = cfg.train.num_envs;
+    let envs = (0..n)
+        .map(|i| {
+            let init = if i < cfg.train.phantom_like_envs { InitMode::PhantomLike } else { InitMode::Apex };
+            ProbeEnv::new(
+                train_vols.clone(),
+                priors.clone(),
+                &cfg.env,
+                EpisodeMode::Train,
+                init,
+                util::rng(cfg.seed, 1000 + i as u64),
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut venv = VecEnv::new(envs, opts.threads)?;
+    let dim = obs_dim(cfg.network.history);
+    tch::manual_seed(cfg.seed as i64);
+    let online = QAgent::new(dim, &cfg.network);
+    let target = QAgent::new(dim, &cfg.network);
+    let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
+    let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
+    let mut rng = util::rng(cfg.seed, 1);
+    let val = EvalSet::new(val_vols, priors.clone(), &cfg.env, InitMode::Apex, cfg.train.eval_episodes, cfg.seed ^ VAL_SALT)?;
+
+    let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
+    let (mut ep_return, mut env_episode) = (vec![0.0; n], vec![0usize; n]);
+    let (mut step, mut episodes, mut loss_sum, mut loss_n) = (0, 0, 0.0, 0);
+    let (mut best, mut curve) = (None, Curve::default());
+    let resumed_from = resume_state.as_ref().map(|(_, st)| st.step);
+    if let Some((dir, st)) = resume_state {
+        learner.load(&dir, st.updates)?;
+        replay.load(&dir.join("replay.safetensors"))?;
+        set_word_pos(&mut rng, &st.rng_word_pos)?;
+        if st.envs.len() != n {
+            bail!("checkpoint has {} environments, the config {n}", st.envs.len());
+        }
+        for (i, snap) in st.envs.iter().enumerate() {
+            let e = &mut venv.envs_mut()[i];
+            e.restore(snap.volume, pose_from_raw(snap.pose), snap.t, snap.holds, snap.initial_level);
+            set_word_pos(e.rng_mut(), &snap.rng_word_pos)?;
+            obs[i] = snap.obs.clone();
+            ep_return[i] = snap.episode_return;
+            env_episode[i] = snap.env_episode;
+        }
+        (step, episodes, loss_sum, loss_n, best, curve) =
+            (st.step, st.episodes, st.loss_sum, st.loss_n, st.best, st.curve);
+    } else {
+        for (b, s) in obs.iter_mut().zip(venv.reset()?) {
+            b.reset(s);
+        }
+    }
+    let log_name = match resumed_from {
+        Some(s) => format!("train-resume-{s}.mcap"),
+        None => "train.mcap".to_string(),
+    };
+    let meta = UsviewMetadata::new("train-rl", cfg.env.geometry(), serde_json::to_value(cfg)?);
+    let log = LogWriter::create(opts.out.join(&log_name), &meta)?;
+    let mut run = Run {
+        cfg,
+        opts,
+        priors,
+        venv,
+        obs,
+        ep_return,
+        env_episode,
+        learner,
+        replay,
+        rng,
+        val,
+        step,
+        episodes,
+        loss_sum,
+        loss_n,
+        best,
+        curve,
+        log,
+    };
+    let start_step = run.step;
+    let interrupted = run.loop_until_done(t0)?;
+    // At the end of training, a final validation unless the last vector step just did one (not
+    // when stopped early: a resumed run then continues exactly as an uninterrupted one).
+    let finished = run.step >= cfg.train.total_steps;
+    if finished && run.curve.evals.last().map(|e| e.step) != Some(run.step) {
+        run.validate()?;
+    }
+    run.checkpoint()?;
+    run.save_weights("last.safetensors", run.curve.evals.last().cloned())?;
+    if run.best.is_none() {
+        let last = run.curve.evals.last().cloned();
+        run.save_weights("best.safetensors", last.clone())?;
+        run.best = last;
+    }
+    run.write_curves()?;
+    run.log.finish()?;
+    let wall_secs = t0.elapsed().as_secs_f64();
+    let last100 = &run.curve.episodes[run.curve.episodes.len().saturating_sub(100)..];
+    let summary = TrainSummary {
+        out: opts.out.clone(),
+        steps: run.step,
+        updates: run.learner.updates,
+        episodes: run.episodes,
+        wall_secs,
+        steps_per_sec: (run.step - start_step) as f64 / wall_secs.max(1e-9),
+        interrupted,
+        best: run.best.clone(),
+        last: run.curve.evals.last().cloned(),
+        train_success_last100: last100.iter().filter(|e| e.success).count() as f64 / last100.len().max(1) as f64,
+        resumed_from,
+    };
+    util::write_atomic(&opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    Ok(summary)
+}
+
+/// The checkpoint folder of a run (`checkpoint`, or `checkpoint.old` if a write was cut short).
+fn checkpoint_dir(out: &Path) -> Option<PathBuf> {
+    ["checkpoint", "checkpoint.old"].iter().map(|d| out.join(d)).find(|d| d.join("state.json").is_file())
+}
+
+impl Run<'_> {
+    /// Collect and learn until `total_steps`, `stop_after` or Ctrl-C; true when interrupted.
+    fn loop_until_done(&mut self, t0: Instant) -> Result<bool> {
+        let cfg = self.cfg;
+        let n = cfg.train.num_envs;
+        let dim = obs_dim(cfg.network.history);
+        let sched = EpsilonSchedule { start: cfg.dqn.eps_start, end: cfg.dqn.eps_end, decay_steps: cfg.dqn.eps_decay_steps };
+        let end = match self.opts.stop_after {
+            Some(k) => (self.step + k).min(cfg.train.total_steps),
+            None => cfg.train.total_steps,
+        };
+        let pb = if self.opts.progress { util::progress(cfg.train.total_steps as u64, "train-rl") } else { indicatif::ProgressBar::hidden() };
+        pb.set_position(self.step as u64);
+        let mut obs_buf = vec![0f32; n * dim];
+        let mut next_buf = vec![0f32; dim];
+        let mut batch = Batch::default();
+        let mut actions = vec![Action(0); n];
+        let mut explored = vec![false; n];
+        while self.step < end {
+            if util::interrupted() {
+                pb.abandon_with_message("interrupted");
+                return Ok(true);
+            }
+            let eps = sched.value(self.step);
+            for (i, b) in self.obs.iter().enumerate() {
+                b.write(&mut obs_buf[i * dim..(i + 1) * dim]);
+            }
+            let q = self.learner.online.q_values(&obs_buf)?;
+            for i in 0..n {
+                explored[i] = self.rng.random::<f64>() < eps;
+                actions[i] = if explored[i] {
+                    Action(self.rng.random_range(0..NUM_ACTIONS as u8))
+                } else {
+                    Action(argmax(&q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]) as u8)
+                };
+            }
+            let results = self.venv.step(&actions)?;
+            let mut ended_any = false;
+            for (i, (r, end_info)) in results.into_iter().enumerate() {
+                let global = self.step + i;
+                let o = &obs_buf[i * dim..(i + 1) * dim];
+                self.obs[i].push(actions[i], r.next_state);
+                self.obs[i].write(&mut next_buf);
+                self.replay.push(o, actions[i].0 as usize, r.reward as f32, &next_buf, r.terminated);
+                self.ep_return[i] += r.reward;
+                if global % cfg.train.log_step_every == 0 {
+                    let rec = StepRecord {
+                        global_step: global,
+                        env: i,
+                        env_episode: self.env_episode[i],
+                        step: end_info.map(|e| e.steps).unwrap_or_else(|| self.venv.envs()[i].steps()),
+                        action: actions[i].0,
+                        explored: explored[i],
+                        q_values: &q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS],
+                        reward: r.reward,
+                        epsilon: eps,
+                        state: r.next_state,
+                    };
+                    self.log.write_json(topics::RL_STEP, Stamp::new(global as u32, global as u64 * 1_000_000), &rec)?;
+                }
+                if let Some(e) = end_info {
+                    ended_any = true;
+                    let point = EpisodePoint {
+                        episode: self.episodes,
+                        step: self.step + n,
+                        env: i,
+                        volume: e.volume,
+                        episode_return: self.ep_return[i],
+                        success: e.success,
+                        steps: e.steps,
+                        epsilon: eps,
+                        loss: (self.loss_n > 0).then(|| self.loss_sum / self.loss_n as f64),
+                        initial_level: e.initial_level,
+                        plane_error_deg: e.plane_error_deg,
+                    };
+                    let rec = EpisodeRecord { point: &point, env_episode: self.env_episode[i], phase: "train" };
+                    self.log.write_json(topics::EPISODE, Stamp::new(global as u32, global as u64 * 1_000_000), &rec)?;
+                    self.curve.episodes.push(point);
+                    self.episodes += 1;
+                    self.env_episode[i] += 1;
+                    self.ep_return[i] = 0.0;
+                    self.obs[i].reset(e.next_initial);
+                }
+            }
+            if ended_any {
+                self.loss_sum = 0.0;
+                self.loss_n = 0;
+            }
+            let before = self.step;
+            self.step += n;
+            if self.replay.len() >= cfg.dqn.learning_starts.max(cfg.dqn.batch_size) {
+                for _ in 0..cfg.dqn.updates_per_step {
+                    self.replay.sample_into(cfg.dqn.batch_size, &mut self.rng, &mut batch);
+                    let s = self.learner.update(&batch)?;
+                    self.loss_sum += s.loss;
+                    self.loss_n += 1;
+                }
+            }
+            let now = self.step;
+            let crossed = |every: usize| before / every != now / every;
+            if crossed(cfg.train.eval_every) {
+                let v = self.validate()?;
+                let line = format!(
+                    "step {:>8}  val success {:.3}  mean steps {:5.1}  plane err {:5.1} deg  eps {:.3}  {:.0}s",
+                    v.step,
+                    v.success_rate,
+                    v.mean_steps,
+                    v.plane_error_deg,
+                    eps,
+                    t0.elapsed().as_secs_f64()
+                );
+                if pb.is_hidden() {
+                    eprintln!("{line}");
+                } else {
+                    pb.println(line);
+                }
+                self.write_curves()?;
+            }
+            if crossed(cfg.train.checkpoint_every) {
+                self.checkpoint()?;
+            }
+            if crossed(cfg.train.num_envs * 10) || self.step >= end {
+                pb.set_position(self.step as u64);
+                let last = &self.curve.episodes[self.curve.episodes.len().saturating_sub(100)..];
+                let (succ, ret) = if last.is_empty() {
+                    (0.0, 0.0)
+                } else {
+                    let k = last.len() as f64;
+                    (
+                        last.iter().filter(|e| e.success).count() as f64 / k,
+                        last.iter().map(|e| e.episode_return).sum::<f64>() / k,
+                    )
+                };
+                let val = self.curve.evals.last().map(|v| format!(" val {:.2}/{:.1}", v.success_rate, v.mean_steps));
+                pb.set_prefix(format!("succ {succ:.2} ret {ret:+.1} eps {eps:.2}{}", val.unwrap_or_default()));
+            }
+        }
+        pb.finish_and_clear();
+        Ok(false)
+    }
+
+    /// Greedy policy on the validation episodes; keeps the best weights.
+    fn validate(&mut self) -> Result<ValPoint> {
+        let outcomes = self.val.run(&mut DqnPolicy::new(&self.learner.online))?;
+        let s = EvalSummary::of(&outcomes);
+        let v = ValPoint {
+            step: self.step,
+            success_rate: s.success_rate,
+            mean_steps: s.mean_steps,
+            plane_error_deg: s.plane_error_deg.mean,
+            mean_return: s.mean_return,
+        };
+        let ts = self.step as u64 * 1_000_000;
+        self.log.write_json(
+            topics::EPISODE,
+            Stamp::new(self.step as u32, ts),
+            &serde_json::json!({"phase": "validation", "step": self.step, "summary": s}),
+        )?;
+        self.log.flush()?;
+        self.curve.evals.push(v.clone());
+        if self.best.as_ref().is_none_or(|b| v.better_than(b)) {
+            self.save_weights("best.safetensors", Some(v.clone()))?;
+            self.best = Some(v.clone());
+        }
+        Ok(v)
+    }
+
+    fn save_weights(&self, name: &str, val: Option<ValPoint>) -> Result<()> {
+        let info = TrainedInfo {
+            seed: self.cfg.seed,
+            steps: self.step,
+            train_seeds: self.cfg.train_seeds.clone(),
+            val_seeds: self.cfg.val_seeds.clone(),
+            val_success_rate: val.as_ref().map(|v| v.success_rate),
+            val_mean_steps: val.as_ref().map(|v| v.mean_steps),
+            tool_version: env!("CARGO_PKG_VERSION").into(),
+        };
+        let ac = AgentConfig::new(&self.cfg.network, &self.cfg.env, &self.priors, info);
+        save_agent(&self.learner.online, &ac, &self.opts.out.join(name))
+    }
+
+    fn write_curves(&self) -> Result<()> {
+        util::write_atomic(&self.opts.out.join("curve.json"), serde_json::to_string(&self.curve)?.as_bytes())?;
+        plot::learning_curves(&self.curve, &self.opts.out.join("curves.png"))
+    }
+
+    /// Write `checkpoint/` (via `checkpoint.new/`, keeping the previous one as `checkpoint.old/`
+    /// until the new one is complete).
+    fn checkpoint(&mut self) -> Result<()> {
+        let out = &self.opts.out;
+        let (new, cur, old) = (out.join("checkpoint.new"), out.join("checkpoint"), out.join("checkpoint.old"));
+        if new.exists() {
+            std::fs::remove_dir_all(&new).with_context(|| format!("removing {}", new.display()))?;
+        }
+        std::fs::create_dir_all(&new).with_context(|| format!("creating {}", new.display()))?;
+        self.learner.save(&new)?;
+        self.replay.save(&new.join("replay.safetensors"))?;
+        let envs = self
+            .venv
+            .envs()
+            .iter()
+            .enumerate()
+            .map(|(i, e)| EnvSnapshot {
+                volume: e.volume_index(),
+                pose: pose_raw(e.pose()),
+                t: e.steps(),
+                holds: e.holds(),
+                initial_level: e.initial_level(),
+                rng_word_pos: word_pos(e.rng()),
+                obs: self.obs[i].clone(),
+                episode_return: self.ep_return[i],
+                env_episode: self.env_episode[i],
+            })
+            .collect();
+        let st = CheckpointState {
+            format: CHECKPOINT_FORMAT.into(),
+            config: self.cfg.clone(),
+            step: self.step,
+            updates: self.learner.updates,
+            episodes: self.episodes,
+            rng_word_pos: word_pos(&self.rng),
+            envs,
+            loss_sum: self.loss_sum,
+            loss_n: self.loss_n,
+            best: self.best.clone(),
+            curve: self.curve.clone(),
+        };
+        util::write_atomic(&new.join("state.json"), serde_json::to_string(&st)?.as_bytes())?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+        }
+        if cur.exists() {
+            std::fs::rename(&cur, &old).with_context(|| format!("renaming {}", cur.display()))?;
+        }
+        std::fs::rename(&new, &cur).with_context(|| format!("renaming {}", new.display()))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
+        }
+        self.log.flush()?;
+        Ok(())
+    }
+}
