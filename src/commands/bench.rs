@@ -113,7 +113,7 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
         }
         let coords_path = dir.join(format!("coords{size}.f64"));
         std::fs::write(&coords_path, coords.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())?;
-        let py = std::env::var("USVIEW_PYTHON").unwrap_or_else(|_| "python3".into());
+        let py = crate::util::python();
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/bench_slice.py");
         let o = std::process::Command::new(&py)
             .args([script, vol_path.to_str().unwrap_or_default(), "160", "160", "160"])

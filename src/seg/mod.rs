@@ -9,7 +9,9 @@ mod conv;
 mod decode;
 mod head;
 mod loss;
+mod metrics;
 mod model;
+mod postprocess;
 mod targets;
 
 pub use attention::{Attention, C2Psa, PsaBlock};
@@ -24,3 +26,11 @@ pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};
 pub use assigner::{bbox_ciou, candidates_in_gts, Assignment, TaskAlignedAssigner};
 pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
 pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};
+pub use metrics::{
+    ap_per_class, box_iou, compute_ap, interp, iou_thresholds, linspace01, mask_iou, match_predictions, smooth, ClassAp,
+    ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary, NUM_IOU,
+};
+pub use postprocess::{
+    class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
+    NmsConfig, PostprocessError, LETTERBOX_FILL,
+};

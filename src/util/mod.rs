@@ -48,6 +48,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// The Python of the project's environment (scipy, nibabel, mcap readers): `$USVIEW_PYTHON`, else
+/// the default environment of scripts/env.sh when it exists, else `python3`.
+pub fn python() -> String {
+    if let Ok(p) = std::env::var("USVIEW_PYTHON") {
+        return p;
+    }
+    if let Some(home) = std::env::var_os("HOME") {
+        let p = std::path::Path::new(&home).join(".cache/usview/torch-2.13.0/bin/python3");
+        if p.exists() {
+            return p.to_string_lossy().into_owned();
+        }
+    }
+    "python3".into()
+}
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// Install the Ctrl-C handler once: long jobs poll [`interrupted`] and finish their logs.

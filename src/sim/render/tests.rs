@@ -126,6 +126,15 @@ fn sector_mask_is_respected() {
     }
     let inside = mask.iter().filter(|&&m| m == 1).count();
     assert!(inside_nonzero * 10 > inside * 9, "{inside_nonzero} of {inside} inside pixels are lit");
+    // Another image size and sector shape.
+    let g = SectorGeometry { height: 96, width: 128, depth_mm: 120.0, half_angle_deg: 30.0 };
+    let mut r = Renderer::new(g, RenderConfig::default()).expect("valid config");
+    let mut img = vec![7u8; 96 * 128];
+    r.render(&heart_volume(), &pose_at(0.0), 2, &mut img);
+    for (i, (&v, &m)) in img.iter().zip(&g.sector_mask()).enumerate() {
+        assert!(m == 1 || v == 0, "pixel {i} outside the {}x{} sector", g.height, g.width);
+    }
+    assert!(img.iter().filter(|&&v| v > 0).count() > 96 * 128 / 3);
 }
 
 #[test]
