@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := source scripts/env.sh
 BIN := target/release/usview
 
-.PHONY: setup build test lint fmt phantom-previews clean-env
+.PHONY: setup build test lint fmt phantom-previews clean-env acquire
 
 ## setup: create the PyTorch 2.13.0 environment (~/.cache/usview/torch-2.13.0) if missing
 setup:
@@ -34,3 +34,7 @@ phantom-previews: build
 ## clean-env: remove the PyTorch environment (the next target recreates it)
 clean-env:
 	rm -rf $${USVIEW_TORCH_ENV:-$$HOME/.cache/usview/torch-2.13.0}
+
+## acquire: the main job, the closed loop on shipped defaults
+acquire: build
+	@$(BIN) acquire --robot-sim

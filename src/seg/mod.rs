@@ -2,10 +2,12 @@
 //! the training loss (assigner, targets), post-processing (NMS, masks, class maps) and metrics.
 //! (The SRG module plugs into [`YoloSeg::with_neck_modules`] between neck and head.)
 mod assigner;
+mod augment;
 mod attention;
 mod blocks;
 mod config;
 mod conv;
+mod data;
 mod decode;
 mod head;
 mod loss;
@@ -33,4 +35,9 @@ pub use metrics::{
 pub use postprocess::{
     class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
     NmsConfig, PostprocessError, LETTERBOX_FILL,
+};
+pub use augment::{box_candidate, gain_contrast, mosaic, random_affine, train_sample, warp, Affine, AugmentConfig};
+pub use data::{
+    collate, epoch_order, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError,
+    SegDataset, TrainSample, MASK_RATIO, PAD_VALUE,
 };
