@@ -38,3 +38,12 @@ clean-env:
 ## acquire: the main job, the closed loop on shipped defaults
 acquire: build
 	@$(BIN) acquire --robot-sim
+
+## weights/dqn-a4c.safetensors: train the shipped probe-adjustment agent from scratch (Double DQN,
+## configs/rl.toml, seeds 1-12, best on validation seeds 101-105) and copy its best weights + config
+weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
+	@$(ENV) && cargo build --release
+	@rm -rf runs/rl-dqn-a4c
+	@$(ENV) && $(BIN) train-rl --config configs/rl.toml --priors configs/priors-a4c.toml --out runs/rl-dqn-a4c --threads 1
+	@mkdir -p weights && cp runs/rl-dqn-a4c/best.safetensors weights/dqn-a4c.safetensors && cp runs/rl-dqn-a4c/best.toml weights/dqn-a4c.toml
+	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --json runs/rl-dqn-a4c/eval-test-apex.json

@@ -30,8 +30,17 @@ pub enum Command {
     TrainRl(commands::train_rl::Args),
     /// Evaluate a trained agent (success, steps, plane error, per deviation level) vs baselines.
     EvalRl(commands::eval_rl::Args),
+    /// Train the YOLO11-seg baseline (or SRG-YOLO by config) on a dataset; writes a run folder.
+    TrainSeg(commands::train_seg::Args),
+    /// Evaluate segmentation weights: mask/box mAP50 and mAP50-95, precision, recall, mIoU, mDice.
+    EvalSeg(commands::eval_seg::Args),
     /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
     ExportYolo(commands::export_yolo::Args),
+    /// The closed loop: simulated robot, rendered frames, segmentation, features, the agent,
+    /// until the stop rule; prints the results table and logs a run MCAP.
+    Acquire(commands::acquire::Args),
+    /// Summarise a run MCAP of `acquire`; draw its representative-acquisition figure; re-check it.
+    Replay(commands::replay::Args),
 }
 
 /// Dispatch a parsed command line.
@@ -45,5 +54,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::ExportYolo(a) => commands::export_yolo::run(a),
         Command::TrainRl(a) => commands::train_rl::run(a),
         Command::EvalRl(a) => commands::eval_rl::run(a),
+        Command::Acquire(a) => commands::acquire::run(a),
+        Command::Replay(a) => commands::replay::run(a),
+        Command::TrainSeg(a) => commands::train_seg::run(a),
+        Command::EvalSeg(a) => commands::eval_seg::run(a),
     }
 }

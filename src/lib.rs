@@ -3,6 +3,7 @@
 //!
 //! Modules follow the pipeline: [`volume`] (label volumes, phantoms, reference pose) →
 //! [`sim`] (probe, slicer, renderer) → [`anatomy`] (features, priors, reward) → [`logs`] (MCAP).
+pub mod acquire;
 pub mod anatomy;
 pub mod cli;
 pub mod commands;

@@ -81,8 +81,15 @@ fn parallel_and_sequential_stepping_agree() {
     let make = |threads| {
         let envs = (0..6)
             .map(|i| {
-                ProbeEnv::new(vols.clone(), priors.clone(), &cfg, EpisodeMode::Train, InitMode::PhantomLike, util::rng(5, i))
-                    .unwrap()
+                ProbeEnv::new(
+                    vols.clone(),
+                    priors.clone(),
+                    &cfg,
+                    EpisodeMode::Train,
+                    InitMode::PhantomLike,
+                    util::rng(5, i),
+                )
+                .unwrap()
             })
             .collect();
         VecEnv::new(envs, threads).unwrap()
@@ -91,12 +98,14 @@ fn parallel_and_sequential_stepping_agree() {
     assert_eq!(a.reset().unwrap(), b.reset().unwrap());
     let mut rng = util::rng(9, 0);
     for _ in 0..40 {
-        let actions: Vec<Action> =
-            (0..6).map(|_| Action(rand::RngExt::random_range(&mut rng, 0..7u8))).collect();
+        let actions: Vec<Action> = (0..6).map(|_| Action(rand::RngExt::random_range(&mut rng, 0..7u8))).collect();
         let (ra, rb) = (a.step(&actions).unwrap(), b.step(&actions).unwrap());
         for ((sa, ea), (sb, eb)) in ra.iter().zip(&rb) {
             assert_eq!(sa, sb);
-            assert_eq!(ea.map(|e| (e.steps, e.success, e.next_initial)), eb.map(|e| (e.steps, e.success, e.next_initial)));
+            assert_eq!(
+                ea.map(|e| (e.steps, e.success, e.next_initial)),
+                eb.map(|e| (e.steps, e.success, e.next_initial))
+            );
         }
     }
 }
@@ -128,14 +137,18 @@ fn short_training_beats_random() {
         EvalSet::new(volumes(&[1]), Arc::new(acfg.priors.clone()), &acfg.env, InitMode::Apex, 60, 12345).unwrap();
     let dqn = EvalSummary::of(&set.run(&mut rl::DqnPolicy::new(&agent)).unwrap());
     let random = EvalSummary::of(&set.run(&mut RandomPolicy::new(util::rng(1, 2))).unwrap());
-    eprintln!("dqn {:.3} / {:.1} steps, random {:.3} / {:.1} steps", dqn.success_rate, dqn.mean_steps, random.success_rate, random.mean_steps);
+    eprintln!(
+        "dqn {:.3} / {:.1} steps, random {:.3} / {:.1} steps",
+        dqn.success_rate, dqn.mean_steps, random.success_rate, random.mean_steps
+    );
     assert!(dqn.success_rate > random.success_rate + 0.1, "dqn {dqn:?}\nrandom {random:?}");
     assert!(dqn.mean_return > random.mean_return);
 }
 
 #[test]
 fn same_seed_gives_identical_curve_weights_and_eval_and_resume_is_exact() {
-    let cfg = tiny_config(4_000);
+    let mut cfg = tiny_config(4_000);
+    cfg.network.history = 1; // the observation history travels in the checkpoint too
     let priors = priors_for(&[1], 64);
     let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     rl::train(&cfg, &priors, &opts(a.path())).unwrap();
@@ -153,7 +166,8 @@ fn same_seed_gives_identical_curve_weights_and_eval_and_resume_is_exact() {
     let eval = |d: &Path| {
         let (agent, acfg) = rl::load_agent(d).unwrap();
         let mut set =
-            EvalSet::new(volumes(&[1]), Arc::new(acfg.priors.clone()), &acfg.env, InitMode::PhantomLike, 20, 3).unwrap();
+            EvalSet::new(volumes(&[1]), Arc::new(acfg.priors.clone()), &acfg.env, InitMode::PhantomLike, 20, 3)
+                .unwrap();
         serde_json::to_string(&EvalSummary::of(&set.run(&mut rl::DqnPolicy::new(&agent)).unwrap())).unwrap()
     };
     assert_eq!(eval(a.path()), eval(b.path()));

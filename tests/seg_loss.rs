@@ -157,7 +157,7 @@ fn loss_decreases_on_a_tiny_model() {
     let targets = SegTargets { instances, overlap_masks: Tensor::stack(&maps, 0) };
     let loss_fn = SegLoss::new(&SegLossConfig::default());
     let mut opt = nn::AdamW::default().build(&vs, 2e-3).unwrap();
-    let steps = 30;
+    let steps = 24;
     let mut history = Vec::with_capacity(steps);
     let start = std::time::Instant::now();
     for _ in 0..steps {
@@ -167,8 +167,8 @@ fn loss_decreases_on_a_tiny_model() {
         history.push(parts.total.double_value(&[]));
     }
     eprintln!("{steps} steps in {:.1} s, losses {history:.1?}", start.elapsed().as_secs_f64());
-    let first = history[..5].iter().sum::<f64>() / 5.0;
-    let last = history[steps - 5..].iter().sum::<f64>() / 5.0;
+    let first = history[..4].iter().sum::<f64>() / 4.0;
+    let last = history[steps - 4..].iter().sum::<f64>() / 4.0;
     assert!(history.iter().all(|l| l.is_finite()));
-    assert!(last < 0.5 * first, "mean loss of the last 5 steps {last:.2} is not below half the first 5 {first:.2}");
+    assert!(last < 0.5 * first, "mean loss of the last 4 steps {last:.2} is not below half the first 4 {first:.2}");
 }

@@ -71,7 +71,8 @@ pub fn run(a: Args) -> Result<()> {
         Some(p) => Priors::load(p)?,
         None => {
             let seeds = cfg.train_seed_list()?;
-            let opts = StandardViews { image_size: cfg.env.image_size, features: cfg.env.features, ..Default::default() };
+            let opts =
+                StandardViews { image_size: cfg.env.image_size, features: cfg.env.features, ..Default::default() };
             let (priors, report) =
                 rl::priors_from_phantoms(&seeds, &PhantomConfig::default(), &ReferenceConfig::default(), &opts)
                     .context("fitting priors from the training phantoms")?;
@@ -80,7 +81,8 @@ pub fn run(a: Args) -> Result<()> {
         }
     };
     util::install_ctrlc();
-    let opts = TrainOptions { out: a.out.clone(), resume: a.resume, threads: a.threads, progress: true, stop_after: None };
+    let opts =
+        TrainOptions { out: a.out.clone(), resume: a.resume, threads: a.threads, progress: true, stop_after: None };
     let s = rl::train(&cfg, &priors, &opts)?;
     let best = s.best.as_ref().map(|b| {
         format!("best at {} transitions: val success {:.3}, mean steps {:.1}", b.step, b.success_rate, b.mean_steps)

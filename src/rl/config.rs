@@ -17,11 +17,13 @@ pub struct QNetConfig {
     /// Previous (state, action) pairs appended to the current state in the observation
     /// (0 = the paper's 7-value state only). See [`crate::rl::ObsBuilder`].
     pub history: usize,
+    /// Dueling head (Wang et al. 2016): `Q = V + A - mean(A)` from a shared trunk.
+    pub dueling: bool,
 }
 
 impl Default for QNetConfig {
     fn default() -> Self {
-        Self { hidden: vec![128, 128], history: 0 }
+        Self { hidden: vec![128, 128], history: 0, dueling: false }
     }
 }
 
@@ -43,8 +45,11 @@ pub struct DqnConfig {
     pub learning_starts: usize,
     /// Gradient updates per vector step of all environments (`num_envs` transitions).
     pub updates_per_step: usize,
-    /// Hard target-network update every this many gradient updates.
+    /// Hard target-network update every this many gradient updates (when `target_tau` is 0).
     pub target_update_every: usize,
+    /// Soft (Polyak) target update `target <- tau online + (1 - tau) target` after every update;
+    /// 0 = hard updates every `target_update_every`.
+    pub target_tau: f64,
     /// Huber loss threshold (1 = smooth L1).
     pub huber_delta: f64,
     /// Gradient clipping: largest global L2 norm.
@@ -67,6 +72,7 @@ impl Default for DqnConfig {
             learning_starts: 5_000,
             updates_per_step: 2,
             target_update_every: 1_000,
+            target_tau: 0.0,
             huber_delta: 1.0,
             grad_clip_norm: 10.0,
             eps_start: 1.0,
@@ -185,16 +191,28 @@ impl RlConfig {
         if !(d.gamma > 0.0 && d.gamma < 1.0) {
             bail!("dqn.gamma must be in (0, 1), got {}", d.gamma);
         }
-        for (k, v) in [("lr", d.lr), ("adam_eps", d.adam_eps), ("huber_delta", d.huber_delta), ("grad_clip_norm", d.grad_clip_norm)] {
+        for (k, v) in [
+            ("lr", d.lr),
+            ("adam_eps", d.adam_eps),
+            ("huber_delta", d.huber_delta),
+            ("grad_clip_norm", d.grad_clip_norm),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 bail!("dqn.{k} must be finite and > 0, got {v}");
             }
         }
         if d.batch_size == 0 || d.replay_capacity < d.batch_size {
-            bail!("dqn: need batch_size >= 1 and replay_capacity >= batch_size, got {} and {}", d.batch_size, d.replay_capacity);
+            bail!(
+                "dqn: need batch_size >= 1 and replay_capacity >= batch_size, got {} and {}",
+                d.batch_size,
+                d.replay_capacity
+            );
         }
         if d.target_update_every == 0 {
             bail!("dqn.target_update_every must be >= 1");
+        }
+        if !(0.0..=1.0).contains(&d.target_tau) {
+            bail!("dqn.target_tau must be in [0, 1], got {}", d.target_tau);
         }
         if !((0.0..=1.0).contains(&d.eps_start) && (0.0..=1.0).contains(&d.eps_end)) {
             bail!("dqn.eps_start and eps_end must be in [0, 1], got {} and {}", d.eps_start, d.eps_end);

@@ -138,6 +138,20 @@ impl Adam {
     }
 }
 
+/// `target <- tau online + (1 - tau) target`, variable by variable.
+pub fn polyak_update(target: &QAgent, online: &QAgent, tau: f64) {
+    let src = online.vs.variables();
+    tch::no_grad(|| {
+        for (name, t) in target.vs.variables() {
+            if let Some(s) = src.get(&name) {
+                let mut t = t;
+                let _ = t.g_mul_scalar_(1.0 - tau);
+                let _ = t.g_add_(&(s * tau));
+            }
+        }
+    });
+}
+
 /// Online and target Q-networks, the optimiser and the update counter.
 pub struct DqnLearner {
     pub online: QAgent,
@@ -189,7 +203,9 @@ impl DqnLearner {
         let grad_norm = clip_grad_norm(&self.params, self.cfg.grad_clip_norm);
         self.adam.update(&self.params);
         self.updates += 1;
-        if self.updates % self.cfg.target_update_every == 0 {
+        if self.cfg.target_tau > 0.0 {
+            polyak_update(&self.target, &self.online, self.cfg.target_tau);
+        } else if self.updates % self.cfg.target_update_every == 0 {
             self.target.copy_from(&self.online)?;
         }
         let loss = loss.double_value(&[]);

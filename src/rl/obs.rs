@@ -2,13 +2,19 @@
 //! history of the previous states and the actions taken from them.
 //!
 //! Layout for `history = H`: `[s_t, s_{t-1}, onehot(a_{t-1}), ..., s_{t-H}, onehot(a_{t-H})]`,
-//! `7 + H * (7 + 7)` values. At the start of an episode the history holds copies of `s_0` with an
-//! all-zero action (no action taken yet).
+//! `7 + H * (7 + 7)` values, where the history counts *moves* only: a hold leaves the view — and
+//! so the observation — unchanged. Then holding in an observation leads to the same observation,
+//! as with the bare 7-value state, and the stop rule (K consecutive holds) fires at the first
+//! hold the policy chooses. At the start of an episode the history holds copies of `s_0` with an
+//! all-zero action (no move yet).
 
 use crate::sim::env::{State, STATE_DIM};
 use crate::sim::{Action, NUM_ACTIONS};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
+
+/// Action code of the history entries before the episode's first action (all-zero one-hot).
+pub const NO_ACTION: u8 = u8::MAX;
 
 /// Length of the observation for a history of `history` steps.
 pub fn obs_dim(history: usize) -> usize {
@@ -20,8 +26,8 @@ pub fn obs_dim(history: usize) -> usize {
 pub struct ObsBuilder {
     history: usize,
     current: State,
-    /// Most recent first: `(s_{t-k}, a_{t-k})`.
-    past: VecDeque<(State, Option<u8>)>,
+    /// Most recent first: `(s_{t-k}, a_{t-k})`, [`NO_ACTION`] before the first action.
+    past: VecDeque<(State, u8)>,
 }
 
 impl ObsBuilder {
@@ -38,14 +44,17 @@ impl ObsBuilder {
         self.current = s0;
         self.past.clear();
         for _ in 0..self.history {
-            self.past.push_back((s0, None));
+            self.past.push_back((s0, NO_ACTION));
         }
     }
 
-    /// `action` was taken in the current state and led to `next`.
+    /// `action` was taken in the current state and led to `next` (a hold changes nothing).
     pub fn push(&mut self, action: Action, next: State) {
+        if action.is_hold() {
+            return;
+        }
         if self.history > 0 {
-            self.past.push_front((self.current, Some(action.0)));
+            self.past.push_front((self.current, action.0));
             self.past.truncate(self.history);
         }
         self.current = next;
@@ -61,8 +70,8 @@ impl ObsBuilder {
             o += STATE_DIM;
             let onehot = &mut out[o..o + NUM_ACTIONS];
             onehot.fill(0.0);
-            if let Some(a) = a {
-                onehot[*a as usize % NUM_ACTIONS] = 1.0;
+            if (*a as usize) < NUM_ACTIONS {
+                onehot[*a as usize] = 1.0;
             }
             o += NUM_ACTIONS;
         }
@@ -86,11 +95,13 @@ mod tests {
         b.reset(s(0.0));
         assert_eq!(b.to_vec(), vec![0.0; obs_dim(2)]);
         b.push(Action(3), s(1.0));
-        b.push(Action(6), s(2.0));
+        b.push(Action(5), s(2.0));
         let o = b.to_vec();
+        b.push(Action(6), s(2.0));
+        assert_eq!(b.to_vec(), o, "a hold leaves the observation unchanged");
         assert_eq!(&o[..7], &s(2.0));
         assert_eq!(&o[7..14], &s(1.0));
-        assert_eq!(o[14 + 6], 1.0);
+        assert_eq!(o[14 + 5], 1.0);
         assert_eq!(o[14..21].iter().sum::<f32>(), 1.0);
         assert_eq!(&o[21..28], &s(0.0));
         assert_eq!(o[28 + 3], 1.0);

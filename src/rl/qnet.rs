@@ -9,11 +9,13 @@ use std::path::Path;
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 /// MLP: `Linear -> ReLU` per hidden width, then a linear head with [`NUM_ACTIONS`] outputs.
-/// Variables are `l0.weight`, `l0.bias`, ..., `head.weight`, `head.bias`.
+/// Variables are `l0.weight`, `l0.bias`, ..., `head.weight`, `head.bias`; the dueling variant adds
+/// `value.weight`, `value.bias` and combines `Q = V + A - mean_a(A)` with `A` from `head`.
 #[derive(Debug)]
 pub struct QNet {
     hidden: Vec<nn::Linear>,
     head: nn::Linear,
+    value: Option<nn::Linear>,
 }
 
 impl QNet {
@@ -25,7 +27,8 @@ impl QNet {
             d = h;
         }
         let head = nn::linear(p / "head", d, NUM_ACTIONS as i64, Default::default());
-        Self { hidden, head }
+        let value = cfg.dueling.then(|| nn::linear(p / "value", d, 1, Default::default()));
+        Self { hidden, head, value }
     }
 }
 
@@ -37,7 +40,11 @@ impl Module for QNet {
         for l in &self.hidden {
             x = l.forward(&x).relu(); // [batch, h]
         }
-        self.head.forward(&x)
+        let a = self.head.forward(&x); // [batch, NUM_ACTIONS]
+        match &self.value {
+            Some(v) => v.forward(&x) + &a - a.mean_dim(-1, true, tch::Kind::Float), // [batch, NUM_ACTIONS]
+            None => a,
+        }
     }
 }
 
@@ -99,7 +106,12 @@ impl QAgent {
                 bail!("{}: tensor {name:?} missing", path.display());
             };
             if t.size() != var.size() {
-                bail!("{}: tensor {name:?} has shape {:?}, the config needs {:?}", path.display(), t.size(), var.size());
+                bail!(
+                    "{}: tensor {name:?} has shape {:?}, the config needs {:?}",
+                    path.display(),
+                    t.size(),
+                    var.size()
+                );
             }
             let mut var = var.shallow_clone();
             tch::no_grad(|| var.f_copy_(&t.to_kind(Kind::Float))).with_context(|| format!("loading {name}"))?;

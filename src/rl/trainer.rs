@@ -36,6 +36,9 @@ use std::time::Instant;
 
 /// Salt of the validation episodes' seed.
 pub const VAL_SALT: u64 = 0x5641_4c49_4441_5445;
+/// The non-tensor state of a checkpoint. TOML, not JSON: its floats read back bit-exact, which
+/// an exact resume needs.
+const STATE_FILE: &str = "state.toml";
 /// Format tag of checkpoint states.
 const CHECKPOINT_FORMAT: &str = "usview-rl-checkpoint/1";
 
@@ -223,9 +226,9 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     let ckpt_dir = checkpoint_dir(&opts.out);
     let resume_state = if opts.resume {
         let dir = ckpt_dir.as_ref().with_context(|| format!("--resume: no checkpoint in {}", opts.out.display()))?;
-        let text = std::fs::read_to_string(dir.join("state.json"))
-            .with_context(|| format!("reading {}", dir.join("state.json").display()))?;
-        let st: CheckpointState = serde_json::from_str(&text).context("parsing the checkpoint state")?;
+        let path = dir.join(STATE_FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let st: CheckpointState = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
         if st.format != CHECKPOINT_FORMAT {
             bail!("checkpoint format {:?} is not {CHECKPOINT_FORMAT}", st.format);
         }
@@ -267,7 +270,8 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
     let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
     let mut rng = util::rng(cfg.seed, 1);
-    let val = EvalSet::new(val_vols, priors.clone(), &cfg.env, InitMode::Apex, cfg.train.eval_episodes, cfg.seed ^ VAL_SALT)?;
+    let val =
+        EvalSet::new(val_vols, priors.clone(), &cfg.env, InitMode::Apex, cfg.train.eval_episodes, cfg.seed ^ VAL_SALT)?;
 
     let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
     let (mut ep_return, mut env_episode) = (vec![0.0; n], vec![0usize; n]);
@@ -360,7 +364,7 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
 
 /// The checkpoint folder of a run (`checkpoint`, or `checkpoint.old` if a write was cut short).
 fn checkpoint_dir(out: &Path) -> Option<PathBuf> {
-    ["checkpoint", "checkpoint.old"].iter().map(|d| out.join(d)).find(|d| d.join("state.json").is_file())
+    ["checkpoint", "checkpoint.old"].iter().map(|d| out.join(d)).find(|d| d.join(STATE_FILE).is_file())
 }
 
 impl Run<'_> {
@@ -369,12 +373,17 @@ impl Run<'_> {
         let cfg = self.cfg;
         let n = cfg.train.num_envs;
         let dim = obs_dim(cfg.network.history);
-        let sched = EpsilonSchedule { start: cfg.dqn.eps_start, end: cfg.dqn.eps_end, decay_steps: cfg.dqn.eps_decay_steps };
+        let sched =
+            EpsilonSchedule { start: cfg.dqn.eps_start, end: cfg.dqn.eps_end, decay_steps: cfg.dqn.eps_decay_steps };
         let end = match self.opts.stop_after {
             Some(k) => (self.step + k).min(cfg.train.total_steps),
             None => cfg.train.total_steps,
         };
-        let pb = if self.opts.progress { util::progress(cfg.train.total_steps as u64, "train-rl") } else { indicatif::ProgressBar::hidden() };
+        let pb = if self.opts.progress {
+            util::progress(cfg.train.total_steps as u64, "train-rl")
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
         pb.set_position(self.step as u64);
         let mut obs_buf = vec![0f32; n * dim];
         let mut next_buf = vec![0f32; dim];
@@ -590,7 +599,8 @@ impl Run<'_> {
             best: self.best.clone(),
             curve: self.curve.clone(),
         };
-        util::write_atomic(&new.join("state.json"), serde_json::to_string(&st)?.as_bytes())?;
+        let text = toml::to_string(&st).context("serialising the checkpoint state")?;
+        util::write_atomic(&new.join(STATE_FILE), text.as_bytes())?;
         if old.exists() {
             std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
         }

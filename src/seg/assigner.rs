@@ -134,13 +134,7 @@ impl TaskAlignedAssigner {
             (align_metric * pos_overlaps / (pos_align_metrics + self.eps)).amax([-2].as_slice(), false).unsqueeze(-1); // (B, A, 1)
         let target_scores = target_scores * norm_align_metric;
 
-        Assignment {
-            target_labels,
-            target_bboxes,
-            target_scores,
-            fg_mask: fg_mask.gt(0.0),
-            target_gt_idx,
-        }
+        Assignment { target_labels, target_bboxes, target_scores, fg_mask: fg_mask.gt(0.0), target_gt_idx }
     }
 
     /// `(align_metric, overlaps)`, both `(B, M, A)`, zero outside `mask` (candidate and real GT).

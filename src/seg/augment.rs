@@ -312,7 +312,7 @@ mod tests {
     #[test]
     fn scaling_warp_moves_boxes_and_pixels_together() {
         let img = square(32, 3, 8, 8, 8); // box [8, 8, 16, 16]
-        // scale 2 about the centre (16, 16) → box [0, 0, 16, 16] in a 32x32 output
+                                          // scale 2 about the centre (16, 16) → box [0, 0, 16, 16] in a 32x32 output
         let out = warp(&img, &Affine::centred(16.0, 16.0, 0.0, 2.0, 16.0, 16.0), 32, 32);
         assert_eq!(out.instances.len(), 1);
         let b = out.instances[0].box_xyxy_px;

@@ -1,5 +1,6 @@
 //! The segmentation model's configuration (scale, classes, input size): small, serde, validated,
 //! saved beside the weights.
+use super::srg::{SrgConfig, SrgConfigError};
 use serde::{Deserialize, Serialize};
 
 /// YOLO11 model scale, with Ultralytics' `[depth, width, max_channels]` multiples.
@@ -65,6 +66,8 @@ pub enum SegConfigError {
     BadImgsz(usize),
     #[error("in_channels must be at least 1, got {0}")]
     NoInputChannels(usize),
+    #[error(transparent)]
+    Srg(#[from] SrgConfigError),
 }
 
 /// Configuration of a YOLO11-seg model. Every field changes the weights or what they expect.
@@ -81,6 +84,9 @@ pub struct SegModelConfig {
     /// or 1 to feed mono8 B-mode frames directly.
     #[serde(default = "default_in_channels")]
     pub in_channels: usize,
+    /// The SRG module between neck and head (SPEC.md Sec. 8); absent: plain YOLO11-seg.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub srg: Option<SrgConfig>,
 }
 
 fn default_in_channels() -> usize {
@@ -102,12 +108,17 @@ impl SegModelConfig {
     }
 
     pub fn with_scale(scale: Scale, num_classes: usize) -> Self {
-        Self { scale, num_classes, imgsz: DEFAULT_IMGSZ, in_channels: default_in_channels() }
+        Self { scale, num_classes, imgsz: DEFAULT_IMGSZ, in_channels: default_in_channels(), srg: None }
     }
 
     /// The same configuration at another input size.
     pub fn with_imgsz(self, imgsz: usize) -> Self {
         Self { imgsz, ..self }
+    }
+
+    /// The same configuration with the SRG module `srg` (or without, for `None`).
+    pub fn with_srg(self, srg: Option<SrgConfig>) -> Self {
+        Self { srg, ..self }
     }
 
     pub fn validate(&self) -> Result<(), SegConfigError> {
@@ -119,6 +130,9 @@ impl SegModelConfig {
         }
         if self.in_channels == 0 {
             return Err(SegConfigError::NoInputChannels(self.in_channels));
+        }
+        if let Some(srg) = &self.srg {
+            srg.validate()?;
         }
         Ok(())
     }
@@ -157,5 +171,22 @@ mod tests {
         assert_eq!(SegModelConfig::n(7).with_imgsz(250).validate(), Err(SegConfigError::BadImgsz(250)));
         let grey = SegModelConfig { in_channels: 0, ..SegModelConfig::n(7) };
         assert_eq!(grey.validate(), Err(SegConfigError::NoInputChannels(0)));
+        let srg = SrgConfig { heads: 0, ..SrgConfig::default() };
+        let bad = SegModelConfig::n(7).with_srg(Some(srg));
+        assert_eq!(bad.validate(), Err(SegConfigError::Srg(SrgConfigError::NoHeads(0))));
+    }
+
+    #[test]
+    fn srg_section_is_optional_and_round_trips() {
+        use crate::seg::{GlobalEncoding, LocalRelation};
+        let plain: SegModelConfig = toml::from_str("scale = \"n\"\nnum_classes = 7\nimgsz = 256\n").unwrap();
+        assert_eq!(plain.srg, None);
+        assert!(!toml::to_string(&plain).unwrap().contains("srg"));
+        let text = "scale = \"s\"\nnum_classes = 7\nimgsz = 256\n[srg]\nglobal = \"off\"\nlocal = \"identity\"\n";
+        let cfg: SegModelConfig = toml::from_str(text).unwrap();
+        let srg = SrgConfig::with_switches(GlobalEncoding::Off, LocalRelation::Identity);
+        assert_eq!(cfg, SegModelConfig::s(7).with_srg(Some(srg)));
+        assert_eq!(toml::from_str::<SegModelConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
+        assert!(toml::from_str::<SegModelConfig>(&format!("{text}glob = 1\n")).is_err());
     }
 }

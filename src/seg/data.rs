@@ -235,11 +235,8 @@ impl TrainSample {
         let s = img.width;
         let m = s / MASK_RATIO;
         let n = img.instances.len();
-        let centre: &[usize] = if MASK_RATIO.is_multiple_of(2) {
-            &[MASK_RATIO / 2 - 1, MASK_RATIO / 2]
-        } else {
-            &[(MASK_RATIO - 1) / 2]
-        };
+        let centre: &[usize] =
+            if MASK_RATIO.is_multiple_of(2) { &[MASK_RATIO / 2 - 1, MASK_RATIO / 2] } else { &[(MASK_RATIO - 1) / 2] };
         let need = (centre.len() * centre.len()).div_ceil(2);
         // per low-res pixel, the (at most a few) instances that cover it
         let mut cover: Vec<[u16; 4]> = vec![[0; 4]; m * m];

@@ -227,7 +227,12 @@ impl GtTensors {
         for (image, instances) in targets.instances.iter().enumerate() {
             for (instance, gt) in instances.iter().enumerate() {
                 if gt.class_id >= nc as usize {
-                    return Err(SegLossError::ClassId { image, instance, class_id: gt.class_id, num_classes: nc as usize });
+                    return Err(SegLossError::ClassId {
+                        image,
+                        instance,
+                        class_id: gt.class_id,
+                        num_classes: nc as usize,
+                    });
                 }
                 if gt.box_xyxy_px.iter().any(|v| !v.is_finite()) {
                     return Err(SegLossError::BoxNotFinite { image, instance, box_xyxy_px: gt.box_xyxy_px });
@@ -335,22 +340,26 @@ fn mask_loss(x: &MaskLossInputs<'_>) -> Tensor {
     let mxyxy = tb_norm * &to_mask; // [B, A, 4] in mask pixels
     let overlap = x.overlap_masks.to_kind(Kind::Int64);
 
-    let mut loss = Tensor::zeros([], (Kind::Float, device));
-    for (i, &n) in x.fg_per_image.iter().enumerate() {
-        let i = i as i64;
-        if n == 0 {
-            loss = loss + (x.proto * 0.0).sum(Kind::Float) + (x.pred_masks * 0.0).sum(Kind::Float);
-            continue;
-        }
-        let fg_i = x.fg.get(i);
-        let mask_idx = x.target_gt_idx.get(i).masked_select(&fg_i); // [n]
-        let gt_mask = overlap.get(i).unsqueeze(0).eq_tensor(&(mask_idx + 1).view([-1, 1, 1])).to_kind(Kind::Float);
-        let coeffs = x.pred_masks.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, NUM_MASKS]);
-        let xyxy = mxyxy.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, 4]);
-        let area = marea.get(i).masked_select(&fg_i);
-        loss = loss + single_mask_loss(&gt_mask, &coeffs, &x.proto.get(i), &xyxy, &area);
-    }
-    loss
+    let terms: Vec<Tensor> = x
+        .fg_per_image
+        .iter()
+        .enumerate()
+        .map(|(i, &n)| {
+            let i = i as i64;
+            if n == 0 {
+                return (x.proto * 0.0).sum(Kind::Float) + (x.pred_masks * 0.0).sum(Kind::Float);
+            }
+            let fg_i = x.fg.get(i);
+            let mask_idx = x.target_gt_idx.get(i).masked_select(&fg_i); // [n]
+            let gt_mask = overlap.get(i).unsqueeze(0).eq_tensor(&(mask_idx + 1).view([-1, 1, 1])).to_kind(Kind::Float); // [n, Hm, Wm]
+            let coeffs = x.pred_masks.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, NUM_MASKS]);
+            let xyxy = mxyxy.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, 4]);
+            let area = marea.get(i).masked_select(&fg_i);
+            single_mask_loss(&gt_mask, &coeffs, &x.proto.get(i), &xyxy, &area)
+        })
+        .collect();
+    // summed in image order, as the reference accumulates
+    terms.into_iter().reduce(|acc, t| acc + t).unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)))
 }
 
 /// Mask loss of one image: per-pixel BCE of `coeffs (n, 32) @ proto (32, Hm, Wm)` against

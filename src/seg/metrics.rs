@@ -658,10 +658,11 @@ fn unions(classes: &[i64], masks: &Tensor, keep: Option<&Tensor>, nc: i64, h: i6
     if n == 0 {
         return Tensor::zeros([nc, h, w], (Kind::Bool, masks.device()));
     }
-    let mut one_hot = Tensor::from_slice(classes).to_device(masks.device()).one_hot(nc).to_kind(Kind::Float); // [N, nc]
-    if let Some(keep) = keep {
-        one_hot = one_hot * keep.to_kind(Kind::Float).unsqueeze(1);
-    }
+    let one_hot = Tensor::from_slice(classes).to_device(masks.device()).one_hot(nc).to_kind(Kind::Float); // [N, nc]
+    let one_hot = match keep {
+        Some(keep) => one_hot * keep.to_kind(Kind::Float).unsqueeze(1),
+        None => one_hot,
+    };
     let counts = one_hot.transpose(0, 1).matmul(&masks.ne(0).to_kind(Kind::Float).view([n, h * w]));
     counts.gt(0.0).view([nc, h, w])
 }
@@ -794,11 +795,11 @@ mod tests {
         let res = ap_per_class(&tp, &[0.9], &[0], &[0, 0]);
         assert!(close(res[0].ap[0], 0.75), "{:?}", res[0].ap);
         assert!(close(res[0].recall, 0.5) && close(res[0].precision, 1.0), "{:?}", res[0]);
-        // a class with GT but no prediction has AP 0 and counts in the mean
+        // a class with GT but no prediction has AP 0 and counts in the mean (class 0: one GT, found)
         let res = ap_per_class(&tp, &[0.9], &[0], &[0, 1]);
         assert_eq!(res[1].ap, [0.0; NUM_IOU]);
         let s = TaskSummary::from_classes(&res);
-        assert!(close(s.map50, 0.5), "{s:?}");
+        assert!(close(s.map50, (0.995 + 0.0) / 2.0) && close(s.precision, 0.5), "{s:?}");
     }
 
     #[test]
@@ -856,7 +857,8 @@ mod tests {
         assert_eq!(m.per_class[2].box_ap50, None, "class 2 has no GT");
         assert_eq!(m.per_class[2].iou, None);
         let json = serde_json::to_value(&m).unwrap();
-        for key in ["mask.mAP50", "mask.mAP50_95", "box.mAP50", "box.mAP50_95", "precision", "recall", "mIoU", "mDice"] {
+        for key in ["mask.mAP50", "mask.mAP50_95", "box.mAP50", "box.mAP50_95", "precision", "recall", "mIoU", "mDice"]
+        {
             assert!(json[key].is_number(), "{key} in {json}");
         }
         assert_eq!(json["per_class"][1]["name"], "LV");

@@ -9,12 +9,19 @@ mod config;
 mod conv;
 mod data;
 mod decode;
+mod ema;
+mod eval;
 mod head;
+mod infer;
 mod loss;
 mod metrics;
 mod model;
+mod optim;
 mod postprocess;
+mod srg;
 mod targets;
+mod train;
+mod weights;
 
 pub use attention::{Attention, C2Psa, PsaBlock};
 pub use blocks::{Bottleneck, C3k, C3k2, Sppf};
@@ -36,8 +43,25 @@ pub use postprocess::{
     class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
     NmsConfig, PostprocessError, LETTERBOX_FILL,
 };
+pub use srg::{
+    lattice_hw, node_polar, pair_offsets, relation_scores, scorer_width, srg_cost, srg_neck_modules, srg_params,
+    table_index, CostPart, GlobalEncoding, LocalRelation, OffsetBias, OffsetBiasModule, RelationScorer, Srg, SrgConfig,
+    SrgConfigError, SrgCost, FUSE_INIT_GAIN, LEAKY_SLOPE, MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
+};
 pub use augment::{box_candidate, gain_contrast, mosaic, random_affine, train_sample, warp, Affine, AugmentConfig};
 pub use data::{
     collate, epoch_order, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError,
     SegDataset, TrainSample, MASK_RATIO, PAD_VALUE,
+};
+pub use ema::{ema_decay, ModelEma};
+pub use eval::{evaluate, prepare, EvalRunError, ValItem};
+pub use infer::{parse_device, InferError, SegInstance, Segmentation, Segmenter};
+pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
+pub use train::{
+    lr_factor, mosaic_on, schedule_at, train, DataConfig, EpochRecord, ResolvedOptimizer, SegTrainConfig, TrainHyper,
+    TrainOptions, TrainSummary, ValConfig, ValRecord,
+};
+pub use weights::{
+    check_tensors, load_into, load_model_config, read_header, save_atomic, LoadedModel, TensorInfo, WeightsError,
+    WeightsPath,
 };

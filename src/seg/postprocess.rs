@@ -92,8 +92,9 @@ impl NmsConfig {
 
 /// Indices of the boxes kept by greedy NMS, highest score first (torchvision `nms` semantics):
 /// scores sorted descending (stable), a box is suppressed when its IoU with a kept box is
-/// `> iou_threshold`; IoU in f32 as `inter / (area_i + area_j - inter)`.
-pub fn nms_indices(boxes_xyxy: &[[f32; 4]], scores: &[f32], iou_threshold: f64) -> Vec<usize> {
+/// `> iou_threshold`; IoU in f32 as `inter / (area_i + area_j - inter)`. Stops after `max_keep`
+/// boxes (the first `max_keep` of the full result).
+pub fn nms_indices(boxes_xyxy: &[[f32; 4]], scores: &[f32], iou_threshold: f64, max_keep: usize) -> Vec<usize> {
     let n = boxes_xyxy.len().min(scores.len());
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| scores[b].partial_cmp(&scores[a]).unwrap_or(std::cmp::Ordering::Equal));
@@ -101,6 +102,9 @@ pub fn nms_indices(boxes_xyxy: &[[f32; 4]], scores: &[f32], iou_threshold: f64) 
     let mut suppressed = vec![false; n];
     let mut keep = Vec::new();
     for (pos, &i) in order.iter().enumerate() {
+        if keep.len() >= max_keep {
+            break;
+        }
         if suppressed[i] {
             continue;
         }
@@ -135,7 +139,7 @@ fn xywh_to_xyxy(xywh: &Tensor) -> Tensor {
 /// # Shapes
 /// `pred`: `(B, 4 + nc + nm, A)` from [`decode_predictions`] (xywh input pixels, sigmoid scores,
 /// raw coefficients) → per image `(N, 6 + nm)` rows `[x1, y1, x2, y2, conf, cls, coeffs…]` in fp32,
-/// sorted by `conf` descending, `N <= max_det`.
+/// sorted by `conf` descending, `N <= max_det`. Unlike Ultralytics there is no time limit.
 pub fn nms(pred: &Tensor, num_classes: usize, cfg: &NmsConfig) -> Result<Vec<Tensor>, PostprocessError> {
     cfg.validate()?;
     let nc = num_classes as i64;
@@ -194,12 +198,11 @@ fn suppress(rows: Tensor, cfg: &NmsConfig) -> Tensor {
     let boxes = rows.narrow(1, 0, 4) + rows.narrow(1, 5, 1) * offset;
     let boxes: Vec<f32> =
         Vec::try_from(boxes.to_device(Device::Cpu).contiguous().view([-1])).expect("fp32 boxes convert to Vec<f32>");
-    let scores: Vec<f32> = Vec::try_from(rows.select(1, 4).to_device(Device::Cpu).contiguous())
-        .expect("fp32 scores convert to Vec<f32>");
+    let scores: Vec<f32> =
+        Vec::try_from(rows.select(1, 4).to_device(Device::Cpu).contiguous()).expect("fp32 scores convert to Vec<f32>");
     let boxes: Vec<[f32; 4]> = boxes.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
-    let mut keep = nms_indices(&boxes, &scores, cfg.iou_threshold);
-    keep.truncate(cfg.max_det);
-    let keep: Vec<i64> = keep.into_iter().map(|k| k as i64).collect();
+    let keep: Vec<i64> =
+        nms_indices(&boxes, &scores, cfg.iou_threshold, cfg.max_det).into_iter().map(|k| k as i64).collect();
     rows.index_select(0, &Tensor::from_slice(&keep).to_device(rows.device()))
 }
 
@@ -422,8 +425,9 @@ impl Letterbox {
     /// Boxes `(N, >= 4)` xyxy in input pixels → `(N, 4)` in source pixels, clipped to the source
     /// image (Ultralytics `scale_boxes`).
     pub fn boxes_to_source(&self, boxes: &Tensor) -> Tensor {
-        let pad = Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
-            .to_device(boxes.device());
+        let pad =
+            Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
+                .to_device(boxes.device());
         let b = (boxes.narrow(1, 0, 4).to_kind(Kind::Float) - pad) / self.scale;
         let (h, w) = (self.src_hw.0 as f64, self.src_hw.1 as f64);
         let x = b.index_select(1, &Tensor::from_slice(&[0i64, 2]).to_device(b.device())).clamp(0.0, w);
@@ -433,8 +437,9 @@ impl Letterbox {
 
     /// Boxes `(N, 4)` xyxy in source pixels → input pixels.
     pub fn boxes_to_input(&self, boxes: &Tensor) -> Tensor {
-        let pad = Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
-            .to_device(boxes.device());
+        let pad =
+            Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
+                .to_device(boxes.device());
         boxes.narrow(1, 0, 4).to_kind(Kind::Float) * self.scale + pad
     }
 
@@ -497,7 +502,7 @@ mod tests {
     #[test]
     fn thresholds_max_det_and_multi_label() {
         let p = pred(&[
-            &[10.0, 10.0, 4.0, 4.0, 0.2, 0.6],   // best class 1
+            &[10.0, 10.0, 4.0, 4.0, 0.2, 0.6],  // best class 1
             &[50.0, 50.0, 4.0, 4.0, 0.1, 0.05], // below 0.25
             &[90.0, 90.0, 4.0, 4.0, 0.7, 0.3],
         ]);
@@ -519,8 +524,9 @@ mod tests {
     fn nms_indices_suppress_only_above_the_threshold() {
         let boxes = [[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 10.0, 5.0], [20.0, 20.0, 30.0, 30.0]];
         // IoU(0, 1) = 0.5 exactly: kept at threshold 0.5, suppressed at 0.4
-        assert_eq!(nms_indices(&boxes, &[0.5, 0.9, 0.7], 0.5), vec![1, 2, 0]);
-        assert_eq!(nms_indices(&boxes, &[0.5, 0.9, 0.7], 0.4), vec![1, 2]);
+        assert_eq!(nms_indices(&boxes, &[0.5, 0.9, 0.7], 0.5, 300), vec![1, 2, 0]);
+        assert_eq!(nms_indices(&boxes, &[0.5, 0.9, 0.7], 0.4, 300), vec![1, 2]);
+        assert_eq!(nms_indices(&boxes, &[0.5, 0.9, 0.7], 0.5, 2), vec![1, 2]);
     }
 
     #[test]
@@ -538,8 +544,12 @@ mod tests {
         // the bilinear blend with the zeroed outside stays > 0 up to the pixel centres < 9.5: 10 x 10
         assert_eq!(crop_up.sum(Kind::Int64).int64_value(&[]), 100);
         let negative = Tensor::from_slice(&[0.0f32, 0.0, 8.0, 8.0, 0.9, 0.0, -1.0]).view([1, 7]);
-        assert_eq!(decode_masks(&proto, &negative, (16, 16), MaskMode::Proto).unwrap().sum(Kind::Int64).int64_value(&[]), 0);
-        let empty = decode_masks(&proto, &Tensor::zeros([0, 7], (Kind::Float, Device::Cpu)), (16, 16), MaskMode::default());
+        assert_eq!(
+            decode_masks(&proto, &negative, (16, 16), MaskMode::Proto).unwrap().sum(Kind::Int64).int64_value(&[]),
+            0
+        );
+        let empty =
+            decode_masks(&proto, &Tensor::zeros([0, 7], (Kind::Float, Device::Cpu)), (16, 16), MaskMode::default());
         assert_eq!(empty.unwrap().size(), vec![0, 16, 16]);
     }
 
@@ -584,7 +594,8 @@ mod tests {
         let _ = mask.narrow(1, 16, 16).narrow(2, 0, 32).fill_(1); // left-top quarter of the image
         let src = lb.masks_to_source(&mask).unwrap();
         assert_eq!(src.size(), vec![1, 100, 200]);
-        assert_eq!(src.sum(Kind::Int64).int64_value(&[]), 50 * 100);
+        // 50 x 100 px less the corner, where the bilinear weights multiply to 0.66² < 0.5
+        assert_eq!(src.sum(Kind::Int64).int64_value(&[]), 50 * 100 - 1);
         // odd padding: the extra pixel goes to the bottom
         let odd = Letterbox::new((33, 64), (64, 64), true).unwrap();
         assert_eq!((odd.resized_hw, odd.pad_top), ((33, 64), 15));

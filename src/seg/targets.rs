@@ -36,8 +36,9 @@ pub struct SegTargets {
 pub fn overlap_label_map(masks: &Tensor) -> (Tensor, Vec<usize>) {
     let (n, h, w) = masks.size3().expect("masks must be (N, H, W)");
     let binary = masks.ne(0);
-    let areas = Vec::<i64>::try_from(binary.sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64).to_device(tch::Device::Cpu))
-        .expect("a 1-D Int64 tensor converts to Vec<i64>");
+    let areas =
+        Vec::<i64>::try_from(binary.sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64).to_device(tch::Device::Cpu))
+            .expect("a 1-D Int64 tensor converts to Vec<i64>");
     let mut order: Vec<usize> = (0..n as usize).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(areas[i]));
     let mut map = Tensor::zeros([h, w], (Kind::Int64, masks.device()));

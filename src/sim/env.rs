@@ -95,6 +95,10 @@ pub struct EnvConfig {
     pub features: FeatureConfig,
     /// Reward weights and success / deviation thresholds.
     pub reward: RewardConfig,
+    /// Cost subtracted from the reward of every non-hold action (0 = SPEC Sec. 5's reward).
+    /// **Deviation** when > 0: the view reward's maxima are flat (see docs/rl.md), so without a
+    /// cost of moving a learned policy has no reason to settle and hold.
+    pub move_cost: f64,
 }
 
 impl Default for EnvConfig {
@@ -110,6 +114,7 @@ impl Default for EnvConfig {
             init_min_visible: 2,
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
+            move_cost: 0.0,
         }
     }
 }
@@ -135,6 +140,9 @@ impl EnvConfig {
         }
         if !(self.init_shift_mm.is_finite() && self.init_shift_mm >= 0.0) {
             return bad("init_shift_mm", format!("must be finite and >= 0, got {}", self.init_shift_mm));
+        }
+        if !(self.move_cost.is_finite() && self.move_cost >= 0.0) {
+            return bad("move_cost", format!("must be finite and >= 0, got {}", self.move_cost));
         }
         if self.init_min_visible > anatomy::a4c::C_IN.len() {
             return bad("init_min_visible", format!("must be <= 4, got {}", self.init_min_visible));
@@ -166,7 +174,12 @@ pub struct EnvVolume {
 
 impl EnvVolume {
     /// A volume and its reference pose.
-    pub fn new(name: String, phantom_seed: Option<u64>, vol: LabelVolume, rc: &ReferenceConfig) -> Result<Self, EnvError> {
+    pub fn new(
+        name: String,
+        phantom_seed: Option<u64>,
+        vol: LabelVolume,
+        rc: &ReferenceConfig,
+    ) -> Result<Self, EnvError> {
         let reference =
             reference_a4c(&vol, rc).map_err(|e| EnvError::Volume { name: name.clone(), message: e.to_string() })?;
         Ok(Self { name, phantom_seed, vol, reference })
@@ -381,11 +394,12 @@ impl ProbeEnv {
         }
         let terminated = self.mode == EpisodeMode::Acquire && self.holds >= self.cfg.stop_holds;
         let truncated = !terminated && self.t >= self.cfg.horizon;
-        StepResult { next_state: self.state, reward: self.terms.total, terminated, truncated }
+        let cost = if action.is_hold() { 0.0 } else { self.cfg.move_cost };
+        StepResult { next_state: self.state, reward: self.terms.total - cost, terminated, truncated }
     }
 
-    /// Reward the view after `action` would get, without taking it (the greedy baseline's
-    /// one-step look-ahead in the simulator).
+    /// Reward the view after `action` would get (SPEC Sec. 5, without `move_cost`), without
+    /// taking it: the greedy baseline's one-step look-ahead in the simulator.
     pub fn peek_reward(&mut self, action: Action) -> f64 {
         if action.is_hold() {
             return self.terms.total;
@@ -566,9 +580,19 @@ pub fn bench_throughput(
     priors: Arc<Priors>,
 ) -> Result<f64, EnvError> {
     let cfg = EnvConfig { image_size, ..Default::default() };
-    let vols: Arc<[EnvVolume]> = vec![EnvVolume::phantom(seed, &PhantomConfig::default(), &ReferenceConfig::default())?].into();
+    let vols: Arc<[EnvVolume]> =
+        vec![EnvVolume::phantom(seed, &PhantomConfig::default(), &ReferenceConfig::default())?].into();
     let envs = (0..num_envs.max(1))
-        .map(|i| ProbeEnv::new(vols.clone(), priors.clone(), &cfg, EpisodeMode::Train, InitMode::Apex, util::rng(seed, i as u64)))
+        .map(|i| {
+            ProbeEnv::new(
+                vols.clone(),
+                priors.clone(),
+                &cfg,
+                EpisodeMode::Train,
+                InitMode::Apex,
+                util::rng(seed, i as u64),
+            )
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let mut venv = VecEnv::new(envs, threads)?;
     venv.reset()?;

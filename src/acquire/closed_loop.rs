@@ -1,0 +1,381 @@
+//! The closed loop of one acquisition (DESIGN.md pipeline, SPEC Sec. 6): the robot places the
+//! probe, then per frame: grab the image → perceive → features → state (with the agent's
+//! priors) → the DQN's greedy action → command the robot, until `K` consecutive holds or `T`
+//! actions. The observation is built by the agent's own [`DqnPolicy`] (its history included),
+//! exactly as in training and `eval-rl`; the step counter, hold counter and stop rule follow
+//! [`crate::sim::ProbeEnv::step`], so with the ideal robot and labels perception at the agent's
+//! image size an episode reproduces `eval-rl`'s.
+//!
+//! While the robot moves, the previous frame is handed to the log writer thread.
+
+use super::logger::{FrameLog, LogItem, RunLogger};
+use super::perception::Perception;
+use super::records::{
+    visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason,
+};
+use super::robot::{Command, Robot, Workspace};
+use super::source::{Frame, ImageSource};
+use crate::anatomy::{self, FeatureExtractor, Priors, RewardTerms, ViewFeatures};
+use crate::logs::{SampleRecord, Stamp, ViewKind};
+use crate::rl::{argmax, DqnPolicy, Policy, QAgent};
+use crate::sim::env::State;
+use crate::sim::{Action, EnvConfig, ProbePose};
+use crate::util;
+use anyhow::{Context, Result};
+use foxglove::messages::log::Level;
+use foxglove::messages::SceneUpdate;
+use nalgebra::Vector3;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+/// What the loop needs from the agent's training: the MDP settings and the priors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoopSettings {
+    /// The agent's MDP: step size, horizon `T`, stop rule `K`, features, reward.
+    pub env: EnvConfig,
+    /// The priors the agent's state was computed with.
+    pub priors: Priors,
+    /// Whether the renderer draws the special-case difficulties (recorded in the samples).
+    pub special_case: bool,
+}
+
+/// One episode to run.
+#[derive(Debug, Clone)]
+pub struct EpisodeSpec {
+    pub episode: usize,
+    /// `phantom-<seed>` or the volume's name.
+    pub volume: String,
+    pub phantom_seed: Option<u64>,
+    pub initial: ProbePose,
+    /// Inward normal of the acoustic window (the workspace's tilt is measured from it).
+    pub window_normal: Vector3<f64>,
+    /// The reference A4C pose, when known (plane errors).
+    pub reference: Option<ProbePose>,
+    /// Speckle / artifact seed of the episode (logged).
+    pub render_seed: u64,
+    /// Scene update written with the episode's first frame (heart, reference plane, probe).
+    pub scene: Option<SceneUpdate>,
+}
+
+/// Wall clock of a run: UNIX time at the start plus a monotonic offset.
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    t0: Instant,
+    unix0_ns: u64,
+}
+
+impl Clock {
+    fn new() -> Self {
+        let unix0_ns = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        Self { t0: Instant::now(), unix0_ns }
+    }
+    fn now_ns(&self) -> u64 {
+        self.unix0_ns.saturating_add(self.t0.elapsed().as_nanos() as u64)
+    }
+}
+
+/// One perceived frame.
+struct View {
+    frame: Frame,
+    class_map: Vec<u8>,
+    instances: Vec<(usize, f32, [f32; 4])>,
+    features: ViewFeatures,
+    terms: RewardTerms,
+    state: State,
+    ground_truth: Option<ViewFeatures>,
+    pose: ProbePose,
+    times: StageTimes,
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Totals over the frames the loop ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LoopTotals {
+    pub frames: usize,
+    /// Sum of the stage times.
+    pub stages: StageTimes,
+    /// Wall time of the episodes (s).
+    pub episode_secs: f64,
+}
+
+/// The closed loop: robot, image source, perception and the agent.
+pub struct ClosedLoop<'a, R: Robot, S: ImageSource> {
+    pub robot: R,
+    pub source: S,
+    perception: Box<dyn Perception + 'a>,
+    policy: DqnPolicy<'a>,
+    settings: LoopSettings,
+    extractor: FeatureExtractor,
+    logger: Option<RunLogger>,
+    clock: Clock,
+    next_frame: u32,
+    totals: LoopTotals,
+}
+
+impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
+    /// A loop over `robot`, `source` and `perception`, acting with `agent` (settings from its
+    /// config); `logger` receives every frame and episode when given.
+    pub fn new(
+        robot: R,
+        source: S,
+        perception: Box<dyn Perception + 'a>,
+        agent: &'a QAgent,
+        settings: LoopSettings,
+        logger: Option<RunLogger>,
+    ) -> Result<Self> {
+        settings.env.validate().context("the agent's MDP settings")?;
+        settings.priors.validate().context("the agent's priors")?;
+        let extractor = FeatureExtractor::new(&source.geometry(), &settings.env.features)?;
+        Ok(Self {
+            robot,
+            source,
+            perception,
+            policy: DqnPolicy::new(agent),
+            settings,
+            extractor,
+            logger,
+            clock: Clock::new(),
+            next_frame: 0,
+            totals: LoopTotals::default(),
+        })
+    }
+
+    pub fn settings(&self) -> &LoopSettings {
+        &self.settings
+    }
+
+    pub fn perception(&self) -> &dyn Perception {
+        &*self.perception
+    }
+
+    /// Totals over every frame so far.
+    pub fn totals(&self) -> LoopTotals {
+        self.totals
+    }
+
+    /// Log a line on `/log` (and nothing when there is no log).
+    pub fn log_line(&self, level: Level, msg: String) -> Result<()> {
+        match &self.logger {
+            Some(l) => l.send(LogItem::Line(Stamp::new(self.next_frame, self.clock.now_ns()), level, msg)),
+            None => Ok(()),
+        }
+    }
+
+    /// Finish the run log (writes what is queued, closes the file).
+    pub fn finish_log(&mut self) -> Result<Option<crate::logs::WriteSummary>> {
+        match self.logger.take() {
+            Some(l) => Ok(Some(l.finish()?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Grab, perceive and evaluate the view at `pose`.
+    fn look(&mut self, pose: ProbePose) -> Result<View> {
+        let mut times = StageTimes::default();
+        let t = Instant::now();
+        let frame = self.source.grab(&pose)?;
+        times.image_ms = ms_since(t);
+        let t = Instant::now();
+        let percept = self.perception.perceive(&frame)?;
+        times.perception_ms = ms_since(t);
+        let t = Instant::now();
+        let features = percept.features(&mut self.extractor)?;
+        let terms = anatomy::reward(&features, &self.settings.priors, &self.settings.env.reward);
+        let state = anatomy::state_with_s_position(&features, terms.s_position);
+        let ground_truth = match &frame.labels {
+            Some(l) => Some(self.extractor.from_class_map(l)?),
+            None => None,
+        };
+        times.policy_ms = ms_since(t);
+        let instances = percept.instances.iter().map(|i| (i.class_id, i.score, i.box_xyxy_px)).collect();
+        Ok(View { frame, class_map: percept.class_map, instances, features, terms, state, ground_truth, pose, times })
+    }
+
+    /// Hand `view` (its buffers are moved out) to the log writer as frame `index`.
+    #[allow(clippy::too_many_arguments)]
+    fn log_view(
+        &mut self,
+        view: &mut View,
+        spec: &EpisodeSpec,
+        step: usize,
+        holds: usize,
+        action: Option<Action>,
+        q_values: &[f32],
+        refused: Option<String>,
+        stop: Option<StopReason>,
+        t_ep: Instant,
+    ) -> Result<()> {
+        let index = self.next_frame;
+        self.next_frame += 1;
+        self.totals.frames += 1;
+        self.totals.stages.add(&view.times);
+        let Some(logger) = &self.logger else { return Ok(()) };
+        let t = Instant::now();
+        let stamp = Stamp::new(index, self.clock.now_ns());
+        let reward_cfg = &self.settings.env.reward;
+        let gt = view.ground_truth.as_ref().map(|g| GroundTruthSummary {
+            visible: visible_in(g),
+            phi_all: g.phi_all_rad,
+            success: reward_cfg.is_success(g),
+        });
+        let features =
+            FeaturesRecord::new(spec.episode, step, self.perception.kind().name(), &view.features, &view.terms, gt);
+        let pose = view.pose;
+        let r = spec.reference.as_ref();
+        let sample = SampleRecord {
+            index,
+            phantom_seed: spec.phantom_seed,
+            volume: spec.volume.clone(),
+            view: ViewKind::Acquired,
+            pose_mm_xyzw: pose.to_array(),
+            angle_from_reference_deg: r.map(|r| pose.angle_to(r).to_degrees()).unwrap_or(0.0),
+            plane_angle_from_reference_deg: r.map(|r| pose.plane_angle_to(r).to_degrees()).unwrap_or(0.0),
+            in_plane_angle_from_reference_deg: r.map(|r| pose.in_plane_angle_to(r).to_degrees()).unwrap_or(0.0),
+            render_seed: spec.render_seed,
+            special_case: self.settings.special_case,
+            artifacts: serde_json::Value::Null,
+            visible: view.ground_truth.as_ref().map(visible_in).unwrap_or_default(),
+        };
+        let step_rec = StepRecord {
+            episode: spec.episode,
+            step,
+            frame: index,
+            action: action.map(|a| a.0),
+            action_label: action.map(|a| a.label().to_string()),
+            q_values: q_values.to_vec(),
+            reward: view.terms.total,
+            epsilon: 0.0,
+            state: view.state.to_vec(),
+            holds,
+            refused,
+            stop,
+            t_s: t_ep.elapsed().as_secs_f64(),
+            pose_mm_xyzw: pose.to_array(),
+            timing: view.times,
+        };
+        let geometry = view.frame.geometry;
+        let scene = if step == 0 {
+            spec.scene.clone()
+        } else {
+            Some(super::scene::frame_scene(&geometry, stamp.log_time_ns))
+        };
+        let item = FrameLog {
+            stamp,
+            geometry,
+            image: std::mem::take(&mut view.frame.image),
+            labels: view.frame.labels.take(),
+            class_map: std::mem::take(&mut view.class_map),
+            instances: std::mem::take(&mut view.instances),
+            pose,
+            features,
+            step: step_rec,
+            sample,
+            scene,
+        };
+        logger.send(LogItem::Frame(Box::new(item)))?;
+        let log_ms = ms_since(t);
+        self.totals.stages.log_ms += log_ms;
+        Ok(())
+    }
+
+    /// Run one episode until the stop rule, the horizon or Ctrl-C (`Ok(None)`: interrupted, the
+    /// frames so far are logged but the episode has no record).
+    pub fn run_episode(&mut self, spec: &EpisodeSpec) -> Result<Option<EpisodeRecord>> {
+        let env = self.settings.env;
+        let delta = env.delta_rad();
+        let t_ep = Instant::now();
+        let first_frame = self.next_frame;
+        let workspace = Workspace::at(&spec.initial, spec.window_normal);
+        let placed = self.robot.start(&spec.initial, &workspace)?;
+        let mut view = self.look(placed)?;
+        let initial_features = view.ground_truth.unwrap_or(view.features);
+        let deviation_level = env.reward.deviation_level(&initial_features);
+        let initial_plane_error_deg = spec.reference.map(|r| placed.plane_angle_to(&r).to_degrees());
+        self.policy.begin(view.state);
+        let mut setpoint = placed;
+        let (mut t, mut holds, mut refused_count, mut ret) = (0usize, 0usize, 0usize, 0.0f64);
+        let stop = loop {
+            if util::interrupted() {
+                let msg = format!("interrupted in episode {} after {t} steps", spec.episode);
+                self.log_view(&mut view, spec, t, holds, None, &[], None, None, t_ep)?;
+                self.log_line(Level::Warning, msg)?;
+                return Ok(None);
+            }
+            let t_policy = Instant::now();
+            let q = self.policy.q_values()?;
+            let action = Action(argmax(&q) as u8);
+            view.times.policy_ms += ms_since(t_policy);
+            let mut refused = None;
+            if !action.is_hold() {
+                let target = setpoint.apply(action, delta);
+                match self.robot.set_pose(&target)? {
+                    Command::Accepted => setpoint = target,
+                    Command::Refused(r) => {
+                        refused_count += 1;
+                        self.log_line(
+                            Level::Warning,
+                            format!("episode {} step {t}: {} refused: {}", spec.episode, action.label(), r.reason),
+                        )?;
+                        refused = Some(r.reason);
+                    }
+                }
+            }
+            // The robot moves while the frame goes to the log.
+            self.log_view(&mut view, spec, t, holds, Some(action), &q, refused, None, t_ep)?;
+            t += 1;
+            holds = if action.is_hold() { holds + 1 } else { 0 };
+            let t_robot = Instant::now();
+            self.robot.wait_settled()?;
+            let pose = self.robot.read_pose()?;
+            let robot_ms = ms_since(t_robot);
+            view = self.look(pose)?;
+            view.times.robot_ms = robot_ms;
+            ret += view.terms.total;
+            self.policy.observe(action, view.state);
+            if holds >= env.stop_holds {
+                break StopReason::Holds;
+            }
+            if t >= env.horizon {
+                break StopReason::Horizon;
+            }
+        };
+        let q = self.policy.q_values()?;
+        let final_pose = view.pose;
+        let final_gt = view.ground_truth;
+        let final_features = view.features;
+        self.log_view(&mut view, spec, t, holds, None, &q, None, Some(stop), t_ep)?;
+        let time_s = t_ep.elapsed().as_secs_f64();
+        self.totals.episode_secs += time_s;
+        let frames = t + 1;
+        let perceived_success = env.reward.is_success(&final_features);
+        let rec = EpisodeRecord {
+            episode: spec.episode,
+            volume: spec.volume.clone(),
+            phantom_seed: spec.phantom_seed,
+            deviation_level,
+            success: final_gt.as_ref().map(|g| env.reward.is_success(g)).unwrap_or(perceived_success),
+            perceived_success,
+            ground_truth: final_gt.is_some(),
+            steps: t,
+            frames,
+            stop,
+            time_s,
+            loop_hz: frames as f64 / time_s.max(1e-9),
+            plane_error_deg: spec.reference.map(|r| final_pose.plane_angle_to(&r).to_degrees()),
+            in_plane_error_deg: spec.reference.map(|r| final_pose.in_plane_angle_to(&r).to_degrees()),
+            initial_plane_error_deg,
+            refused: refused_count,
+            episode_return: ret,
+            first_frame,
+            initial_pose_mm_xyzw: placed.to_array(),
+            final_pose_mm_xyzw: final_pose.to_array(),
+            render_seed: spec.render_seed,
+        };
+        if let Some(l) = &self.logger {
+            l.send(LogItem::Episode(Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns()), Box::new(rec.clone())))?;
+        }
+        Ok(Some(rec))
+    }
+}

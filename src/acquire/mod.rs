@@ -1,0 +1,27 @@
+//! The closed loop (DESIGN.md `acquire/`): a [`Robot`] holds the probe, an [`ImageSource`] gives
+//! the B-mode frame at its pose, a [`Perception`] segments it, the features and the state
+//! (SPEC Sec. 3, 5) feed the trained agent, whose greedy action moves the robot, until the stop
+//! rule (SPEC Sec. 6). Every frame goes to a run MCAP ([`RunLogger`]) that opens in Foxglove and
+//! that `usview replay` summarises, draws and re-checks.
+mod closed_loop;
+mod logger;
+mod perception;
+mod records;
+pub mod replay;
+pub mod report;
+mod robot;
+pub mod scene;
+mod seg_perception;
+mod source;
+mod summary;
+
+pub use closed_loop::{ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals};
+pub use logger::{FrameLog, LogItem, RunLogger};
+pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
+pub use records::{
+    visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason,
+};
+pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
+pub use seg_perception::{find_default_seg_weights, SegPerception, DEFAULT_SEG_WEIGHTS};
+pub use source::{to_class_map, Frame, ImageSource, RenderSource};
+pub use summary::{AcquireSummary, LevelResult};

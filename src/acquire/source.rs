@@ -1,0 +1,93 @@
+//! Where frames come from: the [`ImageSource`] trait (a B-mode frame for the probe's current
+//! pose) and [`RenderSource`], the simulator's source that renders the label volume of the
+//! episode with the B-mode renderer and also returns the ground-truth class map.
+
+use crate::anatomy::{code, NUM_CLASSES};
+use crate::sim::env::EnvVolume;
+use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
+use anyhow::{anyhow, bail, Result};
+use std::sync::Arc;
+
+/// One frame: the mono8 B-mode image and, in simulation, the ground-truth class map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub geometry: SectorGeometry,
+    /// Row-major mono8 `H x W`, 0 outside the sector.
+    pub image: Vec<u8>,
+    /// Ground-truth class map (0 background, 1 + class id), when the source knows it.
+    pub labels: Option<Vec<u8>>,
+}
+
+/// A source of B-mode frames.
+pub trait ImageSource {
+    /// Geometry of every frame.
+    fn geometry(&self) -> SectorGeometry;
+    /// The frame seen from `pose`, the robot's measured pose (a simulated source renders it; a
+    /// real scanner would grab its latest frame and may ignore the pose).
+    fn grab(&mut self, pose: &ProbePose) -> Result<Frame>;
+}
+
+/// Class map of a label slice in place: entity codes (1 + class id) kept, everything else 0.
+pub fn to_class_map(labels: &mut [u8]) {
+    for c in labels.iter_mut() {
+        if *c as usize > NUM_CLASSES {
+            *c = code::BACKGROUND;
+        }
+    }
+}
+
+/// Renders frames of one of a set of volumes: B-mode image (speckle realisation and artifacts
+/// fixed per episode by the render seed, so speckle moves coherently with the probe) and the
+/// nearest-neighbour label slice as the ground truth.
+pub struct RenderSource {
+    renderer: Renderer,
+    slicer: Slicer,
+    volumes: Arc<[EnvVolume]>,
+    volume: usize,
+    render_seed: u64,
+}
+
+impl RenderSource {
+    pub fn new(geometry: SectorGeometry, render: RenderConfig, volumes: Arc<[EnvVolume]>) -> Result<Self> {
+        if volumes.is_empty() {
+            bail!("the render source has no volumes");
+        }
+        let renderer = Renderer::new(geometry, render).map_err(|e| anyhow!("renderer: {}", e.0))?;
+        Ok(Self { renderer, slicer: Slicer::new(geometry), volumes, volume: 0, render_seed: 0 })
+    }
+
+    /// Scan volume `index` with speckle/artifact seed `render_seed` from now on.
+    pub fn select(&mut self, index: usize, render_seed: u64) -> Result<()> {
+        if index >= self.volumes.len() {
+            bail!("volume {index} out of range ({} volumes)", self.volumes.len());
+        }
+        self.volume = index;
+        self.render_seed = render_seed;
+        Ok(())
+    }
+
+    pub fn volumes(&self) -> &Arc<[EnvVolume]> {
+        &self.volumes
+    }
+
+    pub fn render_config(&self) -> &RenderConfig {
+        self.renderer.config()
+    }
+}
+
+impl ImageSource for RenderSource {
+    fn geometry(&self) -> SectorGeometry {
+        *self.renderer.geometry()
+    }
+
+    fn grab(&mut self, pose: &ProbePose) -> Result<Frame> {
+        let g = *self.renderer.geometry();
+        let v = &self.volumes[self.volume];
+        let mut image = vec![0u8; g.height * g.width];
+        self.renderer.render(&v.vol, pose, self.render_seed, &mut image);
+        let mut labels = vec![0u8; g.height * g.width];
+        self.slicer.slice_into(&v.vol, pose, &mut labels);
+        to_class_map(&mut labels);
+        Ok(Frame { geometry: g, image, labels: Some(labels) })
+    }
+}

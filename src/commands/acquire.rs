@@ -1,0 +1,338 @@
+//! `usview acquire --robot-sim`: the closed loop on test phantoms (or a volume) with the shipped
+//! agent and segmenter, the paper's results table, the run MCAP and `--json`.
+use crate::acquire::{
+    find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, LabelsPerception,
+    LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot, SimRobotConfig,
+    DEFAULT_SEG_WEIGHTS,
+};
+use crate::logs::{LogWriter, UsviewMetadata};
+use crate::rl::{self, EvalSet};
+use crate::sim::env::{phantom_volumes, EnvVolume};
+use crate::sim::{InitMode, RenderConfig, SectorGeometry};
+use crate::util;
+use crate::volume::phantom::PhantomConfig;
+use crate::volume::reference::ReferenceConfig;
+use anyhow::{bail, Context, Result};
+use foxglove::messages::log::Level;
+use rand::RngExt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The shipped agent.
+pub const DEFAULT_WEIGHTS: &str = "weights/dqn-a4c.safetensors";
+/// The test phantoms (1-12 train, 101-105 validation).
+pub const TEST_SEEDS: &str = "106..120";
+
+/// Acquire the A4C view in closed loop: the simulated robot places the probe (episode `i` on
+/// volume `i mod n`, from the same initial poses as `eval-rl --seed S`), then every frame is
+/// rendered, segmented, turned into the anatomical state, and the agent's greedy action moves the
+/// probe, until K consecutive holds or T actions. Prints success and mean acquisition time per
+/// deviation level, plane error and loop rate; logs every frame to an MCAP for Foxglove and
+/// `usview replay`. With no other flag: shipped weights, test phantoms 106-120, phantom-like
+/// starts, 15 episodes.
+#[derive(clap::Args, Debug, serde::Serialize)]
+#[command(group(clap::ArgGroup::new("anatomy").args(["phantom_seed", "phantom_seeds", "volume"])))]
+pub struct Args {
+    /// Drive the simulated robot (the only robot this build has; a real driver implements
+    /// `acquire::Robot`).
+    #[arg(long)]
+    pub robot_sim: bool,
+    /// Agent weights (config beside it) or a train-rl run folder.
+    #[arg(long, default_value = DEFAULT_WEIGHTS)]
+    pub weights: PathBuf,
+    /// Perception: the segmentation model, or the ideal label slice. Default: seg when
+    /// segmenter weights are shipped, else labels (with a note).
+    #[arg(long, value_enum)]
+    pub perception: Option<PerceptionKind>,
+    /// Segmenter weights (default: weights/srg-yolo11n-seg.safetensors, else
+    /// weights/yolo11n-seg.safetensors).
+    #[arg(long)]
+    pub seg_weights: Option<PathBuf>,
+    /// One generated phantom for every episode.
+    #[arg(long)]
+    pub phantom_seed: Option<u64>,
+    /// Generated phantoms, episodes in turn: `A..B` (inclusive) or `A,B,C` (default: the test
+    /// seeds 106..120).
+    #[arg(long)]
+    pub phantom_seeds: Option<String>,
+    /// A NIfTI label volume (MM-WHS codes) for every episode.
+    #[arg(long)]
+    pub volume: Option<PathBuf>,
+    /// Number of episodes.
+    #[arg(long, default_value_t = 15)]
+    pub episodes: usize,
+    /// Initial pose: at the apical window, or also shifted in the skin plane (the paper's
+    /// phantom trials).
+    #[arg(long, value_enum, default_value = "phantom-like")]
+    pub init: InitMode,
+    /// Seed of the initial poses (as eval-rl's --seed), the speckle and the robot noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Image size H = W (pixels).
+    #[arg(long, default_value_t = 256)]
+    pub image_size: usize,
+    /// Simulator config (its [render] table); built-in defaults when the default path is absent.
+    #[arg(long, default_value = "configs/sim.toml")]
+    pub config: PathBuf,
+    /// Render the special-case difficulties (lung shadow, low contrast, dropout, ...).
+    #[arg(long)]
+    pub special_case: bool,
+    /// Robot: time one motion takes to settle (ms).
+    #[arg(long, default_value_t = SimRobotConfig::default().latency_ms)]
+    pub latency_ms: f64,
+    /// Robot: orientation error per motion, std dev per axis (deg).
+    #[arg(long, default_value_t = SimRobotConfig::default().rot_noise_deg)]
+    pub rot_noise_deg: f64,
+    /// Robot: contact-point error per motion, std dev per skin axis (mm).
+    #[arg(long, default_value_t = SimRobotConfig::default().pos_noise_mm)]
+    pub pos_noise_mm: f64,
+    /// Robot workspace: largest tilt of the beam axis from the window normal (deg).
+    #[arg(long, default_value_t = SimRobotConfig::default().max_tilt_deg)]
+    pub max_tilt_deg: f64,
+    /// Voxel size of generated phantoms (mm).
+    #[arg(long, default_value_t = 1.0)]
+    pub spacing_mm: f64,
+    /// Cell of the coarse heart surface in /scene (mm).
+    #[arg(long, default_value_t = 4.0)]
+    pub scene_cell_mm: f64,
+    /// Threads for libtorch (segmentation).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// libtorch device of the segmenter: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Run MCAP (default runs/acquire-<UTC time>.mcap).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `runs/acquire-YYYYmmdd-HHMMSS.mcap` (UTC).
+fn default_out() -> PathBuf {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    // civil_from_days (H. Hinnant)
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    PathBuf::from(format!(
+        "runs/acquire-{y:04}{m:02}{d:02}-{:02}{:02}{:02}.mcap",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    ))
+}
+
+fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
+    let cfg = if path.exists() {
+        RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
+    } else if path == Path::new("configs/sim.toml") {
+        eprintln!("acquire: note: configs/sim.toml not found here, using the built-in renderer defaults");
+        RenderConfig::default()
+    } else {
+        bail!("{}: no such config file", path.display());
+    };
+    Ok(if special { cfg.with_special_case(true) } else { cfg })
+}
+
+/// The volumes of the run and a one-line description.
+fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
+    let rc = ReferenceConfig::default();
+    if let Some(path) = &a.volume {
+        let vol = crate::volume::load_label_nifti(path)?;
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
+        let v = EnvVolume::new(name.clone(), None, vol, &rc).with_context(|| format!("{}", path.display()))?;
+        return Ok((vec![v], format!("volume {}", path.display())));
+    }
+    let (seeds, what) = match (&a.phantom_seed, &a.phantom_seeds) {
+        (Some(s), _) => (vec![*s], format!("phantom {s}")),
+        (None, Some(spec)) => (util::parse_seeds(spec)?, format!("phantoms {spec}")),
+        (None, None) => (util::parse_seeds(TEST_SEEDS)?, format!("test phantoms {TEST_SEEDS}")),
+    };
+    let pc = PhantomConfig { spacing_mm: a.spacing_mm, window_offset_mm: rc.window_offset_mm, ..Default::default() };
+    pc.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
+    // Only the phantoms the episodes visit.
+    let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
+    Ok((phantom_volumes(seeds, &pc, &rc)?, what))
+}
+
+/// The perception asked for, or the default (seg when weights are shipped, else labels).
+fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
+    let seg_weights = a.seg_weights.clone().or_else(find_default_seg_weights);
+    match (a.perception, seg_weights) {
+        (Some(PerceptionKind::Labels), _) => Ok(Box::new(LabelsPerception)),
+        (Some(PerceptionKind::Seg) | None, Some(w)) => {
+            let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
+            Ok(Box::new(SegPerception::load(&w, device)?))
+        }
+        (Some(PerceptionKind::Seg), None) => bail!(
+            "--perception seg: no segmenter weights ({} nor {}); train them with `usview train-seg`, pass \
+             --seg-weights, or use --perception labels",
+            DEFAULT_SEG_WEIGHTS[0],
+            DEFAULT_SEG_WEIGHTS[1]
+        ),
+        (None, None) => {
+            println!(
+                "acquire: note: no segmenter weights ({} nor {}): using --perception labels (ideal perception)",
+                DEFAULT_SEG_WEIGHTS[0], DEFAULT_SEG_WEIGHTS[1]
+            );
+            Ok(Box::new(LabelsPerception))
+        }
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if !a.robot_sim {
+        bail!("only the simulated robot is available: pass --robot-sim (a real arm plugs in behind acquire::Robot)");
+    }
+    if a.episodes == 0 {
+        bail!("--episodes must be >= 1");
+    }
+    if a.threads == 0 {
+        bail!("--threads must be >= 1");
+    }
+    if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
+        bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
+    }
+    tch::set_num_threads(a.threads as i32);
+    let geom = SectorGeometry::with_size(a.image_size, a.image_size);
+    geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
+    let robot_cfg = SimRobotConfig {
+        latency_ms: a.latency_ms,
+        rot_noise_deg: a.rot_noise_deg,
+        pos_noise_mm: a.pos_noise_mm,
+        max_tilt_deg: a.max_tilt_deg,
+        ..Default::default()
+    };
+    robot_cfg.validate()?;
+    let render = load_render_config(&a.config, a.special_case)?;
+    let (agent, agent_cfg) = rl::load_agent(&a.weights).with_context(|| {
+        format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
+    })?;
+    let perception = make_perception(&a)?;
+    util::install_ctrlc();
+    let t_setup = std::time::Instant::now();
+    let (volumes, anatomy) = load_volumes(&a)?;
+    let volumes: Arc<[EnvVolume]> = volumes.into();
+    let priors = Arc::new(agent_cfg.priors.clone());
+    let initials = EvalSet::new(volumes.clone(), priors, &agent_cfg.env, a.init, a.episodes, a.seed)?.initials;
+    let out = a.out.clone().unwrap_or_else(default_out);
+    let settings =
+        LoopSettings { env: agent_cfg.env, priors: agent_cfg.priors.clone(), special_case: render.special_case };
+    let config = serde_json::json!({
+        "args": &a,
+        "weights": a.weights,
+        "perception": perception.kind(),
+        "perception_detail": perception.describe(),
+        "seg_weights": a.seg_weights.clone().or_else(find_default_seg_weights),
+        "agent": &agent_cfg,
+        "robot": robot_cfg,
+        "render": &render,
+        "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
+        "anatomy": anatomy,
+    });
+    let meta = UsviewMetadata::new("acquire", geom, config);
+    let logger = RunLogger::spawn(LogWriter::create(&out, &meta)?)?;
+    let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
+    let source = RenderSource::new(geom, render, volumes.clone())?;
+    let detail = perception.describe();
+    let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
+    println!(
+        "acquire: {} episodes on {anatomy} ({} starts, seed {}), simulated robot (latency {} ms, noise {} deg / {} mm, \
+         max tilt {} deg)",
+        a.episodes,
+        a.init.name(),
+        a.seed,
+        robot_cfg.latency_ms,
+        robot_cfg.rot_noise_deg,
+        robot_cfg.pos_noise_mm,
+        robot_cfg.max_tilt_deg
+    );
+    println!(
+        "acquire: agent {} (T = {}, K = {}, delta {} deg), perception {detail}, {}x{} frames; setup {:.1} s",
+        a.weights.display(),
+        agent_cfg.env.horizon,
+        agent_cfg.env.stop_holds,
+        agent_cfg.env.delta_deg,
+        geom.width,
+        geom.height,
+        t_setup.elapsed().as_secs_f64()
+    );
+
+    let pb = util::progress(a.episodes as u64, "acquire");
+    let mut records: Vec<EpisodeRecord> = Vec::new();
+    let mut interrupted = false;
+    for (i, init) in initials.iter().enumerate() {
+        let v = &volumes[init.volume];
+        let render_seed: u64 = util::rng(a.seed, (2 << 40) + i as u64).random();
+        lp.source.select(init.volume, render_seed)?;
+        lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
+        let spec = EpisodeSpec {
+            episode: i,
+            volume: v.name.clone(),
+            phantom_seed: v.phantom_seed,
+            initial: init.pose,
+            window_normal: v.reference.pose.axis(2),
+            reference: Some(v.reference.pose),
+            render_seed,
+            scene: Some(scene::episode_scene(&v.vol, Some(&v.reference.pose), &geom, a.scene_cell_mm, 0)),
+        };
+        match lp.run_episode(&spec)? {
+            Some(r) => records.push(r),
+            None => {
+                interrupted = true;
+                break;
+            }
+        }
+        let ok = records.iter().filter(|r| r.success).count();
+        pb.set_prefix(format!("success {ok}/{}", records.len()));
+        pb.inc(1);
+        if util::interrupted() {
+            interrupted = true;
+            lp.log_line(Level::Warning, format!("interrupted after {} episodes", records.len()))?;
+            break;
+        }
+    }
+    pb.finish_and_clear();
+    let totals = lp.totals();
+    let write = lp.finish_log()?;
+    let frame_ms = (totals.frames > 0).then(|| totals.stages.scaled(1.0 / totals.frames as f64));
+    let summary = AcquireSummary::of(&records, frame_ms);
+    println!("{}", summary.table());
+    if let Some(w) = write {
+        println!("acquire: run log {} ({} messages, {} frames)", out.display(), w.messages, totals.frames);
+    }
+    if let Some(j) = &a.json {
+        let mut v = serde_json::to_value(&summary)?;
+        if let serde_json::Value::Object(m) = &mut v {
+            m.insert(
+                "setup".into(),
+                serde_json::json!({
+                    "weights": a.weights, "perception": detail, "anatomy": anatomy, "init": a.init.name(),
+                    "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
+                    "out": out, "interrupted": interrupted,
+                }),
+            );
+            m.insert("episode_results".into(), serde_json::to_value(&records)?);
+        }
+        util::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    if interrupted {
+        bail!(
+            "interrupted after {} of {} episodes ({} is finished and readable)",
+            records.len(),
+            a.episodes,
+            out.display()
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,214 @@
+//! `usview replay run.mcap`: the results table of a logged acquisition, the representative-
+//! acquisition figure (`--report`), and the re-check of perception and policy (`--check`).
+use crate::acquire::replay::{check_run, check_settings, scan_run, RunLog};
+use crate::acquire::report::{pick_episodes, save_report, spread_steps, ReportEpisode, Snapshot};
+use crate::acquire::{LabelsPerception, Perception, PerceptionKind, SegPerception};
+use crate::rl;
+use crate::util;
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Summarise a run MCAP written by `usview acquire`: the results table of its finished
+/// episodes. A file cut short (crash) is read up to the cut, with a warning naming how much was
+/// recovered.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The run MCAP.
+    pub run: PathBuf,
+    /// Draw the representative-acquisition figure (Q-values with the chosen action, segmented
+    /// frames, B-mode snapshots at chosen steps) into this PNG.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Episodes of the figure (repeat the flag); default: a moderate and a severe one.
+    #[arg(long = "episode")]
+    pub episodes: Vec<usize>,
+    /// Steps of the figure, e.g. `0,10,20` (default: `--snapshots` steps spread over the episode).
+    #[arg(long)]
+    pub steps: Option<String>,
+    /// Number of snapshots per episode when `--steps` is not given.
+    #[arg(long, default_value_t = 5)]
+    pub snapshots: usize,
+    /// Re-run perception and the policy on the logged frames and confirm the logged actions
+    /// (labels perception: the logged label slices; seg: the model on the logged images).
+    #[arg(long)]
+    pub check: bool,
+    /// Agent weights for --check (default: the ones the run logged).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Segmenter weights for --check of a seg run (default: the ones the run logged).
+    #[arg(long)]
+    pub seg_weights: Option<PathBuf>,
+    /// Threads for libtorch.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// libtorch device of the segmenter.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Write the summary (and the check) as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn warn_truncation(log: &RunLog) {
+    if let Some(t) = &log.truncation {
+        eprintln!(
+            "replay: warning: {} is cut short or damaged ({}); recovered {} messages ({} frames, {} finished episodes)",
+            log.path,
+            t.cause,
+            t.messages_recovered,
+            t.frames_recovered,
+            log.episodes.len()
+        );
+    }
+}
+
+fn describe(log: &RunLog) -> String {
+    format!(
+        "{} episodes, {} frames, perception {}, agent {}, tool {}",
+        log.episodes.len(),
+        log.frames,
+        log.perception().map(|p| p.name()).unwrap_or("?"),
+        log.weights().map(|w| w.display().to_string()).unwrap_or_else(|| "?".into()),
+        log.meta.tool_version
+    )
+}
+
+fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
+    let weights = a.weights.clone().or_else(|| probe.weights()).context("the run did not log its agent weights: pass --weights")?;
+    let (agent, agent_cfg) = rl::load_agent(&weights)?;
+    let (settings, same) = check_settings(probe, &agent_cfg)?;
+    if !same {
+        eprintln!(
+            "replay: warning: {} has other MDP settings or priors than the run logged; checking with the logged ones",
+            weights.display()
+        );
+    }
+    let mut perception: Box<dyn Perception> = match probe.perception() {
+        Some(PerceptionKind::Labels) => Box::new(LabelsPerception),
+        Some(PerceptionKind::Seg) => {
+            let w = a
+                .seg_weights
+                .clone()
+                .or_else(|| probe.seg_weights())
+                .context("the run did not log its segmenter weights: pass --seg-weights")?;
+            let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
+            Box::new(SegPerception::load(&w, device)?)
+        }
+        None => bail!("{}: the run did not log its perception", probe.path),
+    };
+    let (log, report) = check_run(&a.run, &agent, &settings, perception.as_mut())?;
+    println!(
+        "replay: check with {} ({}): {} frames, {} actions re-decided, {} differ; max |dq| {:.2e}, max |dstate| {:.2e}",
+        perception.describe(),
+        weights.display(),
+        report.frames,
+        report.actions,
+        report.mismatches.len(),
+        report.max_q_diff,
+        report.max_state_diff
+    );
+    for (e, s, logged, mine) in report.mismatches.iter().take(10) {
+        println!("  episode {e} step {s}: logged a{logged}, recomputed a{mine}");
+    }
+    let j = serde_json::json!({
+        "frames": report.frames, "actions": report.actions, "mismatches": report.mismatches.len(),
+        "max_q_diff": report.max_q_diff, "max_state_diff": report.max_state_diff, "ok": report.ok(),
+    });
+    if !report.ok() {
+        bail!("check failed: {} of {} actions differ from the log", report.mismatches.len(), report.actions);
+    }
+    Ok((log, j))
+}
+
+fn run_report(a: &Args, log: &RunLog, out: &Path) -> Result<()> {
+    let episodes = if a.episodes.is_empty() {
+        let mut e = pick_episodes(&log.episodes, 2);
+        if e.is_empty() {
+            e.extend(log.incomplete_episodes().first().map(|x| x.0));
+        }
+        e
+    } else {
+        a.episodes.clone()
+    };
+    if episodes.is_empty() {
+        bail!("{}: no episode to draw", log.path);
+    }
+    let fixed: Option<Vec<usize>> = match &a.steps {
+        Some(s) => Some(util::parse_seeds(s)?.into_iter().map(|v| v as usize).collect()),
+        None => None,
+    };
+    let mut wanted: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+    for &e in &episodes {
+        let steps = log.episode_steps(e);
+        let Some(last) = steps.last().map(|s| s.step) else {
+            bail!("{}: episode {e} has no frames (the run has episodes 0..{})", log.path, log.steps.last().map(|s| s.episode + 1).unwrap_or(0));
+        };
+        let chosen = match &fixed {
+            Some(v) => v.iter().copied().filter(|&s| s <= last).collect(),
+            None => spread_steps(last, a.snapshots.max(1)),
+        };
+        wanted.insert(e, chosen);
+    }
+    let mut snaps: BTreeMap<usize, Vec<Snapshot>> = BTreeMap::new();
+    scan_run(&a.run, |f| {
+        if wanted.get(&f.step.episode).is_some_and(|s| s.contains(&f.step.step)) {
+            snaps.entry(f.step.episode).or_default().push(Snapshot { step: f.step.clone(), frame: f });
+        }
+        Ok(())
+    })?;
+    let blocks: Vec<ReportEpisode> = episodes
+        .iter()
+        .map(|&e| ReportEpisode {
+            record: log.episodes.iter().find(|r| r.episode == e).cloned(),
+            episode: e,
+            snapshots: snaps.remove(&e).unwrap_or_default(),
+        })
+        .collect();
+    let name = a.run.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    save_report(out, &name, &blocks)?;
+    println!(
+        "replay: figure of episodes {:?} (steps {:?}) -> {}",
+        episodes,
+        wanted.values().collect::<Vec<_>>(),
+        out.display()
+    );
+    Ok(())
+}
+
+pub fn run(a: Args) -> Result<()> {
+    if a.threads == 0 {
+        bail!("--threads must be >= 1");
+    }
+    tch::set_num_threads(a.threads as i32);
+    let probe = scan_run(&a.run, |_| Ok(()))?;
+    warn_truncation(&probe);
+    println!("replay: {}: {}", a.run.display(), describe(&probe));
+    for (e, frames) in probe.incomplete_episodes() {
+        println!("replay: episode {e} did not finish ({frames} frames logged); not in the table");
+    }
+    let summary = probe.summary();
+    println!("{}", summary.table());
+    let mut out = serde_json::to_value(&summary)?;
+    if a.check {
+        let (_, j) = run_check(&a, &probe)?;
+        if let serde_json::Value::Object(m) = &mut out {
+            m.insert("check".into(), j);
+        }
+    }
+    if let Some(p) = &a.report {
+        run_report(&a, &probe, p)?;
+    }
+    if let Some(j) = &a.json {
+        if let serde_json::Value::Object(m) = &mut out {
+            m.insert(
+                "truncation".into(),
+                serde_json::json!(probe.truncation.as_ref().map(|t| serde_json::json!({
+                    "cause": t.cause, "messages_recovered": t.messages_recovered, "frames_recovered": t.frames_recovered,
+                }))),
+            );
+        }
+        util::write_atomic(j, serde_json::to_string_pretty(&out)?.as_bytes())?;
+    }
+    Ok(())
+}

@@ -1,0 +1,153 @@
+//! Inference on single B-mode frames: letterbox → model → NMS → masks → per-class map, in the
+//! source image's frame, for the closed loop (`FeatureExtractor::from_class_map`) and tools.
+use super::config::SegModelConfig;
+use super::model::YoloSeg;
+use super::postprocess::{class_map, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError};
+use super::weights::{LoadedModel, WeightsError, WeightsPath};
+use std::path::Path;
+use tch::{Device, Kind, Tensor};
+
+/// `--device cpu|cuda|cuda:N` → a libtorch device (CUDA only where one is present).
+pub fn parse_device(s: &str) -> Result<Device, String> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        _ => {
+            let index = match s.strip_prefix("cuda") {
+                Some("") => 0,
+                Some(rest) => rest
+                    .strip_prefix(':')
+                    .and_then(|n| n.parse::<usize>().ok())
+                    .ok_or_else(|| format!("--device {s}: expected cpu, cuda or cuda:N"))?,
+                None => return Err(format!("--device {s}: expected cpu, cuda or cuda:N")),
+            };
+            if !tch::Cuda::is_available() {
+                return Err(format!("--device {s}: no CUDA device is available (libtorch sees none)"));
+            }
+            if index >= tch::Cuda::device_count() as usize {
+                return Err(format!("--device {s}: only {} CUDA devices", tch::Cuda::device_count()));
+            }
+            Ok(Device::Cuda(index))
+        }
+    }
+}
+
+/// Errors of a prediction (bad frames from the caller).
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    #[error("frame has {got} bytes, expected {width}x{height} mono8")]
+    FrameSize { got: usize, width: usize, height: usize },
+    #[error(transparent)]
+    Postprocess(#[from] PostprocessError),
+}
+
+/// One detected instance, in source-image pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegInstance {
+    pub class_id: usize,
+    pub score: f32,
+    /// `[x1, y1, x2, y2]` in source pixels, clipped to the image.
+    pub box_xyxy_px: [f32; 4],
+    /// Row-major `height x width` mask (1 inside).
+    pub mask: Vec<u8>,
+}
+
+/// The segmentation of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segmentation {
+    pub width: usize,
+    pub height: usize,
+    /// Instances by score, highest first.
+    pub instances: Vec<SegInstance>,
+    /// Row-major class map: 0 background, `1 + class id` (highest score wins where masks overlap).
+    pub class_map: Vec<u8>,
+}
+
+/// A loaded segmentation model with its post-processing settings.
+pub struct Segmenter {
+    loaded: LoadedModel,
+    device: Device,
+    /// NMS settings (Ultralytics' predict defaults: conf 0.25, IoU 0.7).
+    pub nms: NmsConfig,
+    /// Mask decoding (Ultralytics 8.3.0 predict: crop at prototype resolution, then upsample).
+    pub mask_mode: MaskMode,
+}
+
+impl std::fmt::Debug for Segmenter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Segmenter").field("model", &self.loaded).field("device", &self.device).finish()
+    }
+}
+
+impl Segmenter {
+    /// Loads weights (a file with its config beside it, or a run folder) onto `device`.
+    pub fn load(weights: &Path, device: Device) -> Result<Self, WeightsError> {
+        let loaded = LoadedModel::load(weights, device)?;
+        Ok(Self { loaded, device, nms: NmsConfig::predict(), mask_mode: MaskMode::default() })
+    }
+
+    pub fn config(&self) -> &SegModelConfig {
+        &self.loaded.config
+    }
+
+    pub fn paths(&self) -> &WeightsPath {
+        &self.loaded.paths
+    }
+
+    pub fn model(&self) -> &YoloSeg {
+        &self.loaded.model
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// Segments one mono8 frame (`width x height`, row-major).
+    pub fn predict(&self, frame: &[u8], width: usize, height: usize) -> Result<Segmentation, InferError> {
+        if frame.len() != width * height || width == 0 || height == 0 {
+            return Err(InferError::FrameSize { got: frame.len(), width, height });
+        }
+        let s = self.loaded.config.imgsz as i64;
+        let lb = Letterbox::new((height as i64, width as i64), (s, s), true)?;
+        let img = Tensor::from_slice(frame).view([1, 1, height as i64, width as i64]);
+        let x = lb.apply(&img)?; // [1, 1, s, s] in [0, 1]
+        let c = self.loaded.config.in_channels as i64;
+        let input = if c == 1 { x } else { x.repeat([1, c, 1, 1]) }.to_device(self.device);
+        let out = tch::no_grad(|| self.loaded.model.forward_t(&input, false));
+        let mode = if self.mask_mode == MaskMode::Proto { MaskMode::CropThenUpsample } else { self.mask_mode };
+        let det = postprocess(&out, &self.nms, mode)?.into_iter().next().expect("one image in, one out");
+        let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu);
+        let dets = det.detections.to_device(Device::Cpu);
+        let boxes = lb.boxes_to_source(&dets);
+        let map = class_map(&dets, &masks)?;
+        let n = dets.size()[0];
+        let mut instances = Vec::with_capacity(n as usize);
+        for i in 0..n {
+            let b: Vec<f32> = Vec::try_from(boxes.get(i).contiguous()).expect("fp32 box row");
+            let mask: Vec<u8> =
+                Vec::try_from(masks.get(i).to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 mask");
+            instances.push(SegInstance {
+                class_id: dets.double_value(&[i, 5]).round().max(0.0) as usize,
+                score: dets.double_value(&[i, 4]) as f32,
+                box_xyxy_px: [b[0], b[1], b[2], b[3]],
+                mask,
+            });
+        }
+        let class_map: Vec<u8> = Vec::try_from(map.contiguous().view([-1])).expect("uint8 class map");
+        Ok(Segmentation { width, height, instances, class_map })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_parsing() {
+        assert_eq!(parse_device("cpu"), Ok(Device::Cpu));
+        assert!(parse_device("gpu").is_err());
+        assert!(parse_device("cuda:x").is_err());
+        if !tch::Cuda::is_available() {
+            assert!(parse_device("cuda").unwrap_err().contains("no CUDA"));
+        }
+    }
+}

@@ -1,0 +1,353 @@
+//! The spatial-relation graph (SRG) module of the paper's Sec. II-A (SPEC.md Sec. 8): one per neck
+//! level between the neck and the Segment head. Pooled nodes with polar coordinates, a global
+//! encoder, a factorised local relation scorer with an offset bias, shared-attention heads, fusion.
+//!
+//! For one level with `C` channels, `N = H' W'` nodes and `d = C / 2`:
+//!
+//! ```text
+//! X_down = AdaptiveAvgPool(X_input, (H', W'))              (B, C, H', W') -> G (B, N, C)
+//! X~     = ReLU([G || P_g] W_g)        (global on;  P_g = (r, theta) of each node centre)
+//!        = ReLU(G W_g)                 (global off)
+//! s_pq   = w_b^T LeakyReLU_0.2(W_a xi_pq),  xi_pq = [x~_p || x~_q || dtheta_pq || dr_pq]
+//!        = w_b^T LeakyReLU_0.2(A x~_p + B x~_q + a_theta dtheta_pq + a_r dr_pq)   (computed so)
+//! A      = softmax_q(s_pq + b_pq)      (local full)     A = I   (local identity)
+//! M      = sum_h ReLU(A X~ W_h),  Y = M W_o    (A X~ formed once)   (B, N, C) -> Y_down
+//! X_out  = Up_bilinear(Conv1x1([X_down || Y_down])) + Conv1x1(X_input)           (B, C, H, W)
+//! ```
+//!
+//! Variable paths under the module (`srg.{level}` in [`YoloSeg::from_config`]), PyTorch layouts:
+//! `w_g.weight (C, C+2 | C)` (columns `[G, r, theta]`), `w_a.weight (d, 2C+2)` (columns
+//! `[x_p, x_q, dtheta, dr]`, the paper's `W_a`), `w_b.weight (1, d)`, `w_v.weight (H C, C)` (rows
+//! `h C..(h+1) C` are `W_h^T`), `w_o.weight (C, C)`, `bias.*` ([`OffsetBiasModule`]),
+//! `fuse.{weight (C, 2C, 1, 1), bias}` (input channels `[X_down, Y_down]`), `res.{weight, bias}`.
+//! The paper's matrices carry no bias; the two 1x1 convolutions do (PyTorch `nn.Conv2d`).
+//!
+//! Initialisation (the equations are untouched): the linear maps get PyTorch's `nn.Linear`
+//! default U(+-1/sqrt(fan_in)); the offset bias starts at zero; the residual conv starts as the
+//! identity (weight I, bias 0) and the fusion conv at [`FUSE_INIT_GAIN`] times the PyTorch default
+//! (bias 0). So an untrained SRG passes the neck features through, plus a small graph term whose
+//! gradient still reaches every parameter from the first step, and a model initialised from plain
+//! YOLO weights starts close to the plain model.
+mod bias;
+mod config;
+mod cost;
+mod geometry;
+
+pub use bias::OffsetBiasModule;
+pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError, MAX_BIAS_BINS};
+pub use cost::{srg_cost, srg_params, CostPart, SrgCost};
+pub use geometry::{
+    lattice_hw, node_polar, offset_bin, offset_ranges, pair_offsets, pool_bin_centre, table_index, wrapped_angle_diff,
+};
+
+use super::conv::TORCH_CONV_WEIGHT_INIT;
+use super::model::{NeckLevel, NeckModule, YoloSeg};
+use super::SegModelConfig;
+use std::sync::Mutex;
+use tch::nn::{self, Init, ModuleT};
+use tch::{Device, Kind, Tensor};
+
+/// Negative slope `alpha` of the scorer's LeakyReLU (paper: 0.2).
+pub const LEAKY_SLOPE: f64 = 0.2;
+
+/// Scale of the fusion conv's initial weights relative to PyTorch's default (see the module doc).
+pub const FUSE_INIT_GAIN: f64 = 0.1;
+
+/// Elements of one `(B, P, N, d)` chunk of the pairwise scorer tensor: rows `p` are processed in
+/// chunks of at most this size (64 MiB in fp32), which bounds the transient memory of inference.
+pub const PAIR_CHUNK_ELEMS: i64 = 1 << 24;
+
+/// Hidden width of the relation scorer for `channels` input channels: `d = max(C / 2, 1)`.
+pub fn scorer_width(channels: i64) -> i64 {
+    (channels / 2).max(1)
+}
+
+/// Node geometry of one lattice in one dtype on one device (cached per module).
+#[derive(Debug)]
+struct NodeGeometry {
+    /// `(N, 2)`: `[r, theta]` of each node centre.
+    polar: Tensor,
+    /// `(N, N, 2)`: `[dtheta_pq, dr_pq]`.
+    offsets: Tensor,
+    /// `(N, N)` Int64 flat bin index into the bias table, when the bias is a table.
+    table_index: Option<Tensor>,
+    /// `(1,)`: the LeakyReLU slope as a PReLU weight.
+    slope: Tensor,
+}
+
+impl NodeGeometry {
+    fn shallow_clone(&self) -> Self {
+        Self {
+            polar: self.polar.shallow_clone(),
+            offsets: self.offsets.shallow_clone(),
+            table_index: self.table_index.as_ref().map(Tensor::shallow_clone),
+            slope: self.slope.shallow_clone(),
+        }
+    }
+}
+
+/// What the cached geometry depends on: feature size, dtype, device.
+type GeometryKey = ((i64, i64), Kind, Device);
+
+/// The factorised local relation scorer `s_pq = w_b^T LeakyReLU(W_a xi_pq)`.
+#[derive(Debug)]
+pub struct RelationScorer {
+    /// `(d, 2C + 2)`: the paper's `W_a`, columns `[x_p (C), x_q (C), dtheta, dr]`.
+    pub w_a: Tensor,
+    /// `(1, d)`: `w_b^T`.
+    pub w_b: Tensor,
+    pub bias: OffsetBiasModule,
+}
+
+impl RelationScorer {
+    pub fn new(p: &nn::Path, channels: i64, bias: OffsetBias) -> Self {
+        let d = scorer_width(channels);
+        Self {
+            w_a: (p / "w_a").var("weight", &[d, 2 * channels + 2], TORCH_CONV_WEIGHT_INIT),
+            w_b: (p / "w_b").var("weight", &[1, d], TORCH_CONV_WEIGHT_INIT),
+            bias: OffsetBiasModule::new(&(p / "bias"), bias),
+        }
+    }
+}
+
+/// Raw affinity scores `s_pq`, factorised: `W_a xi_pq = A x_p + B x_q + a_theta dtheta_pq + a_r dr_pq`
+/// with `W_a = [A | B | a_theta | a_r]`. Never builds the `(N, N, 2C + 2)` descriptor; the
+/// `(B, P, N, d)` pre-activation is built for chunks of `P` rows with `B P N d <= chunk_elems`
+/// (at least one row; the module uses [`PAIR_CHUNK_ELEMS`]). Same result for any chunking.
+///
+/// # Shapes
+/// `xt (B, N, C)`, `w_a (d, 2C + 2)`, `w_b (1, d)`, `offsets (N, N, 2)`, `slope (1,)` →
+/// `(B, N, N)`.
+pub fn relation_scores(
+    xt: &Tensor,
+    w_a: &Tensor,
+    w_b: &Tensor,
+    offsets: &Tensor,
+    slope: &Tensor,
+    chunk_elems: i64,
+) -> Tensor {
+    let (b, n, c) = xt.size3().expect("relation_scores expects xt (B, N, C)");
+    let d = w_a.size()[0];
+    let u = xt.matmul(&w_a.narrow(1, 0, c).tr()); // [B, N, d]: A x_p
+    let v = xt.matmul(&w_a.narrow(1, c, c).tr()).unsqueeze(1); // [B, 1, N, d]: B x_q
+    let w_pos = w_a.narrow(1, 2 * c, 2).tr(); // [2, d]: [a_theta; a_r]
+    let rows = (chunk_elems / (b * n * d).max(1)).clamp(1, n.max(1));
+    let mut chunks: Vec<Tensor> = (0..n)
+        .step_by(rows as usize)
+        .map(|p0| {
+            let pc = rows.min(n - p0);
+            let pos = offsets.narrow(0, p0, pc).matmul(&w_pos); // [P, N, d]
+            let mut pre = u.narrow(1, p0, pc).unsqueeze(2) + pos; // [B, P, N, d]
+            pre += &v;
+            pre.prelu(slope).matmul(&w_b.tr()).squeeze_dim(-1) // [B, P, N]
+        })
+        .collect();
+    match chunks.len() {
+        0 => Tensor::zeros([b, 0, n], (xt.kind(), xt.device())),
+        1 => chunks.remove(0),
+        _ => Tensor::cat(&chunks, 1), // [B, N, N]
+    }
+}
+
+/// The SRG module of one neck level.
+#[derive(Debug)]
+pub struct Srg {
+    cfg: SrgConfig,
+    channels: i64,
+    stride: i64,
+    /// `(C, C + 2)` or `(C, C)`.
+    w_g: nn::Linear,
+    scorer: Option<RelationScorer>,
+    /// `(H C, C)`: the heads' `W_h^T` stacked.
+    w_v: nn::Linear,
+    w_o: nn::Linear,
+    fuse: nn::Conv2D,
+    res: nn::Conv2D,
+    geometry: Mutex<Option<(GeometryKey, NodeGeometry)>>,
+}
+
+fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
+    nn::linear(p, c_in, c_out, nn::LinearConfig { ws_init: TORCH_CONV_WEIGHT_INIT, bs_init: None, bias: false })
+}
+
+impl Srg {
+    /// Builds the module for a level with `channels` channels at `stride` input pixels per cell.
+    ///
+    /// # Panics
+    /// If `cfg` does not [`validate`](SrgConfig::validate) or `channels < 1`: validate user
+    /// configs first ([`SegModelConfig::validate`] does).
+    pub fn new(p: &nn::Path, cfg: &SrgConfig, channels: i64, stride: i64) -> Self {
+        if let Err(e) = cfg.validate() {
+            panic!("invalid SrgConfig: {e}");
+        }
+        assert!(channels >= 1 && stride >= 1, "SRG needs channels >= 1 and stride >= 1, got {channels}, {stride}");
+        let c = channels;
+        let c_g = match cfg.global {
+            GlobalEncoding::On => c + 2,
+            GlobalEncoding::Off => c,
+        };
+        let scorer = match cfg.local {
+            LocalRelation::Full => Some(RelationScorer::new(p, c, cfg.bias)),
+            LocalRelation::Identity => None,
+        };
+        let fuse_bound = FUSE_INIT_GAIN / ((2 * c) as f64).sqrt();
+        let fuse_cfg = nn::ConvConfig {
+            ws_init: Init::Uniform { lo: -fuse_bound, up: fuse_bound },
+            bs_init: Init::Const(0.0),
+            ..Default::default()
+        };
+        let res_cfg = nn::ConvConfig { ws_init: Init::Const(0.0), bs_init: Init::Const(0.0), ..Default::default() };
+        let res = nn::conv2d(p / "res", c, c, 1, res_cfg);
+        let eye = Tensor::eye(c, (res.ws.kind(), res.ws.device())).view([c, c, 1, 1]);
+        tch::no_grad(|| res.ws.shallow_clone().copy_(&eye)); // residual starts as the identity
+        Self {
+            cfg: cfg.clone(),
+            channels: c,
+            stride,
+            w_g: linear_no_bias(p / "w_g", c_g, c),
+            scorer,
+            w_v: linear_no_bias(p / "w_v", c, cfg.heads as i64 * c),
+            w_o: linear_no_bias(p / "w_o", c, c),
+            fuse: nn::conv2d(p / "fuse", 2 * c, c, 1, fuse_cfg),
+            res,
+            geometry: Mutex::new(None),
+        }
+    }
+
+    /// The module of one neck level, as [`YoloSeg::with_neck_modules`] wants it, under `srg.{index}`.
+    pub fn for_level(root: &nn::Path, cfg: &SrgConfig, level: &NeckLevel) -> Self {
+        Self::new(&(root / "srg" / level.index), cfg, level.channels, level.stride)
+    }
+
+    pub fn config(&self) -> &SrgConfig {
+        &self.cfg
+    }
+
+    pub fn channels(&self) -> i64 {
+        self.channels
+    }
+
+    /// The node geometry for an `(H, W)` map, from the cache or built (f64 maths, then `kind`).
+    fn node_geometry(&self, feat_hw: (i64, i64), kind: Kind, device: Device) -> NodeGeometry {
+        let key = (feat_hw, kind, device);
+        let mut cache = self.geometry.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some((k, g)) = cache.as_ref() {
+            if *k == key {
+                return g.shallow_clone();
+            }
+        }
+        let nodes = lattice_hw(feat_hw, self.cfg.nodes_hw);
+        let polar = node_polar(&self.cfg.sector, feat_hw, nodes, self.stride);
+        let offsets = pair_offsets(&polar);
+        let n = polar.len() as i64;
+        let to = |t: Tensor| t.to_kind(kind).to_device(device);
+        let flat_polar: Vec<f64> = polar.iter().flat_map(|&(r, t)| [r, t]).collect();
+        let flat_offsets: Vec<f64> = offsets.iter().flatten().copied().collect();
+        let table = match self.cfg.bias {
+            OffsetBias::Table { bins } if self.scorer.is_some() => {
+                let index = table_index(&offsets, &self.cfg.sector, bins);
+                Some(Tensor::from_slice(&index).view([n, n]).to_device(device))
+            }
+            _ => None,
+        };
+        let g = NodeGeometry {
+            polar: to(Tensor::from_slice(&flat_polar).view([n, 2])),
+            offsets: to(Tensor::from_slice(&flat_offsets).view([n, n, 2])),
+            table_index: table,
+            slope: to(Tensor::from_slice(&[LEAKY_SLOPE])),
+        };
+        let out = g.shallow_clone();
+        *cache = Some((key, g));
+        out
+    }
+
+    /// `(r, theta)` of the node centres of an `(H, W)` map, `(N, 2)` Float.
+    pub fn node_polar_t(&self, feat_hw: (i64, i64)) -> Tensor {
+        self.node_geometry(feat_hw, Kind::Float, Device::Cpu).polar
+    }
+
+    /// Pooled nodes and global encoding: `(B, C, H, W)` → `(X_down (B, C, H', W'), X~ (B, N, C))`.
+    fn encode(&self, xs: &Tensor, geo: &NodeGeometry) -> (Tensor, Tensor) {
+        let (b, _, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
+        let (hn, wn) = lattice_hw((h, w), self.cfg.nodes_hw);
+        let x_down = if (hn, wn) == (h, w) { xs.shallow_clone() } else { xs.adaptive_avg_pool2d([hn, wn]) }; // [B, C, H', W']
+        let g = x_down.flatten(2, 3).transpose(1, 2); // [B, N, C]
+        let gp = match self.cfg.global {
+            GlobalEncoding::On => Tensor::cat(&[g, geo.polar.expand([b, hn * wn, 2], false)], 2), // [B, N, C + 2]
+            GlobalEncoding::Off => g,
+        };
+        (x_down, gp.apply(&self.w_g).relu()) // [B, N, C]
+    }
+
+    /// Attention `A = softmax_q(s_pq + b_pq)` `(B, N, N)` from `X~ (B, N, C)`; `None` for `A = I`.
+    fn attention_from(&self, xt: &Tensor, geo: &NodeGeometry) -> Option<Tensor> {
+        let scorer = self.scorer.as_ref()?;
+        let s = relation_scores(xt, &scorer.w_a, &scorer.w_b, &geo.offsets, &geo.slope, PAIR_CHUNK_ELEMS); // [B, N, N]
+        let s = match scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()) {
+            Some(b) => s + b, // [N, N] broadcast over B
+            None => s,
+        };
+        Some(s.softmax(-1, s.kind()))
+    }
+
+    /// The attention matrix `A` `(B, N, N)` the module uses on `xs` `(B, C, H, W)` (`None` when
+    /// `local = identity`), for inspection.
+    pub fn attention(&self, xs: &Tensor) -> Option<Tensor> {
+        let (_, _, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
+        let geo = self.node_geometry((h, w), xs.kind(), xs.device());
+        let (_, xt) = self.encode(xs, &geo);
+        self.attention_from(&xt, &geo)
+    }
+}
+
+impl ModuleT for Srg {
+    /// # Shapes
+    /// `(B, C, H, W)` → `(B, C, H, W)`, any `B`, `H`, `W`; nodes `N = min(nodes_hw, H) min(nodes_hw, W)`.
+    /// No batch norm or dropout: `train` changes nothing.
+    fn forward_t(&self, xs: &Tensor, _train: bool) -> Tensor {
+        let (b, c, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
+        assert_eq!(c, self.channels, "SRG built for {} channels got {c}", self.channels);
+        if b == 0 || h == 0 || w == 0 {
+            return xs.apply(&self.res);
+        }
+        let geo = self.node_geometry((h, w), xs.kind(), xs.device());
+        let (x_down, xt) = self.encode(xs, &geo); // [B, C, H', W'], [B, N, C]
+        let (hn, wn) = (x_down.size()[2], x_down.size()[3]);
+        let n = hn * wn;
+        let heads = self.cfg.heads as i64;
+        // A V_h = A (X~ W_h) = (A X~) W_h: the shared A multiplies X~ once, not every head.
+        let ax = match self.attention_from(&xt, &geo) {
+            Some(a) => a.matmul(&xt), // [B, N, C]
+            None => xt,
+        };
+        let av = ax.apply(&self.w_v); // [B, N, H C]: A V_h for every head
+        let m = av.relu().view([b, n, heads, c]).sum_dim_intlist(2, false, None::<Kind>); // [B, N, C]
+        let y = m.apply(&self.w_o); // [B, N, C]
+        let y_down = y.transpose(1, 2).reshape([b, c, hn, wn]); // [B, C, H', W']
+        let z = Tensor::cat(&[x_down, y_down], 1).apply(&self.fuse); // [B, C, H', W']
+        let z_up = if (hn, wn) == (h, w) { z } else { z.upsample_bilinear2d([h, w], false, None, None) }; // [B, C, H, W]
+        z_up + xs.apply(&self.res)
+    }
+}
+
+/// Builder of the per-level SRG modules for [`YoloSeg::with_neck_modules`] (all three levels).
+pub fn srg_neck_modules(cfg: &SrgConfig) -> impl FnMut(&nn::Path, &NeckLevel) -> Option<NeckModule> + '_ {
+    move |root, level| Some(Box::new(Srg::for_level(root, cfg, level)) as NeckModule)
+}
+
+impl YoloSeg {
+    /// Builds the model `cfg` describes: SRG-YOLO when `cfg.srg` is set (SRG under `srg.{0,1,2}`),
+    /// plain YOLO11-seg otherwise (same paths, so plain weights load unchanged).
+    ///
+    /// # Panics
+    /// If `cfg` does not [`validate`](SegModelConfig::validate).
+    pub fn from_config(p: &nn::Path, cfg: &SegModelConfig) -> Self {
+        match &cfg.srg {
+            Some(srg) => Self::with_neck_modules(p, cfg, srg_neck_modules(srg)),
+            None => Self::new(p, cfg),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,274 @@
+//! The closed loop by behaviour: with the ideal robot and labels perception it reproduces
+//! `eval-rl`'s episodes; `usview acquire` writes a run MCAP that the PyPI `mcap` readers decode
+//! (tests/data/read_run.py) and that `usview replay` summarises, re-checks and draws, also when cut
+//! short; refused commands are logged; Ctrl-C finishes the file and the summary. Tiny phantoms
+//! (2 mm voxels), small images and short horizons keep it fast.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use usview::acquire::replay::{check_run, scan_run};
+use usview::acquire::{
+    ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, RenderSource, RunLogger, SimRobot, SimRobotConfig,
+};
+use usview::anatomy::Priors;
+use usview::logs::{LogWriter, UsviewMetadata};
+use usview::rl::{self, AgentConfig, DqnPolicy, EvalSet, QAgent, QNetConfig, TrainedInfo};
+use usview::sim::env::{phantom_volumes, EnvVolume};
+use usview::sim::{EnvConfig, InitMode, RenderConfig};
+use usview::volume::phantom::PhantomConfig;
+use usview::volume::reference::ReferenceConfig;
+
+const SEEDS: [u64; 2] = [106, 107];
+
+fn priors() -> Priors {
+    Priors::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/priors-a4c.toml")).expect("shipped priors")
+}
+
+fn env_cfg(image_size: usize, horizon: usize) -> EnvConfig {
+    EnvConfig { image_size, horizon, ..Default::default() }
+}
+
+fn volumes() -> Arc<[EnvVolume]> {
+    let pc = PhantomConfig { spacing_mm: 2.0, ..Default::default() };
+    phantom_volumes(&SEEDS, &pc, &ReferenceConfig::default()).expect("phantoms").into()
+}
+
+/// An untrained agent (fixed libtorch seed) saved with its config, as `train-rl` would.
+fn tiny_agent(dir: &Path, env: &EnvConfig) -> (PathBuf, QAgent, AgentConfig) {
+    tch::manual_seed(7);
+    let net = QNetConfig { hidden: vec![16], history: 1, ..Default::default() };
+    let agent = QAgent::new(rl::obs_dim(net.history), &net);
+    let cfg = AgentConfig::new(&net, env, &priors(), TrainedInfo::default());
+    let path = dir.join("agent.safetensors");
+    rl::save_agent(&agent, &cfg, &path).expect("save agent");
+    let (agent, cfg) = rl::load_agent(&path).expect("load agent");
+    (path, agent, cfg)
+}
+
+fn specs(set: &EvalSet, vols: &[EnvVolume]) -> Vec<EpisodeSpec> {
+    set.initials
+        .iter()
+        .enumerate()
+        .map(|(i, init)| {
+            let v = &vols[init.volume];
+            EpisodeSpec {
+                episode: i,
+                volume: v.name.clone(),
+                phantom_seed: v.phantom_seed,
+                initial: init.pose,
+                window_normal: v.reference.pose.axis(2),
+                reference: Some(v.reference.pose),
+                render_seed: i as u64,
+                scene: None,
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn ideal_closed_loop_reproduces_eval_rl() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = env_cfg(64, 12);
+    let (_, agent, cfg) = tiny_agent(dir.path(), &env);
+    let vols = volumes();
+    let mut set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::PhantomLike, 4, 3)
+        .expect("eval set");
+    let expected = set.run(&mut DqnPolicy::new(&agent)).expect("eval-rl episodes");
+
+    let robot = SimRobot::new(SimRobotConfig { max_tilt_deg: 180.0, ..SimRobotConfig::ideal() }, usview::util::rng(0, 0))
+        .unwrap();
+    let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
+    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
+    for (spec, want) in specs(&set, &vols).iter().zip(&expected) {
+        lp.source.select(set.initials[spec.episode].volume, spec.render_seed).unwrap();
+        let got = lp.run_episode(spec).unwrap().expect("not interrupted");
+        assert_eq!(got.steps, want.steps, "episode {}", spec.episode);
+        assert_eq!(got.success, want.success, "episode {}", spec.episode);
+        assert_eq!(got.deviation_level, want.level, "episode {}", spec.episode);
+        assert_eq!(got.stop == usview::acquire::StopReason::Holds, want.stopped, "episode {}", spec.episode);
+        let pe = got.plane_error_deg.unwrap();
+        assert!((pe - want.plane_error_deg).abs() < 1e-9, "episode {}: {pe} vs {}", spec.episode, want.plane_error_deg);
+        assert!((got.episode_return - want.episode_return).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn refused_commands_are_logged_and_the_run_rechecks() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = env_cfg(64, 8);
+    let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
+    let vols = volumes();
+    let set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::Apex, 2, 0).unwrap();
+    // A cone narrower than every initial tilt: moves that do not bring the beam inside are refused.
+    let robot_cfg = SimRobotConfig { max_tilt_deg: 0.5, ..SimRobotConfig::ideal() };
+    let robot = SimRobot::new(robot_cfg, usview::util::rng(0, 0)).unwrap();
+    let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
+    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let path = dir.path().join("run.mcap");
+    let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
+    let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
+    let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
+    let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings.clone(), Some(logger))
+        .unwrap();
+    let mut records = Vec::new();
+    for spec in specs(&set, &vols) {
+        lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
+        records.push(lp.run_episode(&spec).unwrap().unwrap());
+    }
+    lp.finish_log().unwrap();
+    let refused: usize = records.iter().map(|r| r.refused).sum();
+    assert!(refused > 0, "no command refused with a 0.5 deg cone");
+
+    let log = scan_run(&path, |_| Ok(())).unwrap();
+    assert!(log.truncation.is_none());
+    assert_eq!(log.episodes, records);
+    assert_eq!(log.log_lines.iter().filter(|l| l.contains("refused") && l.contains("max_tilt_deg")).count(), refused);
+    assert_eq!(log.frames as usize, records.iter().map(|r| r.frames).sum::<usize>());
+    assert!(log.steps.iter().filter(|s| s.refused.is_some()).count() == refused);
+
+    let (_, report) = check_run(&path, &agent, &settings, &mut LabelsPerception).unwrap();
+    assert!(report.ok(), "{:?}", report.mismatches);
+    assert_eq!(report.actions, records.iter().map(|r| r.steps).sum::<usize>());
+    assert_eq!(report.max_state_diff, 0.0);
+}
+
+fn usview() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_usview"))
+}
+
+fn acquire_args(weights: &Path, out: &Path, episodes: usize) -> Vec<String> {
+    [
+        "acquire",
+        "--robot-sim",
+        "--perception",
+        "labels",
+        "--phantom-seeds",
+        "106,107",
+        "--spacing-mm",
+        "2",
+        "--image-size",
+        "96",
+        "--scene-cell-mm",
+        "8",
+        "--threads",
+        "1",
+        "--episodes",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .chain([episodes.to_string(), "--weights".into(), weights.display().to_string()])
+    .chain(["--out".into(), out.display().to_string()])
+    .collect()
+}
+
+#[test]
+fn acquire_writes_a_run_that_python_and_replay_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let (weights, _, _) = tiny_agent(dir.path(), &env_cfg(64, 6));
+    let run = dir.path().join("run.mcap");
+    let json = dir.path().join("run.json");
+    let out = usview().args(acquire_args(&weights, &run, 2)).arg("--json").arg(&json).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "acquire failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    for needle in ["deviation", "overall", "plane error", "loop rate"] {
+        assert!(stdout.contains(needle), "{needle} missing from:\n{stdout}");
+    }
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    for key in ["success_rate", "mean_steps", "mean_time_s", "loop_hz", "by_level", "plane_error_deg"] {
+        assert!(j.get(key).is_some(), "{key} missing from the JSON");
+    }
+    assert_eq!(j["episodes"], 2);
+    assert!(j["loop_hz"].as_f64().unwrap() > 0.0);
+    let frames: u64 = j["episode_results"].as_array().unwrap().iter().map(|e| e["frames"].as_u64().unwrap()).sum();
+
+    // Independent reader: PyPI mcap + mcap-protobuf-support.
+    let python = usview::util::python();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_run.py");
+    let py = Command::new(&python).arg(&script).arg(&run).output().expect("run read_run.py");
+    assert!(py.status.success(), "read_run.py ({python}) failed:\n{}", String::from_utf8_lossy(&py.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&py.stdout).expect("JSON from read_run.py");
+    for topic in ["/us/image", "/us/labels", "/seg/annotations", "/anatomy/features", "/rl/step", "/probe/pose"] {
+        assert_eq!(v["counts"][topic].as_u64(), Some(frames), "{topic}");
+    }
+    assert_eq!(v["counts"]["/tf"].as_u64(), Some(2 * frames));
+    assert_eq!(v["counts"]["/scene"].as_u64(), Some(frames));
+    assert_eq!(v["counts"]["/episode"].as_u64(), Some(2));
+    assert_eq!(v["schemas"]["/scene"], "foxglove.SceneUpdate");
+    assert_eq!(v["schemas"]["/seg/annotations"], "foxglove.ImageAnnotations");
+    assert_eq!(v["schemas"]["/rl/step"], "usview.RlStep");
+    assert_eq!(v["command"], "acquire");
+    assert_eq!(v["frames_aligned"], true);
+    assert!(v["outlines"].as_u64().unwrap() > 0);
+    assert!(v["heart_triangles"].as_u64().unwrap() > 100);
+    for id in ["heart", "probe", "reference-a4c"] {
+        assert!(v["scene_ids"].as_array().unwrap().iter().any(|s| s == id), "scene entity {id}");
+    }
+    assert!(v["tf_pairs"].as_array().unwrap().iter().any(|p| p[0] == "world" && p[1] == "probe"));
+    assert_eq!(v["image_sizes"][0], serde_json::json!([96, 96, "mono8"]));
+    assert_eq!(v["first_step"]["q_values"].as_array().unwrap().len(), 7);
+    assert_eq!(v["actions"]["None"].as_u64(), Some(2), "one stop frame per episode");
+
+    // replay: table, check, figure.
+    let fig = dir.path().join("fig.png");
+    let rj = dir.path().join("replay.json");
+    let out = usview().arg("replay").arg(&run).arg("--check").arg("--report").arg(&fig).arg("--json").arg(&rj).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "replay failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("overall") && stdout.contains("0 differ"), "{stdout}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&rj).unwrap()).unwrap();
+    assert_eq!(r["check"]["ok"], true);
+    assert_eq!(r["success_rate"], j["success_rate"]);
+    assert_eq!(r["mean_steps"], j["mean_steps"]);
+    let png = image::open(&fig).expect("report PNG");
+    assert!(png.width() > 400 && png.height() > 400);
+
+    // Cut short: the first 60 % of the bytes.
+    let bytes = std::fs::read(&run).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let out = usview().arg("replay").arg(&cut).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "replay of a cut file failed:\n{stderr}");
+    assert!(stderr.contains("cut short") && stderr.contains("recovered"), "{stderr}");
+    let log = scan_run(&cut, |_| Ok(())).unwrap();
+    let t = log.truncation.expect("truncation reported");
+    assert!(t.messages_recovered > 0 && (log.frames as u64) < frames);
+}
+
+#[test]
+fn ctrl_c_finishes_the_log_and_the_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let (weights, _, _) = tiny_agent(dir.path(), &env_cfg(64, 100));
+    let run = dir.path().join("run.mcap");
+    let mut child = usview()
+        .args(acquire_args(&weights, &run, 50))
+        .args(["--latency-ms", "20"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut seen = Vec::new();
+    for line in lines.by_ref() {
+        let line = line.unwrap();
+        let started = line.starts_with("acquire: agent");
+        seen.push(line);
+        if started {
+            break;
+        }
+    }
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    seen.extend(lines.map(|l| l.unwrap()));
+    let status = child.wait().unwrap();
+    let text = seen.join("\n");
+    assert_eq!(status.code(), Some(130), "{text}");
+    assert!(text.contains("overall") && text.contains("run log"), "{text}");
+    let log = scan_run(&run, |_| Ok(())).unwrap();
+    assert!(log.truncation.is_none(), "the file was finished: {:?}", log.truncation);
+    assert!(log.log_lines.iter().any(|l| l.contains("interrupted")), "{:?}", log.log_lines);
+}
