@@ -47,3 +47,19 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && $(BIN) train-rl --config configs/rl.toml --priors configs/priors-a4c.toml --out runs/rl-dqn-a4c --threads 1
 	@mkdir -p weights && cp runs/rl-dqn-a4c/best.safetensors weights/dqn-a4c.safetensors && cp runs/rl-dqn-a4c/best.toml weights/dqn-a4c.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --json runs/rl-dqn-a4c/eval-test-apex.json
+
+## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch (configs/seg-n.toml,
+## 415 near-A4C views of phantoms 1-12, validation 50 views, 15 epochs, batch 8, seed 0, 1 thread),
+## copy its best weights + config, and evaluate them on 100 views of the test phantoms 101-120
+SEG_DATA := data/generated
+weights/yolo11n-seg.safetensors: configs/seg-n.toml
+	@$(ENV) && cargo build --release
+	@mkdir -p $(SEG_DATA)
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 50 --seed 2 --out $(SEG_DATA)/seg-val.mcap
+	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 100 --seed 3 --out $(SEG_DATA)/seg-test.mcap
+	@rm -rf runs/seg-n-256
+	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
+	  --out runs/seg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
+	@mkdir -p weights && cp runs/seg-n-256/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-256/best.toml weights/yolo11n-seg.toml
+	@$(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/seg-n-256/eval-test.json --threads 1

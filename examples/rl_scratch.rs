@@ -1,48 +1,29 @@
-//! scratch: reward landscape (to be removed)
-use std::sync::Arc;
-use usview::anatomy::Priors;
+//! scratch: timing of the DQN update (to be removed)
 use usview::rl::*;
-use usview::sim::env::*;
-use usview::sim::{Action, HOLD};
-use usview::volume::phantom::PhantomConfig;
-use usview::volume::reference::ReferenceConfig;
-
 fn main() -> anyhow::Result<()> {
-    let seeds: Vec<u64> = (1..=12).collect();
-    let vols: Arc<[EnvVolume]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();
-    let priors = Arc::new(Priors::load(std::path::Path::new("configs/priors-a4c.toml"))?);
-    let cfg = usview::sim::EnvConfig::default();
-    let mut set = EvalSet::new(vols, priors, &cfg, usview::sim::InitMode::Apex, 240, 0)?;
-    let mut gaps = vec![];
-    let mut gain_after_success = vec![];
-    let mut steps_after_success = vec![];
-    let mut peak_succ = 0;
-    for ini in set.initials.clone() {
-        let env = &mut set.env;
-        env.reset_to(ini);
-        let mut r_at_first_success: Option<(f64, usize)> = None;
-        let mut t = 0;
-        loop {
-            if env.is_success() && r_at_first_success.is_none() { r_at_first_success = Some((env.reward_terms().total, t)); }
-            let cur = env.reward_terms().total;
-            let mut best = (HOLD, cur);
-            for a in Action::all().filter(|a| !a.is_hold()) { let r = env.peek_reward(a); if r > best.1 { best = (a, r); } }
-            if best.0 == HOLD || t > 300 {
-                let mut g = f64::MAX;
-                for a in Action::all().filter(|a| !a.is_hold()) { g = g.min(cur - env.peek_reward(a)); }
-                gaps.push(g);
-                if env.is_success() { peak_succ += 1; }
-                if let Some((r0, t0)) = r_at_first_success { gain_after_success.push(cur - r0); steps_after_success.push((t - t0) as f64); }
-                break;
-            }
-            env.step(best.0);
-            t += 1;
-        }
+    tch::set_num_threads(1);
+    let cfg = RlConfig::default();
+    for (hidden, dueling, hist) in [(vec![128i64, 128], false, 0usize), (vec![128, 128], true, 2), (vec![256, 256], true, 2)] {
+        let net = QNetConfig { hidden: hidden.clone(), history: hist, dueling };
+        let dim = obs_dim(hist);
+        let mut dq = cfg.dqn.clone();
+        dq.target_tau = 0.005;
+        let mut l = DqnLearner::new(QAgent::new(dim, &net), QAgent::new(dim, &net), &dq)?;
+        let mut rb = ReplayBuffer::new(10000, dim);
+        let mut rng = usview::util::rng(0, 0);
+        for k in 0..10000 { let o: Vec<f32> = (0..dim).map(|j| ((k * 7 + j) % 13) as f32 / 13.0).collect(); rb.push(&o, k % 7, 0.1, &o, false, 0.9); }
+        let mut b = Batch::default();
+        for _ in 0..50 { rb.sample_into(128, &mut rng, &mut b); l.update(&b)?; }
+        let t = std::time::Instant::now();
+        let n = 500;
+        let mut ts = 0.0;
+        for _ in 0..n { let t1 = std::time::Instant::now(); rb.sample_into(128, &mut rng, &mut b); ts += t1.elapsed().as_secs_f64(); l.update(&b)?; }
+        let dt = t.elapsed().as_secs_f64() / n as f64;
+        let obs = vec![0.1f32; 16 * dim];
+        let t2 = std::time::Instant::now();
+        for _ in 0..n { l.online.q_values(&obs)?; }
+        let df = t2.elapsed().as_secs_f64() / n as f64;
+        eprintln!("{hidden:?} dueling {dueling} hist {hist}: update {:.3} ms (sampling {:.3} ms), forward16 {:.3} ms", dt * 1e3, ts / n as f64 * 1e3, df * 1e3);
     }
-    let q = |v: &mut Vec<f64>| { v.sort_by(f64::total_cmp); [0.1, 0.25, 0.5, 0.75, 0.9].map(|p| v[((v.len() - 1) as f64 * p) as usize]) };
-    eprintln!("local max success {peak_succ}/240");
-    eprintln!("gap at local max (r* - best neighbour) quantiles 10/25/50/75/90: {:?}", q(&mut gaps));
-    eprintln!("reward gained after first success: {:?}", q(&mut gain_after_success));
-    eprintln!("greedy steps after first success: {:?}", q(&mut steps_after_success));
     Ok(())
 }

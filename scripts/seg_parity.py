@@ -94,6 +94,21 @@ def load_usview_into(yolo, path):
     yolo.model.float().eval()
 
 
+def extra_args(pairs):
+    """`key=value` overrides for Ultralytics (numbers parsed, the rest strings)."""
+    out = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        try:
+            out[k] = int(v)
+        except ValueError:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v
+    return out
+
+
 def cmd_train(a):
     set_threads(a.threads)
     from ultralytics import YOLO
@@ -128,6 +143,7 @@ def cmd_train(a):
         name=out.name,
         exist_ok=True,
         verbose=False,
+        **extra_args(a.set),
     )
     wall = time.time() - t0
     n_train = len(list((Path(a.data).parent / "images/train").glob("*.png")))
@@ -151,6 +167,40 @@ def cmd_val(a):
     set_threads(a.threads)
     from ultralytics import YOLO
 
+    if a.ap == "8.3":
+        import numpy as np
+        import ultralytics.utils.metrics as um
+
+        def compute_ap_830(recall, precision):
+            """Ultralytics 8.3.0: sentinels (0, 1) and (1, 0); 8.4 ends the curve at the last recall."""
+            mrec = np.concatenate(([0.0], recall, [1.0]))
+            mpre = np.flip(np.maximum.accumulate(np.flip(np.concatenate(([1.0], precision, [0.0])))))
+            x = np.linspace(0, 1, 101)
+            return np.trapezoid(np.interp(x, mrec, mpre), x), mpre, mrec
+
+        um.compute_ap = compute_ap_830
+    dumped = []
+    if a.dump:
+        from ultralytics.models.yolo.segment.val import SegmentationValidator
+
+        inner = SegmentationValidator._process_batch
+
+        def recording(self, preds, batch):
+            f = lambda t: t.detach().cpu().numpy()  # noqa: E731
+            dumped.append(
+                {
+                    "p_boxes": f(preds["bboxes"]).astype("float32"),
+                    "p_conf": f(preds["conf"]).astype("float32"),
+                    "p_cls": f(preds["cls"]).astype("float32"),
+                    "p_masks": f(preds["masks"]).astype("uint8"),
+                    "g_boxes": f(batch["bboxes"]).astype("float32"),
+                    "g_cls": f(batch["cls"]).reshape(-1).astype("float32"),
+                    "g_masks": f(batch["masks"]).astype("uint8"),
+                }
+            )
+            return inner(self, preds, batch)
+
+        SegmentationValidator._process_batch = recording
     w = Path(a.weights)
     if w.suffix == ".safetensors":
         yolo = YOLO(str(model_yaml(a.nc, a.scale, Path(a.json).resolve().parent / "model_yaml")), task="segment")
@@ -177,6 +227,8 @@ def cmd_val(a):
     res = {
         "weights": str(w),
         "split": a.split,
+        "ultralytics": __import__("ultralytics").__version__,
+        "ap_rule": a.ap,
         "mask.mAP50": rd["metrics/mAP50(M)"],
         "mask.mAP50_95": rd["metrics/mAP50-95(M)"],
         "box.mAP50": rd["metrics/mAP50(B)"],
@@ -188,6 +240,12 @@ def cmd_val(a):
         "fitness": m.fitness,
         "speed_ms": m.speed,
     }
+    if a.dump:
+        import numpy as np
+
+        arrays = {f"{k}_{i:05d}": v for i, d in enumerate(dumped) for k, v in d.items()}
+        np.savez(a.dump, **arrays)
+        res["dump"] = {"file": a.dump, "images": len(dumped)}
     Path(a.json).write_text(json.dumps(res, indent=2))
     print(json.dumps(res, indent=2))
 
@@ -221,12 +279,15 @@ def main():
     t.add_argument("--batch", type=int, default=8)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", required=True)
+    t.add_argument("--set", action="append", default=[], help="extra Ultralytics train argument key=value")
     v = sub.choices["val"]
     v.add_argument("--weights", required=True)
     v.add_argument("--data", required=True)
     v.add_argument("--split", default="test")
     v.add_argument("--batch", type=int, default=16)
     v.add_argument("--json", required=True)
+    v.add_argument("--ap", choices=["installed", "8.3"], default="installed", help="AP sentinel rule")
+    v.add_argument("--dump", help="write every image's predictions and GT as seen by the validator (.npz)")
     e = sub.choices["export"]
     e.add_argument("--weights", required=True)
     e.add_argument("--out", required=True)

@@ -8,7 +8,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
-use usview::acquire::replay::{check_run, scan_run};
+use usview::acquire::replay::{check_run, json_close, scan_run};
 use usview::acquire::{
     ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, RenderSource, RunLogger, SimRobot, SimRobotConfig,
 };
@@ -77,8 +77,9 @@ fn ideal_closed_loop_reproduces_eval_rl() {
         .expect("eval set");
     let expected = set.run(&mut DqnPolicy::new(&agent)).expect("eval-rl episodes");
 
-    let robot = SimRobot::new(SimRobotConfig { max_tilt_deg: 180.0, ..SimRobotConfig::ideal() }, usview::util::rng(0, 0))
-        .unwrap();
+    let robot =
+        SimRobot::new(SimRobotConfig { max_tilt_deg: 180.0, ..SimRobotConfig::ideal() }, usview::util::rng(0, 0))
+            .unwrap();
     let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
     let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
     let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
@@ -111,8 +112,8 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
     let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
     let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
     let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
-    let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings.clone(), Some(logger))
-        .unwrap();
+    let mut lp =
+        ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings.clone(), Some(logger)).unwrap();
     let mut records = Vec::new();
     for spec in specs(&set, &vols) {
         lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
@@ -124,7 +125,9 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
 
     let log = scan_run(&path, |_| Ok(())).unwrap();
     assert!(log.truncation.is_none());
-    assert_eq!(log.episodes, records);
+    // Equal up to the last bit of JSON float parsing.
+    let (a, b) = (serde_json::to_value(&log.episodes).unwrap(), serde_json::to_value(&records).unwrap());
+    assert!(json_close(&a, &b), "{a}\n{b}");
     assert_eq!(log.log_lines.iter().filter(|l| l.contains("refused") && l.contains("max_tilt_deg")).count(), refused);
     assert_eq!(log.frames as usize, records.iter().map(|r| r.frames).sum::<usize>());
     assert!(log.steps.iter().filter(|s| s.refused.is_some()).count() == refused);
@@ -214,7 +217,16 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     // replay: table, check, figure.
     let fig = dir.path().join("fig.png");
     let rj = dir.path().join("replay.json");
-    let out = usview().arg("replay").arg(&run).arg("--check").arg("--report").arg(&fig).arg("--json").arg(&rj).output().unwrap();
+    let out = usview()
+        .arg("replay")
+        .arg(&run)
+        .arg("--check")
+        .arg("--report")
+        .arg(&fig)
+        .arg("--json")
+        .arg(&rj)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "replay failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("overall") && stdout.contains("0 differ"), "{stdout}");
@@ -271,4 +283,44 @@ fn ctrl_c_finishes_the_log_and_the_summary() {
     let log = scan_run(&run, |_| Ok(())).unwrap();
     assert!(log.truncation.is_none(), "the file was finished: {:?}", log.truncation);
     assert!(log.log_lines.iter().any(|l| l.contains("interrupted")), "{:?}", log.log_lines);
+}
+
+/// Timing of the segmenter's forward pass in fp32 and bf16 on one thread (not a test: run with
+/// `USVIEW_SEG_WEIGHTS=runs/seg-n-256/best.safetensors cargo test --release --test acquire -- --ignored seg_forward --nocapture`).
+#[test]
+#[ignore]
+fn seg_forward_fp32_vs_bf16() {
+    let Ok(w) = std::env::var("USVIEW_SEG_WEIGHTS") else { return };
+    tch::set_num_threads(1);
+    let mut m = usview::seg::LoadedModel::load(Path::new(&w), tch::Device::Cpu).unwrap();
+    let s = m.config.imgsz as i64;
+    let x = tch::Tensor::rand([1, 3, s, s], (tch::Kind::Float, tch::Device::Cpu));
+    let time = |m: &usview::seg::LoadedModel, x: &tch::Tensor| {
+        for _ in 0..3 {
+            let _ = tch::no_grad(|| m.model.forward_t(x, false));
+        }
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            let _ = tch::no_grad(|| m.model.forward_t(x, false));
+        }
+        t.elapsed().as_secs_f64() * 100.0
+    };
+    let cl = |t: &tch::Tensor| t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2]);
+    let fp32 = time(&m, &x);
+    let fp32_cl_in = time(&m, &cl(&x));
+    m.vs.bfloat16();
+    let xb = x.to_kind(tch::Kind::BFloat16);
+    let bf16 = time(&m, &xb);
+    let bf16_cl_in = time(&m, &cl(&xb));
+    for (_, mut v) in m.vs.variables() {
+        if v.dim() == 4 {
+            let c = cl(&v);
+            tch::no_grad(|| v.set_data(&c));
+        }
+    }
+    let bf16_cl = time(&m, &cl(&xb));
+    println!(
+        "seg forward {s}x{s}, 1 thread: fp32 {fp32:.1} ms (channels-last input {fp32_cl_in:.1}), bf16 {bf16:.1} ms \
+         (channels-last input {bf16_cl_in:.1}, input and weights {bf16_cl:.1})"
+    );
 }

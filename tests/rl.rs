@@ -117,7 +117,8 @@ fn double_dqn_target_unit() {
     let q_target = Tensor::from_slice(&[7.0f32, 3.0, 9.0, 2.0, 8.0, 6.0]).view([2, 3]);
     let reward = Tensor::from_slice(&[0.5f32, 1.0]);
     let terminated = Tensor::from_slice(&[0.0f32, 1.0]);
-    let y: Vec<f32> = Vec::try_from(&double_dqn_target(&q_online, &q_target, &reward, &terminated, 0.5)).unwrap();
+    let gamma = Tensor::from_slice(&[0.5f32, 0.5]);
+    let y: Vec<f32> = Vec::try_from(&double_dqn_target(&q_online, &q_target, &reward, &terminated, &gamma)).unwrap();
     // row 0: online argmax = 1 -> target 3.0 (not the target's own max 9.0): 0.5 + 0.5 * 3
     // row 1: terminal: reward only
     assert_eq!(y, vec![2.0, 1.0]);

@@ -141,6 +141,9 @@ fn synthetic_image(shift: i64) -> (Tensor, Vec<GtInstance>, Tensor) {
 #[test]
 fn loss_decreases_on_a_tiny_model() {
     tch::manual_seed(0);
+    // One intra-op thread: on a small shared CPU, two libtorch threads competing with other
+    // processes make this loop ~50x slower (measured: 107 s vs 2.2 s for 24 steps).
+    tch::set_num_threads(1);
     let vs = nn::VarStore::new(Device::Cpu);
     let model = YoloSeg::new(&vs.root(), &SegModelConfig::n(2).with_imgsz(64));
     let mut images = Vec::new();
@@ -157,7 +160,7 @@ fn loss_decreases_on_a_tiny_model() {
     let targets = SegTargets { instances, overlap_masks: Tensor::stack(&maps, 0) };
     let loss_fn = SegLoss::new(&SegLossConfig::default());
     let mut opt = nn::AdamW::default().build(&vs, 2e-3).unwrap();
-    let steps = 24;
+    let steps = 40;
     let mut history = Vec::with_capacity(steps);
     let start = std::time::Instant::now();
     for _ in 0..steps {
@@ -167,8 +170,8 @@ fn loss_decreases_on_a_tiny_model() {
         history.push(parts.total.double_value(&[]));
     }
     eprintln!("{steps} steps in {:.1} s, losses {history:.1?}", start.elapsed().as_secs_f64());
-    let first = history[..4].iter().sum::<f64>() / 4.0;
-    let last = history[steps - 4..].iter().sum::<f64>() / 4.0;
+    let first = history[..5].iter().sum::<f64>() / 5.0;
+    let last = history[steps - 5..].iter().sum::<f64>() / 5.0;
     assert!(history.iter().all(|l| l.is_finite()));
-    assert!(last < 0.5 * first, "mean loss of the last 4 steps {last:.2} is not below half the first 4 {first:.2}");
+    assert!(last < 0.4 * first, "mean loss of the last 5 steps {last:.2} is not below 0.4 x the first 5 {first:.2}");
 }

@@ -164,7 +164,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
     }
 
     /// Finish the run log (writes what is queued, closes the file).
-    pub fn finish_log(&mut self) -> Result<Option<crate::logs::WriteSummary>> {
+    pub fn finish_log(&mut self) -> Result<Option<super::logger::LogStats>> {
         match self.logger.take() {
             Some(l) => Ok(Some(l.finish()?)),
             None => Ok(None),
@@ -256,11 +256,8 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             timing: view.times,
         };
         let geometry = view.frame.geometry;
-        let scene = if step == 0 {
-            spec.scene.clone()
-        } else {
-            Some(super::scene::frame_scene(&geometry, stamp.log_time_ns))
-        };
+        let scene =
+            if step == 0 { spec.scene.clone() } else { Some(super::scene::frame_scene(&geometry, stamp.log_time_ns)) };
         let item = FrameLog {
             stamp,
             geometry,
@@ -374,7 +371,10 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             render_seed: spec.render_seed,
         };
         if let Some(l) = &self.logger {
-            l.send(LogItem::Episode(Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns()), Box::new(rec.clone())))?;
+            l.send(LogItem::Episode(
+                Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns()),
+                Box::new(rec.clone()),
+            ))?;
         }
         Ok(Some(rec))
     }

@@ -54,7 +54,17 @@ pub enum LogItem {
 /// The writer thread and the sending end of its channel.
 pub struct RunLogger {
     tx: Option<SyncSender<LogItem>>,
-    handle: Option<JoinHandle<Result<WriteSummary>>>,
+    handle: Option<JoinHandle<Result<LogStats>>>,
+}
+
+/// What the writer thread did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LogStats {
+    pub write: WriteSummary,
+    /// Loop frames written.
+    pub frames: u64,
+    /// Time the thread spent outlining, encoding, compressing and writing frames (s).
+    pub frame_secs: f64,
 }
 
 fn write_frame(w: &mut LogWriter, f: &FrameLog) -> Result<()> {
@@ -98,10 +108,16 @@ impl RunLogger {
         let (tx, rx) = sync_channel::<LogItem>(CHANNEL_FRAMES);
         let handle = std::thread::Builder::new()
             .name("usview-log".into())
-            .spawn(move || -> Result<WriteSummary> {
+            .spawn(move || -> Result<LogStats> {
+                let (mut frames, mut frame_secs) = (0u64, 0.0f64);
                 for item in rx {
                     match item {
-                        LogItem::Frame(f) => write_frame(&mut writer, &f)?,
+                        LogItem::Frame(f) => {
+                            let t = std::time::Instant::now();
+                            write_frame(&mut writer, &f)?;
+                            frames += 1;
+                            frame_secs += t.elapsed().as_secs_f64();
+                        }
                         LogItem::Episode(st, rec) => {
                             writer.write_json(topics::EPISODE, st, &*rec)?;
                             writer.flush()?;
@@ -116,7 +132,7 @@ impl RunLogger {
                         LogItem::Flush => writer.flush()?,
                     }
                 }
-                Ok(writer.finish()?)
+                Ok(LogStats { write: writer.finish()?, frames, frame_secs })
             })
             .context("starting the log writer thread")?;
         Ok(Self { tx: Some(tx), handle: Some(handle) })
@@ -130,7 +146,7 @@ impl RunLogger {
     }
 
     /// Close the channel, let the thread write what is queued and finish the file.
-    pub fn finish(mut self) -> Result<WriteSummary> {
+    pub fn finish(mut self) -> Result<LogStats> {
         self.tx.take();
         let handle = self.handle.take().ok_or_else(|| anyhow!("the run log is already finished"))?;
         handle.join().map_err(|_| anyhow!("the log writer thread panicked"))?

@@ -16,11 +16,9 @@ mod source;
 mod summary;
 
 pub use closed_loop::{ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals};
-pub use logger::{FrameLog, LogItem, RunLogger};
+pub use logger::{FrameLog, LogItem, LogStats, RunLogger, CLASS_KEY};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
-pub use records::{
-    visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason,
-};
+pub use records::{visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
 pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
 pub use seg_perception::{find_default_seg_weights, SegPerception, DEFAULT_SEG_WEIGHTS};
 pub use source::{to_class_map, Frame, ImageSource, RenderSource};

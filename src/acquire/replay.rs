@@ -359,4 +359,3 @@ pub fn check_settings(log: &RunLog, agent: &AgentConfig) -> Result<(LoopSettings
     }
     Ok((logged_settings(log)?, false))
 }
-

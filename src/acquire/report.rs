@@ -110,8 +110,8 @@ fn segmented(frame: &RunFrame) -> RgbImage {
             let k = rgb(c);
             let p = img.get_pixel_mut(x as u32, y as u32);
             let a = if edge { 1.0 } else { 0.4 };
-            for ch in 0..3 {
-                p.0[ch] = ((1.0 - a) * p.0[ch] as f32 + a * k[ch]).round() as u8;
+            for (ch, kc) in p.0.iter_mut().zip(k) {
+                *ch = ((1.0 - a) * *ch as f32 + a * kc).round() as u8;
             }
         }
     }
@@ -123,7 +123,11 @@ fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
 }
 
 /// Render a plotters drawing of `w x h` into an image.
-fn plot(w: u32, h: u32, draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<()>) -> Result<RgbImage> {
+fn plot(
+    w: u32,
+    h: u32,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<()>,
+) -> Result<RgbImage> {
     init_font();
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {

@@ -65,7 +65,13 @@ fn sector_fan(geom: &SectorGeometry, color: Color) -> TriangleListPrimitive {
     for w in arc.windows(2) {
         points.extend([Point3 { x: 0.0, y: 0.0, z: 0.0 }, w[0], w[1]]);
     }
-    TriangleListPrimitive { pose: Some(identity_pose()), points, color: Some(color), colors: Vec::new(), indices: Vec::new() }
+    TriangleListPrimitive {
+        pose: Some(identity_pose()),
+        points,
+        color: Some(color),
+        colors: Vec::new(),
+        indices: Vec::new(),
+    }
 }
 
 /// The probe body and its image sector, in the `probe` frame.

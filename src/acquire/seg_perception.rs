@@ -54,7 +54,12 @@ impl Perception for SegPerception {
         let instances = s
             .instances
             .into_iter()
-            .map(|i| PerceivedInstance { class_id: i.class_id, score: i.score, box_xyxy_px: i.box_xyxy_px, mask: i.mask })
+            .map(|i| PerceivedInstance {
+                class_id: i.class_id,
+                score: i.score,
+                box_xyxy_px: i.box_xyxy_px,
+                mask: i.mask,
+            })
             .collect();
         Ok(Percept { class_map: s.class_map, instances })
     }

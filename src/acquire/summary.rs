@@ -140,9 +140,12 @@ impl AcquireSummary {
         if let Some(t) = &self.frame_ms {
             let _ = write!(
                 s,
-                "\n  per frame: robot {:.2} ms, image {:.2} ms, perception {:.2} ms, policy {:.2} ms, log hand-off {:.2} ms",
-                t.robot_ms, t.image_ms, t.perception_ms, t.policy_ms, t.log_ms
+                "\n  per frame: robot {:.2} ms, image {:.2} ms, perception {:.2} ms, policy {:.2} ms",
+                t.robot_ms, t.image_ms, t.perception_ms, t.policy_ms
             );
+            if t.log_ms > 0.0 {
+                let _ = write!(s, ", log hand-off {:.2} ms", t.log_ms);
+            }
         }
         s
     }

@@ -308,8 +308,14 @@ pub fn run(a: Args) -> Result<()> {
     let frame_ms = (totals.frames > 0).then(|| totals.stages.scaled(1.0 / totals.frames as f64));
     let summary = AcquireSummary::of(&records, frame_ms);
     println!("{}", summary.table());
-    if let Some(w) = write {
-        println!("acquire: run log {} ({} messages, {} frames)", out.display(), w.messages, totals.frames);
+    if let Some(w) = &write {
+        println!(
+            "acquire: run log {} ({} messages, {} frames; the writer thread took {:.2} ms per frame beside the loop)",
+            out.display(),
+            w.write.messages,
+            totals.frames,
+            1e3 * w.frame_secs / w.frames.max(1) as f64
+        );
     }
     if let Some(j) = &a.json {
         let mut v = serde_json::to_value(&summary)?;
@@ -320,6 +326,7 @@ pub fn run(a: Args) -> Result<()> {
                     "weights": a.weights, "perception": detail, "anatomy": anatomy, "init": a.init.name(),
                     "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
                     "out": out, "interrupted": interrupted,
+                    "log_writer_ms_per_frame": write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64),
                 }),
             );
             m.insert("episode_results".into(), serde_json::to_value(&records)?);

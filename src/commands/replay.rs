@@ -75,7 +75,11 @@ fn describe(log: &RunLog) -> String {
 }
 
 fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
-    let weights = a.weights.clone().or_else(|| probe.weights()).context("the run did not log its agent weights: pass --weights")?;
+    let weights = a
+        .weights
+        .clone()
+        .or_else(|| probe.weights())
+        .context("the run did not log its agent weights: pass --weights")?;
     let (agent, agent_cfg) = rl::load_agent(&weights)?;
     let (settings, same) = check_settings(probe, &agent_cfg)?;
     if !same {
@@ -142,7 +146,11 @@ fn run_report(a: &Args, log: &RunLog, out: &Path) -> Result<()> {
     for &e in &episodes {
         let steps = log.episode_steps(e);
         let Some(last) = steps.last().map(|s| s.step) else {
-            bail!("{}: episode {e} has no frames (the run has episodes 0..{})", log.path, log.steps.last().map(|s| s.episode + 1).unwrap_or(0));
+            bail!(
+                "{}: episode {e} has no frames (the run has episodes 0..{})",
+                log.path,
+                log.steps.last().map(|s| s.episode + 1).unwrap_or(0)
+            );
         };
         let chosen = match &fixed {
             Some(v) => v.iter().copied().filter(|&s| s <= last).collect(),

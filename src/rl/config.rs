@@ -33,8 +33,14 @@ impl Default for QNetConfig {
 pub struct DqnConfig {
     /// Discount factor.
     pub gamma: f64,
+    /// n-step returns: transitions carry `sum_k gamma^k r_k` over up to `n_step` steps and
+    /// bootstrap with `gamma^m` (m <= n, shorter at episode ends). 1 = one-step Double DQN.
+    pub n_step: usize,
     /// Adam learning rate.
     pub lr: f64,
+    /// When set, the learning rate decays linearly from `lr` to `lr_end` over `train.total_steps`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lr_end: Option<f64>,
     /// Adam epsilon.
     pub adam_eps: f64,
     /// Minibatch size.
@@ -65,7 +71,9 @@ impl Default for DqnConfig {
     fn default() -> Self {
         Self {
             gamma: 0.95,
+            n_step: 1,
             lr: 5e-4,
+            lr_end: None,
             adam_eps: 1e-8,
             batch_size: 128,
             replay_capacity: 200_000,
@@ -191,6 +199,9 @@ impl RlConfig {
         if !(d.gamma > 0.0 && d.gamma < 1.0) {
             bail!("dqn.gamma must be in (0, 1), got {}", d.gamma);
         }
+        if !(1..=20).contains(&d.n_step) {
+            bail!("dqn.n_step must be in 1..=20, got {}", d.n_step);
+        }
         for (k, v) in [
             ("lr", d.lr),
             ("adam_eps", d.adam_eps),
@@ -199,6 +210,11 @@ impl RlConfig {
         ] {
             if !(v.is_finite() && v > 0.0) {
                 bail!("dqn.{k} must be finite and > 0, got {v}");
+            }
+        }
+        if let Some(e) = d.lr_end {
+            if !(e.is_finite() && e >= 0.0) {
+                bail!("dqn.lr_end must be finite and >= 0, got {e}");
             }
         }
         if d.batch_size == 0 || d.replay_capacity < d.batch_size {

@@ -11,20 +11,34 @@ use tch::{nn::Module, Kind, Reduction, Tensor};
 
 /// Double-DQN target `y = r + gamma (1 - terminated) Q_target(s', argmax_a Q_online(s', a))`.
 ///
+/// `gamma` is per transition: `gamma^m` for an m-step transition whose `r` is the discounted
+/// sum of its m rewards (`gamma` itself for one-step transitions).
+///
 /// # Shapes
-/// `q_next_online, q_next_target: [batch, actions]`, `reward, terminated: [batch]` (f32,
+/// `q_next_online, q_next_target: [batch, actions]`, `reward, terminated, gamma: [batch]` (f32,
 /// `terminated` 1 or 0) -> `[batch]`. Truncated transitions have `terminated = 0`: they bootstrap.
 pub fn double_dqn_target(
     q_next_online: &Tensor,
     q_next_target: &Tensor,
     reward: &Tensor,
     terminated: &Tensor,
-    gamma: f64,
+    gamma: &Tensor,
 ) -> Tensor {
     let a_star = q_next_online.argmax(-1, true); // [batch, 1]
     let q_eval = q_next_target.gather(1, &a_star, false).squeeze_dim(1); // [batch]
     let not_done = terminated.ones_like() - terminated;
     reward + not_done * q_eval * gamma
+}
+
+/// The m-step return `sum_{k<m} gamma^k r_k` of `rewards` and its bootstrap discount `gamma^m`.
+pub fn n_step_return(rewards: &[f64], gamma: f64) -> (f64, f64) {
+    let mut ret = 0.0;
+    let mut g = 1.0;
+    for r in rewards {
+        ret += g * r;
+        g *= gamma;
+    }
+    (ret, g)
 }
 
 /// Huber TD loss, mean over the batch: `0.5 x^2` for `|x| <= delta`, else `delta (|x| - 0.5 delta)`.
@@ -188,10 +202,11 @@ impl DqnLearner {
         let action = Tensor::from_slice(&batch.action).view([b, 1]);
         let reward = Tensor::from_slice(&batch.reward);
         let terminated = Tensor::from_slice(&batch.terminated);
+        let discount = Tensor::from_slice(&batch.discount);
         let target = tch::no_grad(|| {
             let q_next_online = self.online.net.forward(&next_obs);
             let q_next_target = self.target.net.forward(&next_obs);
-            double_dqn_target(&q_next_online, &q_next_target, &reward, &terminated, self.cfg.gamma)
+            double_dqn_target(&q_next_online, &q_next_target, &reward, &terminated, &discount)
         });
         let q = self.online.net.forward(&obs); // [b, 7]
         let q_taken = q.gather(1, &action, false).squeeze_dim(1); // [b]
@@ -243,14 +258,22 @@ mod tests {
         let q_online = Tensor::from_slice(&[0.1f32, 0.5, 0.9, 3.0, 1.0, 2.0]).view([2, 3]);
         let q_target = Tensor::from_slice(&[10.0f32, 20.0, 1.0, 4.0, 100.0, 5.0]).view([2, 3]);
         let reward = Tensor::from_slice(&[1.0f32, -0.5]);
-        let y = double_dqn_target(&q_online, &q_target, &reward, &Tensor::from_slice(&[0.0f32, 0.0]), 0.9);
+        let g = Tensor::from_slice(&[0.9f32, 0.9]);
+        let y = double_dqn_target(&q_online, &q_target, &reward, &Tensor::from_slice(&[0.0f32, 0.0]), &g);
         let y: Vec<f32> = Vec::try_from(&y).unwrap();
         assert!((y[0] - (1.0 + 0.9 * 1.0)).abs() < 1e-6, "{y:?}");
         assert!((y[1] - (-0.5 + 0.9 * 4.0)).abs() < 1e-6, "{y:?}");
         // terminal transitions do not bootstrap
-        let y = double_dqn_target(&q_online, &q_target, &reward, &Tensor::from_slice(&[1.0f32, 0.0]), 0.9);
+        let y = double_dqn_target(&q_online, &q_target, &reward, &Tensor::from_slice(&[1.0f32, 0.0]), &g);
         let y: Vec<f32> = Vec::try_from(&y).unwrap();
         assert!((y[0] - 1.0).abs() < 1e-6 && (y[1] - 3.1).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn n_step_return_discounts() {
+        let (r, g) = n_step_return(&[1.0, 2.0, 4.0], 0.5);
+        assert_eq!((r, g), (1.0 + 1.0 + 1.0, 0.125));
+        assert_eq!(n_step_return(&[], 0.9), (0.0, 1.0));
     }
 
     #[test]

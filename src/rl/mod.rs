@@ -19,7 +19,9 @@ mod trainer;
 
 pub use agent::{config_path_of, load_agent, resolve_weights, save_agent, AgentConfig, TrainedInfo, AGENT_FORMAT};
 pub use config::{DqnConfig, QNetConfig, RlConfig, TrainConfig};
-pub use dqn::{clip_grad_norm, double_dqn_target, td_loss, Adam, DqnLearner, UpdateStats};
+pub use dqn::{
+    clip_grad_norm, double_dqn_target, n_step_return, polyak_update, td_loss, Adam, DqnLearner, UpdateStats,
+};
 pub use eval::{
     run_episode, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary, Policy, RandomPolicy,
     Stats,

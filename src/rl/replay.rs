@@ -1,6 +1,7 @@
 //! Uniform experience replay: a ring buffer of transitions `(obs, action, reward, next_obs,
-//! terminated)` stored as flat arrays, sampled into reusable minibatch buffers. Truncated
-//! transitions are stored as non-terminal, so their value is bootstrapped.
+//! terminated, discount)` stored as flat arrays, sampled into reusable minibatch buffers.
+//! Truncated transitions are stored as non-terminal, so their value is bootstrapped; `discount`
+//! is `gamma^m` of an m-step transition.
 
 use crate::util::Rng;
 use anyhow::{bail, Context, Result};
@@ -18,6 +19,7 @@ pub struct ReplayBuffer {
     action: Vec<i64>,
     reward: Vec<f32>,
     terminated: Vec<f32>,
+    discount: Vec<f32>,
     /// Next slot to write.
     pos: usize,
     len: usize,
@@ -33,6 +35,8 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     /// 1 for terminal transitions (no bootstrap), else 0.
     pub terminated: Vec<f32>,
+    /// Bootstrap discount `gamma^m`.
+    pub discount: Vec<f32>,
 }
 
 impl ReplayBuffer {
@@ -45,6 +49,7 @@ impl ReplayBuffer {
             action: vec![0; capacity],
             reward: vec![0.0; capacity],
             terminated: vec![0.0; capacity],
+            discount: vec![0.0; capacity],
             pos: 0,
             len: 0,
         }
@@ -61,7 +66,7 @@ impl ReplayBuffer {
     }
 
     /// Store one transition, overwriting the oldest when full.
-    pub fn push(&mut self, obs: &[f32], action: usize, reward: f32, next_obs: &[f32], terminated: bool) {
+    pub fn push(&mut self, obs: &[f32], action: usize, reward: f32, next_obs: &[f32], terminated: bool, discount: f32) {
         let d = self.obs_dim;
         let i = self.pos;
         self.obs[i * d..(i + 1) * d].copy_from_slice(obs);
@@ -69,6 +74,7 @@ impl ReplayBuffer {
         self.action[i] = action as i64;
         self.reward[i] = reward;
         self.terminated[i] = if terminated { 1.0 } else { 0.0 };
+        self.discount[i] = discount;
         self.pos = (self.pos + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -82,6 +88,7 @@ impl ReplayBuffer {
         batch.action.resize(size, 0);
         batch.reward.resize(size, 0.0);
         batch.terminated.resize(size, 0.0);
+        batch.discount.resize(size, 0.0);
         for k in 0..size {
             let i = rng.random_range(0..self.len.max(1));
             batch.obs[k * d..(k + 1) * d].copy_from_slice(&self.obs[i * d..(i + 1) * d]);
@@ -89,6 +96,7 @@ impl ReplayBuffer {
             batch.action[k] = self.action[i];
             batch.reward[k] = self.reward[i];
             batch.terminated[k] = self.terminated[i];
+            batch.discount[k] = self.discount[i];
         }
     }
 
@@ -103,6 +111,7 @@ impl ReplayBuffer {
             ("action".to_string(), Tensor::from_slice(&self.action[..self.len])),
             ("reward".to_string(), t(&self.reward[..self.len], &[n])),
             ("terminated".to_string(), t(&self.terminated[..self.len], &[n])),
+            ("discount".to_string(), t(&self.discount[..self.len], &[n])),
             ("pos".to_string(), Tensor::from_slice(&[self.pos as i64])),
         ];
         super::qnet::save_tensors(&tensors, path)
@@ -132,9 +141,9 @@ impl ReplayBuffer {
         let f32s = |t: Tensor| Vec::<f32>::try_from(&t.to_kind(Kind::Float).flatten(0, -1)).context("replay tensor");
         let (o, no) = (f32s(obs)?, f32s(get("next_obs")?)?);
         let a = Vec::<i64>::try_from(&get("action")?.to_kind(Kind::Int64)).context("replay actions")?;
-        let (r, term) = (f32s(get("reward")?)?, f32s(get("terminated")?)?);
+        let (r, term, disc) = (f32s(get("reward")?)?, f32s(get("terminated")?)?, f32s(get("discount")?)?);
         let pos = Vec::<i64>::try_from(&get("pos")?.to_kind(Kind::Int64)).context("replay pos")?;
-        if no.len() != o.len() || a.len() != n || r.len() != n || term.len() != n {
+        if no.len() != o.len() || a.len() != n || r.len() != n || term.len() != n || disc.len() != n {
             bail!("{}: replay tensors disagree in length", path.display());
         }
         self.obs[..o.len()].copy_from_slice(&o);
@@ -142,6 +151,7 @@ impl ReplayBuffer {
         self.action[..n].copy_from_slice(&a);
         self.reward[..n].copy_from_slice(&r);
         self.terminated[..n].copy_from_slice(&term);
+        self.discount[..n].copy_from_slice(&disc);
         self.len = n;
         self.pos = pos.first().map(|&p| p.max(0) as usize % self.capacity).unwrap_or(n % self.capacity);
         Ok(())
@@ -156,7 +166,7 @@ mod tests {
         let mut rb = ReplayBuffer::new(3, 2);
         for k in 0..5 {
             let x = k as f32;
-            rb.push(&[x, x], k, x, &[x + 1.0, x + 1.0], k == 4);
+            rb.push(&[x, x], k, x, &[x + 1.0, x + 1.0], k == 4, 0.5);
         }
         assert_eq!(rb.len(), 3);
         let mut b = Batch::default();
@@ -169,6 +179,7 @@ mod tests {
             assert_eq!(b.next_obs[2 * k], r + 1.0);
             assert_eq!(b.action[k], r as i64);
             assert_eq!(b.terminated[k], if r == 4.0 { 1.0 } else { 0.0 });
+            assert_eq!(b.discount[k], 0.5);
         }
     }
 }

@@ -12,7 +12,7 @@
 
 use super::agent::{save_agent, AgentConfig, TrainedInfo};
 use super::config::RlConfig;
-use super::dqn::DqnLearner;
+use super::dqn::{n_step_return, DqnLearner};
 use super::eval::{DqnPolicy, EvalSet, EvalSummary};
 use super::explore::EpsilonSchedule;
 use super::obs::{obs_dim, ObsBuilder};
@@ -30,6 +30,7 @@ use anyhow::{bail, Context, Result};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -121,6 +122,14 @@ pub struct TrainSummary {
     pub resumed_from: Option<usize>,
 }
 
+/// A transition waiting for its n-step return.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Pending {
+    obs: Vec<f32>,
+    action: u8,
+    reward: f64,
+}
+
 /// One environment's episode in progress, as saved in a checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct EnvSnapshot {
@@ -134,6 +143,7 @@ struct EnvSnapshot {
     obs: ObsBuilder,
     episode_return: f64,
     env_episode: usize,
+    pending: Vec<Pending>,
 }
 
 /// Everything of a run that is not in a tensor file.
@@ -205,6 +215,7 @@ struct Run<'a> {
     obs: Vec<ObsBuilder>,
     ep_return: Vec<f64>,
     env_episode: Vec<usize>,
+    pending: Vec<VecDeque<Pending>>,
     learner: DqnLearner,
     replay: ReplayBuffer,
     rng: Rng,
@@ -275,6 +286,7 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
 
     let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
     let (mut ep_return, mut env_episode) = (vec![0.0; n], vec![0usize; n]);
+    let mut pending: Vec<VecDeque<Pending>> = vec![VecDeque::new(); n];
     let (mut step, mut episodes, mut loss_sum, mut loss_n) = (0, 0, 0.0, 0);
     let (mut best, mut curve) = (None, Curve::default());
     let resumed_from = resume_state.as_ref().map(|(_, st)| st.step);
@@ -292,6 +304,7 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
             obs[i] = snap.obs.clone();
             ep_return[i] = snap.episode_return;
             env_episode[i] = snap.env_episode;
+            pending[i] = snap.pending.iter().cloned().collect();
         }
         (step, episodes, loss_sum, loss_n, best, curve) =
             (st.step, st.episodes, st.loss_sum, st.loss_n, st.best, st.curve);
@@ -314,6 +327,7 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
         obs,
         ep_return,
         env_episode,
+        pending,
         learner,
         replay,
         rng,
@@ -415,7 +429,8 @@ impl Run<'_> {
                 let o = &obs_buf[i * dim..(i + 1) * dim];
                 self.obs[i].push(actions[i], r.next_state);
                 self.obs[i].write(&mut next_buf);
-                self.replay.push(o, actions[i].0 as usize, r.reward as f32, &next_buf, r.terminated);
+                self.pending[i].push_back(Pending { obs: o.to_vec(), action: actions[i].0, reward: r.reward });
+                self.flush_pending(i, &next_buf, r.terminated, r.done());
                 self.ep_return[i] += r.reward;
                 if global % cfg.train.log_step_every == 0 {
                     let rec = StepRecord {
@@ -462,6 +477,10 @@ impl Run<'_> {
             }
             let before = self.step;
             self.step += n;
+            if let Some(lr_end) = cfg.dqn.lr_end {
+                let f = (self.step as f64 / cfg.train.total_steps.max(1) as f64).min(1.0);
+                self.learner.adam.lr = cfg.dqn.lr + (lr_end - cfg.dqn.lr) * f;
+            }
             if self.replay.len() >= cfg.dqn.learning_starts.max(cfg.dqn.batch_size) {
                 for _ in 0..cfg.dqn.updates_per_step {
                     self.replay.sample_into(cfg.dqn.batch_size, &mut self.rng, &mut batch);
@@ -511,6 +530,20 @@ impl Run<'_> {
         }
         pb.finish_and_clear();
         Ok(false)
+    }
+
+    /// Move finished n-step transitions of environment `i` into the replay: the oldest one when
+    /// `n_step` are pending, all of them (with shorter returns) when the episode ended.
+    fn flush_pending(&mut self, i: usize, next_obs: &[f32], terminated: bool, episode_ended: bool) {
+        let (n, gamma) = (self.cfg.dqn.n_step, self.cfg.dqn.gamma);
+        let q = &mut self.pending[i];
+        while q.len() >= n || (episode_ended && !q.is_empty()) {
+            let rewards: Vec<f64> = q.iter().map(|p| p.reward).collect();
+            let (ret, discount) = n_step_return(&rewards, gamma);
+            if let Some(p) = q.pop_front() {
+                self.replay.push(&p.obs, p.action as usize, ret as f32, next_obs, terminated, discount as f32);
+            }
+        }
     }
 
     /// Greedy policy on the validation episodes; keeps the best weights.
@@ -584,6 +617,7 @@ impl Run<'_> {
                 obs: self.obs[i].clone(),
                 episode_return: self.ep_return[i],
                 env_episode: self.env_episode[i],
+                pending: self.pending[i].iter().cloned().collect(),
             })
             .collect();
         let st = CheckpointState {

@@ -89,6 +89,9 @@ impl NodeGeometry {
 /// What the cached geometry depends on: feature size, dtype, device.
 type GeometryKey = ((i64, i64), Kind, Device);
 
+/// Geometries kept per module (train and validation sizes, fp32 and bf16, inspection).
+const GEOMETRY_CACHE_SIZE: usize = 8;
+
 /// The factorised local relation scorer `s_pq = w_b^T LeakyReLU(W_a xi_pq)`.
 #[derive(Debug)]
 pub struct RelationScorer {
@@ -163,7 +166,8 @@ pub struct Srg {
     w_o: nn::Linear,
     fuse: nn::Conv2D,
     res: nn::Conv2D,
-    geometry: Mutex<Option<(GeometryKey, NodeGeometry)>>,
+    /// Node geometry of the last few (size, dtype, device) seen, most recent last.
+    geometry: Mutex<Vec<(GeometryKey, NodeGeometry)>>,
 }
 
 fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
@@ -210,7 +214,7 @@ impl Srg {
             w_o: linear_no_bias(p / "w_o", c, c),
             fuse: nn::conv2d(p / "fuse", 2 * c, c, 1, fuse_cfg),
             res,
-            geometry: Mutex::new(None),
+            geometry: Mutex::new(Vec::new()),
         }
     }
 
@@ -231,10 +235,8 @@ impl Srg {
     fn node_geometry(&self, feat_hw: (i64, i64), kind: Kind, device: Device) -> NodeGeometry {
         let key = (feat_hw, kind, device);
         let mut cache = self.geometry.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        if let Some((k, g)) = cache.as_ref() {
-            if *k == key {
-                return g.shallow_clone();
-            }
+        if let Some((_, g)) = cache.iter().find(|(k, _)| *k == key) {
+            return g.shallow_clone();
         }
         let nodes = lattice_hw(feat_hw, self.cfg.nodes_hw);
         let polar = node_polar(&self.cfg.sector, feat_hw, nodes, self.stride);
@@ -257,7 +259,10 @@ impl Srg {
             slope: to(Tensor::from_slice(&[LEAKY_SLOPE])),
         };
         let out = g.shallow_clone();
-        *cache = Some((key, g));
+        if cache.len() >= GEOMETRY_CACHE_SIZE {
+            cache.remove(0);
+        }
+        cache.push((key, g));
         out
     }
 

@@ -444,6 +444,19 @@ pub fn train(
     let parameters = count_parameters(&vs);
     let ropt = ResolvedOptimizer::new(cfg, train_ds.len());
     let mut opt = SegOptimizer::new(&vs.variables(), ropt.kind, ropt.lr0, ropt.momentum, ropt.weight_decay);
+    let [n_bias, n_weight, n_bn] = opt.group_sizes();
+    eprintln!(
+        "train-seg: {:?} lr {} momentum {} ({} iterations of batch {}, accumulate {}, warmup {} iterations); \
+         parameter groups: {n_weight} weights (decay {}), {n_bn} batch-norm weights, {n_bias} biases (no decay)",
+        ropt.kind,
+        ropt.lr0,
+        ropt.momentum,
+        ropt.batches_per_epoch * epochs,
+        cfg.train.batch,
+        ropt.accumulate,
+        ropt.warmup_iters,
+        ropt.weight_decay
+    );
     let mut ema = ModelEma::new(&vs, &cfg.model, cfg.train.ema_decay, cfg.train.ema_tau)?;
     let loss_fn = SegLoss::new(&cfg.loss);
 

@@ -191,7 +191,8 @@ mod tests {
 
     /// Matmul FLOPs (`torch.utils.flop_counter.FlopCounterMode`) and bytes saved for backward
     /// (`torch.autograd.graph.saved_tensors_hooks`, unique storages, without parameters and the
-    /// input) of a PyTorch 2.13 fp32 mirror of the forward (same ops), heads 4, nodes 16, table 31.
+    /// input) of a PyTorch 2.13 fp32 mirror of the forward (same ops), heads 4, nodes 16, table 31:
+    /// `tests/data/measure_srg_cost.py`.
     #[test]
     fn flops_and_saved_bytes_match_pytorch_measurements() {
         use GlobalEncoding::{Off, On};
@@ -200,17 +201,30 @@ mod tests {
         let measured = [
             // (C, side, global, local, batch, matmul FLOPs, saved bytes)
             (64, 32, On, Full, 1, 48_300_032, 18_745_348), (64, 32, On, Full, 3, 128_122_880, 54_138_884),
-            (64, 32, On, Identity, 1, 25_231_360, 591_872), (64, 32, Off, Full, 3, 127_926_272, 54_132_740),
-            (64, 32, Off, Identity, 1, 25_165_824, 589_824), (128, 16, On, Full, 1, 125_960_192, 36_177_924),
-            (128, 16, Off, Full, 3, 343_932_928, 106_430_468), (256, 8, On, Full, 1, 89_194_496, 4_932_100),
-            (256, 8, Off, Full, 3, 263_192_576, 14_663_684), (256, 8, Off, Identity, 3, 226_492_416, 1_769_472),
-            (16, 12, On, Full, 3, 5_889_024, 4_841_860), (16, 12, Off, Identity, 3, 1_990_656, 248_832),
+            (64, 32, On, Identity, 1, 25_231_360, 591_872), (64, 32, On, Identity, 3, 75_694_080, 1_775_616),
+            (64, 32, Off, Full, 1, 48_234_496, 18_743_300), (64, 32, Off, Full, 3, 127_926_272, 54_132_740),
+            (64, 32, Off, Identity, 1, 25_165_824, 589_824), (64, 32, Off, Identity, 3, 75_497_472, 1_769_472),
+            (128, 16, On, Full, 1, 125_960_192, 36_177_924), (128, 16, On, Full, 3, 344_326_144, 106_436_612),
+            (128, 16, On, Identity, 1, 75_628_544, 1_181_696), (128, 16, On, Identity, 3, 226_885_632, 3_545_088),
+            (128, 16, Off, Full, 1, 125_829_120, 36_044_804), (128, 16, Off, Full, 3, 343_932_928, 106_430_468),
+            (128, 16, Off, Identity, 1, 75_497_472, 1_048_576), (128, 16, Off, Identity, 3, 226_492_416, 3_538_944),
+            (256, 8, On, Full, 1, 89_194_496, 4_932_100), (256, 8, On, Full, 3, 263_389_184, 14_665_220),
+            (256, 8, On, Identity, 1, 75_563_008, 590_336), (256, 8, On, Identity, 3, 226_689_024, 1_771_008),
+            (256, 8, Off, Full, 1, 89_128_960, 4_866_052), (256, 8, Off, Full, 3, 263_192_576, 14_663_684),
+            (256, 8, Off, Identity, 1, 75_497_472, 524_288), (256, 8, Off, Identity, 3, 226_492_416, 1_769_472),
+            (16, 12, On, Full, 1, 2_405_376, 1_835_140), (16, 12, On, Full, 3, 5_889_024, 4_841_860),
+            (16, 12, On, Identity, 1, 672_768, 84_096), (16, 12, On, Identity, 3, 2_018_304, 252_288),
+            (16, 12, Off, Full, 1, 2_396_160, 1_824_772), (16, 12, Off, Full, 3, 5_861_376, 4_838_404),
+            (16, 12, Off, Identity, 1, 663_552, 73_728), (16, 12, Off, Identity, 3, 1_990_656, 248_832),
         ];
         for (c, side, global, local, batch, flops, saved) in measured {
             let k = srg_cost(&SrgConfig::with_switches(global, local), c, (side, side));
             let what = format!("C {c} side {side} {global:?} {local:?} B {batch}");
             assert_eq!(k.matmul_flops(batch), flops, "{what}");
-            assert_eq!(k.saved_bytes(batch, 4), saved, "{what}");
+            // matmul folds G (B, N, C) without a copy only for B = 1 on a native lattice
+            let no_copy = global == Off && batch == 1 && side <= 16;
+            let fold_copy = if no_copy { 4 * k.nodes * c } else { 0 };
+            assert_eq!(k.saved_bytes(batch, 4) - fold_copy, saved, "{what}");
         }
     }
 

@@ -82,7 +82,8 @@ fn bf16_follows_fp32() {
     vs.bfloat16();
     let y16 = tch::no_grad(|| m.forward_t(&x.to_kind(Kind::BFloat16), false)).to_kind(Kind::Float);
     let err = rel_err(&y16, &y32);
-    assert!(err < 3e-2, "bf16 vs fp32 relative error {err}");
+    eprintln!("bf16 vs fp32: relative error {err:.2e}");
+    assert!(err < 2e-2, "bf16 vs fp32 relative error {err}");
 }
 
 #[test]
@@ -160,7 +161,8 @@ fn untrained_module_is_close_to_identity() {
     let x = Tensor::randn([2, 64, 32, 32], (Kind::Float, Device::Cpu));
     let y = tch::no_grad(|| m.forward_t(&x, false));
     let err = rel_err(&y, &x);
-    assert!(err < 0.2, "untrained SRG moves the features by {err}");
+    eprintln!("untrained SRG: relative change {err:.3}");
+    assert!(err < 0.05, "untrained SRG moves the features by {err}");
 }
 
 #[test]
@@ -265,6 +267,7 @@ fn print_cost_table() {
             mib(total[4]),
             mib(total[5])
         );
+        println!("plain YOLO11{scale:?}-seg (nc 7) parameters: {}", count_parameters(&vs));
     }
 }
 
