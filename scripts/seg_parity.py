@@ -95,10 +95,13 @@ def load_usview_into(yolo, path):
 
 
 def extra_args(pairs):
-    """`key=value` overrides for Ultralytics (numbers parsed, the rest strings)."""
+    """`key=value` overrides for Ultralytics (booleans and numbers parsed, the rest strings)."""
     out = {}
     for kv in pairs:
         k, v = kv.split("=", 1)
+        if v in ("True", "False"):
+            out[k] = v == "True"
+            continue
         try:
             out[k] = int(v)
         except ValueError:

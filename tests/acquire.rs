@@ -10,7 +10,8 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use usview::acquire::replay::{check_run, json_close, scan_run};
 use usview::acquire::{
-    ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, RenderSource, RunLogger, SimRobot, SimRobotConfig,
+    ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger,
+    SegPerception, SimRobot, SimRobotConfig,
 };
 use usview::anatomy::Priors;
 use usview::logs::{LogWriter, UsviewMetadata};
@@ -132,10 +133,60 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
     assert_eq!(log.frames as usize, records.iter().map(|r| r.frames).sum::<usize>());
     assert!(log.steps.iter().filter(|s| s.refused.is_some()).count() == refused);
 
+    // A run is also a dataset: frames of image, ground-truth labels and pose.
+    let (_, frames) = usview::logs::read_frames(&path).unwrap();
+    assert_eq!(frames.len() as u64, log.frames);
+    assert!(frames.iter().all(|f| f.labels.is_some() && f.pose.is_some()));
+    assert_eq!(frames[0].view, Some(usview::logs::ViewKind::Acquired));
+
     let (_, report) = check_run(&path, &agent, &settings, &mut LabelsPerception).unwrap();
     assert!(report.ok(), "{:?}", report.mismatches);
     assert_eq!(report.actions, records.iter().map(|r| r.steps).sum::<usize>());
     assert_eq!(report.max_state_diff, 0.0);
+}
+
+#[test]
+fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = env_cfg(64, 5);
+    let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
+    // An untrained YOLO11n-seg at 64 px: the plumbing, not the accuracy.
+    tch::manual_seed(3);
+    let seg_cfg = usview::seg::SegModelConfig::n(7).with_imgsz(64);
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    let _model = usview::seg::YoloSeg::new(&vs.root(), &seg_cfg);
+    let seg_weights = dir.path().join("seg.safetensors");
+    usview::seg::save_atomic(&vs, &seg_weights).unwrap();
+    std::fs::write(
+        seg_weights.with_extension("toml"),
+        toml::to_string(&serde_json::json!({"model": seg_cfg})).unwrap(),
+    )
+    .unwrap();
+    let vols = volumes();
+    let set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::PhantomLike, 2, 0).unwrap();
+    let robot = SimRobot::new(SimRobotConfig::default(), usview::util::rng(0, 0)).unwrap();
+    let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
+    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let perception = SegPerception::load(&seg_weights, tch::Device::Cpu).unwrap();
+    assert_eq!(perception.kind(), PerceptionKind::Seg);
+    let path = dir.path().join("run.mcap");
+    let config =
+        serde_json::json!({"weights": weights, "perception": "seg", "seg_weights": seg_weights, "agent": &cfg});
+    let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
+    let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
+    let mut lp = ClosedLoop::new(robot, source, Box::new(perception), &agent, settings.clone(), Some(logger)).unwrap();
+    let mut frames = 0;
+    for spec in specs(&set, &vols) {
+        lp.source.select(set.initials[spec.episode].volume, 5).unwrap();
+        frames += lp.run_episode(&spec).unwrap().unwrap().frames;
+    }
+    lp.finish_log().unwrap();
+    let mut again = SegPerception::load(&seg_weights, tch::Device::Cpu).unwrap();
+    let (log, report) = check_run(&path, &agent, &settings, &mut again).unwrap();
+    assert_eq!(log.perception(), Some(PerceptionKind::Seg));
+    assert_eq!(report.frames, frames);
+    assert!(report.ok(), "{:?}", report.mismatches);
+    assert!(report.max_state_diff < 1e-6 && report.max_q_diff < 1e-5, "{report:?}");
 }
 
 fn usview() -> Command {

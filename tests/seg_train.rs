@@ -72,7 +72,7 @@ fn opts(out: &Path, resume: bool, stop_after_epochs: Option<usize>) -> TrainOpti
 #[test]
 fn tiny_training_loss_decreases() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    tch::set_num_threads(2);
+    tch::set_num_threads(1);
     let dir = tempfile::tempdir().unwrap();
     let train_ds = dataset(8, 1);
     let val_ds = dataset(4, 2);
@@ -98,7 +98,7 @@ fn tiny_training_loss_decreases() {
 #[test]
 fn checkpoint_resumes_to_the_same_state() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    tch::set_num_threads(2);
+    tch::set_num_threads(1);
     let train_ds = dataset(8, 5);
     let cfg = tiny_config(2);
     let straight = tempfile::tempdir().unwrap();
@@ -161,7 +161,7 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
         .arg(&yaml)
         .arg("--out")
         .arg(&run)
-        .args(["--threads", "2"])
+        .args(["--threads", "1"])
         .output()
         .unwrap();
     assert!(out.status.success(), "train-seg failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -173,7 +173,7 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
         .arg(&yaml)
         .arg("--json")
         .arg(&json)
-        .args(["--threads", "2"])
+        .args(["--threads", "1"])
         .output()
         .unwrap();
     assert!(out.status.success(), "eval-seg failed: {}", String::from_utf8_lossy(&out.stderr));

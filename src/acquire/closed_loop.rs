@@ -86,6 +86,16 @@ struct View {
     times: StageTimes,
 }
 
+/// What the loop decided on one frame (logged on `/rl/step`).
+struct Decision {
+    step: usize,
+    holds: usize,
+    action: Option<Action>,
+    q_values: Vec<f32>,
+    refused: Option<String>,
+    stop: Option<StopReason>,
+}
+
 fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
@@ -193,20 +203,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         Ok(View { frame, class_map: percept.class_map, instances, features, terms, state, ground_truth, pose, times })
     }
 
-    /// Hand `view` (its buffers are moved out) to the log writer as frame `index`.
-    #[allow(clippy::too_many_arguments)]
-    fn log_view(
-        &mut self,
-        view: &mut View,
-        spec: &EpisodeSpec,
-        step: usize,
-        holds: usize,
-        action: Option<Action>,
-        q_values: &[f32],
-        refused: Option<String>,
-        stop: Option<StopReason>,
-        t_ep: Instant,
-    ) -> Result<()> {
+    /// Hand `view` (its buffers are moved out) to the log writer as the next frame.
+    fn log_view(&mut self, view: &mut View, spec: &EpisodeSpec, d: Decision, t_ep: Instant) -> Result<()> {
+        let Decision { step, holds, action, q_values, refused, stop } = d;
         let index = self.next_frame;
         self.next_frame += 1;
         self.totals.frames += 1;
@@ -244,7 +243,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             frame: index,
             action: action.map(|a| a.0),
             action_label: action.map(|a| a.label().to_string()),
-            q_values: q_values.to_vec(),
+            q_values,
             reward: view.terms.total,
             epsilon: 0.0,
             state: view.state.to_vec(),
@@ -296,7 +295,8 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let stop = loop {
             if util::interrupted() {
                 let msg = format!("interrupted in episode {} after {t} steps", spec.episode);
-                self.log_view(&mut view, spec, t, holds, None, &[], None, None, t_ep)?;
+                let d = Decision { step: t, holds, action: None, q_values: Vec::new(), refused: None, stop: None };
+                self.log_view(&mut view, spec, d, t_ep)?;
                 self.log_line(Level::Warning, msg)?;
                 return Ok(None);
             }
@@ -320,7 +320,8 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                 }
             }
             // The robot moves while the frame goes to the log.
-            self.log_view(&mut view, spec, t, holds, Some(action), &q, refused, None, t_ep)?;
+            let d = Decision { step: t, holds, action: Some(action), q_values: q, refused, stop: None };
+            self.log_view(&mut view, spec, d, t_ep)?;
             t += 1;
             holds = if action.is_hold() { holds + 1 } else { 0 };
             let t_robot = Instant::now();
@@ -342,7 +343,8 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let final_pose = view.pose;
         let final_gt = view.ground_truth;
         let final_features = view.features;
-        self.log_view(&mut view, spec, t, holds, None, &q, None, Some(stop), t_ep)?;
+        let d = Decision { step: t, holds, action: None, q_values: q, refused: None, stop: Some(stop) };
+        self.log_view(&mut view, spec, d, t_ep)?;
         let time_s = t_ep.elapsed().as_secs_f64();
         self.totals.episode_secs += time_s;
         let frames = t + 1;

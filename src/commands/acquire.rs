@@ -95,8 +95,9 @@ pub struct Args {
     /// Cell of the coarse heart surface in /scene (mm).
     #[arg(long, default_value_t = 4.0)]
     pub scene_cell_mm: f64,
-    /// Threads for libtorch (segmentation).
-    #[arg(long, default_value_t = 2)]
+    /// Threads for libtorch (segmentation, Q-network). 1 by default: on a shared 2-core machine a
+    /// second intra-op thread waits for a core and makes each frame many times slower.
+    #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// libtorch device of the segmenter: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]

@@ -49,12 +49,16 @@ pub struct YoloSeg {
 }
 
 impl YoloSeg {
-    /// Builds the plain YOLO11-seg model under `p` (pass `vs.root()` for Ultralytics names).
+    /// Builds the model `cfg` describes under `p` (pass `vs.root()` for Ultralytics names): plain
+    /// YOLO11-seg, or SRG-YOLO when `cfg.srg` is set (SRG variables under `srg.{0,1,2}`).
     ///
     /// # Panics
     /// If `cfg` does not [`validate`](SegModelConfig::validate): validate user configs first.
     pub fn new(p: &nn::Path, cfg: &SegModelConfig) -> Self {
-        Self::with_neck_modules(p, cfg, |_, _| None)
+        match &cfg.srg {
+            Some(srg) => Self::with_neck_modules(p, cfg, crate::seg::srg_neck_modules(srg)),
+            None => Self::with_neck_modules(p, cfg, |_, _| None),
+        }
     }
 
     /// Builds the model and, for each neck level, the module `build(p, level)` returns (e.g. the

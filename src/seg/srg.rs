@@ -36,9 +36,7 @@ mod geometry;
 pub use bias::OffsetBiasModule;
 pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError, MAX_BIAS_BINS};
 pub use cost::{srg_cost, srg_params, CostPart, SrgCost};
-pub use geometry::{
-    lattice_hw, node_polar, offset_bin, offset_ranges, pair_offsets, pool_bin_centre, table_index, wrapped_angle_diff,
-};
+pub use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
 use super::conv::TORCH_CONV_WEIGHT_INIT;
 use super::model::{NeckLevel, NeckModule, YoloSeg};
@@ -347,10 +345,7 @@ impl YoloSeg {
     /// # Panics
     /// If `cfg` does not [`validate`](SegModelConfig::validate).
     pub fn from_config(p: &nn::Path, cfg: &SegModelConfig) -> Self {
-        match &cfg.srg {
-            Some(srg) => Self::with_neck_modules(p, cfg, srg_neck_modules(srg)),
-            None => Self::new(p, cfg),
-        }
+        Self::new(p, cfg)
     }
 }
 
