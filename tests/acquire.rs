@@ -150,7 +150,9 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
     let dir = tempfile::tempdir().unwrap();
     let env = env_cfg(64, 5);
     let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
-    // An untrained YOLO11n-seg at 64 px: the plumbing, not the accuracy.
+    // An untrained YOLO11n-seg at 64 px: the plumbing, not the accuracy. One intra-op thread:
+    // on a loaded 2-core machine a second one mostly waits.
+    tch::set_num_threads(1);
     tch::manual_seed(3);
     let seg_cfg = usview::seg::SegModelConfig::n(7).with_imgsz(64);
     let vs = tch::nn::VarStore::new(tch::Device::Cpu);

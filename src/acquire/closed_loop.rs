@@ -7,6 +7,11 @@
 //! image size an episode reproduces `eval-rl`'s.
 //!
 //! While the robot moves, the previous frame is handed to the log writer thread.
+//!
+//! **Refused commands.** A command outside the robot's workspace is refused and the probe stays
+//! put, so the view — and the greedy action — would repeat until the horizon. The loop therefore
+//! skips the refused actions until the probe next moves ([`choose_action`]); this is the only
+//! place where it departs from the plain argmax, and `replay --check` applies the same rule.
 
 use super::logger::{FrameLog, LogItem, RunLogger};
 use super::perception::Perception;
@@ -19,7 +24,7 @@ use crate::anatomy::{self, FeatureExtractor, Priors, RewardTerms, ViewFeatures};
 use crate::logs::{SampleRecord, Stamp, ViewKind};
 use crate::rl::{argmax, DqnPolicy, Policy, QAgent};
 use crate::sim::env::State;
-use crate::sim::{Action, EnvConfig, ProbePose};
+use crate::sim::{Action, EnvConfig, ProbePose, HOLD, NUM_ACTIONS};
 use crate::util;
 use anyhow::{Context, Result};
 use foxglove::messages::log::Level;
@@ -84,6 +89,24 @@ struct View {
     ground_truth: Option<ViewFeatures>,
     pose: ProbePose,
     times: StageTimes,
+}
+
+/// The greedy action among those not `masked` (first on ties, as [`argmax`]); hold is never
+/// masked, since the robot cannot refuse it.
+pub fn choose_action(q: &[f32], masked: &[bool; NUM_ACTIONS]) -> Action {
+    if !masked.iter().any(|&m| m) {
+        return Action(argmax(q) as u8);
+    }
+    let mut best: Option<(usize, f32)> = None;
+    for (i, &v) in q.iter().enumerate() {
+        if masked.get(i).copied().unwrap_or(false) {
+            continue;
+        }
+        if best.is_none_or(|(_, b)| v > b) {
+            best = Some((i, v));
+        }
+    }
+    best.map(|(i, _)| Action(i as u8)).unwrap_or(HOLD)
 }
 
 /// What the loop decided on one frame (logged on `/rl/step`).
@@ -292,6 +315,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         self.policy.begin(view.state);
         let mut setpoint = placed;
         let (mut t, mut holds, mut refused_count, mut ret) = (0usize, 0usize, 0usize, 0.0f64);
+        // Actions the robot refused since its last motion: the view has not changed, so the
+        // greedy policy would ask again forever; they are skipped until the probe moves.
+        let mut masked = [false; NUM_ACTIONS];
         let stop = loop {
             if util::interrupted() {
                 let msg = format!("interrupted in episode {} after {t} steps", spec.episode);
@@ -302,15 +328,19 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             }
             let t_policy = Instant::now();
             let q = self.policy.q_values()?;
-            let action = Action(argmax(&q) as u8);
+            let action = choose_action(&q, &masked);
             view.times.policy_ms += ms_since(t_policy);
             let mut refused = None;
             if !action.is_hold() {
                 let target = setpoint.apply(action, delta);
                 match self.robot.set_pose(&target)? {
-                    Command::Accepted => setpoint = target,
+                    Command::Accepted => {
+                        setpoint = target;
+                        masked = [false; NUM_ACTIONS];
+                    }
                     Command::Refused(r) => {
                         refused_count += 1;
+                        masked[action.0 as usize] = true;
                         self.log_line(
                             Level::Warning,
                             format!("episode {} step {t}: {} refused: {}", spec.episode, action.label(), r.reason),
@@ -379,5 +409,20 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             ))?;
         }
         Ok(Some(rec))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn masked_actions_are_skipped_and_hold_remains() {
+        let q = [0.1, 0.9, 0.5, 0.5, 0.0, 0.0, 0.2];
+        assert_eq!(choose_action(&q, &[false; NUM_ACTIONS]), Action(1));
+        let mut m = [false; NUM_ACTIONS];
+        m[1] = true;
+        assert_eq!(choose_action(&q, &m), Action(2), "first of the ties");
+        let all_moves = [true, true, true, true, true, true, false];
+        assert_eq!(choose_action(&q, &all_moves), HOLD);
     }
 }

@@ -12,8 +12,9 @@ use super::summary::AcquireSummary;
 use crate::anatomy::{self, FeatureExtractor};
 use crate::logs::polygon::Polygon;
 use crate::logs::{topics, McapScan, RawMessage, ScanItem, Truncation, UsviewMetadata};
-use crate::rl::{argmax, AgentConfig, DqnPolicy, Policy, QAgent};
-use crate::sim::{Action, SectorGeometry};
+use super::closed_loop::choose_action;
+use crate::rl::{AgentConfig, DqnPolicy, Policy, QAgent};
+use crate::sim::{Action, SectorGeometry, NUM_ACTIONS};
 use anyhow::{anyhow, bail, Context, Result};
 use foxglove::Decode;
 use std::collections::{BTreeMap, VecDeque};
@@ -273,7 +274,8 @@ impl CheckReport {
 
 /// Re-run `perception`, the features and the policy of `agent` on every logged frame and
 /// compare states, Q-values and actions with the log. The observation history is rebuilt from
-/// the logged actions (what the robot did), so one disagreement does not cascade.
+/// the logged actions, so one disagreement does not cascade; refused actions are skipped until
+/// the next motion, as in the loop.
 pub fn check_run(
     path: &Path,
     agent: &QAgent,
@@ -284,6 +286,7 @@ pub fn check_run(
     let mut report = CheckReport::default();
     let mut extractor: Option<FeatureExtractor> = None;
     let mut prev_action: Option<Action> = None;
+    let mut masked = [false; NUM_ACTIONS];
     let log = scan_run(path, |f| {
         if extractor.is_none() {
             extractor = Some(FeatureExtractor::new(&f.geometry, &settings.env.features)?);
@@ -304,11 +307,19 @@ pub fn check_run(
         for (a, b) in q.iter().zip(&f.step.q_values) {
             report.max_q_diff = report.max_q_diff.max(f64::from((a - b).abs()));
         }
+        if f.step.step == 0 {
+            masked = [false; NUM_ACTIONS];
+        }
         if let Some(logged) = f.step.action {
             report.actions += 1;
-            let mine = argmax(&q) as u8;
+            let mine = choose_action(&q, &masked).0;
             if mine != logged {
                 report.mismatches.push((f.step.episode, f.step.step, logged, mine));
+            }
+            match (&f.step.refused, Action(logged).is_hold()) {
+                (Some(_), _) => masked[logged as usize % NUM_ACTIONS] = true,
+                (None, false) => masked = [false; NUM_ACTIONS],
+                (None, true) => {}
             }
         }
         prev_action = f.step.action.map(Action);

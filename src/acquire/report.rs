@@ -2,7 +2,7 @@
 //! column per chosen step with three rows — the Q-value of every action with the chosen one in
 //! red, the segmented frame (perceived classes over the B-mode image), and the B-mode snapshot.
 
-use super::records::{EpisodeRecord, StepRecord};
+use super::records::{EpisodeRecord, StepRecord, StopReason};
 use super::replay::RunFrame;
 use crate::anatomy::DeviationLevel;
 use crate::logs::class_color;
@@ -44,16 +44,23 @@ pub struct ReportEpisode {
     pub snapshots: Vec<Snapshot>,
 }
 
-/// Default episodes of the figure: a successful moderate and a successful severe episode (the
-/// paper's (a) and (b)), else the first episodes; at most `n`.
+/// Default episodes of the figure: a representative moderate and a representative severe
+/// episode (the paper's (a) and (b)), then mild, then the first episodes; at most `n`. The
+/// representative of a level is the median-length episode among its successes ended by the stop
+/// rule (else among its successes, else among all of it).
 pub fn pick_episodes(eps: &[EpisodeRecord], n: usize) -> Vec<usize> {
     let mut out = Vec::new();
     for level in [DeviationLevel::Moderate, DeviationLevel::Severe, DeviationLevel::Mild] {
         if out.len() >= n {
             break;
         }
-        let pick = eps.iter().filter(|e| e.deviation_level == level).max_by_key(|e| (e.success, e.steps));
-        if let Some(e) = pick {
+        let of_level: Vec<&EpisodeRecord> = eps.iter().filter(|e| e.deviation_level == level).collect();
+        let stopped: Vec<&EpisodeRecord> =
+            of_level.iter().copied().filter(|e| e.success && e.stop == StopReason::Holds).collect();
+        let succeeded: Vec<&EpisodeRecord> = of_level.iter().copied().filter(|e| e.success).collect();
+        let mut pool = [stopped, succeeded, of_level].into_iter().find(|p| !p.is_empty()).unwrap_or_default();
+        pool.sort_by_key(|e| (e.steps, e.episode));
+        if let Some(e) = pool.get(pool.len() / 2) {
             out.push(e.episode);
         }
     }
@@ -232,8 +239,8 @@ pub fn save_report(path: &Path, run_name: &str, episodes: &[ReportEpisode]) -> R
                 if r.success { "success" } else { "failure" },
                 r.steps,
                 match r.stop {
-                    super::records::StopReason::Holds => "stop rule",
-                    super::records::StopReason::Horizon => "horizon",
+                    StopReason::Holds => "stop rule",
+                    StopReason::Horizon => "horizon",
                 },
                 r.time_s,
                 r.plane_error_deg.map(|e| format!(", plane error {e:.1} deg")).unwrap_or_default()
@@ -263,6 +270,32 @@ pub fn save_report(path: &Path, run_name: &str, episodes: &[ReportEpisode]) -> R
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn ep(episode: usize, level: &str, success: bool, steps: usize, stop: &str) -> EpisodeRecord {
+        serde_json::from_value(serde_json::json!({
+            "episode": episode, "volume": "v", "deviation_level": level, "success": success,
+            "perceived_success": success, "ground_truth": true, "steps": steps, "frames": steps + 1,
+            "stop": stop, "time_s": 1.0, "loop_hz": 10.0, "refused": 0, "episode_return": 0.0,
+            "first_frame": 0, "initial_pose_mm_xyzw": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+            "final_pose_mm_xyzw": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], "render_seed": 0
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn representative_episodes_are_median_successes_per_level() {
+        let eps = [
+            ep(0, "moderate", true, 100, "horizon"),
+            ep(1, "moderate", true, 20, "holds"),
+            ep(2, "moderate", true, 40, "holds"),
+            ep(3, "moderate", true, 30, "holds"),
+            ep(4, "severe", false, 100, "horizon"),
+            ep(5, "mild", true, 10, "holds"),
+        ];
+        assert_eq!(pick_episodes(&eps, 2), vec![3, 4]);
+        assert_eq!(pick_episodes(&eps, 3), vec![3, 4, 5]);
+        assert_eq!(pick_episodes(&eps[..1], 2), vec![0]);
+    }
     #[test]
     fn steps_spread_and_include_the_ends() {
         assert_eq!(spread_steps(20, 5), vec![0, 5, 10, 15, 20]);

@@ -20,7 +20,7 @@ pub struct Args {
     /// frames, B-mode snapshots at chosen steps) into this PNG.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Episodes of the figure (repeat the flag); default: a moderate and a severe one.
+    /// Episodes of the figure (repeat the flag); default: a representative moderate and severe one.
     #[arg(long = "episode")]
     pub episodes: Vec<usize>,
     /// Steps of the figure, e.g. `0,10,20` (default: `--snapshots` steps spread over the episode).

@@ -327,7 +327,7 @@ mod tests {
     #[test]
     fn instances_pushed_out_are_dropped() {
         let img = square(32, 1, 0, 0, 4);
-        let out = warp(&img, &Affine::centred(16.0, 16.0, 0.0, 1.0, 40.0, 16.0), 32, 32);
+        let out = warp(&img, &Affine::centred(16.0, 16.0, 0.0, 1.0, 46.0, 16.0), 32, 32); // x + 30: pixels 0..4 → 30..34
         assert!(out.instances.is_empty());
         assert!(out.ids.iter().all(|&i| i == 0));
     }
