@@ -19,7 +19,12 @@ use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;
 
 fn thread_cpu_ns() -> Option<u64> {
-    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 fn main() -> Result<()> {
@@ -29,22 +34,36 @@ fn main() -> Result<()> {
     let priors: Arc<Priors> = Arc::new(priors_from_volumes(&vols, &StandardViews::default())?.0);
     println!("env throughput, phantom 1, 16 environments, {steps} steps each, random rotations");
     for size in [64usize, 128, 256] {
-        let cfg = EnvConfig { image_size: size, ..Default::default() };
+        let cfg = EnvConfig {
+            image_size: size,
+            ..Default::default()
+        };
         let envs = (0..16)
             .map(|i| {
-                ProbeEnv::new(vols.clone(), priors.clone(), &cfg, EpisodeMode::Train, InitMode::Apex, util::rng(1, i))
+                ProbeEnv::new(
+                    vols.clone(),
+                    priors.clone(),
+                    &cfg,
+                    EpisodeMode::Train,
+                    InitMode::Apex,
+                    util::rng(1, i),
+                )
             })
             .collect::<Result<Vec<_>, _>>()?;
         let mut venv = VecEnv::new(envs, 1)?;
         venv.reset()?;
         let mut rng = util::rng(2, 0);
-        let actions: Vec<Vec<Action>> =
-            (0..steps).map(|_| (0..16).map(|_| Action(rng.random_range(0..6u8))).collect()).collect();
+        let actions: Vec<Vec<Action>> = (0..steps)
+            .map(|_| (0..16).map(|_| Action(rng.random_range(0..6u8))).collect())
+            .collect();
         let (w0, c0) = (Instant::now(), thread_cpu_ns());
         for a in &actions {
             venv.step(a)?;
         }
-        let (wall, cpu) = (w0.elapsed().as_secs_f64(), thread_cpu_ns().zip(c0).map(|(b, a)| (b - a) as f64 * 1e-9));
+        let (wall, cpu) = (
+            w0.elapsed().as_secs_f64(),
+            thread_cpu_ns().zip(c0).map(|(b, a)| (b - a) as f64 * 1e-9),
+        );
         let n = (steps * 16) as f64;
         let two = bench_throughput(1, size, 16, steps / 2, 2, priors.clone())?;
         println!(

@@ -12,7 +12,12 @@ use usview::volume::reference::{reference_a4c, ReferenceConfig};
 /// CPU time of the calling thread (ns) from `/proc/thread-self/schedstat` (Linux), so that the
 /// figure excludes time the thread waited for a core on a shared machine.
 fn thread_cpu_ns() -> Option<u64> {
-    std::fs::read_to_string("/proc/thread-self/schedstat").ok()?.split_whitespace().next()?.parse().ok()
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 fn main() -> Result<()> {
@@ -24,8 +29,9 @@ fn main() -> Result<()> {
     let g = SectorGeometry::default();
     let mut r = Renderer::new(g, RenderConfig::default().with_special_case(special))?;
     let mut out = vec![0u8; g.height * g.width];
-    let poses: Vec<_> =
-        (0..frames).map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians())).collect();
+    let poses: Vec<_> = (0..frames)
+        .map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians()))
+        .collect();
     for p in poses.iter().take(10) {
         r.render(&vol, p, 1, &mut out);
     }

@@ -18,7 +18,11 @@ fn main() -> anyhow::Result<()> {
     let ds = SegDataset::load(
         Path::new(data),
         None,
-        &DataOptions { num_classes: 7, imgsz: cfg.model.imgsz, min_area_px: 8 },
+        &DataOptions {
+            num_classes: 7,
+            imgsz: cfg.model.imgsz,
+            min_area_px: 8,
+        },
     )?;
     tch::manual_seed(0);
     let vs = VarStore::new(Device::Cpu);
@@ -31,7 +35,14 @@ fn main() -> anyhow::Result<()> {
         let samples: Vec<TrainSample> = (0..batch)
             .map(|k| {
                 let mut rng = sample_rng(0, step, k);
-                train_sample(&ds, (step * batch + k) % ds.len(), cfg.model.imgsz, &cfg.augment, true, &mut rng)
+                train_sample(
+                    &ds,
+                    (step * batch + k) % ds.len(),
+                    cfg.model.imgsz,
+                    &cfg.augment,
+                    true,
+                    &mut rng,
+                )
             })
             .collect();
         let b = collate(&samples);

@@ -9,7 +9,9 @@ use usview::volume::reference::{reference_a4c, ReferenceConfig};
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let priors = Priors::load(std::path::Path::new(args.first().map(String::as_str).unwrap_or("configs/priors-a4c.toml")))?;
+    let priors = Priors::load(std::path::Path::new(
+        args.first().map(String::as_str).unwrap_or("configs/priors-a4c.toml"),
+    ))?;
     let seeds = usview::util::parse_seeds(args.get(1).map(String::as_str).unwrap_or("1..12"))?;
     let g = SectorGeometry::default();
     let fx = FeatureExtractor::new(&g, &FeatureConfig::default())?;
@@ -30,7 +32,9 @@ fn main() -> Result<()> {
             .zip(f.pairs.iter())
             .map(|(&pair, pf)| {
                 let p = priors.dtheta.get(pair).unwrap();
-                pf.dtheta_rad.map(|v| format!("{:+.1}", (v - p.mu) / p.sigma)).unwrap_or("-".into())
+                pf.dtheta_rad
+                    .map(|v| format!("{:+.1}", (v - p.mu) / p.sigma))
+                    .unwrap_or("-".into())
             })
             .collect();
         let zr: Vec<String> = a4c::P_TAR
@@ -38,10 +42,18 @@ fn main() -> Result<()> {
             .zip(f.pairs.iter())
             .map(|(&pair, pf)| {
                 let p = priors.dr.get(pair).unwrap();
-                pf.dr_norm.map(|v| format!("{:+.1}", (v - p.mu) / p.sigma)).unwrap_or("-".into())
+                pf.dr_norm
+                    .map(|v| format!("{:+.1}", (v - p.mu) / p.sigma))
+                    .unwrap_or("-".into())
             })
             .collect();
-        println!("{seed:>4}  {}   {}   {}   {:+.3}", za.join(" "), zt.join(" "), zr.join(" "), f.phi_all_rad);
+        println!(
+            "{seed:>4}  {}   {}   {}   {:+.3}",
+            za.join(" "),
+            zt.join(" "),
+            zr.join(" "),
+            f.phi_all_rad
+        );
     }
     Ok(())
 }

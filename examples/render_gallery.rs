@@ -47,7 +47,10 @@ fn save_pair(path: &std::path::Path, g: &SectorGeometry, bmode: &[u8], labels: &
             img.put_pixel(w + 4 + j, i, image::Rgb(c));
         }
     }
-    let scale: u32 = std::env::var("GALLERY_SCALE").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    let scale: u32 = std::env::var("GALLERY_SCALE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
     if scale > 1 {
         img = image::imageops::resize(
             &img,
@@ -115,7 +118,11 @@ fn main() -> Result<()> {
         r.render(vol, pose, *seed, &mut bmode);
         let path = out.join(format!("a4c_seed{seed}.png"));
         save_pair(&path, &g, &bmode, &labels, &mask)?;
-        println!("{} mean grey per label: {}", path.display(), grey_by_label(&bmode, &labels, &mask));
+        println!(
+            "{} mean grey per label: {}",
+            path.display(),
+            grey_by_label(&bmode, &labels, &mask)
+        );
     }
     let cases = [
         Case {

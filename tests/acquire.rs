@@ -28,18 +28,31 @@ fn priors() -> Priors {
 }
 
 fn env_cfg(image_size: usize, horizon: usize) -> EnvConfig {
-    EnvConfig { image_size, horizon, ..Default::default() }
+    EnvConfig {
+        image_size,
+        horizon,
+        ..Default::default()
+    }
 }
 
 fn volumes() -> Arc<[EnvVolume]> {
-    let pc = PhantomConfig { spacing_mm: 2.0, ..Default::default() };
-    phantom_volumes(&SEEDS, &pc, &ReferenceConfig::default()).expect("phantoms").into()
+    let pc = PhantomConfig {
+        spacing_mm: 2.0,
+        ..Default::default()
+    };
+    phantom_volumes(&SEEDS, &pc, &ReferenceConfig::default())
+        .expect("phantoms")
+        .into()
 }
 
 /// An untrained agent (fixed libtorch seed) saved with its config, as `train-rl` would.
 fn tiny_agent(dir: &Path, env: &EnvConfig) -> (PathBuf, QAgent, AgentConfig) {
     tch::manual_seed(7);
-    let net = QNetConfig { hidden: vec![16], history: 1, ..Default::default() };
+    let net = QNetConfig {
+        hidden: vec![16],
+        history: 1,
+        ..Default::default()
+    };
     let agent = QAgent::new(rl::obs_dim(net.history), &net);
     let cfg = AgentConfig::new(&net, env, &priors(), TrainedInfo::default());
     let path = dir.join("agent.safetensors");
@@ -74,25 +87,53 @@ fn ideal_closed_loop_reproduces_eval_rl() {
     let env = env_cfg(64, 12);
     let (_, agent, cfg) = tiny_agent(dir.path(), &env);
     let vols = volumes();
-    let mut set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::PhantomLike, 4, 3)
-        .expect("eval set");
+    let mut set = EvalSet::new(
+        vols.clone(),
+        Arc::new(cfg.priors.clone()),
+        &cfg.env,
+        InitMode::PhantomLike,
+        4,
+        3,
+    )
+    .expect("eval set");
     let expected = set.run(&mut DqnPolicy::new(&agent)).expect("eval-rl episodes");
 
-    let robot =
-        SimRobot::new(SimRobotConfig { max_tilt_deg: 180.0, ..SimRobotConfig::ideal() }, usview::util::rng(0, 0))
-            .unwrap();
+    let robot = SimRobot::new(
+        SimRobotConfig {
+            max_tilt_deg: 180.0,
+            ..SimRobotConfig::ideal()
+        },
+        usview::util::rng(0, 0),
+    )
+    .unwrap();
     let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
-    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let settings = LoopSettings {
+        env: cfg.env,
+        priors: cfg.priors.clone(),
+        special_case: false,
+    };
     let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
     for (spec, want) in specs(&set, &vols).iter().zip(&expected) {
-        lp.source.select(set.initials[spec.episode].volume, spec.render_seed).unwrap();
+        lp.source
+            .select(set.initials[spec.episode].volume, spec.render_seed)
+            .unwrap();
         let got = lp.run_episode(spec).unwrap().expect("not interrupted");
         assert_eq!(got.steps, want.steps, "episode {}", spec.episode);
         assert_eq!(got.success, want.success, "episode {}", spec.episode);
         assert_eq!(got.deviation_level, want.level, "episode {}", spec.episode);
-        assert_eq!(got.stop == usview::acquire::StopReason::Holds, want.stopped, "episode {}", spec.episode);
+        assert_eq!(
+            got.stop == usview::acquire::StopReason::Holds,
+            want.stopped,
+            "episode {}",
+            spec.episode
+        );
         let pe = got.plane_error_deg.unwrap();
-        assert!((pe - want.plane_error_deg).abs() < 1e-9, "episode {}: {pe} vs {}", spec.episode, want.plane_error_deg);
+        assert!(
+            (pe - want.plane_error_deg).abs() < 1e-9,
+            "episode {}: {pe} vs {}",
+            spec.episode,
+            want.plane_error_deg
+        );
         assert!((got.episode_return - want.episode_return).abs() < 1e-9);
     }
 }
@@ -103,18 +144,40 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
     let env = env_cfg(64, 8);
     let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
     let vols = volumes();
-    let set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::Apex, 2, 0).unwrap();
+    let set = EvalSet::new(
+        vols.clone(),
+        Arc::new(cfg.priors.clone()),
+        &cfg.env,
+        InitMode::Apex,
+        2,
+        0,
+    )
+    .unwrap();
     // A cone narrower than every initial tilt: moves that do not bring the beam inside are refused.
-    let robot_cfg = SimRobotConfig { max_tilt_deg: 0.5, ..SimRobotConfig::ideal() };
+    let robot_cfg = SimRobotConfig {
+        max_tilt_deg: 0.5,
+        ..SimRobotConfig::ideal()
+    };
     let robot = SimRobot::new(robot_cfg, usview::util::rng(0, 0)).unwrap();
     let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
-    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let settings = LoopSettings {
+        env: cfg.env,
+        priors: cfg.priors.clone(),
+        special_case: false,
+    };
     let path = dir.path().join("run.mcap");
     let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
     let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
     let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
-    let mut lp =
-        ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings.clone(), Some(logger)).unwrap();
+    let mut lp = ClosedLoop::new(
+        robot,
+        source,
+        Box::new(LabelsPerception),
+        &agent,
+        settings.clone(),
+        Some(logger),
+    )
+    .unwrap();
     let mut records = Vec::new();
     for spec in specs(&set, &vols) {
         lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
@@ -127,9 +190,18 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
     let log = scan_run(&path, |_| Ok(())).unwrap();
     assert!(log.truncation.is_none());
     // Equal up to the last bit of JSON float parsing.
-    let (a, b) = (serde_json::to_value(&log.episodes).unwrap(), serde_json::to_value(&records).unwrap());
+    let (a, b) = (
+        serde_json::to_value(&log.episodes).unwrap(),
+        serde_json::to_value(&records).unwrap(),
+    );
     assert!(json_close(&a, &b), "{a}\n{b}");
-    assert_eq!(log.log_lines.iter().filter(|l| l.contains("refused") && l.contains("max_tilt_deg")).count(), refused);
+    assert_eq!(
+        log.log_lines
+            .iter()
+            .filter(|l| l.contains("refused") && l.contains("max_tilt_deg"))
+            .count(),
+        refused
+    );
     assert_eq!(log.frames as usize, records.iter().map(|r| r.frames).sum::<usize>());
     assert!(log.steps.iter().filter(|s| s.refused.is_some()).count() == refused);
 
@@ -165,10 +237,22 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
     )
     .unwrap();
     let vols = volumes();
-    let set = EvalSet::new(vols.clone(), Arc::new(cfg.priors.clone()), &cfg.env, InitMode::PhantomLike, 2, 0).unwrap();
+    let set = EvalSet::new(
+        vols.clone(),
+        Arc::new(cfg.priors.clone()),
+        &cfg.env,
+        InitMode::PhantomLike,
+        2,
+        0,
+    )
+    .unwrap();
     let robot = SimRobot::new(SimRobotConfig::default(), usview::util::rng(0, 0)).unwrap();
     let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
-    let settings = LoopSettings { env: cfg.env, priors: cfg.priors.clone(), special_case: false };
+    let settings = LoopSettings {
+        env: cfg.env,
+        priors: cfg.priors.clone(),
+        special_case: false,
+    };
     let perception = SegPerception::load(&seg_weights, tch::Device::Cpu).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
     let path = dir.path().join("run.mcap");
@@ -176,7 +260,15 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         serde_json::json!({"weights": weights, "perception": "seg", "seg_weights": seg_weights, "agent": &cfg});
     let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
     let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
-    let mut lp = ClosedLoop::new(robot, source, Box::new(perception), &agent, settings.clone(), Some(logger)).unwrap();
+    let mut lp = ClosedLoop::new(
+        robot,
+        source,
+        Box::new(perception),
+        &agent,
+        settings.clone(),
+        Some(logger),
+    )
+    .unwrap();
     let mut frames = 0;
     for spec in specs(&set, &vols) {
         lp.source.select(set.initials[spec.episode].volume, 5).unwrap();
@@ -226,27 +318,63 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     let (weights, _, _) = tiny_agent(dir.path(), &env_cfg(64, 6));
     let run = dir.path().join("run.mcap");
     let json = dir.path().join("run.json");
-    let out = usview().args(acquire_args(&weights, &run, 2)).arg("--json").arg(&json).output().unwrap();
+    let out = usview()
+        .args(acquire_args(&weights, &run, 2))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "acquire failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "acquire failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for needle in ["deviation", "overall", "plane error", "loop rate"] {
         assert!(stdout.contains(needle), "{needle} missing from:\n{stdout}");
     }
     let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    for key in ["success_rate", "mean_steps", "mean_time_s", "loop_hz", "by_level", "plane_error_deg"] {
+    for key in [
+        "success_rate",
+        "mean_steps",
+        "mean_time_s",
+        "loop_hz",
+        "by_level",
+        "plane_error_deg",
+    ] {
         assert!(j.get(key).is_some(), "{key} missing from the JSON");
     }
     assert_eq!(j["episodes"], 2);
     assert!(j["loop_hz"].as_f64().unwrap() > 0.0);
-    let frames: u64 = j["episode_results"].as_array().unwrap().iter().map(|e| e["frames"].as_u64().unwrap()).sum();
+    let frames: u64 = j["episode_results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["frames"].as_u64().unwrap())
+        .sum();
 
     // Independent reader: PyPI mcap + mcap-protobuf-support.
     let python = usview::util::python();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_run.py");
-    let py = Command::new(&python).arg(&script).arg(&run).output().expect("run read_run.py");
-    assert!(py.status.success(), "read_run.py ({python}) failed:\n{}", String::from_utf8_lossy(&py.stderr));
+    let py = Command::new(&python)
+        .arg(&script)
+        .arg(&run)
+        .output()
+        .expect("run read_run.py");
+    assert!(
+        py.status.success(),
+        "read_run.py ({python}) failed:\n{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&py.stdout).expect("JSON from read_run.py");
-    for topic in ["/us/image", "/us/labels", "/seg/annotations", "/anatomy/features", "/rl/step", "/probe/pose"] {
+    for topic in [
+        "/us/image",
+        "/us/labels",
+        "/seg/annotations",
+        "/anatomy/features",
+        "/rl/step",
+        "/probe/pose",
+    ] {
         assert_eq!(v["counts"][topic].as_u64(), Some(frames), "{topic}");
     }
     assert_eq!(v["counts"]["/tf"].as_u64(), Some(2 * frames));
@@ -260,9 +388,16 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     assert!(v["outlines"].as_u64().unwrap() > 0);
     assert!(v["heart_triangles"].as_u64().unwrap() > 100);
     for id in ["heart", "probe", "reference-a4c"] {
-        assert!(v["scene_ids"].as_array().unwrap().iter().any(|s| s == id), "scene entity {id}");
+        assert!(
+            v["scene_ids"].as_array().unwrap().iter().any(|s| s == id),
+            "scene entity {id}"
+        );
     }
-    assert!(v["tf_pairs"].as_array().unwrap().iter().any(|p| p[0] == "world" && p[1] == "probe"));
+    assert!(v["tf_pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|p| p[0] == "world" && p[1] == "probe"));
     assert_eq!(v["image_sizes"][0], serde_json::json!([96, 96, "mono8"]));
     assert_eq!(v["first_step"]["q_values"].as_array().unwrap().len(), 7);
     assert_eq!(v["actions"]["None"].as_u64(), Some(2), "one stop frame per episode");
@@ -281,7 +416,11 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "replay failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "replay failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(stdout.contains("overall") && stdout.contains("0 differ"), "{stdout}");
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&rj).unwrap()).unwrap();
     assert_eq!(r["check"]["ok"], true);
@@ -326,7 +465,10 @@ fn ctrl_c_finishes_the_log_and_the_summary() {
         }
     }
     std::thread::sleep(std::time::Duration::from_millis(700));
-    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(kill.success());
     seen.extend(lines.map(|l| l.unwrap()));
     let status = child.wait().unwrap();
@@ -335,7 +477,11 @@ fn ctrl_c_finishes_the_log_and_the_summary() {
     assert!(text.contains("overall") && text.contains("run log"), "{text}");
     let log = scan_run(&run, |_| Ok(())).unwrap();
     assert!(log.truncation.is_none(), "the file was finished: {:?}", log.truncation);
-    assert!(log.log_lines.iter().any(|l| l.contains("interrupted")), "{:?}", log.log_lines);
+    assert!(
+        log.log_lines.iter().any(|l| l.contains("interrupted")),
+        "{:?}",
+        log.log_lines
+    );
 }
 
 /// Timing of the segmenter's forward pass in fp32 and bf16 on one thread (not a test: run with
@@ -343,7 +489,9 @@ fn ctrl_c_finishes_the_log_and_the_summary() {
 #[test]
 #[ignore]
 fn seg_forward_fp32_vs_bf16() {
-    let Ok(w) = std::env::var("USVIEW_SEG_WEIGHTS") else { return };
+    let Ok(w) = std::env::var("USVIEW_SEG_WEIGHTS") else {
+        return;
+    };
     tch::set_num_threads(1);
     let mut m = usview::seg::LoadedModel::load(Path::new(&w), tch::Device::Cpu).unwrap();
     let s = m.config.imgsz as i64;

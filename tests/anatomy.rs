@@ -3,8 +3,8 @@
 
 use std::path::Path;
 use usview::anatomy::{
-    self, a4c, Entity, FeatureConfig, FeatureExtractor, FitOptions, Gaussian, PairTable, Priors,
-    PriorsError, Provenance, RatioTable, RewardConfig, ViewFeatures,
+    self, a4c, Entity, FeatureConfig, FeatureExtractor, FitOptions, Gaussian, PairTable, Priors, PriorsError,
+    Provenance, RatioTable, RewardConfig, ViewFeatures,
 };
 use usview::sim::SectorGeometry;
 
@@ -39,11 +39,7 @@ fn priors_from(values: &[f64]) -> Priors {
     let mut it = values.iter().copied();
     let mut next = || {
         let mu = it.next().expect("enough values");
-        let sigma = it
-            .next()
-            .expect("enough values")
-            .abs()
-            .max(f64::MIN_POSITIVE);
+        let sigma = it.next().expect("enough values").abs().max(f64::MIN_POSITIVE);
         Gaussian { mu, sigma, n: 240 }
     };
     let dtheta = PairTable::from_array([next(), next(), next(), next()]);
@@ -84,10 +80,7 @@ fn priors_toml_round_trip_is_exact() {
             assert_eq!(a.mu.to_bits(), b.mu.to_bits());
             assert_eq!(a.sigma.to_bits(), b.sigma.to_bits());
         }
-        assert_eq!(
-            std::fs::read_to_string(&path).unwrap(),
-            back.to_toml_string().unwrap()
-        );
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), back.to_toml_string().unwrap());
     }
     // no temporary file left behind
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 40);
@@ -169,10 +162,7 @@ fn priors_unknown_key_is_rejected_in_one_line() {
             "unknown field in a Gaussian",
             good.replacen("n = 240", "n = 240\nmean = 1.0", 1),
         ),
-        (
-            "unknown pair",
-            good.replacen("[dtheta.LV-RV]", "[dtheta.LV-AO]", 1),
-        ),
+        ("unknown pair", good.replacen("[dtheta.LV-RV]", "[dtheta.LV-AO]", 1)),
         (
             "unknown table",
             format!("{good}\n[beta.RV]\nmu = 1.0\nsigma = 1.0\nn = 2\n"),
@@ -192,19 +182,14 @@ fn priors_unknown_key_is_rejected_in_one_line() {
         );
     }
     let zero_sigma = good.replacen(
-        &format!(
-            "sigma = {}",
-            priors_from(&awkward_values(22)).dtheta.lv_rv.sigma
-        ),
+        &format!("sigma = {}", priors_from(&awkward_values(22)).dtheta.lv_rv.sigma),
         "sigma = 0.0",
         1,
     );
     let err = Priors::from_toml_str(&zero_sigma, Path::new("p.toml")).unwrap_err();
     assert!(err.to_string().contains("dtheta.LV-RV: sigma = 0"), "{err}");
     let err = Priors::load(Path::new("/nonexistent/priors.toml")).unwrap_err();
-    assert!(err
-        .to_string()
-        .starts_with("reading /nonexistent/priors.toml"));
+    assert!(err.to_string().starts_with("reading /nonexistent/priors.toml"));
 }
 
 /// A class map with the four chambers as rectangles, shifted by `(di, dj)` pixels.
@@ -246,8 +231,7 @@ fn fitting_refuses_fewer_than_two_samples() {
     let views = [one, ex.from_class_map(&no_ra).unwrap()];
     let err = Priors::fit(&views, &FitOptions::default()).unwrap_err();
     assert!(
-        err.to_string()
-            .contains("dtheta.LA-RA: 1 sample(s) in 2 view(s)"),
+        err.to_string().contains("dtheta.LA-RA: 1 sample(s) in 2 view(s)"),
         "{err}"
     );
 }
@@ -295,8 +279,7 @@ fn shipped_reward_config_is_the_paper_default() {
         err.to_string().starts_with("r.toml:2:1:") && err.to_string().contains("unknown field"),
         "{err}"
     );
-    let err =
-        RewardConfig::from_toml_str("[reward]\nw3 = -1.0\n", Path::new("r.toml")).unwrap_err();
+    let err = RewardConfig::from_toml_str("[reward]\nw3 = -1.0\n", Path::new("r.toml")).unwrap_err();
     assert!(err.to_string().contains("w3"), "{err}");
     let partial = RewardConfig::from_toml_str("[reward]\nw3 = 2.0\n", Path::new("r.toml")).unwrap();
     assert_eq!(
@@ -343,10 +326,7 @@ fn bench_features_128() {
         .collect();
     let t0 = std::time::Instant::now();
     for _ in 0..n {
-        acc += ex
-            .from_class_map(std::hint::black_box(&noisy))
-            .unwrap()
-            .phi_all_rad;
+        acc += ex.from_class_map(std::hint::black_box(&noisy)).unwrap().phi_all_rad;
     }
     println!(
         "features, 128x128 pixel-wise random codes: {:.2} us per call",
@@ -356,23 +336,13 @@ fn bench_features_128() {
     let mut ex = ex;
     let masks: Vec<(usize, Vec<u8>)> = a4c::C_IN
         .iter()
-        .map(|e| {
-            (
-                e.class_id(),
-                map.iter().map(|&c| (c == e.code()) as u8).collect(),
-            )
-        })
+        .map(|e| (e.class_id(), map.iter().map(|&c| (c == e.code()) as u8).collect()))
         .collect();
-    let inst: Vec<(usize, anatomy::MaskRef<'_>)> = masks
-        .iter()
-        .map(|(c, m)| (*c, anatomy::MaskRef::Bytes(m)))
-        .collect();
+    let inst: Vec<(usize, anatomy::MaskRef<'_>)> =
+        masks.iter().map(|(c, m)| (*c, anatomy::MaskRef::Bytes(m))).collect();
     let t0 = std::time::Instant::now();
     for _ in 0..n {
-        acc += ex
-            .from_instances(std::hint::black_box(&inst))
-            .unwrap()
-            .phi_all_rad;
+        acc += ex.from_instances(std::hint::black_box(&inst)).unwrap().phi_all_rad;
     }
     println!(
         "features, 4 instance masks 128x128: {:.2} us per call ({acc:.3})",

@@ -11,12 +11,26 @@ fn usview() -> Command {
 
 fn simulate(out: &Path, views: &str, count: &str) {
     let st = usview()
-        .args(["simulate", "--phantom-seeds", "1,2", "--views", views, "--count", count, "--size", "128"])
+        .args([
+            "simulate",
+            "--phantom-seeds",
+            "1,2",
+            "--views",
+            views,
+            "--count",
+            count,
+            "--size",
+            "128",
+        ])
         .args(["--spacing-mm", "2", "--seed", "5", "--out"])
         .arg(out)
         .output()
         .unwrap();
-    assert!(st.status.success(), "simulate failed: {}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "simulate failed: {}",
+        String::from_utf8_lossy(&st.stderr)
+    );
 }
 
 #[test]
@@ -25,8 +39,18 @@ fn fit_matches_independent_numpy_fit() {
     let data = dir.path().join("a4c.mcap");
     simulate(&data, "a4c", "12");
     let out = dir.path().join("priors.toml");
-    let st = usview().args(["fit-priors", "--data"]).arg(&data).arg("--out").arg(&out).output().unwrap();
-    assert!(st.status.success(), "fit-priors failed: {}", String::from_utf8_lossy(&st.stderr));
+    let st = usview()
+        .args(["fit-priors", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "fit-priors failed: {}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let priors = Priors::load(&out).unwrap();
     assert_eq!(priors.provenance.n_views, Some(12));
 
@@ -36,19 +60,37 @@ fn fit_matches_independent_numpy_fit() {
     };
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fit_priors_reference.py");
     let o = Command::new(py).arg(script).arg(&data).output().unwrap();
-    assert!(o.status.success(), "reference script failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "reference script failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(r["n_views"], 12);
     let close = |what: &str, got: (f64, f64, u64), want: &serde_json::Value| {
-        let (mu, sigma, n) = (want[0].as_f64().unwrap(), want[1].as_f64().unwrap().max(1e-3), want[2].as_u64().unwrap());
+        let (mu, sigma, n) = (
+            want[0].as_f64().unwrap(),
+            want[1].as_f64().unwrap().max(1e-3),
+            want[2].as_u64().unwrap(),
+        );
         assert_eq!(got.2, n, "{what}: n");
         assert!((got.0 - mu).abs() < 1e-9, "{what}: mu {} vs numpy {mu}", got.0);
         assert!((got.1 - sigma).abs() < 1e-9, "{what}: sigma {} vs numpy {sigma}", got.1);
     };
-    for (key, g) in [("LV-RV", &priors.dtheta.lv_rv), ("LA-RA", &priors.dtheta.la_ra), ("LV-LA", &priors.dtheta.lv_la), ("RV-RA", &priors.dtheta.rv_ra)] {
+    for (key, g) in [
+        ("LV-RV", &priors.dtheta.lv_rv),
+        ("LA-RA", &priors.dtheta.la_ra),
+        ("LV-LA", &priors.dtheta.lv_la),
+        ("RV-RA", &priors.dtheta.rv_ra),
+    ] {
         close(&format!("dtheta.{key}"), (g.mu, g.sigma, g.n), &r["dtheta"][key]);
     }
-    for (key, g) in [("LV-RV", &priors.dr.lv_rv), ("LA-RA", &priors.dr.la_ra), ("LV-LA", &priors.dr.lv_la), ("RV-RA", &priors.dr.rv_ra)] {
+    for (key, g) in [
+        ("LV-RV", &priors.dr.lv_rv),
+        ("LA-RA", &priors.dr.la_ra),
+        ("LV-LA", &priors.dr.lv_la),
+        ("RV-RA", &priors.dr.rv_ra),
+    ] {
         close(&format!("dr.{key}"), (g.mu, g.sigma, g.n), &r["dr"][key]);
     }
     for e in [Entity::RV, Entity::LA, Entity::RA] {
@@ -63,7 +105,13 @@ fn bad_inputs_give_one_line_errors() {
     let garbage = dir.path().join("garbage.mcap");
     std::fs::write(&garbage, b"not an mcap file at all").unwrap();
     let out = dir.path().join("p.toml");
-    let o = usview().args(["fit-priors", "--data"]).arg(&garbage).arg("--out").arg(&out).output().unwrap();
+    let o = usview()
+        .args(["fit-priors", "--data"])
+        .arg(&garbage)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
@@ -72,14 +120,32 @@ fn bad_inputs_give_one_line_errors() {
     // A dataset with no standard view: a clear refusal.
     let data = dir.path().join("random.mcap");
     simulate(&data, "near-a4c", "3");
-    let o = usview().args(["fit-priors", "--data"]).arg(&data).arg("--out").arg(&out).output().unwrap();
+    let o = usview()
+        .args(["fit-priors", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("no standard views"));
     // With --all-views but only 3 views fitting still works or names the feature that lacks samples.
-    let o = usview().args(["fit-priors", "--all-views", "--data"]).arg(&data).arg("--out").arg(&out).output().unwrap();
+    let o = usview()
+        .args(["fit-priors", "--all-views", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     if !o.status.success() {
         assert!(String::from_utf8_lossy(&o.stderr).contains("need at least 2"));
     }
-    let o = usview().args(["fit-priors", "--sigma-min", "0", "--data"]).arg(&data).arg("--out").arg(&out).output().unwrap();
+    let o = usview()
+        .args(["fit-priors", "--sigma-min", "0", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
     assert!(!o.status.success());
 }

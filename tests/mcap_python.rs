@@ -25,14 +25,21 @@ fn pose(i: u32) -> ProbePose {
 /// RL-step record between frames.
 fn write_synthetic(path: &Path, geom: SectorGeometry, flush_every: usize) {
     let md = UsviewMetadata::new("test", geom, serde_json::json!({"synthetic": true, "frames": FRAMES}));
-    let opts = WriterOptions { flush_every_messages: flush_every, compress: true };
+    let opts = WriterOptions {
+        flush_every_messages: flush_every,
+        compress: true,
+    };
     let mut w = LogWriter::with_options(path, &md, opts).expect("create");
     let (wd, ht) = (geom.width, geom.height);
     let mask = geom.sector_mask();
     for i in 0..FRAMES {
         let st = Stamp::periodic(i, 50_000_000);
-        let img: Vec<u8> = (0..wd * ht).map(|p| if mask[p] == 1 { ((p % wd) * 255 / wd) as u8 } else { 0 }).collect();
-        let lbl: Vec<u8> = (0..wd * ht).map(|p| if mask[p] == 1 { 1 + u8::from(p % wd > wd / 2) } else { 0 }).collect();
+        let img: Vec<u8> = (0..wd * ht)
+            .map(|p| if mask[p] == 1 { ((p % wd) * 255 / wd) as u8 } else { 0 })
+            .collect();
+        let lbl: Vec<u8> = (0..wd * ht)
+            .map(|p| if mask[p] == 1 { 1 + u8::from(p % wd > wd / 2) } else { 0 })
+            .collect();
         w.write_mono8(topics::US_IMAGE, st, wd, ht, &img).unwrap();
         w.write_mono8(topics::US_LABELS, st, wd, ht, &lbl).unwrap();
         w.write_pose(st, &pose(i)).unwrap();
@@ -52,8 +59,12 @@ fn write_synthetic(path: &Path, geom: SectorGeometry, flush_every: usize) {
         };
         w.write_sample(st, &rec).unwrap();
     }
-    w.write_json(topics::RL_STEP, Stamp::new(FRAMES, 1_000_000_000), &serde_json::json!({"step": 0, "reward": 0.5}))
-        .unwrap();
+    w.write_json(
+        topics::RL_STEP,
+        Stamp::new(FRAMES, 1_000_000_000),
+        &serde_json::json!({"step": 0, "reward": 0.5}),
+    )
+    .unwrap();
     let s = w.finish().unwrap();
     assert_eq!(s.messages, u64::from(FRAMES) * 6 + 1);
 }
@@ -69,8 +80,16 @@ fn python_mcap_reader_decodes_our_file() {
     let geom = SectorGeometry::with_size(48, 64);
     write_synthetic(&path, geom, 10);
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_mcap.py");
-    let out = Command::new(&python).arg(&script).arg(&path).output().expect("run the python reader");
-    assert!(out.status.success(), "read_mcap.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(&path)
+        .output()
+        .expect("run the python reader");
+    assert!(
+        out.status.success(),
+        "read_mcap.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
 
     let n = u64::from(FRAMES);
@@ -87,14 +106,20 @@ fn python_mcap_reader_decodes_our_file() {
     assert_eq!(v["schemas"]["/us/image"][0], "foxglove.RawImage");
     assert_eq!(v["schemas"]["/tf"][0], "foxglove.FrameTransform");
     assert_eq!(v["schemas"]["/probe/pose"][0], "foxglove.PoseInFrame");
-    assert_eq!(v["schemas"]["/dataset/sample"], serde_json::json!(["usview.DatasetSample", "jsonschema", "json"]));
+    assert_eq!(
+        v["schemas"]["/dataset/sample"],
+        serde_json::json!(["usview.DatasetSample", "jsonschema", "json"])
+    );
     assert_eq!(v["image_sizes"]["/us/image"], serde_json::json!([[64, 48, "mono8"]]));
     assert_eq!(v["image_sizes"]["/us/labels"], serde_json::json!([[64, 48, "mono8"]]));
     assert_eq!(v["label_values"], serde_json::json!([0, 1, 2]));
     assert_eq!(v["frames"]["/us/image"], serde_json::json!([0, FRAMES - 1, FRAMES]));
     assert_eq!(v["timestamps_match_log_time"], true);
     assert_eq!(v["log_time_range"], serde_json::json!([0, 1_000_000_000u64]));
-    assert_eq!(v["first"]["/tf"], serde_json::json!({"parent": "world", "child": "probe"}));
+    assert_eq!(
+        v["first"]["/tf"],
+        serde_json::json!({"parent": "world", "child": "probe"})
+    );
     let pos = &v["first"]["/probe/pose"]["position"];
     assert!((pos[0].as_f64().unwrap() - 0.010).abs() < 1e-12, "metres: {pos}");
     assert_eq!(v["first"]["/dataset/sample"]["phantom_seed"], 100);
@@ -125,7 +150,11 @@ fn file_cut_in_half_is_recovered_up_to_the_cut() {
     let mut r = DatasetReader::open(&cut).expect("a cut file still opens").quiet();
     assert_eq!(r.geometry(), &geom);
     let frames: Vec<_> = r.by_ref().collect::<Result<_, _>>().expect("whole frames only");
-    assert!(!frames.is_empty() && frames.len() < FRAMES as usize, "{} frames", frames.len());
+    assert!(
+        !frames.is_empty() && frames.len() < FRAMES as usize,
+        "{} frames",
+        frames.len()
+    );
     for (i, f) in frames.iter().enumerate() {
         assert_eq!(f.index as usize, i);
         assert!(f.labels.is_some() && f.pose.is_some() && f.sample.is_some());
@@ -146,7 +175,9 @@ fn file_cut_in_half_is_recovered_up_to_the_cut() {
 fn garbage_is_an_error_not_a_panic() {
     let dir = tempfile::tempdir().unwrap();
     let garbage = dir.path().join("garbage.mcap");
-    let noise: Vec<u8> = (0..10_000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 11) as u8).collect();
+    let noise: Vec<u8> = (0..10_000u32)
+        .map(|i| (i.wrapping_mul(2_654_435_761) >> 11) as u8)
+        .collect();
     std::fs::write(&garbage, &noise).unwrap();
     let e = DatasetReader::open(&garbage).err().expect("error");
     let msg = e.to_string();
@@ -172,7 +203,10 @@ fn garbage_is_an_error_not_a_panic() {
 }
 
 fn usview(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_usview")).args(args).output().expect("run usview")
+    Command::new(env!("CARGO_BIN_EXE_usview"))
+        .args(args)
+        .output()
+        .expect("run usview")
 }
 
 /// `simulate` -> independent reader, our reader, `export-yolo` -> YOLO reader: the exported
@@ -199,14 +233,24 @@ fn simulate_then_export_yolo_round_trip() {
         "--out",
         m,
     ]);
-    assert!(out.status.success(), "simulate failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "simulate failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     if let Ok(python) = std::env::var("USVIEW_PYTHON") {
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_mcap.py");
         let o = Command::new(python).arg(script).arg(&mcap).output().unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        for t in ["/us/image", "/us/labels", "/us/annotations", "/probe/pose", "/dataset/sample"] {
+        for t in [
+            "/us/image",
+            "/us/labels",
+            "/us/annotations",
+            "/probe/pose",
+            "/dataset/sample",
+        ] {
             assert_eq!(v["counts"][t], 5, "{t}");
         }
         assert_eq!(v["metadata"]["usview"]["command"], "simulate");
@@ -224,14 +268,35 @@ fn simulate_then_export_yolo_round_trip() {
     }
 
     let yolo_dir = dir.path().join("yolo");
-    let out = usview(&["export-yolo", "--data", m, "--out", yolo_dir.to_str().unwrap(), "--val-fraction", "0.2"]);
-    assert!(out.status.success(), "export-yolo failed: {}", String::from_utf8_lossy(&out.stderr));
+    let out = usview(&[
+        "export-yolo",
+        "--data",
+        m,
+        "--out",
+        yolo_dir.to_str().unwrap(),
+        "--val-fraction",
+        "0.2",
+    ]);
+    assert!(
+        out.status.success(),
+        "export-yolo failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let samples = logs::yolo::read_dataset(yolo_dir.join("data.yaml")).unwrap();
     assert_eq!(samples.len(), 5);
     assert_eq!(samples.iter().filter(|s| s.split == "val").count(), 1);
     for s in &samples {
-        let idx: usize =
-            s.image_path.file_stem().unwrap().to_str().unwrap().rsplit('_').next().unwrap().parse().unwrap();
+        let idx: usize = s
+            .image_path
+            .file_stem()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .rsplit('_')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
         let f = &frames[idx];
         assert_eq!(s.image, f.image, "PNG holds the logged image");
         let labels = f.labels.as_ref().unwrap();
@@ -240,8 +305,16 @@ fn simulate_then_export_yolo_round_trip() {
             if area < 150 {
                 continue; // thin valve bands and slivers lose more to simplification
             }
-            let inter = labels.iter().zip(&s.class_map).filter(|(a, b)| **a == code && **b == code).count();
-            let union = labels.iter().zip(&s.class_map).filter(|(a, b)| **a == code || **b == code).count();
+            let inter = labels
+                .iter()
+                .zip(&s.class_map)
+                .filter(|(a, b)| **a == code && **b == code)
+                .count();
+            let union = labels
+                .iter()
+                .zip(&s.class_map)
+                .filter(|(a, b)| **a == code || **b == code)
+                .count();
             let iou = inter as f64 / union as f64;
             assert!(iou > 0.9, "frame {idx} class {}: IoU {iou:.3} (area {area})", code - 1);
         }
@@ -253,13 +326,28 @@ fn commands_fail_with_one_line_on_bad_input() {
     let dir = tempfile::tempdir().unwrap();
     let garbage = dir.path().join("garbage.mcap");
     std::fs::write(&garbage, b"\x00\x01 definitely not an mcap").unwrap();
-    let out =
-        usview(&["export-yolo", "--data", garbage.to_str().unwrap(), "--out", dir.path().join("y").to_str().unwrap()]);
+    let out = usview(&[
+        "export-yolo",
+        "--data",
+        garbage.to_str().unwrap(),
+        "--out",
+        dir.path().join("y").to_str().unwrap(),
+    ]);
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(err.contains("not an MCAP file"), "{err}");
-    let out = usview(&["simulate", "--phantom-seeds", "3..1", "--views", "a4c", "--count", "2", "--out", "x.mcap"]);
+    let out = usview(&[
+        "simulate",
+        "--phantom-seeds",
+        "3..1",
+        "--views",
+        "a4c",
+        "--count",
+        "2",
+        "--out",
+        "x.mcap",
+    ]);
     assert_eq!(out.status.code(), Some(1));
     assert_eq!(String::from_utf8_lossy(&out.stderr).trim_end().lines().count(), 1);
 }

@@ -48,7 +48,10 @@ fn reference_a4c_layout_on_all_seeds() {
                 why.push(format!("LV not right of RV (theta {:.3} vs {:.3})", lv.1, rv.1));
             }
             if la.2 <= lv.2 || ra.2 <= rv.2 {
-                why.push(format!("atria not deeper (r LA {:.3} LV {:.3} RA {:.3} RV {:.3})", la.2, lv.2, ra.2, rv.2));
+                why.push(format!(
+                    "atria not deeper (r LA {:.3} LV {:.3} RA {:.3} RV {:.3})",
+                    la.2, lv.2, ra.2, rv.2
+                ));
             }
             if ao.0 > 0 {
                 why.push(format!("aorta visible in the reference plane ({} px)", ao.0));
@@ -62,10 +65,19 @@ fn reference_a4c_layout_on_all_seeds() {
             // plane may pass above the aortic root on a short ascending aorta).
             let ao_px: Vec<usize> = [10.0f64, 15.0, 20.0]
                 .iter()
-                .map(|deg| stats(&s.slice(&vol, &r.pose.rotated(0, sign * deg.to_radians())), &g, code::AO).0)
+                .map(|deg| {
+                    stats(
+                        &s.slice(&vol, &r.pose.rotated(0, sign * deg.to_radians())),
+                        &g,
+                        code::AO,
+                    )
+                    .0
+                })
                 .collect();
             if (ao_px[0] as f64) < min_px || (ao_px[1] as f64) < min_px {
-                why.push(format!("anterior tilt does not bring the aorta in (AO px at 10/15/20 deg: {ao_px:?})"));
+                why.push(format!(
+                    "anterior tilt does not bring the aorta in (AO px at 10/15/20 deg: {ao_px:?})"
+                ));
             }
             if !(75.0..=100.0).contains(&(p.lv_length_mm + p.wall_mm)) {
                 why.push(format!("LV long axis {:.1} mm", p.lv_length_mm + p.wall_mm));

@@ -13,17 +13,29 @@ use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;
 
 fn volumes(seeds: &[u64]) -> Arc<[EnvVolume]> {
-    phantom_volumes(seeds, &PhantomConfig::default(), &ReferenceConfig::default()).expect("phantoms").into()
+    phantom_volumes(seeds, &PhantomConfig::default(), &ReferenceConfig::default())
+        .expect("phantoms")
+        .into()
 }
 
 fn priors_for(seeds: &[u64], image_size: usize) -> Priors {
-    let opts = StandardViews { image_size, ..Default::default() };
-    rl::priors_from_phantoms(seeds, &PhantomConfig::default(), &ReferenceConfig::default(), &opts).expect("priors").0
+    let opts = StandardViews {
+        image_size,
+        ..Default::default()
+    };
+    rl::priors_from_phantoms(seeds, &PhantomConfig::default(), &ReferenceConfig::default(), &opts)
+        .expect("priors")
+        .0
 }
 
 /// A tiny configuration: one training phantom, 64x64 slices, a small network.
 fn tiny_config(total_steps: usize) -> RlConfig {
-    let mut c = RlConfig { seed: 7, train_seeds: "1".into(), val_seeds: "1".into(), ..Default::default() };
+    let mut c = RlConfig {
+        seed: 7,
+        train_seeds: "1".into(),
+        val_seeds: "1".into(),
+        ..Default::default()
+    };
     c.env.image_size = 64;
     c.network.hidden = vec![64, 64];
     c.dqn.learning_starts = 1_000;
@@ -42,16 +54,34 @@ fn tiny_config(total_steps: usize) -> RlConfig {
 }
 
 fn opts(out: &Path) -> TrainOptions {
-    TrainOptions { out: out.to_path_buf(), resume: false, threads: 1, progress: false, stop_after: None }
+    TrainOptions {
+        out: out.to_path_buf(),
+        resume: false,
+        threads: 1,
+        progress: false,
+        stop_after: None,
+    }
 }
 
 #[test]
 fn episodes_truncate_at_t_and_stop_after_k_holds_only_when_acquiring() {
     let vols = volumes(&[1]);
-    let cfg = EnvConfig { image_size: 64, horizon: 10, ..Default::default() };
+    let cfg = EnvConfig {
+        image_size: 64,
+        horizon: 10,
+        ..Default::default()
+    };
     let priors = Arc::new(priors_for(&[1], 64));
     for mode in [EpisodeMode::Train, EpisodeMode::Acquire] {
-        let mut env = ProbeEnv::new(vols.clone(), priors.clone(), &cfg, mode, InitMode::Apex, util::rng(3, 0)).unwrap();
+        let mut env = ProbeEnv::new(
+            vols.clone(),
+            priors.clone(),
+            &cfg,
+            mode,
+            InitMode::Apex,
+            util::rng(3, 0),
+        )
+        .unwrap();
         let s0 = env.reset().unwrap();
         // hold keeps the view: same state, same reward
         let r = env.step(HOLD);
@@ -60,7 +90,11 @@ fn episodes_truncate_at_t_and_stop_after_k_holds_only_when_acquiring() {
         assert_eq!(r2.reward, r.reward);
         assert!(!r2.done());
         let r3 = env.step(HOLD);
-        assert_eq!(r3.terminated, mode == EpisodeMode::Acquire, "K = 3 holds stop only an acquisition");
+        assert_eq!(
+            r3.terminated,
+            mode == EpisodeMode::Acquire,
+            "K = 3 holds stop only an acquisition"
+        );
         assert!(!r3.truncated);
         if mode == EpisodeMode::Train {
             let mut last = r3;
@@ -76,7 +110,11 @@ fn episodes_truncate_at_t_and_stop_after_k_holds_only_when_acquiring() {
 #[test]
 fn parallel_and_sequential_stepping_agree() {
     let vols = volumes(&[2]);
-    let cfg = EnvConfig { image_size: 64, horizon: 15, ..Default::default() };
+    let cfg = EnvConfig {
+        image_size: 64,
+        horizon: 15,
+        ..Default::default()
+    };
     let priors = Arc::new(priors_for(&[2], 64));
     let make = |threads| {
         let envs = (0..6)
@@ -98,7 +136,9 @@ fn parallel_and_sequential_stepping_agree() {
     assert_eq!(a.reset().unwrap(), b.reset().unwrap());
     let mut rng = util::rng(9, 0);
     for _ in 0..40 {
-        let actions: Vec<Action> = (0..6).map(|_| Action(rand::RngExt::random_range(&mut rng, 0..7u8))).collect();
+        let actions: Vec<Action> = (0..6)
+            .map(|_| Action(rand::RngExt::random_range(&mut rng, 0..7u8)))
+            .collect();
         let (ra, rb) = (a.step(&actions).unwrap(), b.step(&actions).unwrap());
         for ((sa, ea), (sb, eb)) in ra.iter().zip(&rb) {
             assert_eq!(sa, sb);
@@ -134,15 +174,25 @@ fn short_training_beats_random() {
     assert!(dir.path().join("train.mcap").is_file() && dir.path().join("curves.png").is_file());
     let (agent, acfg) = rl::load_agent(dir.path()).unwrap();
     // held-out starts (another seed than validation) on the training anatomy
-    let mut set =
-        EvalSet::new(volumes(&[1]), Arc::new(acfg.priors.clone()), &acfg.env, InitMode::Apex, 60, 12345).unwrap();
+    let mut set = EvalSet::new(
+        volumes(&[1]),
+        Arc::new(acfg.priors.clone()),
+        &acfg.env,
+        InitMode::Apex,
+        60,
+        12345,
+    )
+    .unwrap();
     let dqn = EvalSummary::of(&set.run(&mut rl::DqnPolicy::new(&agent)).unwrap());
     let random = EvalSummary::of(&set.run(&mut RandomPolicy::new(util::rng(1, 2))).unwrap());
     eprintln!(
         "dqn {:.3} / {:.1} steps, random {:.3} / {:.1} steps",
         dqn.success_rate, dqn.mean_steps, random.success_rate, random.mean_steps
     );
-    assert!(dqn.success_rate > random.success_rate + 0.1, "dqn {dqn:?}\nrandom {random:?}");
+    assert!(
+        dqn.success_rate > random.success_rate + 0.1,
+        "dqn {dqn:?}\nrandom {random:?}"
+    );
     assert!(dqn.mean_return > random.mean_return);
 }
 
@@ -151,24 +201,56 @@ fn same_seed_gives_identical_curve_weights_and_eval_and_resume_is_exact() {
     let mut cfg = tiny_config(4_000);
     cfg.network.history = 1; // the observation history travels in the checkpoint too
     let priors = priors_for(&[1], 64);
-    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
     rl::train(&cfg, &priors, &opts(a.path())).unwrap();
     rl::train(&cfg, &priors, &opts(b.path())).unwrap();
     // c: stopped after 2,000 transitions, then resumed
-    let first = rl::train(&cfg, &priors, &TrainOptions { stop_after: Some(2_000), ..opts(c.path()) }).unwrap();
+    let first = rl::train(
+        &cfg,
+        &priors,
+        &TrainOptions {
+            stop_after: Some(2_000),
+            ..opts(c.path())
+        },
+    )
+    .unwrap();
     assert_eq!(first.steps, 2_000);
-    let resumed = rl::train(&cfg, &priors, &TrainOptions { resume: true, ..opts(c.path()) }).unwrap();
+    let resumed = rl::train(
+        &cfg,
+        &priors,
+        &TrainOptions {
+            resume: true,
+            ..opts(c.path())
+        },
+    )
+    .unwrap();
     assert_eq!((resumed.resumed_from, resumed.steps), (Some(2_000), 4_000));
     let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
     for f in ["curve.json", "last.safetensors", "best.safetensors"] {
-        assert!(read(a.path(), f) == read(b.path(), f), "{f} differs between two runs with the same seed");
-        assert!(read(a.path(), f) == read(c.path(), f), "{f} differs after stop + --resume");
+        assert!(
+            read(a.path(), f) == read(b.path(), f),
+            "{f} differs between two runs with the same seed"
+        );
+        assert!(
+            read(a.path(), f) == read(c.path(), f),
+            "{f} differs after stop + --resume"
+        );
     }
     let eval = |d: &Path| {
         let (agent, acfg) = rl::load_agent(d).unwrap();
-        let mut set =
-            EvalSet::new(volumes(&[1]), Arc::new(acfg.priors.clone()), &acfg.env, InitMode::PhantomLike, 20, 3)
-                .unwrap();
+        let mut set = EvalSet::new(
+            volumes(&[1]),
+            Arc::new(acfg.priors.clone()),
+            &acfg.env,
+            InitMode::PhantomLike,
+            20,
+            3,
+        )
+        .unwrap();
         serde_json::to_string(&EvalSummary::of(&set.run(&mut rl::DqnPolicy::new(&agent)).unwrap())).unwrap()
     };
     assert_eq!(eval(a.path()), eval(b.path()));

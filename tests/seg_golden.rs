@@ -51,7 +51,10 @@ fn load_block<B>(prefix: &str, build: impl FnOnce(&nn::Path) -> B) -> (nn::VarSt
     let mut ours: Vec<String> = vs.variables().into_keys().collect();
     in_file.sort();
     ours.sort();
-    assert_eq!(ours, in_file, "{prefix}: variable names differ from the PyTorch state dict");
+    assert_eq!(
+        ours, in_file,
+        "{prefix}: variable names differ from the PyTorch state dict"
+    );
     (vs, block)
 }
 
@@ -139,7 +142,11 @@ fn pattern_fill(vs: &nn::VarStore) {
         }
         let t = &vars[name];
         let shape = t.size();
-        let fan_in = if shape.len() >= 2 { shape[1] * shape[2..].iter().product::<i64>() } else { 1 };
+        let fan_in = if shape.len() >= 2 {
+            shape[1] * shape[2..].iter().product::<i64>()
+        } else {
+            1
+        };
         let vals: Vec<f32> = (0..t.numel() as u64)
             .map(|j| {
                 let bits = splitmix64(((k as u64) << 32) | j) >> 11;
@@ -167,7 +174,11 @@ fn pattern_fill(vs: &nn::VarStore) {
 fn full_yolo11n_seg_graph_matches_pytorch() {
     let vs = nn::VarStore::new(Device::Cpu);
     let model = YoloSeg::new(&vs.root(), &SegModelConfig::n(7).with_imgsz(96));
-    assert_eq!(count_parameters(&vs), 2_843_973, "the PyTorch reference's count at nc = 7");
+    assert_eq!(
+        count_parameters(&vs),
+        2_843_973,
+        "the PyTorch reference's count at nc = 7"
+    );
     pattern_fill(&vs);
     let x = npy("yolo_n_x");
     assert_eq!(x.size(), vec![1, 3, 64, 96]);

@@ -16,7 +16,9 @@ use usview::seg::{
 const TOL: f64 = 1e-5;
 
 fn npy(name: &str) -> Tensor {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/seg_loss").join(format!("{name}.npy"));
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/seg_loss")
+        .join(format!("{name}.npy"));
     Tensor::read_npy(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
 }
 
@@ -46,7 +48,10 @@ fn assigner_matches_reference() {
     );
     let fg_want = npy("assign_fg_mask").gt(0.5);
     assert!(out.fg_mask.equal(&fg_want), "foreground masks differ");
-    assert!(fg_want.sum(Kind::Int64).int64_value(&[]) > 20, "the fixture has foreground");
+    assert!(
+        fg_want.sum(Kind::Int64).int64_value(&[]) > 20,
+        "the fixture has foreground"
+    );
     assert_close("target_scores", &out.target_scores, &npy("assign_target_scores"));
     let idx_got = out.target_gt_idx.masked_select(&fg_want);
     let idx_want = npy("assign_target_gt_idx").masked_select(&fg_want);
@@ -69,11 +74,17 @@ fn fixture_targets() -> SegTargets {
             (0..m as usize)
                 .map(|k| &rows[(i * m as usize + k) * 6..][..6])
                 .filter(|r| r[0] > 0.5)
-                .map(|r| GtInstance { class_id: r[1] as usize, box_xyxy_px: [r[2], r[3], r[4], r[5]] })
+                .map(|r| GtInstance {
+                    class_id: r[1] as usize,
+                    box_xyxy_px: [r[2], r[3], r[4], r[5]],
+                })
                 .collect()
         })
         .collect();
-    SegTargets { instances, overlap_masks: npy("overlap") }
+    SegTargets {
+        instances,
+        overlap_masks: npy("overlap"),
+    }
 }
 
 #[test]
@@ -87,7 +98,9 @@ fn loss_components_match_reference() {
         feature_sizes: [(12, 16), (6, 8), (3, 4)],
         strides: STRIDES,
     };
-    let parts = SegLoss::new(&SegLossConfig::default()).loss(&out, &fixture_targets()).expect("valid targets");
+    let parts = SegLoss::new(&SegLossConfig::default())
+        .loss(&out, &fixture_targets())
+        .expect("valid targets");
     let want: Vec<f32> = npy("loss_items").try_into().unwrap();
     let got = parts.components();
     for (name, (g, w)) in ["box", "seg", "cls", "dfl"].iter().zip(got.iter().zip(&want)) {
@@ -98,7 +111,10 @@ fn loss_components_match_reference() {
     assert_close("total", &parts.total.view([1]), &npy("loss_total"));
     parts.total.backward();
     let grad = box_dist.grad();
-    assert!(grad.defined() && grad.abs().sum(Kind::Float).double_value(&[]) > 0.0, "the box loss has a gradient");
+    assert!(
+        grad.defined() && grad.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+        "the box loss has a gradient"
+    );
 }
 
 /// A synthetic 64x64 image: a bright rectangle (class 0) and a dimmer ellipse (class 1) on a
@@ -131,8 +147,14 @@ fn synthetic_image(shift: i64) -> (Tensor, Vec<GtInstance>, Tensor) {
         }
     }
     let instances = vec![
-        GtInstance { class_id: 0, box_xyxy_px: [rect[0] as f32, rect[1] as f32, rect[2] as f32, rect[3] as f32] },
-        GtInstance { class_id: 1, box_xyxy_px: [ecx - erx, ecy - ery, ecx + erx, ecy + ery] },
+        GtInstance {
+            class_id: 0,
+            box_xyxy_px: [rect[0] as f32, rect[1] as f32, rect[2] as f32, rect[3] as f32],
+        },
+        GtInstance {
+            class_id: 1,
+            box_xyxy_px: [ecx - erx, ecy - ery, ecx + erx, ecy + ery],
+        },
     ];
     let img = Tensor::from_slice(&img).view([1, size, size]).repeat([3, 1, 1]);
     (img, instances, Tensor::from_slice(&masks).view([2, 16, 16]))
@@ -157,7 +179,10 @@ fn loss_decreases_on_a_tiny_model() {
         maps.push(map);
     }
     let x = Tensor::stack(&images, 0);
-    let targets = SegTargets { instances, overlap_masks: Tensor::stack(&maps, 0) };
+    let targets = SegTargets {
+        instances,
+        overlap_masks: Tensor::stack(&maps, 0),
+    };
     let loss_fn = SegLoss::new(&SegLossConfig::default());
     let mut opt = nn::AdamW::default().build(&vs, 2e-3).unwrap();
     let steps = 40;
@@ -169,9 +194,15 @@ fn loss_decreases_on_a_tiny_model() {
         opt.backward_step(&parts.total);
         history.push(parts.total.double_value(&[]));
     }
-    eprintln!("{steps} steps in {:.1} s, losses {history:.1?}", start.elapsed().as_secs_f64());
+    eprintln!(
+        "{steps} steps in {:.1} s, losses {history:.1?}",
+        start.elapsed().as_secs_f64()
+    );
     let first = history[..5].iter().sum::<f64>() / 5.0;
     let last = history[steps - 5..].iter().sum::<f64>() / 5.0;
     assert!(history.iter().all(|l| l.is_finite()));
-    assert!(last < 0.4 * first, "mean loss of the last 5 steps {last:.2} is not below 0.4 x the first 5 {first:.2}");
+    assert!(
+        last < 0.4 * first,
+        "mean loss of the last 5 steps {last:.2} is not below 0.4 x the first 5 {first:.2}"
+    );
 }

@@ -17,11 +17,19 @@ use usview::sim::SectorGeometry;
 const TOL: f64 = 1e-9;
 
 fn f64s(v: &Value) -> Vec<f64> {
-    v.as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect()
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
 
 fn i64s(v: &Value) -> Vec<i64> {
-    v.as_array().expect("array").iter().map(|x| x.as_i64().expect("integer")).collect()
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_i64().expect("integer"))
+        .collect()
 }
 
 /// Runs one case through our functions, in the reference's output format.
@@ -35,10 +43,24 @@ fn ours(case: &Value) -> Value {
         .as_array()
         .expect("array")
         .iter()
-        .flat_map(|row| if row.is_array() { i64s(row) } else { vec![row.as_i64().expect("integer")] })
+        .flat_map(|row| {
+            if row.is_array() {
+                i64s(row)
+            } else {
+                vec![row.as_i64().expect("integer")]
+            }
+        })
         .collect();
-    let tp: Vec<[bool; NUM_IOU]> = flat.chunks_exact(NUM_IOU).map(|r| std::array::from_fn(|t| r[t] != 0)).collect();
-    let res = ap_per_class(&tp, &f64s(&case["conf"]), &i64s(&case["pred_cls"]), &i64s(&case["target_cls"]));
+    let tp: Vec<[bool; NUM_IOU]> = flat
+        .chunks_exact(NUM_IOU)
+        .map(|r| std::array::from_fn(|t| r[t] != 0))
+        .collect();
+    let res = ap_per_class(
+        &tp,
+        &f64s(&case["conf"]),
+        &i64s(&case["pred_cls"]),
+        &i64s(&case["target_cls"]),
+    );
     json!({
         "classes": res.iter().map(|c| c.class_id).collect::<Vec<_>>(),
         "ap": res.iter().map(|c| c.ap.to_vec()).collect::<Vec<_>>(),
@@ -54,11 +76,16 @@ fn max_diff(a: &Value, b: &Value, path: &str) -> f64 {
     match (a, b) {
         (Value::Array(x), Value::Array(y)) => {
             assert_eq!(x.len(), y.len(), "{path}: lengths differ");
-            x.iter().zip(y).enumerate().map(|(i, (p, q))| max_diff(p, q, &format!("{path}[{i}]"))).fold(0.0, f64::max)
+            x.iter()
+                .zip(y)
+                .enumerate()
+                .map(|(i, (p, q))| max_diff(p, q, &format!("{path}[{i}]")))
+                .fold(0.0, f64::max)
         }
-        (Value::Object(x), Value::Object(_)) => {
-            x.keys().map(|k| max_diff(&a[k], &b[k], &format!("{path}.{k}"))).fold(0.0, f64::max)
-        }
+        (Value::Object(x), Value::Object(_)) => x
+            .keys()
+            .map(|k| max_diff(&a[k], &b[k], &format!("{path}.{k}")))
+            .fold(0.0, f64::max),
         (Value::Bool(x), Value::Bool(y)) => {
             assert_eq!(x, y, "{path}");
             0.0
@@ -114,14 +141,27 @@ fn ap_and_matching_match_the_numpy_reference_live() {
             tp.extend((0..NUM_IOU).map(|t| i64::from(t < levels)));
             conf.push(rng.random::<f64>() * if levels > 0 { 1.0 } else { 0.7 });
         }
-        let pred_cls: Vec<i64> = (0..n).map(|_| rng.random_range(0..nc + i64::from(k % 2 == 0))).collect();
+        let pred_cls: Vec<i64> = (0..n)
+            .map(|_| rng.random_range(0..nc + i64::from(k % 2 == 0)))
+            .collect();
         let target_cls: Vec<i64> = (0..rng.random_range(1..200)).map(|_| rng.random_range(0..nc)).collect();
         cases.push(json!({ "tp": tp, "conf": conf, "pred_cls": pred_cls, "target_cls": target_cls }));
     }
     for _ in 0..10 {
-        let (m, n, nc) = (rng.random_range(1..10usize), rng.random_range(1..25usize), rng.random_range(1..4i64));
-        let iou: Vec<f32> =
-            (0..m * n).map(|_| if rng.random::<f64>() < 0.5 { rng.random_range(0.3..1.0f32) } else { 0.0 }).collect();
+        let (m, n, nc) = (
+            rng.random_range(1..10usize),
+            rng.random_range(1..25usize),
+            rng.random_range(1..4i64),
+        );
+        let iou: Vec<f32> = (0..m * n)
+            .map(|_| {
+                if rng.random::<f64>() < 0.5 {
+                    rng.random_range(0.3..1.0f32)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let pred_cls: Vec<i64> = (0..n).map(|_| rng.random_range(0..nc)).collect();
         let gt_cls: Vec<i64> = (0..m).map(|_| rng.random_range(0..nc)).collect();
         cases.push(json!({ "iou": iou, "pred_cls": pred_cls, "gt_cls": gt_cls }));
@@ -130,8 +170,16 @@ fn ap_and_matching_match_the_numpy_reference_live() {
     let input = dir.path().join("cases.json");
     std::fs::write(&input, serde_json::to_vec(&cases).expect("JSON")).expect("write cases");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/ap_reference.py");
-    let out = Command::new(python).arg(script).arg(&input).output().expect("run ap_reference.py");
-    assert!(out.status.success(), "ap_reference.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(python)
+        .arg(script)
+        .arg(&input)
+        .output()
+        .expect("run ap_reference.py");
+    assert!(
+        out.status.success(),
+        "ap_reference.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let expected: Vec<Value> = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
     check_cases(&cases, &expected);
 }
@@ -154,5 +202,8 @@ fn predicted_class_map_feeds_the_feature_extractor() {
     assert_eq!(lv.area_px, rv.area_px);
     assert!((250..=280).contains(&lv.area_px), "{lv:?}");
     assert!(lv.visible && rv.visible);
-    assert!(lv.theta_rad > 0.0 && rv.theta_rad < 0.0, "LV right (+), RV left (-): {lv:?} {rv:?}");
+    assert!(
+        lv.theta_rad > 0.0 && rv.theta_rad < 0.0,
+        "LV right (+), RV left (-): {lv:?} {rv:?}"
+    );
 }

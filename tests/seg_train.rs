@@ -45,7 +45,10 @@ fn dataset(n: usize, seed: u64) -> SegDataset {
         .into_iter()
         .map(|(img, map)| InstanceImage::from_class_map(img, &map, 64, 64, 7, 4).unwrap())
         .collect();
-    SegDataset { source: "synthetic".into(), items }
+    SegDataset {
+        source: "synthetic".into(),
+        items,
+    }
 }
 
 /// A fast config: YOLO11n at 64 px, explicit AdamW, no warmup, no accumulation, light augmentation.
@@ -59,14 +62,25 @@ fn tiny_config(epochs: usize) -> SegTrainConfig {
     cfg.train.lr0 = 0.002;
     cfg.train.momentum = 0.9;
     cfg.train.warmup_epochs = 0.0;
-    cfg.augment =
-        AugmentConfig { translate: 0.05, scale: 0.1, close_mosaic: 0, mosaic: 0.5, ..AugmentConfig::default() };
+    cfg.augment = AugmentConfig {
+        translate: 0.05,
+        scale: 0.1,
+        close_mosaic: 0,
+        mosaic: 0.5,
+        ..AugmentConfig::default()
+    };
     cfg.data.min_area_px = 4;
     cfg
 }
 
 fn opts(out: &Path, resume: bool, stop_after_epochs: Option<usize>) -> TrainOptions {
-    TrainOptions { out: out.to_path_buf(), resume, device: Device::Cpu, progress: false, stop_after_epochs }
+    TrainOptions {
+        out: out.to_path_buf(),
+        resume,
+        device: Device::Cpu,
+        progress: false,
+        stop_after_epochs,
+    }
 }
 
 #[test]
@@ -76,7 +90,13 @@ fn tiny_training_loss_decreases() {
     let dir = tempfile::tempdir().unwrap();
     let train_ds = dataset(8, 1);
     let val_ds = dataset(4, 2);
-    let s = train(&tiny_config(6), &train_ds, Some(&val_ds), &opts(dir.path(), false, None)).unwrap();
+    let s = train(
+        &tiny_config(6),
+        &train_ds,
+        Some(&val_ds),
+        &opts(dir.path(), false, None),
+    )
+    .unwrap();
     assert_eq!(s.epochs_done, 6);
     let text = std::fs::read_to_string(dir.path().join("metrics.json")).unwrap();
     let hist: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
@@ -87,9 +107,23 @@ fn tiny_training_loss_decreases() {
     let seg: Vec<f64> = hist.iter().map(|r| part(r, 1)).collect();
     eprintln!("mask loss per epoch: {seg:?}");
     let last = (seg[4] + seg[5]) / 2.0;
-    assert!(last < 0.75 * seg[0], "mask loss did not fall: first epoch {:.3}, last two {last:.3}", seg[0]);
-    assert!(part(&hist[5], 0) > 0.0 && part(&hist[5], 3) > 0.0, "anchors were assigned");
-    for f in ["config.toml", "best.safetensors", "best.toml", "last.safetensors", "metrics.csv", "curves.png"] {
+    assert!(
+        last < 0.75 * seg[0],
+        "mask loss did not fall: first epoch {:.3}, last two {last:.3}",
+        seg[0]
+    );
+    assert!(
+        part(&hist[5], 0) > 0.0 && part(&hist[5], 3) > 0.0,
+        "anchors were assigned"
+    );
+    for f in [
+        "config.toml",
+        "best.safetensors",
+        "best.toml",
+        "last.safetensors",
+        "metrics.csv",
+        "curves.png",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f} missing");
     }
     assert!(hist[5]["val"]["fitness"].as_f64().is_some());
@@ -106,13 +140,22 @@ fn checkpoint_resumes_to_the_same_state() {
     let split = tempfile::tempdir().unwrap();
     let s1 = train(&cfg, &train_ds, None, &opts(split.path(), false, Some(1))).unwrap();
     assert!(s1.interrupted && s1.epochs_done == 1);
-    assert!(train(&cfg, &train_ds, None, &opts(split.path(), false, None)).is_err(), "a second run needs --resume");
+    assert!(
+        train(&cfg, &train_ds, None, &opts(split.path(), false, None)).is_err(),
+        "a second run needs --resume"
+    );
     let s2 = train(&cfg, &train_ds, None, &opts(split.path(), true, None)).unwrap();
     assert_eq!(s2.epochs_done, 2);
-    for f in ["last.safetensors", "checkpoint/model.safetensors", "checkpoint/optim.safetensors"] {
+    for f in [
+        "last.safetensors",
+        "checkpoint/model.safetensors",
+        "checkpoint/optim.safetensors",
+    ] {
         let a = Tensor::read_safetensors(straight.path().join(f)).unwrap();
-        let b: std::collections::HashMap<String, Tensor> =
-            Tensor::read_safetensors(split.path().join(f)).unwrap().into_iter().collect();
+        let b: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(split.path().join(f))
+            .unwrap()
+            .into_iter()
+            .collect();
         assert_eq!(a.len(), b.len(), "{f}");
         for (name, t) in a {
             assert!(t.equal(&b[&name]), "{f}: {name} differs after resume");
@@ -127,13 +170,24 @@ fn weights_shape_mismatch_names_the_tensor() {
     let _m = YoloSeg::new(&vs.root(), &SegModelConfig::n(3).with_imgsz(64));
     let w = dir.path().join("model.safetensors");
     save_atomic(&vs, &w).unwrap();
-    std::fs::write(dir.path().join("model.toml"), "[model]\nscale = \"n\"\nnum_classes = 4\nimgsz = 64\n").unwrap();
+    std::fs::write(
+        dir.path().join("model.toml"),
+        "[model]\nscale = \"n\"\nnum_classes = 4\nimgsz = 64\n",
+    )
+    .unwrap();
     let err = LoadedModel::load(&w, Device::Cpu).unwrap_err();
     assert!(matches!(err, WeightsError::Shape { .. }), "{err}");
     let msg = err.to_string();
-    assert!(msg.contains("tensor model.23.cv3.0.2.bias") && msg.contains("[3]") && msg.contains("[4]"), "{msg}");
+    assert!(
+        msg.contains("tensor model.23.cv3.0.2.bias") && msg.contains("[3]") && msg.contains("[4]"),
+        "{msg}"
+    );
     assert_eq!(msg.lines().count(), 1);
-    std::fs::write(dir.path().join("model.toml"), "[model]\nscale = \"n\"\nnum_classes = 3\nimgsz = 64\n").unwrap();
+    std::fs::write(
+        dir.path().join("model.toml"),
+        "[model]\nscale = \"n\"\nnum_classes = 3\nimgsz = 64\n",
+    )
+    .unwrap();
     LoadedModel::load(&w, Device::Cpu).unwrap();
 }
 
@@ -164,7 +218,11 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
         .args(["--threads", "1"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "train-seg failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "train-seg failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let json = dir.path().join("m.json");
     let out = Command::new(bin)
         .args(["eval-seg", "--weights"])
@@ -176,9 +234,20 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
         .args(["--threads", "1"])
         .output()
         .unwrap();
-    assert!(out.status.success(), "eval-seg failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "eval-seg failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    for key in ["mask.mAP50", "mask.mAP50_95", "box.mAP50", "box.mAP50_95", "precision", "recall"] {
+    for key in [
+        "mask.mAP50",
+        "mask.mAP50_95",
+        "box.mAP50",
+        "box.mAP50_95",
+        "precision",
+        "recall",
+    ] {
         let v = m[key].as_f64().unwrap_or_else(|| panic!("{key} missing: {m}"));
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
     }
@@ -186,8 +255,15 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
     assert_eq!(m["images"].as_u64(), Some(3), "the test split");
     assert_eq!(m["per_class"].as_array().map(Vec::len), Some(7));
     // a bad weights path is a one-line error
-    let out = Command::new(bin).args(["eval-seg", "--weights", "/nonexistent", "--data"]).arg(&yaml).output().unwrap();
+    let out = Command::new(bin)
+        .args(["eval-seg", "--weights", "/nonexistent", "--data"])
+        .arg(&yaml)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no such weights file") && err.trim().lines().count() == 1, "{err}");
+    assert!(
+        err.contains("no such weights file") && err.trim().lines().count() == 1,
+        "{err}"
+    );
 }

@@ -39,13 +39,19 @@ fn cases() -> Vec<Case> {
 }
 
 fn case(name: &str) -> Case {
-    cases().into_iter().find(|c| c.name == name).unwrap_or_else(|| panic!("no case {name} in cases.json"))
+    cases()
+        .into_iter()
+        .find(|c| c.name == name)
+        .unwrap_or_else(|| panic!("no case {name} in cases.json"))
 }
 
 /// `max |got - want| / max |want|`, after checking the shapes agree.
 fn rel_err(got: &Tensor, want: &Tensor) -> f64 {
     assert_eq!(got.size(), want.size(), "shape mismatch");
-    let diff = (got.to_kind(Kind::Double) - want.to_kind(Kind::Double)).abs().max().double_value(&[]);
+    let diff = (got.to_kind(Kind::Double) - want.to_kind(Kind::Double))
+        .abs()
+        .max()
+        .double_value(&[]);
     diff / want.abs().max().to_kind(Kind::Double).double_value(&[]).max(1e-30)
 }
 
@@ -71,7 +77,11 @@ fn load(case: &Case) -> (nn::VarStore, Srg) {
     let mut ours: Vec<String> = vs.variables().into_keys().collect();
     in_file.sort();
     ours.sort();
-    assert_eq!(ours, in_file, "{}: variable names differ from the PyTorch state dict", case.name);
+    assert_eq!(
+        ours, in_file,
+        "{}: variable names differ from the PyTorch state dict",
+        case.name
+    );
     (vs, module)
 }
 
@@ -80,7 +90,11 @@ fn check(name: &str) {
     let (_vs, module) = load(&case);
     let x = npy(&format!("{name}_x"));
     let (_, _, h, w) = x.size4().expect("fixture input is (B, C, H, W)");
-    assert_close(&format!("{name} node polar"), &module.node_polar_t((h, w)), &npy(&format!("{name}_polar")));
+    assert_close(
+        &format!("{name} node polar"),
+        &module.node_polar_t((h, w)),
+        &npy(&format!("{name}_polar")),
+    );
     let y = tch::no_grad(|| module.forward_t(&x, false));
     assert_close(&format!("{name} output"), &y, &npy(&format!("{name}_y")));
     let attn = tch::no_grad(|| module.attention(&x));
@@ -134,6 +148,9 @@ fn train_mode_equals_eval_mode_and_gradients_reach_every_weight() {
     y.square().sum(Kind::Float).backward();
     for (name, t) in vs.variables() {
         let g = t.grad();
-        assert!(g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name}: no gradient");
+        assert!(
+            g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+            "{name}: no gradient"
+        );
     }
 }

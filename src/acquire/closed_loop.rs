@@ -70,8 +70,14 @@ struct Clock {
 
 impl Clock {
     fn new() -> Self {
-        let unix0_ns = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
-        Self { t0: Instant::now(), unix0_ns }
+        let unix0_ns = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0);
+        Self {
+            t0: Instant::now(),
+            unix0_ns,
+        }
     }
     fn now_ns(&self) -> u64 {
         self.unix0_ns.saturating_add(self.t0.elapsed().as_nanos() as u64)
@@ -191,7 +197,11 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
     /// Log a line on `/log` (and nothing when there is no log).
     pub fn log_line(&self, level: Level, msg: String) -> Result<()> {
         match &self.logger {
-            Some(l) => l.send(LogItem::Line(Stamp::new(self.next_frame, self.clock.now_ns()), level, msg)),
+            Some(l) => l.send(LogItem::Line(
+                Stamp::new(self.next_frame, self.clock.now_ns()),
+                level,
+                msg,
+            )),
             None => Ok(()),
         }
     }
@@ -222,13 +232,34 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             None => None,
         };
         times.policy_ms = ms_since(t);
-        let instances = percept.instances.iter().map(|i| (i.class_id, i.score, i.box_xyxy_px)).collect();
-        Ok(View { frame, class_map: percept.class_map, instances, features, terms, state, ground_truth, pose, times })
+        let instances = percept
+            .instances
+            .iter()
+            .map(|i| (i.class_id, i.score, i.box_xyxy_px))
+            .collect();
+        Ok(View {
+            frame,
+            class_map: percept.class_map,
+            instances,
+            features,
+            terms,
+            state,
+            ground_truth,
+            pose,
+            times,
+        })
     }
 
     /// Hand `view` (its buffers are moved out) to the log writer as the next frame.
     fn log_view(&mut self, view: &mut View, spec: &EpisodeSpec, d: Decision, t_ep: Instant) -> Result<()> {
-        let Decision { step, holds, action, q_values, refused, stop } = d;
+        let Decision {
+            step,
+            holds,
+            action,
+            q_values,
+            refused,
+            stop,
+        } = d;
         let index = self.next_frame;
         self.next_frame += 1;
         self.totals.frames += 1;
@@ -242,8 +273,14 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             phi_all: g.phi_all_rad,
             success: reward_cfg.is_success(g),
         });
-        let features =
-            FeaturesRecord::new(spec.episode, step, self.perception.kind().name(), &view.features, &view.terms, gt);
+        let features = FeaturesRecord::new(
+            spec.episode,
+            step,
+            self.perception.kind().name(),
+            &view.features,
+            &view.terms,
+            gt,
+        );
         let pose = view.pose;
         let r = spec.reference.as_ref();
         let sample = SampleRecord {
@@ -278,8 +315,11 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             timing: view.times,
         };
         let geometry = view.frame.geometry;
-        let scene =
-            if step == 0 { spec.scene.clone() } else { Some(super::scene::frame_scene(&geometry, stamp.log_time_ns)) };
+        let scene = if step == 0 {
+            spec.scene.clone()
+        } else {
+            Some(super::scene::frame_scene(&geometry, stamp.log_time_ns))
+        };
         let item = FrameLog {
             stamp,
             geometry,
@@ -321,7 +361,14 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let stop = loop {
             if util::interrupted() {
                 let msg = format!("interrupted in episode {} after {t} steps", spec.episode);
-                let d = Decision { step: t, holds, action: None, q_values: Vec::new(), refused: None, stop: None };
+                let d = Decision {
+                    step: t,
+                    holds,
+                    action: None,
+                    q_values: Vec::new(),
+                    refused: None,
+                    stop: None,
+                };
                 self.log_view(&mut view, spec, d, t_ep)?;
                 self.log_line(Level::Warning, msg)?;
                 return Ok(None);
@@ -343,14 +390,26 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                         masked[action.0 as usize] = true;
                         self.log_line(
                             Level::Warning,
-                            format!("episode {} step {t}: {} refused: {}", spec.episode, action.label(), r.reason),
+                            format!(
+                                "episode {} step {t}: {} refused: {}",
+                                spec.episode,
+                                action.label(),
+                                r.reason
+                            ),
                         )?;
                         refused = Some(r.reason);
                     }
                 }
             }
             // The robot moves while the frame goes to the log.
-            let d = Decision { step: t, holds, action: Some(action), q_values: q, refused, stop: None };
+            let d = Decision {
+                step: t,
+                holds,
+                action: Some(action),
+                q_values: q,
+                refused,
+                stop: None,
+            };
             self.log_view(&mut view, spec, d, t_ep)?;
             t += 1;
             holds = if action.is_hold() { holds + 1 } else { 0 };
@@ -373,7 +432,14 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let final_pose = view.pose;
         let final_gt = view.ground_truth;
         let final_features = view.features;
-        let d = Decision { step: t, holds, action: None, q_values: q, refused: None, stop: Some(stop) };
+        let d = Decision {
+            step: t,
+            holds,
+            action: None,
+            q_values: q,
+            refused: None,
+            stop: Some(stop),
+        };
         self.log_view(&mut view, spec, d, t_ep)?;
         let time_s = t_ep.elapsed().as_secs_f64();
         self.totals.episode_secs += time_s;
@@ -384,7 +450,10 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             volume: spec.volume.clone(),
             phantom_seed: spec.phantom_seed,
             deviation_level,
-            success: final_gt.as_ref().map(|g| env.reward.is_success(g)).unwrap_or(perceived_success),
+            success: final_gt
+                .as_ref()
+                .map(|g| env.reward.is_success(g))
+                .unwrap_or(perceived_success),
             perceived_success,
             ground_truth: final_gt.is_some(),
             steps: t,

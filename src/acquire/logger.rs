@@ -78,7 +78,10 @@ fn write_frame(w: &mut LogWriter, f: &FrameLog) -> Result<()> {
     let mut ann = logs::mask_outlines(st.log_time_ns, &outlines);
     // The class of each outline travels as metadata (replay rasterises the outlines back).
     for (p, (class, _)) in ann.points.iter_mut().zip(&outlines) {
-        p.metadata.push(KeyValuePair { key: CLASS_KEY.into(), value: class.to_string() });
+        p.metadata.push(KeyValuePair {
+            key: CLASS_KEY.into(),
+            value: class.to_string(),
+        });
     }
     w.write_proto(topics::SEG_ANNOTATIONS, st, &ann)?;
     if !f.instances.is_empty() {
@@ -86,7 +89,9 @@ fn write_frame(w: &mut LogWriter, f: &FrameLog) -> Result<()> {
             .instances
             .iter()
             .map(|(c, s, b)| {
-                let name = crate::anatomy::Entity::from_class_id(*c).map(|e| e.name()).unwrap_or("?");
+                let name = crate::anatomy::Entity::from_class_id(*c)
+                    .map(|e| e.name())
+                    .unwrap_or("?");
                 serde_json::json!({"class": c, "name": name, "score": s, "box_xyxy": b})
             })
             .collect();
@@ -132,23 +137,37 @@ impl RunLogger {
                         LogItem::Flush => writer.flush()?,
                     }
                 }
-                Ok(LogStats { write: writer.finish()?, frames, frame_secs })
+                Ok(LogStats {
+                    write: writer.finish()?,
+                    frames,
+                    frame_secs,
+                })
             })
             .context("starting the log writer thread")?;
-        Ok(Self { tx: Some(tx), handle: Some(handle) })
+        Ok(Self {
+            tx: Some(tx),
+            handle: Some(handle),
+        })
     }
 
     /// Queue an item (blocks while the channel is full). Fails when the writer thread stopped;
     /// [`RunLogger::finish`] then returns its error.
     pub fn send(&self, item: LogItem) -> Result<()> {
-        let tx = self.tx.as_ref().ok_or_else(|| anyhow!("the run log is already finished"))?;
-        tx.send(item).map_err(|_| anyhow!("the log writer stopped (see the error at the end of the run)"))
+        let tx = self
+            .tx
+            .as_ref()
+            .ok_or_else(|| anyhow!("the run log is already finished"))?;
+        tx.send(item)
+            .map_err(|_| anyhow!("the log writer stopped (see the error at the end of the run)"))
     }
 
     /// Close the channel, let the thread write what is queued and finish the file.
     pub fn finish(mut self) -> Result<LogStats> {
         self.tx.take();
-        let handle = self.handle.take().ok_or_else(|| anyhow!("the run log is already finished"))?;
+        let handle = self
+            .handle
+            .take()
+            .ok_or_else(|| anyhow!("the run log is already finished"))?;
         handle.join().map_err(|_| anyhow!("the log writer thread panicked"))?
     }
 }

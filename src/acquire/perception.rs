@@ -54,8 +54,11 @@ impl Percept {
         if self.instances.is_empty() {
             return Ok(extractor.from_class_map(&self.class_map)?);
         }
-        let masks: Vec<(usize, MaskRef<'_>)> =
-            self.instances.iter().map(|i| (i.class_id, MaskRef::Bytes(&i.mask))).collect();
+        let masks: Vec<(usize, MaskRef<'_>)> = self
+            .instances
+            .iter()
+            .map(|i| (i.class_id, MaskRef::Bytes(&i.mask)))
+            .collect();
         Ok(extractor.from_instances(&masks)?)
     }
 }
@@ -84,6 +87,9 @@ impl Perception for LabelsPerception {
         let Some(labels) = &frame.labels else {
             bail!("labels perception needs a simulated image source (this frame has no ground truth)");
         };
-        Ok(Percept { class_map: labels.clone(), instances: Vec::new() })
+        Ok(Percept {
+            class_map: labels.clone(),
+            instances: Vec::new(),
+        })
     }
 }

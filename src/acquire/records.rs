@@ -166,7 +166,11 @@ impl FeaturesRecord {
 
 /// Names of the visible entities of `c_in`.
 pub fn visible_in(f: &ViewFeatures) -> Vec<String> {
-    a4c::C_IN.iter().filter(|&&e| f.is_visible(e)).map(|e| e.name().to_string()).collect()
+    a4c::C_IN
+        .iter()
+        .filter(|&&e| f.is_visible(e))
+        .map(|e| e.name().to_string())
+        .collect()
 }
 
 /// `/episode`: the summary of one finished episode.

@@ -3,6 +3,7 @@
 //! the policy again on the logged frames and compares the actions. A file cut short yields its
 //! whole chunks (see [`crate::logs::McapScan`]); [`RunLog::truncation`] says how much came back.
 
+use super::closed_loop::choose_action;
 use super::closed_loop::LoopSettings;
 use super::logger::CLASS_KEY;
 use super::perception::{Perception, PerceptionKind};
@@ -12,7 +13,6 @@ use super::summary::AcquireSummary;
 use crate::anatomy::{self, FeatureExtractor};
 use crate::logs::polygon::Polygon;
 use crate::logs::{topics, McapScan, RawMessage, ScanItem, Truncation, UsviewMetadata};
-use super::closed_loop::choose_action;
 use crate::rl::{AgentConfig, DqnPolicy, Policy, QAgent};
 use crate::sim::{Action, SectorGeometry, NUM_ACTIONS};
 use anyhow::{anyhow, bail, Context, Result};
@@ -38,7 +38,11 @@ pub struct RunFrame {
 impl RunFrame {
     /// The frame as an image source gave it.
     pub fn to_frame(&self) -> Frame {
-        Frame { geometry: self.geometry, image: self.image.clone(), labels: self.labels.clone() }
+        Frame {
+            geometry: self.geometry,
+            image: self.image.clone(),
+            labels: self.labels.clone(),
+        }
     }
 }
 
@@ -68,7 +72,8 @@ impl RunLog {
 
     /// The perception the run used.
     pub fn perception(&self) -> Option<PerceptionKind> {
-        self.config("perception").and_then(|v| serde_json::from_value(v.clone()).ok())
+        self.config("perception")
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
     }
 
     /// The agent weights the run used.
@@ -83,7 +88,8 @@ impl RunLog {
 
     /// The agent's config as logged (MDP settings and priors).
     pub fn agent_config(&self) -> Option<AgentConfig> {
-        self.config("agent").and_then(|v| serde_json::from_value(v.clone()).ok())
+        self.config("agent")
+            .and_then(|v| serde_json::from_value(v.clone()).ok())
     }
 
     /// The results table of the finished episodes; stage times are the per-frame means of the
@@ -106,7 +112,10 @@ impl RunLog {
         for s in &self.steps {
             *frames.entry(s.episode).or_default() += 1;
         }
-        frames.into_iter().filter(|(e, _)| !self.episodes.iter().any(|r| r.episode == *e)).collect()
+        frames
+            .into_iter()
+            .filter(|(e, _)| !self.episodes.iter().any(|r| r.episode == *e))
+            .collect()
     }
 
     /// The steps of episode `e`, in order.
@@ -134,9 +143,15 @@ fn decode_mono8(path: &str, m: &RawMessage, g: &SectorGeometry) -> Result<Vec<u8
         .map_err(|e| bad(path, m, format!("not a foxglove.RawImage: {e}")))?;
     let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
     if (w, h) != (g.width, g.height) || step < w || img.data.len() < step * h.saturating_sub(1) + w {
-        return Err(bad(path, m, format!("{w}x{h} image (step {step}) in a {}x{} run", g.width, g.height)));
+        return Err(bad(
+            path,
+            m,
+            format!("{w}x{h} image (step {step}) in a {}x{} run", g.width, g.height),
+        ));
     }
-    Ok((0..h).flat_map(|r| img.data[r * step..r * step + w].iter().copied()).collect())
+    Ok((0..h)
+        .flat_map(|r| img.data[r * step..r * step + w].iter().copied())
+        .collect())
 }
 
 fn decode_outlines(path: &str, m: &RawMessage) -> Result<Vec<(usize, Polygon)>> {
@@ -146,7 +161,13 @@ fn decode_outlines(path: &str, m: &RawMessage) -> Result<Vec<(usize, Polygon)>> 
         .points
         .iter()
         .filter_map(|p| {
-            let class = p.metadata.iter().find(|kv| kv.key == CLASS_KEY)?.value.parse::<usize>().ok()?;
+            let class = p
+                .metadata
+                .iter()
+                .find(|kv| kv.key == CLASS_KEY)?
+                .value
+                .parse::<usize>()
+                .ok()?;
             Some((class, p.points.iter().map(|q| (q.x, q.y)).collect()))
         })
         .collect())
@@ -213,7 +234,10 @@ pub fn scan_run(path: &Path, mut on_frame: impl FnMut(RunFrame) -> Result<()>) -
         if cur.as_ref().is_some_and(|p| p.index != m.sequence) {
             cur = None; // a frame without its closing sample record: dropped
         }
-        let p = cur.get_or_insert_with(|| Partial { index: m.sequence, ..Default::default() });
+        let p = cur.get_or_insert_with(|| Partial {
+            index: m.sequence,
+            ..Default::default()
+        });
         match &*m.topic {
             topics::US_IMAGE => p.image = Some(decode_mono8(&ps, &m, &g)?),
             topics::US_LABELS => p.labels = Some(decode_mono8(&ps, &m, &g)?),
@@ -248,7 +272,10 @@ pub fn scan_run(path: &Path, mut on_frame: impl FnMut(RunFrame) -> Result<()>) -
             _ => {}
         }
     }
-    log.truncation = scan.truncation().cloned().map(|t| Truncation { frames_recovered: log.frames, ..t });
+    log.truncation = scan.truncation().cloned().map(|t| Truncation {
+        frames_recovered: log.frames,
+        ..t
+    });
     Ok(log)
 }
 
@@ -291,8 +318,12 @@ pub fn check_run(
         if extractor.is_none() {
             extractor = Some(FeatureExtractor::new(&f.geometry, &settings.env.features)?);
         }
-        let Some(ex) = extractor.as_mut() else { bail!("no feature extractor") };
-        let percept = perception.perceive(&f.to_frame()).with_context(|| format!("frame {}", f.index))?;
+        let Some(ex) = extractor.as_mut() else {
+            bail!("no feature extractor")
+        };
+        let percept = perception
+            .perceive(&f.to_frame())
+            .with_context(|| format!("frame {}", f.index))?;
         let features = percept.features(ex)?;
         let terms = anatomy::reward(&features, &settings.priors, &settings.env.reward);
         let state = anatomy::state_with_s_position(&features, terms.s_position);
@@ -334,7 +365,11 @@ pub fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
     let cfg = log
         .agent_config()
         .ok_or_else(|| anyhow!("{}: the metadata has no agent config (not an acquire run?)", log.path))?;
-    Ok(LoopSettings { env: cfg.env, priors: cfg.priors, special_case: false })
+    Ok(LoopSettings {
+        env: cfg.env,
+        priors: cfg.priors,
+        special_case: false,
+    })
 }
 
 /// Whether two JSON values are equal up to a relative 1e-12 on numbers (serde_json's float
@@ -366,7 +401,14 @@ pub fn check_settings(log: &RunLog, agent: &AgentConfig) -> Result<(LoopSettings
         _ => false,
     });
     if same {
-        return Ok((LoopSettings { env: agent.env, priors: agent.priors.clone(), special_case: false }, true));
+        return Ok((
+            LoopSettings {
+                env: agent.env,
+                priors: agent.priors.clone(),
+                special_case: false,
+            },
+            true,
+        ));
     }
     Ok((logged_settings(log)?, false))
 }

@@ -55,10 +55,16 @@ pub fn pick_episodes(eps: &[EpisodeRecord], n: usize) -> Vec<usize> {
             break;
         }
         let of_level: Vec<&EpisodeRecord> = eps.iter().filter(|e| e.deviation_level == level).collect();
-        let stopped: Vec<&EpisodeRecord> =
-            of_level.iter().copied().filter(|e| e.success && e.stop == StopReason::Holds).collect();
+        let stopped: Vec<&EpisodeRecord> = of_level
+            .iter()
+            .copied()
+            .filter(|e| e.success && e.stop == StopReason::Holds)
+            .collect();
         let succeeded: Vec<&EpisodeRecord> = of_level.iter().copied().filter(|e| e.success).collect();
-        let mut pool = [stopped, succeeded, of_level].into_iter().find(|p| !p.is_empty()).unwrap_or_default();
+        let mut pool = [stopped, succeeded, of_level]
+            .into_iter()
+            .find(|p| !p.is_empty())
+            .unwrap_or_default();
         pool.sort_by_key(|e| (e.steps, e.episode));
         if let Some(e) = pool.get(pool.len() / 2) {
             out.push(e.episode);
@@ -82,8 +88,9 @@ pub fn spread_steps(last: usize, count: usize) -> Vec<usize> {
     if count <= 1 || last == 0 {
         return vec![last];
     }
-    let mut v: Vec<usize> =
-        (0..count).map(|i| ((i as f64) * last as f64 / (count - 1) as f64).round() as usize).collect();
+    let mut v: Vec<usize> = (0..count)
+        .map(|i| ((i as f64) * last as f64 / (count - 1) as f64).round() as usize)
+        .collect();
     v.dedup();
     v
 }
@@ -148,15 +155,24 @@ fn plot(
 
 fn text_strip(text: &str, w: u32, h: u32, size: u32) -> Result<RgbImage> {
     plot(w, h, |a| {
-        a.draw(&Text::new(text.to_string(), (4, (h as i32 - size as i32) / 2), ("sans-serif", size).into_font()))
-            .map_err(draw_err)
+        a.draw(&Text::new(
+            text.to_string(),
+            (4, (h as i32 - size as i32) / 2),
+            ("sans-serif", size).into_font(),
+        ))
+        .map_err(draw_err)
     })
 }
 
 fn vertical_label(text: &str, h: u32) -> Result<RgbImage> {
     plot(LABEL_W, h, |a| {
         let style = ("sans-serif", 13).into_font().transform(FontTransform::Rotate270);
-        a.draw(&Text::new(text.to_string(), (6, h as i32 / 2 + 4 * text.len() as i32), style)).map_err(draw_err)
+        a.draw(&Text::new(
+            text.to_string(),
+            (6, h as i32 / 2 + 4 * text.len() as i32),
+            style,
+        ))
+        .map_err(draw_err)
     })
 }
 
@@ -164,7 +180,9 @@ fn vertical_label(text: &str, h: u32) -> Result<RgbImage> {
 fn q_bars(step: &StepRecord) -> Result<RgbImage> {
     let q: Vec<f64> = step.q_values.iter().map(|&v| f64::from(v)).collect();
     // Bars rise from just below the smallest Q-value, so that close values stay distinguishable.
-    let (lo, hi) = q.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
+    let (lo, hi) = q
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
     let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
     let pad = ((hi - lo) * 0.15).max(1e-3);
     let base = lo - pad;
@@ -200,7 +218,11 @@ fn q_bars(step: &StepRecord) -> Result<RgbImage> {
         let chosen = step.action.map(usize::from);
         chart
             .draw_series(q.iter().enumerate().map(|(i, &v)| {
-                let color = if Some(i) == chosen { RGBColor(214, 39, 40) } else { RGBColor(150, 150, 150) };
+                let color = if Some(i) == chosen {
+                    RGBColor(214, 39, 40)
+                } else {
+                    RGBColor(150, 150, 150)
+                };
                 Rectangle::new([(i as f64 - 0.38, base), (i as f64 + 0.38, v)], color.filled())
             }))
             .map_err(draw_err)?;
@@ -243,12 +265,18 @@ pub fn save_report(path: &Path, run_name: &str, episodes: &[ReportEpisode]) -> R
                     StopReason::Horizon => "horizon",
                 },
                 r.time_s,
-                r.plane_error_deg.map(|e| format!(", plane error {e:.1} deg")).unwrap_or_default()
+                r.plane_error_deg
+                    .map(|e| format!(", plane error {e:.1} deg"))
+                    .unwrap_or_default()
             ),
             None => format!("({letter}) episode {} (incomplete)", ep.episode),
         };
         image::imageops::replace(&mut fig, &text_strip(&title, width, TITLE_H, 14)?, 0, i64::from(y0));
-        let rows_y = [y0 + TITLE_H, y0 + TITLE_H + BARS_H + GAP, y0 + TITLE_H + BARS_H + CELL + 2 * GAP];
+        let rows_y = [
+            y0 + TITLE_H,
+            y0 + TITLE_H + BARS_H + GAP,
+            y0 + TITLE_H + BARS_H + CELL + 2 * GAP,
+        ];
         for (label, (y, h)) in ["Q-values", "segmentation", "snapshot"].iter().zip([
             (rows_y[0], BARS_H),
             (rows_y[1], CELL),

@@ -35,7 +35,10 @@ pub struct Workspace {
 impl Workspace {
     /// The workspace of a probe placed at `pose`, tilt measured from `window_normal`.
     pub fn at(pose: &ProbePose, window_normal: Vector3<f64>) -> Self {
-        Self { contact_point_mm: pose.origin(), window_normal: Unit::new_normalize(window_normal) }
+        Self {
+            contact_point_mm: pose.origin(),
+            window_normal: Unit::new_normalize(window_normal),
+        }
     }
 
     /// Angle between the beam axis of `pose` and the window normal (rad).
@@ -98,14 +101,25 @@ pub struct SimRobotConfig {
 
 impl Default for SimRobotConfig {
     fn default() -> Self {
-        Self { latency_ms: 0.0, rot_noise_deg: 0.05, pos_noise_mm: 0.05, max_tilt_deg: 45.0, max_shift_mm: 0.5 }
+        Self {
+            latency_ms: 0.0,
+            rot_noise_deg: 0.05,
+            pos_noise_mm: 0.05,
+            max_tilt_deg: 45.0,
+            max_shift_mm: 0.5,
+        }
     }
 }
 
 impl SimRobotConfig {
     /// No latency, no noise, the default workspace.
     pub fn ideal() -> Self {
-        Self { latency_ms: 0.0, rot_noise_deg: 0.0, pos_noise_mm: 0.0, ..Default::default() }
+        Self {
+            latency_ms: 0.0,
+            rot_noise_deg: 0.0,
+            pos_noise_mm: 0.0,
+            ..Default::default()
+        }
     }
 
     pub fn validate(&self) -> Result<(), RobotError> {
@@ -115,16 +129,25 @@ impl SimRobotConfig {
             return bad("latency_ms", format!("must be in [0, 60000], got {}", self.latency_ms));
         }
         if !finite_nonneg(self.rot_noise_deg) || self.rot_noise_deg > 10.0 {
-            return bad("rot_noise_deg", format!("must be in [0, 10], got {}", self.rot_noise_deg));
+            return bad(
+                "rot_noise_deg",
+                format!("must be in [0, 10], got {}", self.rot_noise_deg),
+            );
         }
         if !finite_nonneg(self.pos_noise_mm) || self.pos_noise_mm > 10.0 {
             return bad("pos_noise_mm", format!("must be in [0, 10], got {}", self.pos_noise_mm));
         }
         if !(self.max_tilt_deg > 0.0 && self.max_tilt_deg <= 180.0) {
-            return bad("max_tilt_deg", format!("must be in (0, 180], got {}", self.max_tilt_deg));
+            return bad(
+                "max_tilt_deg",
+                format!("must be in (0, 180], got {}", self.max_tilt_deg),
+            );
         }
         if !finite_nonneg(self.max_shift_mm) {
-            return bad("max_shift_mm", format!("must be finite and >= 0, got {}", self.max_shift_mm));
+            return bad(
+                "max_shift_mm",
+                format!("must be finite and >= 0, got {}", self.max_shift_mm),
+            );
         }
         Ok(())
     }
@@ -147,7 +170,13 @@ pub struct SimRobot {
 impl SimRobot {
     pub fn new(cfg: SimRobotConfig, rng: Rng) -> Result<Self, RobotError> {
         cfg.validate()?;
-        Ok(Self { cfg, rng, pose: None, workspace: None, settles_at: None })
+        Ok(Self {
+            cfg,
+            rng,
+            pose: None,
+            workspace: None,
+            settles_at: None,
+        })
     }
 
     pub fn config(&self) -> &SimRobotConfig {
@@ -160,7 +189,10 @@ impl SimRobot {
     }
 
     fn not_started(&self) -> RobotError {
-        RobotError::Driver { robot: "sim".into(), message: "no probe placed (call start first)".into() }
+        RobotError::Driver {
+            robot: "sim".into(),
+            message: "no probe placed (call start first)".into(),
+        }
     }
 
     fn gauss(&mut self, sigma: f64) -> f64 {
@@ -266,7 +298,11 @@ mod tests {
 
     #[test]
     fn noise_is_seeded_and_small_and_the_pivot_stays() {
-        let cfg = SimRobotConfig { rot_noise_deg: 0.2, pos_noise_mm: 0.1, ..SimRobotConfig::ideal() };
+        let cfg = SimRobotConfig {
+            rot_noise_deg: 0.2,
+            pos_noise_mm: 0.1,
+            ..SimRobotConfig::ideal()
+        };
         let run = |seed| {
             let mut r = SimRobot::new(cfg, crate::util::rng(seed, 0)).unwrap();
             let p0 = start_pose();
@@ -283,7 +319,10 @@ mod tests {
 
     #[test]
     fn commands_outside_the_workspace_are_refused_not_errors() {
-        let cfg = SimRobotConfig { max_tilt_deg: 10.0, ..SimRobotConfig::ideal() };
+        let cfg = SimRobotConfig {
+            max_tilt_deg: 10.0,
+            ..SimRobotConfig::ideal()
+        };
         let mut r = SimRobot::new(cfg, crate::util::rng(0, 0)).unwrap();
         let p0 = start_pose();
         r.start(&p0, &Workspace::at(&p0, Vector3::z())).unwrap();
@@ -296,12 +335,20 @@ mod tests {
         let mut shifted = p0;
         shifted.world_from_probe.translation.vector.x += 5.0;
         assert!(matches!(r.set_pose(&shifted).unwrap(), Command::Refused(_)));
-        assert!(SimRobotConfig { max_tilt_deg: 0.0, ..Default::default() }.validate().is_err());
+        assert!(SimRobotConfig {
+            max_tilt_deg: 0.0,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]
     fn latency_is_waited_for() {
-        let cfg = SimRobotConfig { latency_ms: 20.0, ..SimRobotConfig::ideal() };
+        let cfg = SimRobotConfig {
+            latency_ms: 20.0,
+            ..SimRobotConfig::ideal()
+        };
         let mut r = SimRobot::new(cfg, crate::util::rng(0, 0)).unwrap();
         let p0 = start_pose();
         r.start(&p0, &Workspace::at(&p0, Vector3::z())).unwrap();

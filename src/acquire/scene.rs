@@ -19,7 +19,12 @@ const FAN_SEGMENTS: usize = 24;
 fn identity_pose() -> Pose {
     Pose {
         position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
-        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+        orientation: Some(Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }),
     }
 }
 
@@ -28,7 +33,12 @@ fn pose_m(p: &ProbePose) -> Pose {
     let q = p.world_from_probe.rotation;
     Pose {
         position: Some(Vector3 { x: t.x, y: t.y, z: t.z }),
-        orientation: Some(Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+        orientation: Some(Quaternion {
+            x: q.i,
+            y: q.j,
+            z: q.k,
+            w: q.w,
+        }),
     }
 }
 
@@ -58,7 +68,11 @@ fn sector_fan(geom: &SectorGeometry, color: Color) -> TriangleListPrimitive {
     let arc: Vec<Point3> = (0..=FAN_SEGMENTS)
         .map(|i| {
             let a = -h + 2.0 * h * i as f64 / FAN_SEGMENTS as f64;
-            Point3 { x: d * a.sin(), y: 0.0, z: d * a.cos() }
+            Point3 {
+                x: d * a.sin(),
+                y: 0.0,
+                z: d * a.cos(),
+            }
         })
         .collect();
     let mut points = Vec::with_capacity(3 * FAN_SEGMENTS);
@@ -77,14 +91,40 @@ fn sector_fan(geom: &SectorGeometry, color: Color) -> TriangleListPrimitive {
 /// The probe body and its image sector, in the `probe` frame.
 pub fn probe_entity(geom: &SectorGeometry, log_time_ns: u64) -> SceneEntity {
     let mut e = entity("probe", frame::PROBE, log_time_ns);
-    e.triangles.push(sector_fan(geom, Color { r: 1.0, g: 1.0, b: 1.0, a: 0.3 }));
+    e.triangles.push(sector_fan(
+        geom,
+        Color {
+            r: 1.0,
+            g: 1.0,
+            b: 1.0,
+            a: 0.3,
+        },
+    ));
     e.cubes.push(CubePrimitive {
         pose: Some(Pose {
-            position: Some(Vector3 { x: 0.0, y: 0.0, z: -0.02 }),
-            orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+            position: Some(Vector3 {
+                x: 0.0,
+                y: 0.0,
+                z: -0.02,
+            }),
+            orientation: Some(Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            }),
         }),
-        size: Some(Vector3 { x: 0.025, y: 0.012, z: 0.04 }),
-        color: Some(Color { r: 0.55, g: 0.55, b: 0.6, a: 1.0 }),
+        size: Some(Vector3 {
+            x: 0.025,
+            y: 0.012,
+            z: 0.04,
+        }),
+        color: Some(Color {
+            r: 0.55,
+            g: 0.55,
+            b: 0.6,
+            a: 1.0,
+        }),
     });
     e
 }
@@ -92,7 +132,15 @@ pub fn probe_entity(geom: &SectorGeometry, log_time_ns: u64) -> SceneEntity {
 /// The reference A4C image plane, in the world frame.
 pub fn reference_plane_entity(geom: &SectorGeometry, reference: &ProbePose, log_time_ns: u64) -> SceneEntity {
     let mut e = entity("reference-a4c", frame::WORLD, log_time_ns);
-    let mut fan = sector_fan(geom, Color { r: 0.2, g: 0.9, b: 0.3, a: 0.15 });
+    let mut fan = sector_fan(
+        geom,
+        Color {
+            r: 0.2,
+            g: 0.9,
+            b: 0.3,
+            a: 0.15,
+        },
+    );
     fan.pose = Some(pose_m(reference));
     e.triangles.push(fan);
     e
@@ -107,7 +155,11 @@ pub fn heart_entity(vol: &LabelVolume, cell_mm: f64, log_time_ns: u64) -> SceneE
     let n = vol.dims.map(|d| d.div_ceil(s));
     let label = |c: [usize; 3]| -> u8 {
         let v = c.map(|x| x * s + s / 2);
-        let (i, j, k) = (v[0].min(vol.dims[0] - 1), v[1].min(vol.dims[1] - 1), v[2].min(vol.dims[2] - 1));
+        let (i, j, k) = (
+            v[0].min(vol.dims[0] - 1),
+            v[1].min(vol.dims[1] - 1),
+            v[2].min(vol.dims[2] - 1),
+        );
         let code = vol.get(i, j, k);
         if (1..=NUM_CLASSES as u8).contains(&code) {
             code
@@ -138,7 +190,11 @@ pub fn heart_entity(vol: &LabelVolume, cell_mm: f64, log_time_ns: u64) -> SceneE
             c[2] as f64 * s as f64 - 0.5,
         );
         let w = vol.voxel_to_world(&v);
-        Point3 { x: w.x / MM_PER_M, y: w.y / MM_PER_M, z: w.z / MM_PER_M }
+        Point3 {
+            x: w.x / MM_PER_M,
+            y: w.y / MM_PER_M,
+            z: w.z / MM_PER_M,
+        }
     };
     // The 6 faces: neighbour offset and the 4 corner offsets of the shared face.
     const FACES: [([i64; 3], [[i64; 3]; 4]); 6] = [
@@ -154,8 +210,13 @@ pub fn heart_entity(vol: &LabelVolume, cell_mm: f64, log_time_ns: u64) -> SceneE
         index_of: HashMap<[i64; 3], u32>,
         indices: Vec<u32>,
     }
-    let mut meshes: Vec<Mesh> =
-        (0..NUM_CLASSES).map(|_| Mesh { points: Vec::new(), index_of: HashMap::new(), indices: Vec::new() }).collect();
+    let mut meshes: Vec<Mesh> = (0..NUM_CLASSES)
+        .map(|_| Mesh {
+            points: Vec::new(),
+            index_of: HashMap::new(),
+            indices: Vec::new(),
+        })
+        .collect();
     for k in 0..n[2] as i64 {
         for j in 0..n[1] as i64 {
             for i in 0..n[0] as i64 {
@@ -225,7 +286,10 @@ pub fn episode_scene(
 
 /// The per-frame scene: the probe entity again (for viewers that join mid-episode).
 pub fn frame_scene(geom: &SectorGeometry, log_time_ns: u64) -> SceneUpdate {
-    SceneUpdate { deletions: Vec::new(), entities: vec![probe_entity(geom, log_time_ns)] }
+    SceneUpdate {
+        deletions: Vec::new(),
+        entities: vec![probe_entity(geom, log_time_ns)],
+    }
 }
 
 #[cfg(test)]
@@ -244,9 +308,17 @@ mod tests {
         assert_eq!(t.points.len(), 8);
         assert_eq!(t.indices.len(), 6 * 6);
         // corners at voxel 0.5 and 1.5 (mm) -> metres
-        assert!(t.points.iter().all(|p| (p.x - 0.0005).abs() < 1e-12 || (p.x - 0.0015).abs() < 1e-12));
+        assert!(t
+            .points
+            .iter()
+            .all(|p| (p.x - 0.0005).abs() < 1e-12 || (p.x - 0.0015).abs() < 1e-12));
         let s = episode_scene(&vol, None, &SectorGeometry::default(), 1.0, 5);
         assert_eq!(s.entities.len(), 2);
-        assert_eq!(frame_scene(&SectorGeometry::default(), 5).entities[0].triangles[0].points.len(), 3 * FAN_SEGMENTS);
+        assert_eq!(
+            frame_scene(&SectorGeometry::default(), 5).entities[0].triangles[0]
+                .points
+                .len(),
+            3 * FAN_SEGMENTS
+        );
     }
 }

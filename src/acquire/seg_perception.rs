@@ -12,7 +12,10 @@ pub const DEFAULT_SEG_WEIGHTS: [&str; 2] = ["weights/srg-yolo11n-seg.safetensors
 
 /// The first shipped segmenter weights that exist (with their config beside them).
 pub fn find_default_seg_weights() -> Option<PathBuf> {
-    DEFAULT_SEG_WEIGHTS.iter().map(PathBuf::from).find(|p| p.is_file() && p.with_extension("toml").is_file())
+    DEFAULT_SEG_WEIGHTS
+        .iter()
+        .map(PathBuf::from)
+        .find(|p| p.is_file() && p.with_extension("toml").is_file())
 }
 
 /// Perception by a segmentation model.
@@ -26,7 +29,10 @@ impl SegPerception {
     pub fn load(weights: &Path, device: tch::Device) -> Result<Self> {
         let segmenter = Segmenter::load(weights, device)
             .with_context(|| format!("loading the segmentation model {}", weights.display()))?;
-        Ok(Self { segmenter, weights: weights.to_path_buf() })
+        Ok(Self {
+            segmenter,
+            weights: weights.to_path_buf(),
+        })
     }
 
     pub fn segmenter(&self) -> &Segmenter {
@@ -45,7 +51,12 @@ impl Perception for SegPerception {
 
     fn describe(&self) -> String {
         let c = self.segmenter.config();
-        format!("seg ({}, {} classes, imgsz {})", self.weights.display(), c.num_classes, c.imgsz)
+        format!(
+            "seg ({}, {} classes, imgsz {})",
+            self.weights.display(),
+            c.num_classes,
+            c.imgsz
+        )
     }
 
     fn perceive(&mut self, frame: &Frame) -> Result<Percept> {
@@ -61,6 +72,9 @@ impl Perception for SegPerception {
                 mask: i.mask,
             })
             .collect();
-        Ok(Percept { class_map: s.class_map, instances })
+        Ok(Percept {
+            class_map: s.class_map,
+            instances,
+        })
     }
 }

@@ -53,7 +53,13 @@ impl RenderSource {
             bail!("the render source has no volumes");
         }
         let renderer = Renderer::new(geometry, render).map_err(|e| anyhow!("renderer: {}", e.0))?;
-        Ok(Self { renderer, slicer: Slicer::new(geometry), volumes, volume: 0, render_seed: 0 })
+        Ok(Self {
+            renderer,
+            slicer: Slicer::new(geometry),
+            volumes,
+            volume: 0,
+            render_seed: 0,
+        })
     }
 
     /// Scan volume `index` with speckle/artifact seed `render_seed` from now on.
@@ -88,6 +94,10 @@ impl ImageSource for RenderSource {
         let mut labels = vec![0u8; g.height * g.width];
         self.slicer.slice_into(&v.vol, pose, &mut labels);
         to_class_map(&mut labels);
-        Ok(Frame { geometry: g, image, labels: Some(labels) })
+        Ok(Frame {
+            geometry: g,
+            image,
+            labels: Some(labels),
+        })
     }
 }

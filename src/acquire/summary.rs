@@ -87,7 +87,11 @@ impl AcquireSummary {
             by_level,
             plane_error_deg: Stats::of(&pe),
             in_plane_error_deg: Stats::of(&ie),
-            stop_rate: rate(eps.iter().filter(|e| e.stop == super::records::StopReason::Holds).count()),
+            stop_rate: rate(
+                eps.iter()
+                    .filter(|e| e.stop == super::records::StopReason::Holds)
+                    .count(),
+            ),
             refused_commands: eps.iter().map(|e| e.refused).sum(),
             frame_ms,
         }
@@ -96,9 +100,16 @@ impl AcquireSummary {
     /// The paper's results table, plus plane error and loop rate.
     pub fn table(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(s, "  deviation   episodes   success          mean steps   mean time (s)");
+        let _ = writeln!(
+            s,
+            "  deviation   episodes   success          mean steps   mean time (s)"
+        );
         let row = |s: &mut String, name: &str, count: usize, succ: usize, steps: Option<f64>, time: Option<f64>| {
-            let pct = if count > 0 { format!("{:5.1}%", 100.0 * succ as f64 / count as f64) } else { "    -".into() };
+            let pct = if count > 0 {
+                format!("{:5.1}%", 100.0 * succ as f64 / count as f64)
+            } else {
+                "    -".into()
+            };
             let f = |v: Option<f64>, p: usize| v.map(|v| format!("{v:.p$}")).unwrap_or_else(|| "-".into());
             let _ = writeln!(
                 s,
@@ -197,7 +208,10 @@ mod tests {
         assert_eq!(s.by_level["moderate"].success_rate, None);
         assert!((s.loop_hz - 130.0 / 6.0).abs() < 1e-9);
         let t = s.table();
-        assert!(t.contains("overall") && t.contains("66.7%") && t.contains("(1/2)"), "{t}");
+        assert!(
+            t.contains("overall") && t.contains("66.7%") && t.contains("(1/2)"),
+            "{t}"
+        );
         assert_eq!(AcquireSummary::of(&[], None).loop_hz, 0.0);
     }
 }

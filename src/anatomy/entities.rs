@@ -62,7 +62,10 @@ impl Entity {
         }
     }
     pub fn from_name(name: &str) -> Option<Entity> {
-        Entity::ALL.iter().copied().find(|e| e.name().eq_ignore_ascii_case(name))
+        Entity::ALL
+            .iter()
+            .copied()
+            .find(|e| e.name().eq_ignore_ascii_case(name))
     }
     /// MM-WHS 2017 label value (valves are derived and use internal codes 421 / 551).
     pub fn mmwhs_label(self) -> u16 {

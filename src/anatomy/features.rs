@@ -33,9 +33,7 @@ pub enum FeatureError {
         height: usize,
         width: usize,
     },
-    #[error(
-        "instance {index}: mask has {got} {unit}, expected {expected} for a {height}x{width} image"
-    )]
+    #[error("instance {index}: mask has {got} {unit}, expected {expected} for a {height}x{width} image")]
     MaskSize {
         index: usize,
         got: usize,
@@ -44,9 +42,7 @@ pub enum FeatureError {
         height: usize,
         width: usize,
     },
-    #[error(
-        "instance {index}: class id {class_id} is not a segmentation class (0..{NUM_CLASSES})"
-    )]
+    #[error("instance {index}: class id {class_id} is not a segmentation class (0..{NUM_CLASSES})")]
     ClassId { index: usize, class_id: usize },
 }
 
@@ -159,11 +155,7 @@ impl Default for ViewFeatures {
 impl ViewFeatures {
     /// Features of a class map (row-major `H x W`, 0 background, `1 + class id`, other codes
     /// ignored). Builds the lookup tables each call; in loops, keep a [`FeatureExtractor`].
-    pub fn from_class_map(
-        map: &[u8],
-        geom: &SectorGeometry,
-        config: &FeatureConfig,
-    ) -> Result<Self, FeatureError> {
+    pub fn from_class_map(map: &[u8], geom: &SectorGeometry, config: &FeatureConfig) -> Result<Self, FeatureError> {
         FeatureExtractor::new(geom, config)?.from_class_map(map)
     }
 
@@ -383,10 +375,7 @@ impl FeatureExtractor {
 
     /// Features of instance masks `(class id, mask)`: the masks of one class are united, and a
     /// pixel covered by several classes counts for each of them (and once in `phi_all`).
-    pub fn from_instances(
-        &mut self,
-        instances: &[(usize, MaskRef<'_>)],
-    ) -> Result<ViewFeatures, FeatureError> {
+    pub fn from_instances(&mut self, instances: &[(usize, MaskRef<'_>)]) -> Result<ViewFeatures, FeatureError> {
         let (h, w) = (self.geom.height, self.geom.width);
         let n_pixels = h * w;
         for (index, &(class_id, mask)) in instances.iter().enumerate() {
@@ -488,10 +477,7 @@ impl FeatureExtractor {
             }
         }
         for pf in out.pairs.iter_mut() {
-            let (a, b) = (
-                out.entities[pf.first.class_id()],
-                out.entities[pf.second.class_id()],
-            );
+            let (a, b) = (out.entities[pf.first.class_id()], out.entities[pf.second.class_id()]);
             if a.visible && b.visible {
                 pf.dtheta_rad = Some(wrap_to_pi(a.theta_rad - b.theta_rad));
                 pf.dr_norm = Some(a.r_norm - b.r_norm);
@@ -565,10 +551,7 @@ mod tests {
 
     #[test]
     fn run_end_matches_naive_scan() {
-        let keys: Vec<u8> = (0..200u32)
-            .map(|k| ((k * k / 37) % 3) as u8)
-            .chain([5; 19])
-            .collect();
+        let keys: Vec<u8> = (0..200u32).map(|k| ((k * k / 37) % 3) as u8).chain([5; 19]).collect();
         for start in 0..keys.len() {
             let naive = (start + 1..keys.len())
                 .find(|&i| keys[i] != keys[start])
@@ -624,16 +607,7 @@ mod tests {
             );
             assert!(close(ef.alpha, px.len() as f64 / lv.len() as f64));
             // the disc centres are near the requested polar position
-            assert!(
-                (ef.theta_rad.abs()
-                    - if e == Entity::LV || e == Entity::RV {
-                        0.25
-                    } else {
-                        0.2
-                    })
-                .abs()
-                    < 0.02
-            );
+            assert!((ef.theta_rad.abs() - if e == Entity::LV || e == Entity::RV { 0.25 } else { 0.2 }).abs() < 0.02);
         }
         assert_eq!(f.entity(Entity::LV).alpha, 1.0);
         assert_eq!(f.entity(Entity::AO).area_px, 0);
@@ -641,10 +615,7 @@ mod tests {
         for (k, &(a, b)) in a4c::P_TAR.iter().enumerate() {
             let (fa, fb) = (f.entity(a), f.entity(b));
             assert_eq!((f.pairs[k].first, f.pairs[k].second), (a, b));
-            assert!(close(
-                f.pairs[k].dtheta_rad.unwrap(),
-                fa.theta_rad - fb.theta_rad
-            ));
+            assert!(close(f.pairs[k].dtheta_rad.unwrap(), fa.theta_rad - fb.theta_rad));
             assert!(close(f.pairs[k].dr_norm.unwrap(), fa.r_norm - fb.r_norm));
         }
         let all: Vec<_> = [lv, rv, la, ra].concat();
@@ -668,10 +639,7 @@ mod tests {
         let (lv, rv) = (f.entity(Entity::LV), f.entity(Entity::RV));
         assert_eq!(lv.area_px, 200);
         assert_eq!(rv.area_px, 200);
-        assert!(
-            lv.theta_rad > 0.0,
-            "LV on the image right has positive theta"
-        );
+        assert!(lv.theta_rad > 0.0, "LV on the image right has positive theta");
         assert!((lv.theta_rad + rv.theta_rad).abs() < 1e-14);
         let p = &f.pairs[0];
         assert!((p.dtheta_rad.unwrap() - 2.0 * lv.theta_rad).abs() < 1e-14);
@@ -722,8 +690,7 @@ mod tests {
     #[test]
     fn empty_map_is_empty_view() {
         let g = geom();
-        let f =
-            ViewFeatures::from_class_map(&vec![0u8; H * H], &g, &FeatureConfig::default()).unwrap();
+        let f = ViewFeatures::from_class_map(&vec![0u8; H * H], &g, &FeatureConfig::default()).unwrap();
         assert_eq!(f.n_visible_in(), 0);
         assert_eq!(f.phi_all_rad, 0.0);
         assert!(f
@@ -762,32 +729,15 @@ mod tests {
         let ex = FeatureExtractor::new(&g, &FeatureConfig::default()).unwrap();
         let from_map = ex.from_class_map(&map).unwrap();
         // Split the LV into two overlapping instances (byte and bit masks), one mask per other class.
-        let lv: Vec<u8> = map
-            .iter()
-            .map(|&c| (c == Entity::LV.code()) as u8)
-            .collect();
-        let lv_top: Vec<u8> = lv
-            .iter()
-            .enumerate()
-            .map(|(p, &v)| v * (p / H < 48) as u8)
-            .collect();
-        let lv_bottom: Vec<u8> = lv
-            .iter()
-            .enumerate()
-            .map(|(p, &v)| v * (p / H >= 40) as u8)
-            .collect();
+        let lv: Vec<u8> = map.iter().map(|&c| (c == Entity::LV.code()) as u8).collect();
+        let lv_top: Vec<u8> = lv.iter().enumerate().map(|(p, &v)| v * (p / H < 48) as u8).collect();
+        let lv_bottom: Vec<u8> = lv.iter().enumerate().map(|(p, &v)| v * (p / H >= 40) as u8).collect();
         let mut lv_bottom_bits = vec![0u64; (H * H).div_ceil(64)];
         for (p, &v) in lv_bottom.iter().enumerate() {
             lv_bottom_bits[p / 64] |= (v as u64) << (p % 64);
         }
-        let rv: Vec<u8> = map
-            .iter()
-            .map(|&c| (c == Entity::RV.code()) as u8 * 255)
-            .collect();
-        let la: Vec<u8> = map
-            .iter()
-            .map(|&c| (c == Entity::LA.code()) as u8)
-            .collect();
+        let rv: Vec<u8> = map.iter().map(|&c| (c == Entity::RV.code()) as u8 * 255).collect();
+        let la: Vec<u8> = map.iter().map(|&c| (c == Entity::LA.code()) as u8).collect();
         let mut ex = ex;
         let inst = [
             (Entity::LV.class_id(), MaskRef::Bytes(&lv_top)),
@@ -802,11 +752,7 @@ mod tests {
         );
         for (a, b) in from_inst.entities.iter().zip(&from_map.entities) {
             assert_eq!(a.area_px, b.area_px);
-            assert!(
-                close(a.theta_rad, b.theta_rad)
-                    && close(a.r_norm, b.r_norm)
-                    && close(a.alpha, b.alpha)
-            );
+            assert!(close(a.theta_rad, b.theta_rad) && close(a.r_norm, b.r_norm) && close(a.alpha, b.alpha));
         }
         assert!(close(from_inst.phi_all_rad, from_map.phi_all_rad));
         // A pixel claimed by two classes counts for both, and once in phi_all.
@@ -845,10 +791,7 @@ mod tests {
             ..Default::default()
         };
         assert!(FeatureExtractor::new(&g, &bad).is_err());
-        assert!(
-            FeatureExtractor::new(&SectorGeometry::with_size(2, 2), &FeatureConfig::default())
-                .is_err()
-        );
+        assert!(FeatureExtractor::new(&SectorGeometry::with_size(2, 2), &FeatureConfig::default()).is_err());
     }
 
     #[test]

@@ -25,26 +25,15 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum PriorsError {
     #[error("feature {feature}: {n} sample(s) in {n_views} view(s), need at least 2")]
-    TooFewSamples {
-        feature: String,
-        n: usize,
-        n_views: usize,
-    },
+    TooFewSamples { feature: String, n: usize, n_views: usize },
     #[error("feature {feature}: non-finite sample {value} in view {view}")]
-    NonFinite {
-        feature: String,
-        value: f64,
-        view: usize,
-    },
+    NonFinite { feature: String, value: f64, view: usize },
     #[error("sigma_min must be finite and > 0, got {0}")]
     SigmaMin(f64),
     #[error("{feature}: {message}")]
     Invalid { feature: String, message: String },
     #[error("reading {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     #[error("{path}:{line}:{column}: {message}")]
     Parse {
         path: PathBuf,
@@ -122,10 +111,7 @@ impl<T> PairTable<T> {
     }
     /// Value of a pair of `P_tar` (ordered as in `P_tar`), if it is one.
     pub fn get(&self, pair: (Entity, Entity)) -> Option<&T> {
-        a4c::P_TAR
-            .iter()
-            .position(|&p| p == pair)
-            .map(|k| self.as_array()[k])
+        a4c::P_TAR.iter().position(|&p| p == pair).map(|k| self.as_array()[k])
     }
 }
 
@@ -149,17 +135,10 @@ impl<T> RatioTable<T> {
     }
     /// Build from values in [`RATIO_ENTITIES`] order.
     pub fn from_array([rv, la, ra]: [T; 3]) -> Self {
-        Self {
-            RV: rv,
-            LA: la,
-            RA: ra,
-        }
+        Self { RV: rv, LA: la, RA: ra }
     }
     pub fn get(&self, e: Entity) -> Option<&T> {
-        RATIO_ENTITIES
-            .iter()
-            .position(|&x| x == e)
-            .map(|k| self.as_array()[k])
+        RATIO_ENTITIES.iter().position(|&x| x == e).map(|k| self.as_array()[k])
     }
 }
 
@@ -303,10 +282,7 @@ impl Priors {
     /// Fails with the feature's name when it has fewer than 2 samples or a non-finite one.
     /// `provenance` gets `n_views`, `tool_version` and `sigma_min`; the caller adds sources,
     /// volumes and `created`.
-    pub fn fit(
-        views: &[ViewFeatures],
-        options: &FitOptions,
-    ) -> Result<(Priors, FitReport), PriorsError> {
+    pub fn fit(views: &[ViewFeatures], options: &FitOptions) -> Result<(Priors, FitReport), PriorsError> {
         if !(options.sigma_min.is_finite() && options.sigma_min > 0.0) {
             return Err(PriorsError::SigmaMin(options.sigma_min));
         }
@@ -316,43 +292,42 @@ impl Priors {
             features: Vec::new(),
             floored: Vec::new(),
         };
-        let mut fit_one =
-            |name: String, samples: Vec<(usize, f64)>| -> Result<Gaussian, PriorsError> {
-                if let Some(&(view, value)) = samples.iter().find(|(_, x)| !x.is_finite()) {
-                    return Err(PriorsError::NonFinite {
-                        feature: name,
-                        value,
-                        view,
-                    });
-                }
-                if samples.len() < 2 {
-                    return Err(PriorsError::TooFewSamples {
-                        feature: name,
-                        n: samples.len(),
-                        n_views: views.len(),
-                    });
-                }
-                let xs: Vec<f64> = samples.iter().map(|s| s.1).collect();
-                let (mu, sigma_raw) = mean_and_population_std(&xs);
-                let floored = sigma_raw < options.sigma_min;
-                let sigma = sigma_raw.max(options.sigma_min);
-                if floored {
-                    report.floored.push(name.clone());
-                }
-                report.features.push(FeatureFit {
-                    name,
-                    n: xs.len(),
-                    mu,
-                    sigma_raw,
-                    sigma,
-                    floored,
+        let mut fit_one = |name: String, samples: Vec<(usize, f64)>| -> Result<Gaussian, PriorsError> {
+            if let Some(&(view, value)) = samples.iter().find(|(_, x)| !x.is_finite()) {
+                return Err(PriorsError::NonFinite {
+                    feature: name,
+                    value,
+                    view,
                 });
-                Ok(Gaussian {
-                    mu,
-                    sigma,
-                    n: xs.len() as u64,
-                })
-            };
+            }
+            if samples.len() < 2 {
+                return Err(PriorsError::TooFewSamples {
+                    feature: name,
+                    n: samples.len(),
+                    n_views: views.len(),
+                });
+            }
+            let xs: Vec<f64> = samples.iter().map(|s| s.1).collect();
+            let (mu, sigma_raw) = mean_and_population_std(&xs);
+            let floored = sigma_raw < options.sigma_min;
+            let sigma = sigma_raw.max(options.sigma_min);
+            if floored {
+                report.floored.push(name.clone());
+            }
+            report.features.push(FeatureFit {
+                name,
+                n: xs.len(),
+                mu,
+                sigma_raw,
+                sigma,
+                floored,
+            });
+            Ok(Gaussian {
+                mu,
+                sigma,
+                n: xs.len() as u64,
+            })
+        };
         let mut pair_priors = |what: &str, pick: fn(&ViewFeatures, usize) -> Option<f64>| {
             let mut out = [Gaussian {
                 mu: 0.0,
@@ -451,12 +426,7 @@ pub(crate) fn toml_error_parts(e: &toml::de::Error, text: &str) -> (usize, usize
     let offset = e.span().map(|s| s.start).unwrap_or(0).min(text.len());
     let before = &text[..offset];
     let line = before.matches('\n').count() + 1;
-    let column = before
-        .rsplit('\n')
-        .next()
-        .map(|l| l.chars().count())
-        .unwrap_or(0)
-        + 1;
+    let column = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
     let message = e.message().split_whitespace().collect::<Vec<_>>().join(" ");
     (line, column, message)
 }
@@ -518,11 +488,7 @@ mod tests {
 
     #[test]
     fn fit_uses_mean_and_population_std() {
-        let views = [
-            view(0.1, -0.2, 0.5),
-            view(0.3, -0.2, 0.7),
-            view(0.2, -0.2, 0.6),
-        ];
+        let views = [view(0.1, -0.2, 0.5), view(0.3, -0.2, 0.7), view(0.2, -0.2, 0.6)];
         let (p, report) = Priors::fit(&views, &FitOptions::default()).unwrap();
         assert!((p.dtheta.lv_rv.mu - 0.2).abs() < 1e-15);
         // population std of {0.1, 0.2, 0.3} = sqrt(2/300)
@@ -531,10 +497,7 @@ mod tests {
         assert!((p.alpha.LA.mu - 0.6).abs() < 1e-15);
         // dr is constant: sigma 0, floored
         assert_eq!(p.dr.lv_la.sigma, 1e-3);
-        assert_eq!(
-            report.floored,
-            ["dr.LV-RV", "dr.LA-RA", "dr.LV-LA", "dr.RV-RA"]
-        );
+        assert_eq!(report.floored, ["dr.LV-RV", "dr.LA-RA", "dr.LV-LA", "dr.RV-RA"]);
         assert_eq!(report.features.len(), 11);
         assert_eq!(p.provenance.n_views, Some(3));
         assert!(report.to_string().contains("(floored)"));
@@ -544,11 +507,7 @@ mod tests {
     fn fit_refuses_too_few_or_nan_samples() {
         let err = Priors::fit(&[view(0.1, 0.1, 0.5)], &FitOptions::default()).unwrap_err();
         assert!(err.to_string().contains("dtheta.LV-RV"), "{err}");
-        let mut v = [
-            view(0.1, 0.1, 0.5),
-            view(0.2, 0.1, 0.5),
-            view(0.2, 0.1, 0.5),
-        ];
+        let mut v = [view(0.1, 0.1, 0.5), view(0.2, 0.1, 0.5), view(0.2, 0.1, 0.5)];
         v[1].pairs[2].dr_norm = Some(f64::NAN);
         let err = Priors::fit(&v, &FitOptions::default()).unwrap_err();
         assert!(
@@ -556,19 +515,14 @@ mod tests {
             "{err}"
         );
         // RA invisible in two of three views: alpha.RA (and its pairs) have one sample
-        let mut v = [
-            view(0.1, 0.1, 0.5),
-            view(0.2, 0.1, 0.5),
-            view(0.2, 0.1, 0.5),
-        ];
+        let mut v = [view(0.1, 0.1, 0.5), view(0.2, 0.1, 0.5), view(0.2, 0.1, 0.5)];
         for f in &mut v[..2] {
             f.entities[Entity::RA.class_id()].visible = false;
             f.pairs[1].dtheta_rad = None;
         }
         let err = Priors::fit(&v, &FitOptions::default()).unwrap_err();
         assert!(
-            err.to_string()
-                .contains("dtheta.LA-RA: 1 sample(s) in 3 view(s)"),
+            err.to_string().contains("dtheta.LA-RA: 1 sample(s) in 3 view(s)"),
             "{err}"
         );
         assert!(Priors::fit(&v, &FitOptions { sigma_min: 0.0 }).is_err());

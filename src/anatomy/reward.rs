@@ -22,10 +22,7 @@ pub enum RewardConfigError {
     #[error("reward config: {field}: {message}")]
     Invalid { field: String, message: String },
     #[error("reading {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     #[error("{path}:{line}:{column}: {message}")]
     Parse {
         path: PathBuf,
@@ -119,10 +116,7 @@ impl RewardConfig {
             ("w4".into(), self.w4),
         ];
         for (k, &pair) in a4c::P_TAR.iter().enumerate() {
-            named.push((
-                format!("w_pair.{}", a4c::pair_key(pair)),
-                *self.w_pair.as_array()[k],
-            ));
+            named.push((format!("w_pair.{}", a4c::pair_key(pair)), *self.w_pair.as_array()[k]));
         }
         for (k, e) in super::priors::RATIO_ENTITIES.iter().enumerate() {
             named.push((format!("w_in.{e}"), *self.w_in.as_array()[k]));
@@ -263,11 +257,7 @@ pub fn r_in(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
 /// alpha is then 0).
 pub fn r_ex(f: &ViewFeatures, config: &RewardConfig) -> f64 {
     let w = config.w_ex.as_array();
-    let weighted: f64 = a4c::C_EX
-        .iter()
-        .zip(w)
-        .map(|(&e, w_c)| w_c * f.alpha(e))
-        .sum();
+    let weighted: f64 = a4c::C_EX.iter().zip(w).map(|(&e, w_c)| w_c * f.alpha(e)).sum();
     // `0.0 - x` rather than `-x`: no negative zero in the logs when nothing is excluded
     0.0 - weighted / w.into_iter().sum::<f64>()
 }
@@ -505,10 +495,8 @@ mod tests {
         assert_eq!(f.alpha(Entity::LV), 1.0);
         let t = reward(&f, &priors, &c);
         // RV/LA/RA ratios are 0: r_in = sum w_c g(0) / sum w_c
-        let want_r_in = (0.2 * gauss(0.8, 0.1).g(0.0)
-            + 0.5 * gauss(0.55, 0.1).g(0.0)
-            + 0.5 * gauss(0.6, 0.1).g(0.0))
-            / 1.2;
+        let want_r_in =
+            (0.2 * gauss(0.8, 0.1).g(0.0) + 0.5 * gauss(0.55, 0.1).g(0.0) + 0.5 * gauss(0.6, 0.1).g(0.0)) / 1.2;
         assert!((t.r_in - want_r_in).abs() < 1e-15);
         assert_eq!(t.s_position, 0.0);
         assert!((t.phi_term - f.entity(Entity::LV).theta_rad).abs() < 1e-15);
@@ -539,10 +527,7 @@ mod tests {
         assert_eq!(c.deviation_level(&f), DeviationLevel::Severe);
         f.phi_all_rad = 0.5;
         assert_eq!(c.deviation_level(&f), DeviationLevel::Moderate);
-        assert_eq!(
-            serde_json::to_string(&DeviationLevel::Severe).unwrap(),
-            "\"severe\""
-        );
+        assert_eq!(serde_json::to_string(&DeviationLevel::Severe).unwrap(), "\"severe\"");
     }
 
     #[test]
@@ -566,11 +551,7 @@ mod tests {
             w_pair: PairTable::from_array([1.0, f64::NAN, 1.0, 1.0]),
             ..Default::default()
         };
-        assert!(bad
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("w_pair.LA-RA"));
+        assert!(bad.validate().unwrap_err().to_string().contains("w_pair.LA-RA"));
         let bad = RewardConfig {
             w_ex: ExWeights { AO: 0.0 },
             ..Default::default()

@@ -112,7 +112,10 @@ pub struct Args {
 
 /// `runs/acquire-YYYYmmdd-HHMMSS.mcap` (UTC).
 fn default_out() -> PathBuf {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
     let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
     // civil_from_days (H. Hinnant)
     let z = days + 719_468;
@@ -149,7 +152,10 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     let rc = ReferenceConfig::default();
     if let Some(path) = &a.volume {
         let vol = crate::volume::load_label_nifti(path)?;
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
         let v = EnvVolume::new(name.clone(), None, vol, &rc).with_context(|| format!("{}", path.display()))?;
         return Ok((vec![v], format!("volume {}", path.display())));
@@ -159,8 +165,14 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
         (None, Some(spec)) => (util::parse_seeds(spec)?, format!("phantoms {spec}")),
         (None, None) => (util::parse_seeds(TEST_SEEDS)?, format!("test phantoms {TEST_SEEDS}")),
     };
-    let pc = PhantomConfig { spacing_mm: a.spacing_mm, window_offset_mm: rc.window_offset_mm, ..Default::default() };
-    pc.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
+    let pc = PhantomConfig {
+        spacing_mm: a.spacing_mm,
+        window_offset_mm: rc.window_offset_mm,
+        ..Default::default()
+    };
+    pc.validate()
+        .map_err(anyhow::Error::msg)
+        .context("bad phantom settings")?;
     // Only the phantoms the episodes visit.
     let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
     Ok((phantom_volumes(seeds, &pc, &rc)?, what))
@@ -227,8 +239,11 @@ pub fn run(a: Args) -> Result<()> {
     let priors = Arc::new(agent_cfg.priors.clone());
     let initials = EvalSet::new(volumes.clone(), priors, &agent_cfg.env, a.init, a.episodes, a.seed)?.initials;
     let out = a.out.clone().unwrap_or_else(default_out);
-    let settings =
-        LoopSettings { env: agent_cfg.env, priors: agent_cfg.priors.clone(), special_case: render.special_case };
+    let settings = LoopSettings {
+        env: agent_cfg.env,
+        priors: agent_cfg.priors.clone(),
+        special_case: render.special_case,
+    };
     let config = serde_json::json!({
         "args": &a,
         "weights": a.weights,
@@ -285,7 +300,13 @@ pub fn run(a: Args) -> Result<()> {
             window_normal: v.reference.pose.axis(2),
             reference: Some(v.reference.pose),
             render_seed,
-            scene: Some(scene::episode_scene(&v.vol, Some(&v.reference.pose), &geom, a.scene_cell_mm, 0)),
+            scene: Some(scene::episode_scene(
+                &v.vol,
+                Some(&v.reference.pose),
+                &geom,
+                a.scene_cell_mm,
+                0,
+            )),
         };
         match lp.run_episode(&spec)? {
             Some(r) => records.push(r),

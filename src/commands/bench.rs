@@ -60,8 +60,16 @@ pub fn bench_volume() -> Result<(LabelVolume, ProbePose)> {
     let pose = reference_a4c(&src, &ReferenceConfig::default())?.pose;
     let n = 160usize;
     let s = 1.4;
-    let c = src.voxel_to_world(&Point3::new(src.dims[0] as f64 / 2.0, src.dims[1] as f64 / 2.0, src.dims[2] as f64 / 2.0));
-    let origin = [c.x - s * n as f64 / 2.0, c.y - s * n as f64 / 2.0, c.z - s * n as f64 / 2.0];
+    let c = src.voxel_to_world(&Point3::new(
+        src.dims[0] as f64 / 2.0,
+        src.dims[1] as f64 / 2.0,
+        src.dims[2] as f64 / 2.0,
+    ));
+    let origin = [
+        c.x - s * n as f64 / 2.0,
+        c.y - s * n as f64 / 2.0,
+        c.z - s * n as f64 / 2.0,
+    ];
     let aff = axis_aligned_affine([s; 3], origin);
     let mut data = vec![0u8; n * n * n];
     for k in 0..n {
@@ -112,7 +120,10 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
             }
         }
         let coords_path = dir.join(format!("coords{size}.f64"));
-        std::fs::write(&coords_path, coords.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())?;
+        std::fs::write(
+            &coords_path,
+            coords.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>(),
+        )?;
         let py = crate::util::python();
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/bench_slice.py");
         let o = std::process::Command::new(&py)
@@ -123,9 +134,14 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
             .env("OPENBLAS_NUM_THREADS", "1")
             .output()
             .with_context(|| format!("running {py} {script}"))?;
-        let baseline: Option<serde_json::Value> =
-            if o.status.success() { serde_json::from_slice(&o.stdout).ok() } else { None };
-        let take_coords = baseline.as_ref().and_then(|b| b["numpy_take_coords"]["median_ms"].as_f64());
+        let baseline: Option<serde_json::Value> = if o.status.success() {
+            serde_json::from_slice(&o.stdout).ok()
+        } else {
+            None
+        };
+        let take_coords = baseline
+            .as_ref()
+            .and_then(|b| b["numpy_take_coords"]["median_ms"].as_f64());
         let (scipy, take) = match &baseline {
             Some(b) => {
                 for k in ["scipy_map_coordinates", "numpy_take"] {
@@ -134,7 +150,10 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
                         eprintln!("warning: {k} checksum {cs} differs from ours {checksum} (boundary rounding)");
                     }
                 }
-                (b["scipy_map_coordinates"]["median_ms"].as_f64(), b["numpy_take"]["median_ms"].as_f64())
+                (
+                    b["scipy_map_coordinates"]["median_ms"].as_f64(),
+                    b["numpy_take"]["median_ms"].as_f64(),
+                )
             }
             None => {
                 eprintln!(
@@ -148,14 +167,21 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
             "slice {size}x{size} (160^3 u8, oblique plane, 1 thread): usview {:.4} ms | scipy map_coordinates {} | \
              numpy take, flat indices {} | numpy take, integer coordinates {}",
             ours,
-            scipy.map(|s| format!("{s:.4} ms ({:.1}x ours)", s / ours)).unwrap_or("n/a".into()),
-            take.map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours)).unwrap_or("n/a".into()),
-            take_coords.map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours)).unwrap_or("n/a".into()),
+            scipy
+                .map(|s| format!("{s:.4} ms ({:.1}x ours)", s / ours))
+                .unwrap_or("n/a".into()),
+            take.map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours))
+                .unwrap_or("n/a".into()),
+            take_coords
+                .map(|s| format!("{s:.4} ms ({:.2}x ours)", s / ours))
+                .unwrap_or("n/a".into()),
         );
-        results.push(json!({"size": size, "usview_ms": ours, "scipy_ms": scipy, "numpy_take_ms": take,
+        results.push(
+            json!({"size": size, "usview_ms": ours, "scipy_ms": scipy, "numpy_take_ms": take,
             "numpy_take_coords_ms": take_coords,
             "speedup_vs_scipy": scipy.map(|s| s / ours), "speedup_vs_numpy_take": take.map(|s| s / ours),
-            "speedup_vs_numpy_take_coords": take_coords.map(|s| s / ours)}));
+            "speedup_vs_numpy_take_coords": take_coords.map(|s| s / ours)}),
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(json!(results))
@@ -169,8 +195,9 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
     let slicer = Slicer::new(g);
     let mut r = Renderer::new(g, RenderConfig::default())?;
     let mut out = vec![0u8; g.height * g.width];
-    let poses: Vec<_> =
-        (0..frames).map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians())).collect();
+    let poses: Vec<_> = (0..frames)
+        .map(|k| pose0.apply(Action((k % 6) as u8), (k % 5) as f64 * 0.2f64.to_radians()))
+        .collect();
     for p in poses.iter().take(10) {
         r.render(&vol, p, 1, &mut out);
     }

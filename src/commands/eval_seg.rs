@@ -45,7 +45,10 @@ pub struct Args {
 /// Class names and instance filter from the training config beside the weights, when it is one.
 fn data_settings(config: &Path) -> (Vec<String>, usize) {
     let d = crate::seg::DataConfig::default();
-    match std::fs::read_to_string(config).ok().and_then(|t| toml::from_str::<SegTrainConfig>(&t).ok()) {
+    match std::fs::read_to_string(config)
+        .ok()
+        .and_then(|t| toml::from_str::<SegTrainConfig>(&t).ok())
+    {
         Some(c) => (c.data.class_names, c.data.min_area_px),
         None => (d.class_names, d.min_area_px),
     }
@@ -109,7 +112,11 @@ pub fn run(a: Args) -> Result<()> {
     let loaded = LoadedModel::load(&a.weights, device)?;
     let cfg = loaded.config.clone();
     let (class_names, min_area_px) = data_settings(&loaded.paths.config);
-    let opts = DataOptions { num_classes: cfg.num_classes, imgsz: cfg.imgsz, min_area_px };
+    let opts = DataOptions {
+        num_classes: cfg.num_classes,
+        imgsz: cfg.imgsz,
+        min_area_px,
+    };
     let is_yaml = a.data.extension().is_some_and(|e| e == "yaml" || e == "yml");
     let ds = if is_yaml {
         let splits: Vec<&str> = match &a.split {
@@ -135,16 +142,33 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         SegDataset::load(&a.data, None, &opts).with_context(|| format!("loading {}", a.data.display()))?
     };
-    let val = ValConfig { conf: a.conf, iou: a.iou, batch: a.batch, ..ValConfig::default() };
+    let val = ValConfig {
+        conf: a.conf,
+        iou: a.iou,
+        batch: a.batch,
+        ..ValConfig::default()
+    };
     if !(0.0..=1.0).contains(&a.conf) || !(0.0..=1.0).contains(&a.iou) {
         bail!("--conf and --iou must be in [0, 1]");
     }
     let items = prepare(&ds, cfg.imgsz);
-    let eval_cfg = EvalConfig { class_names, semantic_conf: val.semantic_conf, ..EvalConfig::new(cfg.num_classes) };
+    let eval_cfg = EvalConfig {
+        class_names,
+        semantic_conf: val.semantic_conf,
+        ..EvalConfig::new(cfg.num_classes)
+    };
     let pb = util::progress(items.len() as u64, "eval-seg");
     let t0 = std::time::Instant::now();
-    let m =
-        evaluate(&loaded.model, &cfg, &items, &eval_cfg, &val.nms(), a.batch, device, |n| pb.set_position(n as u64))?;
+    let m = evaluate(
+        &loaded.model,
+        &cfg,
+        &items,
+        &eval_cfg,
+        &val.nms(),
+        a.batch,
+        device,
+        |n| pb.set_position(n as u64),
+    )?;
     pb.finish_and_clear();
     let secs = t0.elapsed().as_secs_f64();
     print!("{}", report(&m));

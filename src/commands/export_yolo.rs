@@ -56,7 +56,10 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--tolerance-px must be >= 0, got {}", a.tolerance_px);
     }
     if a.data.extension().is_some_and(|e| e == "yaml" || e == "yml") {
-        bail!("{} is already a YOLO dataset; export-yolo reads a usview .mcap", a.data.display());
+        bail!(
+            "{} is already a YOLO dataset; export-yolo reads a usview .mcap",
+            a.data.display()
+        );
     }
     util::install_ctrlc();
     let reader = DatasetReader::open(&a.data)?;
@@ -65,10 +68,16 @@ pub fn run(a: Args) -> Result<()> {
         .data
         .file_stem()
         .map(|s| {
-            s.to_string_lossy().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect()
+            s.to_string_lossy()
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
+                .collect()
         })
         .unwrap_or_else(|| "frame".into());
-    let opts = PolygonOptions { tolerance_px: a.tolerance_px, min_area_px: a.min_area_px };
+    let opts = PolygonOptions {
+        tolerance_px: a.tolerance_px,
+        min_area_px: a.min_area_px,
+    };
     let mut yw = YoloWriter::new(&a.out, opts)?;
     let (_, file_len) = reader.progress_bytes();
     let pb = util::progress(file_len, "export-yolo");
@@ -88,7 +97,14 @@ pub fn run(a: Args) -> Result<()> {
             None => "train",
         };
         let n = yw
-            .add(split, &format!("{stem}_{:06}", f.index), g.width, g.height, &f.image, labels)
+            .add(
+                split,
+                &format!("{stem}_{:06}", f.index),
+                g.width,
+                g.height,
+                &f.image,
+                labels,
+            )
             .with_context(|| format!("frame {}", f.index))?;
         if n == 0 {
             empty += 1;

@@ -85,7 +85,11 @@ pub fn run(a: Args) -> Result<()> {
         let samples = crate::logs::yolo::read_dataset(y).with_context(|| format!("reading {}", y.display()))?;
         let n = samples.len();
         for s in samples {
-            let g = ext_geom.unwrap_or(SectorGeometry { height: s.height, width: s.width, ..Default::default() });
+            let g = ext_geom.unwrap_or(SectorGeometry {
+                height: s.height,
+                width: s.width,
+                ..Default::default()
+            });
             check_size(&g, s.height, s.width, &s.image_path)?;
             views.push(FeatureExtractor::new(&g, &fcfg)?.from_class_map(&s.class_map)?);
         }
@@ -103,12 +107,21 @@ pub fn run(a: Args) -> Result<()> {
             bail!("{}: no PNG class maps", dir.display());
         }
         for f in &files {
-            let img = image::open(f).with_context(|| format!("reading {}", f.display()))?.to_luma8();
+            let img = image::open(f)
+                .with_context(|| format!("reading {}", f.display()))?
+                .to_luma8();
             let (w, h) = (img.width() as usize, img.height() as usize);
-            let g = ext_geom.unwrap_or(SectorGeometry { height: h, width: w, ..Default::default() });
+            let g = ext_geom.unwrap_or(SectorGeometry {
+                height: h,
+                width: w,
+                ..Default::default()
+            });
             check_size(&g, h, w, f)?;
             if let Some(bad) = img.as_raw().iter().find(|&&v| v > 7) {
-                bail!("{}: pixel value {bad} is not a class map code (0 background, 1..7 = 1 + class id)", f.display());
+                bail!(
+                    "{}: pixel value {bad} is not a class map code (0 background, 1..7 = 1 + class id)",
+                    f.display()
+                );
             }
             views.push(FeatureExtractor::new(&g, &fcfg)?.from_class_map(img.as_raw())?);
         }
@@ -132,7 +145,9 @@ pub fn run(a: Args) -> Result<()> {
 }
 
 fn file_name(p: &Path) -> String {
-    p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| p.display().to_string())
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.display().to_string())
 }
 
 fn load_geometry(p: &Path) -> Result<SectorGeometry> {
@@ -144,7 +159,12 @@ fn load_geometry(p: &Path) -> Result<SectorGeometry> {
 
 fn check_size(g: &SectorGeometry, h: usize, w: usize, what: &Path) -> Result<()> {
     if (g.height, g.width) != (h, w) {
-        bail!("{}: image is {w}x{h} but the geometry says {}x{}", what.display(), g.width, g.height);
+        bail!(
+            "{}: image is {w}x{h} but the geometry says {}x{}",
+            what.display(),
+            g.width,
+            g.height
+        );
     }
     Ok(())
 }

@@ -1,5 +1,5 @@
 //! `usview phantom`: generate one procedural heart volume as NIfTI (MM-WHS label codes).
-use crate::sim::{ProbePose, Slicer, SectorGeometry};
+use crate::sim::{ProbePose, SectorGeometry, Slicer};
 use crate::util::imaging;
 use crate::volume::phantom::{generate_with_params, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceConfig};
@@ -29,8 +29,13 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let cfg = PhantomConfig { spacing_mm: a.spacing_mm, ..Default::default() };
-    cfg.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
+    let cfg = PhantomConfig {
+        spacing_mm: a.spacing_mm,
+        ..Default::default()
+    };
+    cfg.validate()
+        .map_err(anyhow::Error::msg)
+        .context("bad phantom settings")?;
     let (vol, params) = generate_with_params(a.seed, &cfg);
     crate::volume::nifti::save_label_nifti(&vol, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
     println!(
@@ -64,8 +69,12 @@ pub fn preview_panels(
     let g = SectorGeometry::default();
     let s = Slicer::new(g);
     let tilt = crate::volume::reference::anterior_tilt_sign(vol, pose);
-    [*pose, pose.rotated(0, tilt * 15f64.to_radians()), pose.rotated(2, 90f64.to_radians())]
-        .iter()
-        .map(|p| imaging::colorize(&s.slice(vol, p), g.height, g.width))
-        .collect()
+    [
+        *pose,
+        pose.rotated(0, tilt * 15f64.to_radians()),
+        pose.rotated(2, 90f64.to_radians()),
+    ]
+    .iter()
+    .map(|p| imaging::colorize(&s.slice(vol, p), g.height, g.width))
+    .collect()
 }

@@ -59,15 +59,29 @@ pub fn run(a: Args) -> Result<()> {
             let mut buf = vec![0u8; a.size * a.size];
             let mut panels = Vec::new();
             let mut peaks = Vec::new();
-            for (axis, name) in ["x_P (elevation tilt)", "y_P (in-plane)", "z_P (about the beam)"].iter().enumerate() {
+            for (axis, name) in ["x_P (elevation tilt)", "y_P (in-plane)", "z_P (about the beam)"]
+                .iter()
+                .enumerate()
+            {
                 let mut terms: Vec<[f64; 5]> = Vec::new();
                 for &deg in &angles {
                     slicer.slice_into(&vol, &r.pose.rotated(axis, deg.to_radians()), &mut buf);
                     let f = fx.from_class_map(&buf)?;
                     let t = reward(&f, &priors, &rcfg);
-                    terms.push([t.total, rcfg.w1 * t.r_in, rcfg.w2 * t.r_ex, -rcfg.w3 * t.phi_term, rcfg.w4 * t.s_position]);
+                    terms.push([
+                        t.total,
+                        rcfg.w1 * t.r_in,
+                        rcfg.w2 * t.r_ex,
+                        -rcfg.w3 * t.phi_term,
+                        rcfg.w4 * t.s_position,
+                    ]);
                 }
-                let best = terms.iter().enumerate().max_by(|x, y| x.1[0].total_cmp(&y.1[0])).map(|(i, _)| angles[i]).unwrap_or(0.0);
+                let best = terms
+                    .iter()
+                    .enumerate()
+                    .max_by(|x, y| x.1[0].total_cmp(&y.1[0]))
+                    .map(|(i, _)| angles[i])
+                    .unwrap_or(0.0);
                 peaks.push(best);
                 let labels = ["reward", "w1 r_in", "w2 r_ex", "-w3 |phi_all|", "w4 s_position"];
                 panels.push(Panel {
@@ -98,7 +112,10 @@ pub fn run(a: Args) -> Result<()> {
             row["seed"], row["peak_deg"]["x"], row["peak_deg"]["y"], row["peak_deg"]["z"]
         );
     }
-    crate::util::write_atomic(&a.out.join("peaks.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
+    crate::util::write_atomic(
+        &a.out.join("peaks.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
     println!("plots -> {}", a.out.display());
     Ok(())
 }

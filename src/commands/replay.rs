@@ -69,7 +69,9 @@ fn describe(log: &RunLog) -> String {
         log.episodes.len(),
         log.frames,
         log.perception().map(|p| p.name()).unwrap_or("?"),
-        log.weights().map(|w| w.display().to_string()).unwrap_or_else(|| "?".into()),
+        log.weights()
+            .map(|w| w.display().to_string())
+            .unwrap_or_else(|| "?".into()),
         log.meta.tool_version
     )
 }
@@ -120,7 +122,11 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
         "max_q_diff": report.max_q_diff, "max_state_diff": report.max_state_diff, "ok": report.ok(),
     });
     if !report.ok() {
-        bail!("check failed: {} of {} actions differ from the log", report.mismatches.len(), report.actions);
+        bail!(
+            "check failed: {} of {} actions differ from the log",
+            report.mismatches.len(),
+            report.actions
+        );
     }
     Ok((log, j))
 }
@@ -161,7 +167,10 @@ fn run_report(a: &Args, log: &RunLog, out: &Path) -> Result<()> {
     let mut snaps: BTreeMap<usize, Vec<Snapshot>> = BTreeMap::new();
     scan_run(&a.run, |f| {
         if wanted.get(&f.step.episode).is_some_and(|s| s.contains(&f.step.step)) {
-            snaps.entry(f.step.episode).or_default().push(Snapshot { step: f.step.clone(), frame: f });
+            snaps.entry(f.step.episode).or_default().push(Snapshot {
+                step: f.step.clone(),
+                frame: f,
+            });
         }
         Ok(())
     })?;
@@ -173,7 +182,11 @@ fn run_report(a: &Args, log: &RunLog, out: &Path) -> Result<()> {
             snapshots: snaps.remove(&e).unwrap_or_default(),
         })
         .collect();
-    let name = a.run.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = a
+        .run
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     save_report(out, &name, &blocks)?;
     println!(
         "replay: figure of episodes {:?} (steps {:?}) -> {}",

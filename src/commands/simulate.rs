@@ -151,7 +151,11 @@ fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
     for &c in map {
         counts[c as usize] += 1;
     }
-    a4c::C_IN.iter().filter(|e| counts[e.code() as usize] as f64 >= threshold_px).map(|e| e.name()).collect()
+    a4c::C_IN
+        .iter()
+        .filter(|e| counts[e.code() as usize] as f64 >= threshold_px)
+        .map(|e| e.name())
+        .collect()
 }
 
 /// Most redraws of a random view before giving up on a volume.
@@ -184,7 +188,10 @@ fn draw_view(
             return Ok((pose, map, tries));
         }
     }
-    bail!("{}: no random view with 2 of LV/RV/LA/RA visible in {MAX_RANDOM_TRIES} draws", v.name)
+    bail!(
+        "{}: no random view with 2 of LV/RV/LA/RA visible in {MAX_RANDOM_TRIES} draws",
+        v.name
+    )
 }
 
 /// One rendered sample, ready to write.
@@ -205,16 +212,26 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
     let mut out = Vec::new();
     if let Some(spec) = &a.phantom_seeds {
         let seeds = util::parse_seeds(spec)?;
-        let pcfg =
-            PhantomConfig { spacing_mm: a.spacing_mm, window_offset_mm: rcfg.window_offset_mm, ..Default::default() };
-        pcfg.validate().map_err(anyhow::Error::msg).context("bad phantom settings")?;
+        let pcfg = PhantomConfig {
+            spacing_mm: a.spacing_mm,
+            window_offset_mm: rcfg.window_offset_mm,
+            ..Default::default()
+        };
+        pcfg.validate()
+            .map_err(anyhow::Error::msg)
+            .context("bad phantom settings")?;
         let seeds = &seeds[..seeds.len().min(n_needed.max(1))];
         let pb = util::progress(seeds.len() as u64, "phantoms");
         for &s in seeds {
             let vol = phantom::generate(s, &pcfg);
             let name = format!("phantom-{s}");
             let reference = reference(&name, &vol)?;
-            out.push(SimVolume { name, phantom_seed: Some(s), vol, reference });
+            out.push(SimVolume {
+                name,
+                phantom_seed: Some(s),
+                vol,
+                reference,
+            });
             pb.inc(1);
         }
         pb.finish_and_clear();
@@ -223,7 +240,10 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
         let mut files: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
-                let n = p.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+                let n = p
+                    .file_name()
+                    .map(|n| n.to_string_lossy().to_ascii_lowercase())
+                    .unwrap_or_default();
                 n.ends_with(".nii") || n.ends_with(".nii.gz")
             })
             .collect();
@@ -235,10 +255,18 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
         let pb = util::progress(files.len() as u64, "volumes");
         for f in &files {
             let vol = crate::volume::nifti::load_label_nifti(f)?;
-            let name = f.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
             let reference = reference(&name, &vol)?;
-            out.push(SimVolume { name, phantom_seed: None, vol, reference });
+            out.push(SimVolume {
+                name,
+                phantom_seed: None,
+                vol,
+                reference,
+            });
             pb.inc(1);
         }
         pb.finish_and_clear();
@@ -286,7 +314,10 @@ pub fn run(a: Args) -> Result<()> {
         "min_visible_px": threshold_px,
     });
     let meta = UsviewMetadata::new("simulate", geom, config);
-    let opts = WriterOptions { flush_every_messages: a.flush_every.max(1), ..Default::default() };
+    let opts = WriterOptions {
+        flush_every_messages: a.flush_every.max(1),
+        ..Default::default()
+    };
     let mut w = LogWriter::with_options(&a.out, &meta, opts)?;
 
     let threads = rayon::current_num_threads().max(1);
@@ -303,8 +334,13 @@ pub fn run(a: Args) -> Result<()> {
             let mut r = pool[slot].lock().unwrap_or_else(|p| p.into_inner());
             r.render_with_artifacts(&v.vol, &pose, render_seed, &mut image)
         };
-        let outlines =
-            polygon::class_polygons(&labels, geom.width, geom.height, NUM_CLASSES, &PolygonOptions::default());
+        let outlines = polygon::class_polygons(
+            &labels,
+            geom.width,
+            geom.height,
+            NUM_CLASSES,
+            &PolygonOptions::default(),
+        );
         let r = &v.reference.pose;
         let record = SampleRecord {
             index: u32::try_from(k).context("more than 2^32 samples")?,
@@ -318,9 +354,19 @@ pub fn run(a: Args) -> Result<()> {
             render_seed,
             special_case: rcfg.special_case,
             artifacts: serde_json::to_value(artifacts)?,
-            visible: visible_in(&labels, threshold_px).into_iter().map(String::from).collect(),
+            visible: visible_in(&labels, threshold_px)
+                .into_iter()
+                .map(String::from)
+                .collect(),
         };
-        Ok(Sample { pose, image, labels, outlines, record, tries })
+        Ok(Sample {
+            pose,
+            image,
+            labels,
+            outlines,
+            record,
+            tries,
+        })
     };
 
     let pb = util::progress(a.count as u64, "simulate");
@@ -334,16 +380,20 @@ pub fn run(a: Args) -> Result<()> {
             let st = Stamp::periodic(s.record.index, 100_000_000);
             w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
             w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
-            w.write_proto(topics::US_ANNOTATIONS, st, &logs::mask_outlines(st.log_time_ns, &s.outlines))?;
+            w.write_proto(
+                topics::US_ANNOTATIONS,
+                st,
+                &logs::mask_outlines(st.log_time_ns, &s.outlines),
+            )?;
             w.write_pose(st, &s.pose)?;
             w.write_sample(st, &s.record)?;
             written += 1;
             tries += s.tries;
             visible_all += usize::from(s.record.visible.len() == a4c::C_IN.len());
-            with_artifacts +=
-                usize::from(s.record.artifacts.as_object().is_some_and(|o| {
-                    o.iter().any(|(k, v)| k != "dropout_side" && v.as_f64().is_some_and(|x| x != 0.0))
-                }));
+            with_artifacts += usize::from(s.record.artifacts.as_object().is_some_and(|o| {
+                o.iter()
+                    .any(|(k, v)| k != "dropout_side" && v.as_f64().is_some_and(|x| x != 0.0))
+            }));
         }
         pb.set_position(written as u64);
         if util::interrupted() {
@@ -384,7 +434,11 @@ pub fn run(a: Args) -> Result<()> {
         util::write_atomic(j, serde_json::to_string_pretty(&s)?.as_bytes())?;
     }
     if interrupted {
-        bail!("interrupted after {written} of {} samples ({} is finished and readable)", a.count, a.out.display());
+        bail!(
+            "interrupted after {written} of {} samples ({} is finished and readable)",
+            a.count,
+            a.out.display()
+        );
     }
     Ok(())
 }

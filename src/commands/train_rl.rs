@@ -6,7 +6,7 @@ use crate::util;
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
 use anyhow::{bail, Context, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Train the probe-adjustment agent (Double DQN, SPEC Sec. 5-6).
 ///
@@ -49,12 +49,15 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<()> {
     if a.device != "cpu" {
-        bail!("--device {}: train-rl runs on the CPU only (a 7-input MLP gains nothing from a GPU)", a.device);
+        bail!(
+            "--device {}: train-rl runs on the CPU only (a 7-input MLP gains nothing from a GPU)",
+            a.device
+        );
     }
     if a.threads == 0 {
         bail!("--threads must be >= 1");
     }
-    let mut cfg = if a.config.is_file() || a.config != PathBuf::from("configs/rl.toml") {
+    let mut cfg = if a.config.is_file() || a.config != Path::new("configs/rl.toml") {
         RlConfig::load(&a.config)?
     } else {
         RlConfig::default()
@@ -71,8 +74,11 @@ pub fn run(a: Args) -> Result<()> {
         Some(p) => Priors::load(p)?,
         None => {
             let seeds = cfg.train_seed_list()?;
-            let opts =
-                StandardViews { image_size: cfg.env.image_size, features: cfg.env.features, ..Default::default() };
+            let opts = StandardViews {
+                image_size: cfg.env.image_size,
+                features: cfg.env.features,
+                ..Default::default()
+            };
             let (priors, report) =
                 rl::priors_from_phantoms(&seeds, &PhantomConfig::default(), &ReferenceConfig::default(), &opts)
                     .context("fitting priors from the training phantoms")?;
@@ -81,11 +87,19 @@ pub fn run(a: Args) -> Result<()> {
         }
     };
     util::install_ctrlc();
-    let opts =
-        TrainOptions { out: a.out.clone(), resume: a.resume, threads: a.threads, progress: true, stop_after: None };
+    let opts = TrainOptions {
+        out: a.out.clone(),
+        resume: a.resume,
+        threads: a.threads,
+        progress: true,
+        stop_after: None,
+    };
     let s = rl::train(&cfg, &priors, &opts)?;
     let best = s.best.as_ref().map(|b| {
-        format!("best at {} transitions: val success {:.3}, mean steps {:.1}", b.step, b.success_rate, b.mean_steps)
+        format!(
+            "best at {} transitions: val success {:.3}, mean steps {:.1}",
+            b.step, b.success_rate, b.mean_steps
+        )
     });
     println!(
         "train-rl: {} transitions, {} updates, {} episodes in {:.0} s ({:.0} transitions/s); {}; training success (last 100) {:.3} -> {}",
@@ -102,7 +116,10 @@ pub fn run(a: Args) -> Result<()> {
         util::write_atomic(p, serde_json::to_string_pretty(&s)?.as_bytes())?;
     }
     if s.interrupted {
-        bail!("interrupted at {} transitions: log finished, checkpoint written; continue with --resume", s.steps);
+        bail!(
+            "interrupted at {} transitions: log finished, checkpoint written; continue with --resume",
+            s.steps
+        );
     }
     Ok(())
 }

@@ -73,7 +73,10 @@ pub fn run(a: Args) -> Result<()> {
         let cfg = SegTrainConfig::load(&saved).with_context(|| format!("--resume: {}", a.out.display()))?;
         if let Some(c) = &a.config {
             if SegTrainConfig::load(c)? != cfg {
-                bail!("--resume: {} differs from the run's config.toml; drop --config or start a new run", c.display());
+                bail!(
+                    "--resume: {} differs from the run's config.toml; drop --config or start a new run",
+                    c.display()
+                );
             }
         }
         cfg
@@ -95,8 +98,11 @@ pub fn run(a: Args) -> Result<()> {
     }
     cfg.validate()?;
 
-    let opts =
-        DataOptions { num_classes: cfg.model.num_classes, imgsz: cfg.model.imgsz, min_area_px: cfg.data.min_area_px };
+    let opts = DataOptions {
+        num_classes: cfg.model.num_classes,
+        imgsz: cfg.model.imgsz,
+        min_area_px: cfg.data.min_area_px,
+    };
     let train_ds = load(&a.data, "train", &opts)?;
     let val_ds = match (&a.val, is_yaml(&a.data)) {
         (Some(v), _) => Some(load(v, "val", &opts)?),
@@ -125,7 +131,13 @@ pub fn run(a: Args) -> Result<()> {
         device
     );
     util::install_ctrlc();
-    let topts = TrainOptions { out: a.out.clone(), resume: a.resume, device, progress: true, stop_after_epochs: None };
+    let topts = TrainOptions {
+        out: a.out.clone(),
+        resume: a.resume,
+        device,
+        progress: true,
+        stop_after_epochs: None,
+    };
     let s = seg::train(&cfg, &train_ds, val_ds.as_ref(), &topts)?;
     let best = match (&s.best, s.best_epoch) {
         (Some(b), Some(e)) => format!(
@@ -149,7 +161,10 @@ pub fn run(a: Args) -> Result<()> {
         util::write_atomic(p, serde_json::to_string_pretty(&s)?.as_bytes())?;
     }
     if s.interrupted {
-        bail!("interrupted after {} epochs: checkpoint written; continue with --resume", s.epochs_done);
+        bail!(
+            "interrupted after {} epochs: checkpoint written; continue with --resume",
+            s.epochs_done
+        );
     }
     Ok(())
 }

@@ -14,11 +14,20 @@ pub enum LogError {
     #[error("{path}: bad `usview` metadata: {key}: {msg}")]
     BadMetadata { path: String, key: String, msg: String },
     #[error("{path}: frame {frame}, topic {topic}: {msg}")]
-    BadMessage { path: String, frame: u32, topic: String, msg: String },
+    BadMessage {
+        path: String,
+        frame: u32,
+        topic: String,
+        msg: String,
+    },
     #[error("topic {0} is not in logs::topics::TOPICS")]
     UnknownTopic(String),
     #[error("topic {topic} carries {expected}, not {got}")]
-    WrongSchema { topic: String, expected: String, got: String },
+    WrongSchema {
+        topic: String,
+        expected: String,
+        got: String,
+    },
     #[error("encoding a {schema} message: {msg}")]
     Encode { schema: String, msg: String },
     #[error("{path}: the log was already finished")]

@@ -34,7 +34,12 @@ pub fn mono8_image(log_time_ns: u64, width: u32, height: u32, data: Vec<u8>) -> 
 }
 
 fn quat(q: &nalgebra::UnitQuaternion<f64>) -> Quaternion {
-    Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }
+    Quaternion {
+        x: q.i,
+        y: q.j,
+        z: q.k,
+        w: q.w,
+    }
 }
 
 /// `/tf` transform world -> probe for a probe pose (translation in metres).

@@ -70,13 +70,20 @@ impl UsviewMetadata {
                 .to_string(),
         );
         put("config", self.config.to_string());
-        mcap::records::Metadata { name: topics::METADATA_NAME.to_string(), metadata: m }
+        mcap::records::Metadata {
+            name: topics::METADATA_NAME.to_string(),
+            metadata: m,
+        }
     }
 
     /// Parse and validate a `usview` record read from `path` (for messages).
     pub fn from_record(path: &str, rec: &mcap::records::Metadata) -> Result<Self, LogError> {
         let m = &rec.metadata;
-        let bad = |key: &str, msg: String| LogError::BadMetadata { path: path.to_string(), key: key.to_string(), msg };
+        let bad = |key: &str, msg: String| LogError::BadMetadata {
+            path: path.to_string(),
+            key: key.to_string(),
+            msg,
+        };
         let get = |key: &str| m.get(key).ok_or_else(|| bad(key, "missing".to_string()));
         let num = |key: &str| -> Result<f64, LogError> {
             let s = get(key)?;
@@ -88,7 +95,9 @@ impl UsviewMetadata {
         };
         let int = |key: &str| -> Result<usize, LogError> {
             let s = get(key)?;
-            s.trim().parse::<usize>().map_err(|_| bad(key, format!("not a size: {s:?}")))
+            s.trim()
+                .parse::<usize>()
+                .map_err(|_| bad(key, format!("not a size: {s:?}")))
         };
         if let Some(f) = m.get("format") {
             if !f.starts_with(FORMAT) {
@@ -103,8 +112,16 @@ impl UsviewMetadata {
         };
         geometry.validate().map_err(|e| bad("geometry", e))?;
         let default_apex = apex_pixel(&geometry);
-        let apex_row = if m.contains_key("apex_row") { num("apex_row")? } else { default_apex.0 };
-        let apex_col = if m.contains_key("apex_col") { num("apex_col")? } else { default_apex.1 };
+        let apex_row = if m.contains_key("apex_row") {
+            num("apex_row")?
+        } else {
+            default_apex.0
+        };
+        let apex_col = if m.contains_key("apex_col") {
+            num("apex_col")?
+        } else {
+            default_apex.1
+        };
         let config = match m.get("config") {
             Some(s) => serde_json::from_str(s).map_err(|e| bad("config", format!("not JSON: {e}")))?,
             None => serde_json::Value::Null,

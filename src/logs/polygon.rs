@@ -20,7 +20,10 @@ pub struct PolygonOptions {
 
 impl Default for PolygonOptions {
     fn default() -> Self {
-        Self { tolerance_px: 0.75, min_area_px: 8 }
+        Self {
+            tolerance_px: 0.75,
+            min_area_px: 8,
+        }
     }
 }
 
@@ -67,7 +70,12 @@ pub fn components(map: &[u8], w: usize, h: usize) -> (Vec<u32>, Vec<Component>) 
                 }
             }
         }
-        comps.push(Component { id, code, area, first: (start / w, start % w) });
+        comps.push(Component {
+            id,
+            code,
+            area,
+            first: (start / w, start % w),
+        });
     }
     (ids, comps)
 }
@@ -154,7 +162,9 @@ pub fn simplify_closed(poly: &[(f64, f64)], eps: f64) -> Polygon {
         return poly.to_vec();
     }
     let d2 = |p: (f64, f64)| (p.0 - poly[0].0).powi(2) + (p.1 - poly[0].1).powi(2);
-    let far = (1..n).max_by(|&a, &b| d2(poly[a]).total_cmp(&d2(poly[b]))).unwrap_or(n / 2);
+    let far = (1..n)
+        .max_by(|&a, &b| d2(poly[a]).total_cmp(&d2(poly[b])))
+        .unwrap_or(n / 2);
     let mut keep = vec![false; n];
     keep[0] = true;
     keep[far] = true;
@@ -165,7 +175,12 @@ pub fn simplify_closed(poly: &[(f64, f64)], eps: f64) -> Polygon {
     let mut keep_ext = keep.clone();
     keep_ext.push(true);
     dp_chain(&ext, far, n, eps, &mut keep_ext);
-    let out: Polygon = poly.iter().zip(&keep_ext[..n]).filter(|(_, &k)| k).map(|(&p, _)| p).collect();
+    let out: Polygon = poly
+        .iter()
+        .zip(&keep_ext[..n])
+        .filter(|(_, &k)| k)
+        .map(|(&p, _)| p)
+        .collect();
     // A sliver thinner than `eps` collapses to a segment: keep its exact outline instead.
     if out.len() < 3 {
         poly.to_vec()
@@ -196,14 +211,19 @@ pub fn class_polygons(
     num_classes: usize,
     opts: &PolygonOptions,
 ) -> Vec<(usize, Polygon)> {
-    let masked: Vec<u8> = map.iter().map(|&c| if (c as usize) <= num_classes { c } else { 0 }).collect();
+    let masked: Vec<u8> = map
+        .iter()
+        .map(|&c| if (c as usize) <= num_classes { c } else { 0 })
+        .collect();
     let (ids, comps) = components(&masked, w, h);
     comps
         .iter()
         .filter(|c| c.area >= opts.min_area_px.max(1))
         .filter_map(|c| {
-            let corners: Vec<(f64, f64)> =
-                trace_outer(&ids, w, h, c).into_iter().map(|(x, y)| (x as f64, y as f64)).collect();
+            let corners: Vec<(f64, f64)> = trace_outer(&ids, w, h, c)
+                .into_iter()
+                .map(|(x, y)| (x as f64, y as f64))
+                .collect();
             let poly = simplify_closed(&corners, opts.tolerance_px);
             (poly.len() >= 3 && polygon_area(&poly) > 0.0).then(|| (c.code as usize - 1, poly))
         })
@@ -267,7 +287,10 @@ mod tests {
     fn map_from(rows: &[&str]) -> (Vec<u8>, usize, usize) {
         let h = rows.len();
         let w = rows[0].len();
-        let m = rows.iter().flat_map(|r| r.bytes().map(|b| if b == b'.' { 0 } else { b - b'0' })).collect();
+        let m = rows
+            .iter()
+            .flat_map(|r| r.bytes().map(|b| if b == b'.' { 0 } else { b - b'0' }))
+            .collect();
         (m, w, h)
     }
 
@@ -286,7 +309,10 @@ mod tests {
         // 8-connectivity joins the 1-ring and the diagonal tail; 2 and 3 are separate.
         assert_eq!(comps.len(), 3, "{comps:?}");
         for c in &comps {
-            let poly: Polygon = trace_outer(&ids, w, h, c).into_iter().map(|(x, y)| (x as f64, y as f64)).collect();
+            let poly: Polygon = trace_outer(&ids, w, h, c)
+                .into_iter()
+                .map(|(x, y)| (x as f64, y as f64))
+                .collect();
             let filled = rasterize(&[(c.code as usize - 1, poly)], w, h);
             for p in 0..w * h {
                 let in_comp = ids[p] == c.id;
@@ -300,7 +326,16 @@ mod tests {
     #[test]
     fn single_pixel_and_simplified_disc() {
         let (m, w, h) = map_from(&["...", ".5.", "..."]);
-        let polys = class_polygons(&m, w, h, 7, &PolygonOptions { tolerance_px: 0.75, min_area_px: 1 });
+        let polys = class_polygons(
+            &m,
+            w,
+            h,
+            7,
+            &PolygonOptions {
+                tolerance_px: 0.75,
+                min_area_px: 1,
+            },
+        );
         assert_eq!(polys.len(), 1);
         assert_eq!(polys[0].0, 4);
         assert!(polys[0].1.len() >= 3);

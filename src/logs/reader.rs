@@ -84,12 +84,19 @@ impl McapScan {
         let path_ref = path.as_ref();
         let ps = path_ref.display().to_string();
         let file = File::open(path_ref).map_err(|err| LogError::Io { path: ps.clone(), err })?;
-        let len = file.metadata().map_err(|err| LogError::Io { path: ps.clone(), err })?.len();
+        let len = file
+            .metadata()
+            .map_err(|err| LogError::Io { path: ps.clone(), err })?
+            .len();
         let mut magic = [0u8; 8];
         let mut head = BufReader::new(file);
         let got = read_full(&mut head, &mut magic).map_err(|err| LogError::Io { path: ps.clone(), err })?;
         if got < magic.len() || magic != mcap::MAGIC {
-            let cause = if got < magic.len() { format!("{len} bytes, too short") } else { "bad magic".to_string() };
+            let cause = if got < magic.len() {
+                format!("{len} bytes, too short")
+            } else {
+                "bad magic".to_string()
+            };
             return Err(LogError::NotMcap { path: ps, cause });
         }
         // Records larger than the file cannot be whole; chunks may decompress to more.
@@ -162,13 +169,20 @@ impl McapScan {
             }
             Err(PullError::Io(err)) => {
                 self.done = true;
-                Err(LogError::Io { path: self.path.clone(), err })
+                Err(LogError::Io {
+                    path: self.path.clone(),
+                    err,
+                })
             }
         }
     }
 
     fn stop(&mut self, cause: String) {
-        self.truncation = Some(Truncation { messages_recovered: self.messages, frames_recovered: 0, cause });
+        self.truncation = Some(Truncation {
+            messages_recovered: self.messages,
+            frames_recovered: 0,
+            cause,
+        });
     }
 
     fn pull(&mut self) -> Result<Option<ScanItem>, PullError> {
@@ -327,9 +341,10 @@ impl DatasetReader {
                 None => {
                     let path = scan.path().to_string();
                     return Err(match scan.truncation() {
-                        Some(t) if t.messages_recovered == 0 && !t.cause.contains("footer") => {
-                            LogError::NotMcap { path, cause: format!("unreadable: {}", t.cause) }
-                        }
+                        Some(t) if t.messages_recovered == 0 && !t.cause.contains("footer") => LogError::NotMcap {
+                            path,
+                            cause: format!("unreadable: {}", t.cause),
+                        },
                         _ => LogError::MissingMetadata { path },
                     });
                 }
@@ -379,18 +394,30 @@ impl DatasetReader {
 
     /// Set when the file was cut short or damaged; final once the iterator returned `None`.
     pub fn truncation(&self) -> Option<Truncation> {
-        self.scan.truncation().map(|t| Truncation { frames_recovered: self.frames, ..t.clone() })
+        self.scan.truncation().map(|t| Truncation {
+            frames_recovered: self.frames,
+            ..t.clone()
+        })
     }
 
     fn bad(&self, frame: u32, topic: &str, msg: String) -> LogError {
-        LogError::BadMessage { path: self.path().to_string(), frame, topic: topic.to_string(), msg }
+        LogError::BadMessage {
+            path: self.path().to_string(),
+            frame,
+            topic: topic.to_string(),
+            msg,
+        }
     }
 
     fn decode_image(&self, m: &RawMessage) -> Result<(usize, usize, Vec<u8>), LogError> {
         let img = foxglove::messages::RawImage::decode(&m.data[..])
             .map_err(|e| self.bad(m.sequence, &m.topic, format!("not a foxglove.RawImage: {e}")))?;
         if img.encoding != "mono8" && img.encoding != "8UC1" {
-            return Err(self.bad(m.sequence, &m.topic, format!("encoding {:?}, expected mono8", img.encoding)));
+            return Err(self.bad(
+                m.sequence,
+                &m.topic,
+                format!("encoding {:?}, expected mono8", img.encoding),
+            ));
         }
         let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
         let g = &self.meta.geometry;
@@ -412,7 +439,9 @@ impl DatasetReader {
         let data = if step == w {
             img.data[..w * h].to_vec()
         } else {
-            (0..h).flat_map(|r| img.data[r * step..r * step + w].iter().copied()).collect()
+            (0..h)
+                .flat_map(|r| img.data[r * step..r * step + w].iter().copied())
+                .collect()
         };
         Ok((w, h, data))
     }
@@ -425,7 +454,11 @@ impl DatasetReader {
         };
         if starts_new {
             self.close_frame();
-            self.current = Some(FrameBuilder { index: m.sequence, log_time_ns: m.log_time_ns, ..Default::default() });
+            self.current = Some(FrameBuilder {
+                index: m.sequence,
+                log_time_ns: m.log_time_ns,
+                ..Default::default()
+            });
         }
         match &*m.topic {
             topics::US_IMAGE => {

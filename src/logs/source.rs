@@ -9,7 +9,11 @@ use std::path::Path;
 /// A dataset opened from a path: `.yaml` / `.yml` is a YOLO-seg folder, anything else an MCAP.
 pub enum DatasetSource {
     Mcap(Box<DatasetReader>),
-    Yolo { dataset: YoloDataset, next: usize, geometry: Option<SectorGeometry> },
+    Yolo {
+        dataset: YoloDataset,
+        next: usize,
+        geometry: Option<SectorGeometry>,
+    },
 }
 
 impl DatasetSource {
@@ -30,7 +34,11 @@ impl DatasetSource {
         if let Some(s) = split {
             dataset.items.retain(|it| it.split == s);
         }
-        Ok(Self::Yolo { dataset, next: 0, geometry: None })
+        Ok(Self::Yolo {
+            dataset,
+            next: 0,
+            geometry: None,
+        })
     }
 
     /// Sector geometry: from the MCAP metadata, or for YOLO images the SPEC Sec. 2 defaults
@@ -66,7 +74,11 @@ impl Iterator for DatasetSource {
     fn next(&mut self) -> Option<Self::Item> {
         match self {
             Self::Mcap(r) => r.next(),
-            Self::Yolo { dataset, next, geometry } => {
+            Self::Yolo {
+                dataset,
+                next,
+                geometry,
+            } => {
                 let item = dataset.items.get(*next)?;
                 let index = *next as u32;
                 *next += 1;
@@ -77,8 +89,11 @@ impl Iterator for DatasetSource {
                         return Some(Err(e));
                     }
                 };
-                let g =
-                    *geometry.get_or_insert(SectorGeometry { height: s.height, width: s.width, ..Default::default() });
+                let g = *geometry.get_or_insert(SectorGeometry {
+                    height: s.height,
+                    width: s.width,
+                    ..Default::default()
+                });
                 if (s.width, s.height) != (g.width, g.height) {
                     *next = dataset.items.len();
                     return Some(Err(LogError::Yolo(format!(

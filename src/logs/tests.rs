@@ -38,8 +38,15 @@ fn sample(i: u32) -> SampleRecord {
 fn write_file(path: &std::path::Path, n: u32, every: usize) -> WriteSummary {
     let g = geom();
     let md = UsviewMetadata::new("test", g, serde_json::json!({"n": n}));
-    let mut w =
-        LogWriter::with_options(path, &md, WriterOptions { flush_every_messages: every, compress: true }).unwrap();
+    let mut w = LogWriter::with_options(
+        path,
+        &md,
+        WriterOptions {
+            flush_every_messages: every,
+            compress: true,
+        },
+    )
+    .unwrap();
     for i in 0..n {
         let st = Stamp::periodic(i, 100_000_000);
         let img: Vec<u8> = (0..g.width * g.height).map(|p| (p as u32 * 7 + i) as u8).collect();
@@ -71,7 +78,10 @@ fn frames_round_trip() {
         assert_eq!(f.image[3], (3 * 7 + i) as u8);
         assert_eq!(f.labels.as_ref().unwrap()[5], ((5 + i) % 8) as u8);
         let (got, want) = (f.pose.unwrap(), pose(i).to_array());
-        assert!(got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{got:?} vs {want:?}");
+        assert!(
+            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{got:?} vs {want:?}"
+        );
         assert_eq!(f.phantom_seed, Some(7));
         assert_eq!(f.view, Some(ViewKind::NearA4c));
         assert_eq!(f.artifacts["gain_db"], 1.0);
@@ -119,14 +129,23 @@ fn unfinished_file_keeps_what_was_flushed() {
     let p = dir.path().join("crash.mcap");
     let g = geom();
     let md = UsviewMetadata::new("test", g, serde_json::Value::Null);
-    let mut w =
-        LogWriter::with_options(&p, &md, WriterOptions { flush_every_messages: 1000, compress: false }).unwrap();
+    let mut w = LogWriter::with_options(
+        &p,
+        &md,
+        WriterOptions {
+            flush_every_messages: 1000,
+            compress: false,
+        },
+    )
+    .unwrap();
     let img = vec![1u8; g.width * g.height];
     for i in 0..3 {
-        w.write_mono8(topics::US_IMAGE, Stamp::new(i, u64::from(i)), g.width, g.height, &img).unwrap();
+        w.write_mono8(topics::US_IMAGE, Stamp::new(i, u64::from(i)), g.width, g.height, &img)
+            .unwrap();
     }
     w.flush().unwrap();
-    w.write_mono8(topics::US_IMAGE, Stamp::new(3, 3), g.width, g.height, &img).unwrap();
+    w.write_mono8(topics::US_IMAGE, Stamp::new(3, 3), g.width, g.height, &img)
+        .unwrap();
     std::mem::forget(w); // a crash: no finish, no drop
     let mut r = DatasetReader::open(&p).unwrap().quiet();
     let n = r.by_ref().count();
@@ -152,7 +171,10 @@ fn bad_inputs_are_one_line_errors() {
     std::fs::write(&half, bytes).unwrap();
     let e = DatasetReader::open(&half).err().expect("damaged is an error");
     assert!(!e.to_string().contains('\n'), "{e}");
-    assert!(matches!(DatasetReader::open(dir.path().join("missing.mcap")), Err(LogError::Io { .. })));
+    assert!(matches!(
+        DatasetReader::open(dir.path().join("missing.mcap")),
+        Err(LogError::Io { .. })
+    ));
 
     // A valid MCAP without the usview record.
     let plain = dir.path().join("plain.mcap");
@@ -172,14 +194,27 @@ fn writer_refuses_unknown_topics_and_wrong_schemas() {
     let md = UsviewMetadata::new("test", geom(), serde_json::Value::Null);
     let mut w = LogWriter::create(dir.path().join("w.mcap"), &md).unwrap();
     let st = Stamp::new(0, 0);
-    assert!(matches!(w.write_json("/made/up", st, &1), Err(LogError::UnknownTopic(_))));
-    assert!(matches!(w.write_json(topics::US_IMAGE, st, &1), Err(LogError::WrongSchema { .. })));
+    assert!(matches!(
+        w.write_json("/made/up", st, &1),
+        Err(LogError::UnknownTopic(_))
+    ));
+    assert!(matches!(
+        w.write_json(topics::US_IMAGE, st, &1),
+        Err(LogError::WrongSchema { .. })
+    ));
     let tf = probe_image_transform(0);
-    assert!(matches!(w.write_proto(topics::US_IMAGE, st, &tf), Err(LogError::WrongSchema { .. })));
+    assert!(matches!(
+        w.write_proto(topics::US_IMAGE, st, &tf),
+        Err(LogError::WrongSchema { .. })
+    ));
     assert!(w.write_mono8(topics::US_IMAGE, st, 4, 4, &[0; 15]).is_err());
-    w.write_json(topics::RL_STEP, st, &serde_json::json!({"step": 0})).unwrap();
+    w.write_json(topics::RL_STEP, st, &serde_json::json!({"step": 0}))
+        .unwrap();
     w.finish().unwrap();
-    assert!(matches!(w.write_json(topics::RL_STEP, st, &1), Err(LogError::Finished { .. })));
+    assert!(matches!(
+        w.write_json(topics::RL_STEP, st, &1),
+        Err(LogError::Finished { .. })
+    ));
 }
 
 #[test]
@@ -197,8 +232,14 @@ fn blob_map(w: usize, h: usize, seed: u64) -> Vec<u8> {
     let mut rng = crate::util::rng(seed, 0);
     let mut m = vec![0u8; w * h];
     for class in 0..7u8 {
-        let (cx, cy) = (rng.random_range(0.25..0.75) * w as f64, rng.random_range(0.25..0.75) * h as f64);
-        let (a, b) = (rng.random_range(0.08..0.2) * w as f64, rng.random_range(0.08..0.2) * h as f64);
+        let (cx, cy) = (
+            rng.random_range(0.25..0.75) * w as f64,
+            rng.random_range(0.25..0.75) * h as f64,
+        );
+        let (a, b) = (
+            rng.random_range(0.08..0.2) * w as f64,
+            rng.random_range(0.08..0.2) * h as f64,
+        );
         let th: f64 = rng.random_range(0.0..std::f64::consts::PI);
         for r in 0..h {
             for c in 0..w {
@@ -231,7 +272,9 @@ fn yolo_export_round_trip_iou() {
     let samples = yolo::read_dataset(&yaml).unwrap();
     assert_eq!(samples.len(), 4);
     for s in &samples {
-        let i: usize = s.image_path.file_stem().unwrap().to_str().unwrap()[2..].parse().unwrap();
+        let i: usize = s.image_path.file_stem().unwrap().to_str().unwrap()[2..]
+            .parse()
+            .unwrap();
         assert_eq!((s.width, s.height), (w, h));
         assert_eq!(s.image, maps[i].iter().map(|&c| c * 30).collect::<Vec<_>>());
         for code in 1..=7u8 {
@@ -239,8 +282,16 @@ fn yolo_export_round_trip_iou() {
             if a < 30 {
                 continue;
             }
-            let inter = maps[i].iter().zip(&s.class_map).filter(|(x, y)| **x == code && **y == code).count();
-            let union = maps[i].iter().zip(&s.class_map).filter(|(x, y)| **x == code || **y == code).count();
+            let inter = maps[i]
+                .iter()
+                .zip(&s.class_map)
+                .filter(|(x, y)| **x == code && **y == code)
+                .count();
+            let union = maps[i]
+                .iter()
+                .zip(&s.class_map)
+                .filter(|(x, y)| **x == code || **y == code)
+                .count();
             let iou = inter as f64 / union as f64;
             assert!(iou > 0.9, "sample {i} class {} IoU {iou:.3}", code - 1);
         }
@@ -261,7 +312,8 @@ fn dataset_source_reads_mcap_and_yolo_alike() {
     for (i, f) in frames.iter().enumerate() {
         let split = if i == 0 { "val" } else { "train" };
         let map = blob_map(f.width, f.height, i as u64);
-        yw.add(split, &format!("f{i}"), f.width, f.height, &f.image, &map).unwrap();
+        yw.add(split, &format!("f{i}"), f.width, f.height, &f.image, &map)
+            .unwrap();
     }
     let yaml = yw.finish().unwrap();
     let mut src = DatasetSource::open_split(&yaml, Some("train")).unwrap();

@@ -49,7 +49,10 @@ pub enum Encoding {
     /// Foxglove protobuf message with the given full schema name (e.g. `foxglove.RawImage`).
     Protobuf(&'static str),
     /// JSON object validated by the given JSON schema.
-    Json { schema_name: &'static str, schema: &'static str },
+    Json {
+        schema_name: &'static str,
+        schema: &'static str,
+    },
 }
 
 /// A known topic and its encoding.
@@ -68,27 +71,72 @@ const EPISODE_SCHEMA: &str = r#"{"$schema":"https://json-schema.org/draft/2020-1
 /// Every topic a usview file may carry. Writers refuse topics outside this table, so a new
 /// topic is added here (with its schema) and nowhere else.
 pub const TOPICS: &[TopicSpec] = &[
-    TopicSpec { topic: US_IMAGE, encoding: Encoding::Protobuf("foxglove.RawImage") },
-    TopicSpec { topic: US_LABELS, encoding: Encoding::Protobuf("foxglove.RawImage") },
-    TopicSpec { topic: US_ANNOTATIONS, encoding: Encoding::Protobuf("foxglove.ImageAnnotations") },
-    TopicSpec { topic: SEG_ANNOTATIONS, encoding: Encoding::Protobuf("foxglove.ImageAnnotations") },
-    TopicSpec { topic: TF, encoding: Encoding::Protobuf("foxglove.FrameTransform") },
-    TopicSpec { topic: PROBE_POSE, encoding: Encoding::Protobuf("foxglove.PoseInFrame") },
-    TopicSpec { topic: SCENE, encoding: Encoding::Protobuf("foxglove.SceneUpdate") },
-    TopicSpec { topic: LOG, encoding: Encoding::Protobuf("foxglove.Log") },
+    TopicSpec {
+        topic: US_IMAGE,
+        encoding: Encoding::Protobuf("foxglove.RawImage"),
+    },
+    TopicSpec {
+        topic: US_LABELS,
+        encoding: Encoding::Protobuf("foxglove.RawImage"),
+    },
+    TopicSpec {
+        topic: US_ANNOTATIONS,
+        encoding: Encoding::Protobuf("foxglove.ImageAnnotations"),
+    },
+    TopicSpec {
+        topic: SEG_ANNOTATIONS,
+        encoding: Encoding::Protobuf("foxglove.ImageAnnotations"),
+    },
+    TopicSpec {
+        topic: TF,
+        encoding: Encoding::Protobuf("foxglove.FrameTransform"),
+    },
+    TopicSpec {
+        topic: PROBE_POSE,
+        encoding: Encoding::Protobuf("foxglove.PoseInFrame"),
+    },
+    TopicSpec {
+        topic: SCENE,
+        encoding: Encoding::Protobuf("foxglove.SceneUpdate"),
+    },
+    TopicSpec {
+        topic: LOG,
+        encoding: Encoding::Protobuf("foxglove.Log"),
+    },
     TopicSpec {
         topic: SEG_INSTANCES,
-        encoding: Encoding::Json { schema_name: "usview.SegInstances", schema: INSTANCES_SCHEMA },
+        encoding: Encoding::Json {
+            schema_name: "usview.SegInstances",
+            schema: INSTANCES_SCHEMA,
+        },
     },
     TopicSpec {
         topic: ANATOMY_FEATURES,
-        encoding: Encoding::Json { schema_name: "usview.AnatomyFeatures", schema: FEATURES_SCHEMA },
+        encoding: Encoding::Json {
+            schema_name: "usview.AnatomyFeatures",
+            schema: FEATURES_SCHEMA,
+        },
     },
-    TopicSpec { topic: RL_STEP, encoding: Encoding::Json { schema_name: "usview.RlStep", schema: RL_STEP_SCHEMA } },
-    TopicSpec { topic: EPISODE, encoding: Encoding::Json { schema_name: "usview.Episode", schema: EPISODE_SCHEMA } },
+    TopicSpec {
+        topic: RL_STEP,
+        encoding: Encoding::Json {
+            schema_name: "usview.RlStep",
+            schema: RL_STEP_SCHEMA,
+        },
+    },
+    TopicSpec {
+        topic: EPISODE,
+        encoding: Encoding::Json {
+            schema_name: "usview.Episode",
+            schema: EPISODE_SCHEMA,
+        },
+    },
     TopicSpec {
         topic: DATASET_SAMPLE,
-        encoding: Encoding::Json { schema_name: "usview.DatasetSample", schema: SAMPLE_SCHEMA },
+        encoding: Encoding::Json {
+            schema_name: "usview.DatasetSample",
+            schema: SAMPLE_SCHEMA,
+        },
     },
 ];
 

@@ -26,7 +26,10 @@ impl Stamp {
     }
     /// Frame `frame` of a regular stream with `period_ns` between frames (frame 0 at t = 0).
     pub fn periodic(frame: u32, period_ns: u64) -> Self {
-        Self { frame, log_time_ns: u64::from(frame).saturating_mul(period_ns) }
+        Self {
+            frame,
+            log_time_ns: u64::from(frame).saturating_mul(period_ns),
+        }
     }
 }
 
@@ -42,7 +45,10 @@ pub struct WriterOptions {
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        Self { flush_every_messages: 64, compress: true }
+        Self {
+            flush_every_messages: 64,
+            compress: true,
+        }
     }
 }
 
@@ -103,7 +109,10 @@ impl LogWriter {
         Ok(Self {
             inner: Some(inner),
             path,
-            opts: WriterOptions { flush_every_messages: opts.flush_every_messages.max(1), ..opts },
+            opts: WriterOptions {
+                flush_every_messages: opts.flush_every_messages.max(1),
+                ..opts
+            },
             channels: HashMap::new(),
             schemas: HashMap::new(),
             since_flush: 0,
@@ -129,7 +138,10 @@ impl LogWriter {
     }
 
     fn mcap_err(&self, err: mcap::McapError) -> LogError {
-        LogError::Mcap { path: self.path_str(), err }
+        LogError::Mcap {
+            path: self.path_str(),
+            err,
+        }
     }
 
     fn writer(&mut self) -> Result<&mut mcap::Writer<BufWriter<File>>, LogError> {
@@ -171,7 +183,9 @@ impl LogWriter {
                 id
             }
         };
-        let r = self.writer()?.add_channel(schema_id, spec.topic, msg_encoding, &BTreeMap::new());
+        let r = self
+            .writer()?
+            .add_channel(schema_id, spec.topic, msg_encoding, &BTreeMap::new());
         let id = r.map_err(|e| self.mcap_err(e))?;
         self.channels.insert(spec.topic, id);
         Ok(id)
@@ -213,7 +227,10 @@ impl LogWriter {
         let name = schema.name.clone();
         let id = self.channel(topic, Some(schema))?;
         self.buf.clear();
-        msg.encode(&mut self.buf).map_err(|e| LogError::Encode { schema: name, msg: e.to_string() })?;
+        msg.encode(&mut self.buf).map_err(|e| LogError::Encode {
+            schema: name,
+            msg: e.to_string(),
+        })?;
         self.write_raw(id, stamp)
     }
 
@@ -221,8 +238,10 @@ impl LogWriter {
     pub fn write_json<T: serde::Serialize>(&mut self, topic: &str, stamp: Stamp, value: &T) -> Result<(), LogError> {
         let id = self.channel(topic, None)?;
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, value)
-            .map_err(|e| LogError::Encode { schema: topic.to_string(), msg: e.to_string() })?;
+        serde_json::to_writer(&mut self.buf, value).map_err(|e| LogError::Encode {
+            schema: topic.to_string(),
+            msg: e.to_string(),
+        })?;
         self.write_raw(id, stamp)
     }
 
@@ -256,7 +275,11 @@ impl LogWriter {
     pub fn write_pose(&mut self, stamp: Stamp, pose: &ProbePose) -> Result<(), LogError> {
         self.write_proto(topics::TF, stamp, &fox::world_probe_transform(stamp.log_time_ns, pose))?;
         self.write_proto(topics::TF, stamp, &fox::probe_image_transform(stamp.log_time_ns))?;
-        self.write_proto(topics::PROBE_POSE, stamp, &fox::probe_pose_in_frame(stamp.log_time_ns, pose))
+        self.write_proto(
+            topics::PROBE_POSE,
+            stamp,
+            &fox::probe_pose_in_frame(stamp.log_time_ns, pose),
+        )
     }
 
     /// The `/dataset/sample` record that closes a dataset frame (`stamp.frame` must equal
@@ -293,14 +316,24 @@ impl LogWriter {
         self.chunks = mcap_summary.chunk_indexes.len() as u64;
         let buf = w.into_inner();
         buf.into_inner()
-            .map_err(|e| LogError::Io { path: self.path_str(), err: e.into_error() })?
+            .map_err(|e| LogError::Io {
+                path: self.path_str(),
+                err: e.into_error(),
+            })?
             .sync_all()
-            .map_err(|err| LogError::Io { path: self.path_str(), err })?;
+            .map_err(|err| LogError::Io {
+                path: self.path_str(),
+                err,
+            })?;
         Ok(self.summary())
     }
 
     fn summary(&self) -> WriteSummary {
-        WriteSummary { messages: self.messages, frames: self.frames, chunks: self.chunks }
+        WriteSummary {
+            messages: self.messages,
+            frames: self.frames,
+            chunks: self.chunks,
+        }
     }
 }
 

@@ -44,8 +44,16 @@ impl YoloWriter {
     /// Write into `root` (created when missing; existing files of other splits are kept).
     pub fn new(root: impl AsRef<Path>, opts: PolygonOptions) -> Result<Self, LogError> {
         let root = root.as_ref().to_path_buf();
-        std::fs::create_dir_all(&root).map_err(|err| LogError::Io { path: root.display().to_string(), err })?;
-        Ok(Self { root, opts, counts: BTreeMap::new(), polygons: 0 })
+        std::fs::create_dir_all(&root).map_err(|err| LogError::Io {
+            path: root.display().to_string(),
+            err,
+        })?;
+        Ok(Self {
+            root,
+            opts,
+            counts: BTreeMap::new(),
+            polygons: 0,
+        })
     }
 
     pub fn root(&self) -> &Path {
@@ -78,23 +86,36 @@ impl YoloWriter {
             return Err(yerr(format!("unknown split {split:?} (train, val or test)")));
         }
         if image.len() != w * h || class_map.len() != w * h {
-            return Err(yerr(format!("{name}: image {} / labels {} bytes for {w}x{h}", image.len(), class_map.len())));
+            return Err(yerr(format!(
+                "{name}: image {} / labels {} bytes for {w}x{h}",
+                image.len(),
+                class_map.len()
+            )));
         }
         let img_dir = self.root.join("images").join(split);
         let lbl_dir = self.root.join("labels").join(split);
         for d in [&img_dir, &lbl_dir] {
-            std::fs::create_dir_all(d).map_err(|err| LogError::Io { path: d.display().to_string(), err })?;
+            std::fs::create_dir_all(d).map_err(|err| LogError::Io {
+                path: d.display().to_string(),
+                err,
+            })?;
         }
         let img_path = img_dir.join(format!("{name}.png"));
         let (wu, hu) = (u32::try_from(w), u32::try_from(h));
-        let (Ok(wu), Ok(hu)) = (wu, hu) else { return Err(yerr(format!("{name}: image {w}x{h} too large"))) };
+        let (Ok(wu), Ok(hu)) = (wu, hu) else {
+            return Err(yerr(format!("{name}: image {w}x{h} too large")));
+        };
         let gray = image::GrayImage::from_raw(wu, hu, image.to_vec())
             .ok_or_else(|| yerr(format!("{name}: image buffer does not match {w}x{h}")))?;
-        gray.save(&img_path).map_err(|e| yerr(format!("{}: {e}", img_path.display())))?;
+        gray.save(&img_path)
+            .map_err(|e| yerr(format!("{}: {e}", img_path.display())))?;
         let polys = polygon::class_polygons(class_map, w, h, NUM_CLASSES, &self.opts);
         let text = label_text(&polys, w, h);
         let lbl_path = lbl_dir.join(format!("{name}.txt"));
-        std::fs::write(&lbl_path, text).map_err(|err| LogError::Io { path: lbl_path.display().to_string(), err })?;
+        std::fs::write(&lbl_path, text).map_err(|err| LogError::Io {
+            path: lbl_path.display().to_string(),
+            err,
+        })?;
         *self.counts.entry(split.to_string()).or_default() += 1;
         self.polygons += polys.len();
         Ok(polys.len())
@@ -111,10 +132,16 @@ impl YoloWriter {
             val: split("val"),
             test: split("test"),
             nc: NUM_CLASSES,
-            names: Entity::ALL.iter().map(|e| (e.class_id(), e.name().to_string())).collect(),
+            names: Entity::ALL
+                .iter()
+                .map(|e| (e.class_id(), e.name().to_string()))
+                .collect(),
         };
         let body = serde_yaml_ng::to_string(&yaml).map_err(|e| yerr(format!("data.yaml: {e}")))?;
-        let text = format!("# Ultralytics YOLO-seg dataset written by usview {}\n{body}", env!("CARGO_PKG_VERSION"));
+        let text = format!(
+            "# Ultralytics YOLO-seg dataset written by usview {}\n{body}",
+            env!("CARGO_PKG_VERSION")
+        );
         let p = self.root.join("data.yaml");
         crate::util::write_atomic(&p, text.as_bytes()).map_err(|e| yerr(format!("{e:#}")))?;
         Ok(p)
@@ -127,7 +154,12 @@ pub fn label_text(polys: &[(usize, Polygon)], w: usize, h: usize) -> String {
     for (class, poly) in polys {
         let _ = write!(s, "{class}");
         for &(x, y) in poly {
-            let _ = write!(s, " {:.6} {:.6}", (x / w as f64).clamp(0.0, 1.0), (y / h as f64).clamp(0.0, 1.0));
+            let _ = write!(
+                s,
+                " {:.6} {:.6}",
+                (x / w as f64).clamp(0.0, 1.0),
+                (y / h as f64).clamp(0.0, 1.0)
+            );
         }
         s.push('\n');
     }
@@ -144,17 +176,30 @@ pub fn parse_label_text(text: &str, w: usize, h: usize, what: &str) -> Result<Ve
         }
         let bad = |m: &str| yerr(format!("{what}:{}: {m}", ln + 1));
         let mut it = line.split_whitespace();
-        let class: usize = it.next().and_then(|t| t.parse().ok()).ok_or_else(|| bad("class is not an integer"))?;
-        let vals = it.map(|t| t.parse::<f64>().ok().filter(|v| v.is_finite())).collect::<Option<Vec<f64>>>();
+        let class: usize = it
+            .next()
+            .and_then(|t| t.parse().ok())
+            .ok_or_else(|| bad("class is not an integer"))?;
+        let vals = it
+            .map(|t| t.parse::<f64>().ok().filter(|v| v.is_finite()))
+            .collect::<Option<Vec<f64>>>();
         let vals = vals.ok_or_else(|| bad("coordinate is not a number"))?;
         let (wf, hf) = (w as f64, h as f64);
         let poly: Polygon = if vals.len() == 4 {
             let (cx, cy, bw, bh) = (vals[0] * wf, vals[1] * hf, vals[2] * wf / 2.0, vals[3] * hf / 2.0);
-            vec![(cx - bw, cy - bh), (cx + bw, cy - bh), (cx + bw, cy + bh), (cx - bw, cy + bh)]
+            vec![
+                (cx - bw, cy - bh),
+                (cx + bw, cy - bh),
+                (cx + bw, cy + bh),
+                (cx - bw, cy + bh),
+            ]
         } else if vals.len() >= 6 && vals.len() % 2 == 0 {
             vals.chunks_exact(2).map(|p| (p[0] * wf, p[1] * hf)).collect()
         } else {
-            return Err(bad(&format!("{} coordinates: need an even number >= 6 (or a 4-value box)", vals.len())));
+            return Err(bad(&format!(
+                "{} coordinates: need an even number >= 6 (or a 4-value box)",
+                vals.len()
+            )));
         };
         out.push((class, poly));
     }
@@ -256,15 +301,28 @@ impl YoloDataset {
             for e in entries {
                 let p = root.join(&e);
                 let mut imgs: Vec<PathBuf> = if p.is_dir() {
-                    let rd =
-                        std::fs::read_dir(&p).map_err(|err| LogError::Io { path: p.display().to_string(), err })?;
-                    rd.filter_map(|d| d.ok().map(|d| d.path())).filter(|q| is_image(q)).collect()
+                    let rd = std::fs::read_dir(&p).map_err(|err| LogError::Io {
+                        path: p.display().to_string(),
+                        err,
+                    })?;
+                    rd.filter_map(|d| d.ok().map(|d| d.path()))
+                        .filter(|q| is_image(q))
+                        .collect()
                 } else if p.extension().is_some_and(|x| x == "txt") && p.is_file() {
-                    let t = std::fs::read_to_string(&p)
-                        .map_err(|err| LogError::Io { path: p.display().to_string(), err })?;
-                    t.lines().map(str::trim).filter(|l| !l.is_empty()).map(|l| root.join(l)).collect()
+                    let t = std::fs::read_to_string(&p).map_err(|err| LogError::Io {
+                        path: p.display().to_string(),
+                        err,
+                    })?;
+                    t.lines()
+                        .map(str::trim)
+                        .filter(|l| !l.is_empty())
+                        .map(|l| root.join(l))
+                        .collect()
                 } else {
-                    return Err(yerr(format!("{ys}: {split}: {} is neither a folder nor an image list", p.display())));
+                    return Err(yerr(format!(
+                        "{ys}: {split}: {} is neither a folder nor an image list",
+                        p.display()
+                    )));
                 };
                 imgs.sort();
                 items.extend(imgs.into_iter().map(|image| YoloItem {
@@ -279,15 +337,26 @@ impl YoloDataset {
 
     /// Load one item: decode the image to mono8, parse and rasterise its labels.
     pub fn load(&self, item: &YoloItem) -> Result<YoloSample, LogError> {
-        let img = image::open(&item.image).map_err(|e| yerr(format!("{}: {e}", item.image.display())))?.into_luma8();
+        let img = image::open(&item.image)
+            .map_err(|e| yerr(format!("{}: {e}", item.image.display())))?
+            .into_luma8();
         let (w, h) = (img.width() as usize, img.height() as usize);
         let polygons = match std::fs::read_to_string(&item.label) {
             Ok(t) => parse_label_text(&t, w, h, &item.label.display().to_string())?,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-            Err(err) => return Err(LogError::Io { path: item.label.display().to_string(), err }),
+            Err(err) => {
+                return Err(LogError::Io {
+                    path: item.label.display().to_string(),
+                    err,
+                })
+            }
         };
         if let Some((c, _)) = polygons.iter().find(|(c, _)| *c >= self.names.len().max(1)) {
-            return Err(yerr(format!("{}: class {c} outside the {} names", item.label.display(), self.names.len())));
+            return Err(yerr(format!(
+                "{}: class {c} outside the {} names",
+                item.label.display(),
+                self.names.len()
+            )));
         }
         let class_map = polygon::rasterize(&polygons, w, h);
         Ok(YoloSample {

@@ -63,7 +63,11 @@ impl AgentConfig {
             bail!("{}: format {:?} is not {AGENT_FORMAT}", path.display(), self.format);
         }
         if self.num_actions != NUM_ACTIONS {
-            bail!("{}: num_actions = {}, this build has {NUM_ACTIONS}", path.display(), self.num_actions);
+            bail!(
+                "{}: num_actions = {}, this build has {NUM_ACTIONS}",
+                path.display(),
+                self.num_actions
+            );
         }
         if self.obs_dim != obs_dim(self.network.history) {
             bail!(
@@ -95,7 +99,11 @@ pub fn save_agent(agent: &QAgent, cfg: &AgentConfig, weights: &Path) -> Result<(
 /// Resolve `--weights`: a weights file (config beside it: same stem, `.toml` or `.json`) or a run
 /// folder (its `best.safetensors`).
 pub fn resolve_weights(path: &Path) -> Result<(PathBuf, PathBuf)> {
-    let weights = if path.is_dir() { path.join("best.safetensors") } else { path.to_path_buf() };
+    let weights = if path.is_dir() {
+        path.join("best.safetensors")
+    } else {
+        path.to_path_buf()
+    };
     if !weights.is_file() {
         bail!("no weights at {}", weights.display());
     }
@@ -106,7 +114,12 @@ pub fn resolve_weights(path: &Path) -> Result<(PathBuf, PathBuf)> {
     } else if json.is_file() {
         json
     } else {
-        bail!("{}: no config beside it ({} or {})", weights.display(), toml.display(), json.display());
+        bail!(
+            "{}: no config beside it ({} or {})",
+            weights.display(),
+            toml.display(),
+            json.display()
+        );
     };
     Ok((weights, cfg))
 }

@@ -23,7 +23,11 @@ pub struct QNetConfig {
 
 impl Default for QNetConfig {
     fn default() -> Self {
-        Self { hidden: vec![128, 128], history: 0, dueling: false }
+        Self {
+            hidden: vec![128, 128],
+            history: 0,
+            dueling: false,
+        }
     }
 }
 
@@ -108,6 +112,9 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// Log one `/rl/step` message every this many transitions.
     pub log_step_every: usize,
+    /// Best-weights selection: the validation with the highest
+    /// `success_rate - select_steps_weight * mean_steps` (0.001: one step is worth 0.1 % success).
+    pub select_steps_weight: f64,
 }
 
 impl Default for TrainConfig {
@@ -120,6 +127,7 @@ impl Default for TrainConfig {
             eval_episodes: 100,
             checkpoint_every: 50_000,
             log_step_every: 50,
+            select_steps_weight: 0.001,
         }
     }
 }
@@ -231,14 +239,28 @@ impl RlConfig {
             bail!("dqn.target_tau must be in [0, 1], got {}", d.target_tau);
         }
         if !((0.0..=1.0).contains(&d.eps_start) && (0.0..=1.0).contains(&d.eps_end)) {
-            bail!("dqn.eps_start and eps_end must be in [0, 1], got {} and {}", d.eps_start, d.eps_end);
+            bail!(
+                "dqn.eps_start and eps_end must be in [0, 1], got {} and {}",
+                d.eps_start,
+                d.eps_end
+            );
         }
         let t = &self.train;
         if t.num_envs == 0 || t.num_envs > 1024 {
             bail!("train.num_envs must be in 1..=1024, got {}", t.num_envs);
         }
         if t.phantom_like_envs > t.num_envs {
-            bail!("train.phantom_like_envs ({}) exceeds num_envs ({})", t.phantom_like_envs, t.num_envs);
+            bail!(
+                "train.phantom_like_envs ({}) exceeds num_envs ({})",
+                t.phantom_like_envs,
+                t.num_envs
+            );
+        }
+        if !(t.select_steps_weight.is_finite() && t.select_steps_weight >= 0.0) {
+            bail!(
+                "train.select_steps_weight must be finite and >= 0, got {}",
+                t.select_steps_weight
+            );
         }
         if t.eval_every == 0 || t.checkpoint_every == 0 || t.log_step_every == 0 {
             bail!("train.eval_every, checkpoint_every and log_step_every must be >= 1");

@@ -50,7 +50,12 @@ pub fn td_loss(q_taken: &Tensor, target: &Tensor, delta: f64) -> Tensor {
 /// the norm before clipping.
 pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
     tch::no_grad(|| {
-        let norms: Vec<Tensor> = params.iter().map(|p| p.grad()).filter(|g| g.defined()).map(|g| g.norm()).collect();
+        let norms: Vec<Tensor> = params
+            .iter()
+            .map(|p| p.grad())
+            .filter(|g| g.defined())
+            .map(|g| g.norm())
+            .collect();
         if norms.is_empty() {
             return 0.0;
         }
@@ -142,7 +147,12 @@ impl Adam {
             for (key, dst) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
                 let t = get(&format!("{key}.{i}"))?;
                 if t.size() != dst.size() {
-                    bail!("{}: {key}.{i} has shape {:?}, expected {:?}", path.display(), t.size(), dst.size());
+                    bail!(
+                        "{}: {key}.{i} has shape {:?}, expected {:?}",
+                        path.display(),
+                        t.size(),
+                        dst.size()
+                    );
                 }
                 tch::no_grad(|| dst.f_copy_(&t)).with_context(|| format!("loading {key}.{i}"))?;
             }
@@ -190,7 +200,14 @@ impl DqnLearner {
         // Adam and the checkpoint keep the variables in name order.
         let params: Vec<Tensor> = online.named_tensors().into_iter().map(|(_, t)| t).collect();
         let adam = Adam::new(&params, cfg.lr, cfg.adam_eps);
-        Ok(Self { online, target, adam, cfg: cfg.clone(), updates: 0, params })
+        Ok(Self {
+            online,
+            target,
+            adam,
+            cfg: cfg.clone(),
+            updates: 0,
+            params,
+        })
     }
 
     /// One gradient step on `batch`; hard-copies the online network into the target every
@@ -220,7 +237,7 @@ impl DqnLearner {
         self.updates += 1;
         if self.cfg.target_tau > 0.0 {
             polyak_update(&self.target, &self.online, self.cfg.target_tau);
-        } else if self.updates % self.cfg.target_update_every == 0 {
+        } else if self.updates.is_multiple_of(self.cfg.target_update_every) {
             self.target.copy_from(&self.online)?;
         }
         let loss = loss.double_value(&[]);
@@ -228,7 +245,11 @@ impl DqnLearner {
         if !loss.is_finite() {
             bail!("TD loss is {loss} after {} updates: training diverged", self.updates);
         }
-        Ok(UpdateStats { loss, grad_norm, mean_q })
+        Ok(UpdateStats {
+            loss,
+            grad_norm,
+            mean_q,
+        })
     }
 
     /// Save the online and target networks and the optimiser state under `dir`.

@@ -38,7 +38,11 @@ pub struct DqnPolicy<'a> {
 impl<'a> DqnPolicy<'a> {
     pub fn new(agent: &'a QAgent) -> Self {
         let obs = ObsBuilder::new(agent.config.history);
-        Self { buf: vec![0.0; obs.dim()], obs, agent }
+        Self {
+            buf: vec![0.0; obs.dim()],
+            obs,
+            agent,
+        }
     }
     /// Q-values of the current observation.
     pub fn q_values(&mut self) -> Result<Vec<f32>> {
@@ -155,7 +159,11 @@ impl Stats {
     /// Of a non-empty sample (linear interpolation between order statistics); zeros if empty.
     pub fn of(xs: &[f64]) -> Self {
         if xs.is_empty() {
-            return Self { mean: 0.0, median: 0.0, p90: 0.0 };
+            return Self {
+                mean: 0.0,
+                median: 0.0,
+                p90: 0.0,
+            };
         }
         let mut v = xs.to_vec();
         v.sort_by(f64::total_cmp);
@@ -168,7 +176,11 @@ impl Stats {
                 v[i]
             }
         };
-        Self { mean: v.iter().sum::<f64>() / v.len() as f64, median: q(0.5), p90: q(0.9) }
+        Self {
+            mean: v.iter().sum::<f64>() / v.len() as f64,
+            median: q(0.5),
+            p90: q(0.9),
+        }
     }
 }
 
@@ -248,7 +260,14 @@ impl EvalSet {
         seed: u64,
     ) -> Result<Self, EnvError> {
         let n = volumes.len();
-        let mut env = ProbeEnv::new(volumes, priors, cfg, EpisodeMode::Acquire, init, util::rng(seed, u64::MAX))?;
+        let mut env = ProbeEnv::new(
+            volumes,
+            priors,
+            cfg,
+            EpisodeMode::Acquire,
+            init,
+            util::rng(seed, u64::MAX),
+        )?;
         let initials = (0..episodes)
             .map(|i| env.draw_initial(i % n, init, &mut util::rng(seed, i as u64)))
             .collect::<Result<Vec<_>, _>>()?;
@@ -258,6 +277,9 @@ impl EvalSet {
     /// Run `policy` on every initial condition.
     pub fn run(&mut self, policy: &mut dyn Policy) -> Result<Vec<EpisodeOutcome>> {
         let initials = self.initials.clone();
-        initials.into_iter().map(|i| run_episode(&mut self.env, policy, i)).collect()
+        initials
+            .into_iter()
+            .map(|i| run_episode(&mut self.env, policy, i))
+            .collect()
     }
 }

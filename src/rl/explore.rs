@@ -25,7 +25,11 @@ mod tests {
     use super::*;
     #[test]
     fn linear_then_flat() {
-        let s = EpsilonSchedule { start: 1.0, end: 0.1, decay_steps: 100 };
+        let s = EpsilonSchedule {
+            start: 1.0,
+            end: 0.1,
+            decay_steps: 100,
+        };
         assert_eq!(s.value(0), 1.0);
         assert!((s.value(50) - 0.55).abs() < 1e-12);
         assert_eq!(s.value(100), 0.1);

@@ -32,7 +32,11 @@ pub struct ObsBuilder {
 
 impl ObsBuilder {
     pub fn new(history: usize) -> Self {
-        Self { history, current: [0.0; STATE_DIM], past: VecDeque::with_capacity(history + 1) }
+        Self {
+            history,
+            current: [0.0; STATE_DIM],
+            past: VecDeque::with_capacity(history + 1),
+        }
     }
 
     pub fn dim(&self) -> usize {

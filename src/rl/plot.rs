@@ -25,12 +25,19 @@ pub fn learning_curves(curve: &Curve, path: &Path) -> Result<()> {
     let kx = |s: usize| s as f64 / 1000.0;
     let ep = &curve.episodes;
     let ret: Vec<(f64, f64)> = ep.iter().map(|e| (kx(e.step), e.episode_return)).collect();
-    let succ: Vec<(f64, f64)> = ep.iter().map(|e| (kx(e.step), if e.success { 1.0 } else { 0.0 })).collect();
+    let succ: Vec<(f64, f64)> = ep
+        .iter()
+        .map(|e| (kx(e.step), if e.success { 1.0 } else { 0.0 }))
+        .collect();
     let loss: Vec<(f64, f64)> = ep.iter().filter_map(|e| e.loss.map(|l| (kx(e.step), l))).collect();
     let vs: Vec<(f64, f64)> = curve.evals.iter().map(|v| (kx(v.step), v.success_rate)).collect();
     let vsteps: Vec<(f64, f64)> = curve.evals.iter().map(|v| (kx(v.step), v.mean_steps)).collect();
     let w = 100;
-    let s = |name: &str, points: Vec<(f64, f64)>, c: usize| Series { name: name.into(), points, color: PALETTE[c] };
+    let s = |name: &str, points: Vec<(f64, f64)>, c: usize| Series {
+        name: name.into(),
+        points,
+        color: PALETTE[c],
+    };
     let x_label = "transitions (thousands)".to_string();
     let panels = vec![
         Panel {
@@ -45,7 +52,11 @@ pub fn learning_curves(curve: &Curve, path: &Path) -> Result<()> {
             x_label: x_label.clone(),
             y_label: "success".into(),
             series: vec![
-                s(&format!("training (epsilon-greedy, at T), last {w}"), rolling(&succ, w), 0),
+                s(
+                    &format!("training (epsilon-greedy, at T), last {w}"),
+                    rolling(&succ, w),
+                    0,
+                ),
                 s("validation (greedy, stop rule)", vs, 1),
             ],
             x_marker: None,

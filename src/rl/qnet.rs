@@ -61,16 +61,28 @@ impl QAgent {
     pub fn new(obs_dim: usize, config: &QNetConfig) -> Self {
         let vs = nn::VarStore::new(Device::Cpu);
         let net = QNet::new(&vs.root(), obs_dim as i64, config);
-        Self { vs, net, obs_dim, config: config.clone() }
+        Self {
+            vs,
+            net,
+            obs_dim,
+            config: config.clone(),
+        }
     }
 
     /// Q-values of a batch of observations (row-major `[n, obs_dim]`), row-major `[n, 7]`.
     pub fn q_values(&self, obs: &[f32]) -> Result<Vec<f32>> {
-        if obs.is_empty() || obs.len() % self.obs_dim != 0 {
-            bail!("observation buffer of {} values is not a multiple of obs_dim {}", obs.len(), self.obs_dim);
+        if obs.is_empty() || !obs.len().is_multiple_of(self.obs_dim) {
+            bail!(
+                "observation buffer of {} values is not a multiple of obs_dim {}",
+                obs.len(),
+                self.obs_dim
+            );
         }
         let n = (obs.len() / self.obs_dim) as i64;
-        let q = tch::no_grad(|| self.net.forward(&Tensor::from_slice(obs).view([n, self.obs_dim as i64])));
+        let q = tch::no_grad(|| {
+            self.net
+                .forward(&Tensor::from_slice(obs).view([n, self.obs_dim as i64]))
+        });
         Vec::<f32>::try_from(&q.flatten(0, -1)).context("reading Q-values")
     }
 
@@ -98,7 +110,10 @@ impl QAgent {
         let mine = self.vs.variables();
         for (name, _) in &loaded {
             if !mine.contains_key(name) {
-                bail!("{}: unexpected tensor {name:?} (not in the configured Q-network)", path.display());
+                bail!(
+                    "{}: unexpected tensor {name:?} (not in the configured Q-network)",
+                    path.display()
+                );
             }
         }
         for (name, var) in &mine {
@@ -122,9 +137,15 @@ impl QAgent {
 
 /// Write named tensors as safetensors, atomically (temporary file, then rename).
 pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     Tensor::write_safetensors(tensors, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;

@@ -107,7 +107,10 @@ impl ReplayBuffer {
         let t = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).view(shape);
         let tensors = vec![
             ("obs".to_string(), t(&self.obs[..self.len * self.obs_dim], &[n, d])),
-            ("next_obs".to_string(), t(&self.next_obs[..self.len * self.obs_dim], &[n, d])),
+            (
+                "next_obs".to_string(),
+                t(&self.next_obs[..self.len * self.obs_dim], &[n, d]),
+            ),
             ("action".to_string(), Tensor::from_slice(&self.action[..self.len])),
             ("reward".to_string(), t(&self.reward[..self.len], &[n])),
             ("terminated".to_string(), t(&self.terminated[..self.len], &[n])),
@@ -141,7 +144,11 @@ impl ReplayBuffer {
         let f32s = |t: Tensor| Vec::<f32>::try_from(&t.to_kind(Kind::Float).flatten(0, -1)).context("replay tensor");
         let (o, no) = (f32s(obs)?, f32s(get("next_obs")?)?);
         let a = Vec::<i64>::try_from(&get("action")?.to_kind(Kind::Int64)).context("replay actions")?;
-        let (r, term, disc) = (f32s(get("reward")?)?, f32s(get("terminated")?)?, f32s(get("discount")?)?);
+        let (r, term, disc) = (
+            f32s(get("reward")?)?,
+            f32s(get("terminated")?)?,
+            f32s(get("discount")?)?,
+        );
         let pos = Vec::<i64>::try_from(&get("pos")?.to_kind(Kind::Int64)).context("replay pos")?;
         if no.len() != o.len() || a.len() != n || r.len() != n || term.len() != n || disc.len() != n {
             bail!("{}: replay tensors disagree in length", path.display());
@@ -153,7 +160,10 @@ impl ReplayBuffer {
         self.terminated[..n].copy_from_slice(&term);
         self.discount[..n].copy_from_slice(&disc);
         self.len = n;
-        self.pos = pos.first().map(|&p| p.max(0) as usize % self.capacity).unwrap_or(n % self.capacity);
+        self.pos = pos
+            .first()
+            .map(|&p| p.max(0) as usize % self.capacity)
+            .unwrap_or(n % self.capacity);
         Ok(())
     }
 }

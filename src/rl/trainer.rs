@@ -90,10 +90,9 @@ pub struct ValPoint {
 }
 
 impl ValPoint {
-    /// Better: higher success, then fewer steps.
-    fn better_than(&self, other: &ValPoint) -> bool {
-        self.success_rate > other.success_rate + 1e-12
-            || ((self.success_rate - other.success_rate).abs() <= 1e-12 && self.mean_steps < other.mean_steps)
+    /// Selection score `success_rate - steps_weight * mean_steps`.
+    pub fn score(&self, steps_weight: f64) -> f64 {
+        self.success_rate - steps_weight * self.mean_steps
     }
 }
 
@@ -178,7 +177,10 @@ fn word_pos(rng: &Rng) -> String {
 }
 
 fn set_word_pos(rng: &mut Rng, s: &str) -> Result<()> {
-    rng.set_word_pos(s.parse::<u128>().with_context(|| format!("bad RNG position {s:?} in checkpoint"))?);
+    rng.set_word_pos(
+        s.parse::<u128>()
+            .with_context(|| format!("bad RNG position {s:?} in checkpoint"))?,
+    );
     Ok(())
 }
 
@@ -236,7 +238,9 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let ckpt_dir = checkpoint_dir(&opts.out);
     let resume_state = if opts.resume {
-        let dir = ckpt_dir.as_ref().with_context(|| format!("--resume: no checkpoint in {}", opts.out.display()))?;
+        let dir = ckpt_dir
+            .as_ref()
+            .with_context(|| format!("--resume: no checkpoint in {}", opts.out.display()))?;
         let path = dir.join(STATE_FILE);
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let st: CheckpointState = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
@@ -244,7 +248,10 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
             bail!("checkpoint format {:?} is not {CHECKPOINT_FORMAT}", st.format);
         }
         if &st.config != cfg {
-            bail!("--resume: the config differs from the checkpoint's (see {}/config.toml)", opts.out.display());
+            bail!(
+                "--resume: the config differs from the checkpoint's (see {}/config.toml)",
+                opts.out.display()
+            );
         }
         Some((dir.clone(), st))
     } else {
@@ -262,7 +269,11 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     let n = cfg.train.num_envs;
     let envs = (0..n)
         .map(|i| {
-            let init = if i < cfg.train.phantom_like_envs { InitMode::PhantomLike } else { InitMode::Apex };
+            let init = if i < cfg.train.phantom_like_envs {
+                InitMode::PhantomLike
+            } else {
+                InitMode::Apex
+            };
             ProbeEnv::new(
                 train_vols.clone(),
                 priors.clone(),
@@ -281,8 +292,14 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
     let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
     let mut rng = util::rng(cfg.seed, 1);
-    let val =
-        EvalSet::new(val_vols, priors.clone(), &cfg.env, InitMode::Apex, cfg.train.eval_episodes, cfg.seed ^ VAL_SALT)?;
+    let val = EvalSet::new(
+        val_vols,
+        priors.clone(),
+        &cfg.env,
+        InitMode::Apex,
+        cfg.train.eval_episodes,
+        cfg.seed ^ VAL_SALT,
+    )?;
 
     let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
     let (mut ep_return, mut env_episode) = (vec![0.0; n], vec![0usize; n]);
@@ -299,7 +316,13 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
         }
         for (i, snap) in st.envs.iter().enumerate() {
             let e = &mut venv.envs_mut()[i];
-            e.restore(snap.volume, pose_from_raw(snap.pose), snap.t, snap.holds, snap.initial_level);
+            e.restore(
+                snap.volume,
+                pose_from_raw(snap.pose),
+                snap.t,
+                snap.holds,
+                snap.initial_level,
+            );
             set_word_pos(e.rng_mut(), &snap.rng_word_pos)?;
             obs[i] = snap.obs.clone();
             ep_return[i] = snap.episode_return;
@@ -372,13 +395,19 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
         train_success_last100: last100.iter().filter(|e| e.success).count() as f64 / last100.len().max(1) as f64,
         resumed_from,
     };
-    util::write_atomic(&opts.out.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    util::write_atomic(
+        &opts.out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
     Ok(summary)
 }
 
 /// The checkpoint folder of a run (`checkpoint`, or `checkpoint.old` if a write was cut short).
 fn checkpoint_dir(out: &Path) -> Option<PathBuf> {
-    ["checkpoint", "checkpoint.old"].iter().map(|d| out.join(d)).find(|d| d.join(STATE_FILE).is_file())
+    ["checkpoint", "checkpoint.old"]
+        .iter()
+        .map(|d| out.join(d))
+        .find(|d| d.join(STATE_FILE).is_file())
 }
 
 impl Run<'_> {
@@ -387,8 +416,11 @@ impl Run<'_> {
         let cfg = self.cfg;
         let n = cfg.train.num_envs;
         let dim = obs_dim(cfg.network.history);
-        let sched =
-            EpsilonSchedule { start: cfg.dqn.eps_start, end: cfg.dqn.eps_end, decay_steps: cfg.dqn.eps_decay_steps };
+        let sched = EpsilonSchedule {
+            start: cfg.dqn.eps_start,
+            end: cfg.dqn.eps_end,
+            decay_steps: cfg.dqn.eps_decay_steps,
+        };
         let end = match self.opts.stop_after {
             Some(k) => (self.step + k).min(cfg.train.total_steps),
             None => cfg.train.total_steps,
@@ -429,10 +461,14 @@ impl Run<'_> {
                 let o = &obs_buf[i * dim..(i + 1) * dim];
                 self.obs[i].push(actions[i], r.next_state);
                 self.obs[i].write(&mut next_buf);
-                self.pending[i].push_back(Pending { obs: o.to_vec(), action: actions[i].0, reward: r.reward });
+                self.pending[i].push_back(Pending {
+                    obs: o.to_vec(),
+                    action: actions[i].0,
+                    reward: r.reward,
+                });
                 self.flush_pending(i, &next_buf, r.terminated, r.done());
                 self.ep_return[i] += r.reward;
-                if global % cfg.train.log_step_every == 0 {
+                if global.is_multiple_of(cfg.train.log_step_every) {
                     let rec = StepRecord {
                         global_step: global,
                         env: i,
@@ -445,7 +481,11 @@ impl Run<'_> {
                         epsilon: eps,
                         state: r.next_state,
                     };
-                    self.log.write_json(topics::RL_STEP, Stamp::new(global as u32, global as u64 * 1_000_000), &rec)?;
+                    self.log.write_json(
+                        topics::RL_STEP,
+                        Stamp::new(global as u32, global as u64 * 1_000_000),
+                        &rec,
+                    )?;
                 }
                 if let Some(e) = end_info {
                     ended_any = true;
@@ -462,8 +502,16 @@ impl Run<'_> {
                         initial_level: e.initial_level,
                         plane_error_deg: e.plane_error_deg,
                     };
-                    let rec = EpisodeRecord { point: &point, env_episode: self.env_episode[i], phase: "train" };
-                    self.log.write_json(topics::EPISODE, Stamp::new(global as u32, global as u64 * 1_000_000), &rec)?;
+                    let rec = EpisodeRecord {
+                        point: &point,
+                        env_episode: self.env_episode[i],
+                        phase: "train",
+                    };
+                    self.log.write_json(
+                        topics::EPISODE,
+                        Stamp::new(global as u32, global as u64 * 1_000_000),
+                        &rec,
+                    )?;
                     self.curve.episodes.push(point);
                     self.episodes += 1;
                     self.env_episode[i] += 1;
@@ -524,8 +572,15 @@ impl Run<'_> {
                         last.iter().map(|e| e.episode_return).sum::<f64>() / k,
                     )
                 };
-                let val = self.curve.evals.last().map(|v| format!(" val {:.2}/{:.1}", v.success_rate, v.mean_steps));
-                pb.set_prefix(format!("succ {succ:.2} ret {ret:+.1} eps {eps:.2}{}", val.unwrap_or_default()));
+                let val = self
+                    .curve
+                    .evals
+                    .last()
+                    .map(|v| format!(" val {:.2}/{:.1}", v.success_rate, v.mean_steps));
+                pb.set_prefix(format!(
+                    "succ {succ:.2} ret {ret:+.1} eps {eps:.2}{}",
+                    val.unwrap_or_default()
+                ));
             }
         }
         pb.finish_and_clear();
@@ -541,7 +596,14 @@ impl Run<'_> {
             let rewards: Vec<f64> = q.iter().map(|p| p.reward).collect();
             let (ret, discount) = n_step_return(&rewards, gamma);
             if let Some(p) = q.pop_front() {
-                self.replay.push(&p.obs, p.action as usize, ret as f32, next_obs, terminated, discount as f32);
+                self.replay.push(
+                    &p.obs,
+                    p.action as usize,
+                    ret as f32,
+                    next_obs,
+                    terminated,
+                    discount as f32,
+                );
             }
         }
     }
@@ -565,7 +627,8 @@ impl Run<'_> {
         )?;
         self.log.flush()?;
         self.curve.evals.push(v.clone());
-        if self.best.as_ref().is_none_or(|b| v.better_than(b)) {
+        let w = self.cfg.train.select_steps_weight;
+        if self.best.as_ref().is_none_or(|b| v.score(w) > b.score(w)) {
             self.save_weights("best.safetensors", Some(v.clone()))?;
             self.best = Some(v.clone());
         }
@@ -587,7 +650,10 @@ impl Run<'_> {
     }
 
     fn write_curves(&self) -> Result<()> {
-        util::write_atomic(&self.opts.out.join("curve.json"), serde_json::to_string(&self.curve)?.as_bytes())?;
+        util::write_atomic(
+            &self.opts.out.join("curve.json"),
+            serde_json::to_string(&self.curve)?.as_bytes(),
+        )?;
         plot::learning_curves(&self.curve, &self.opts.out.join("curves.png"))
     }
 
@@ -595,7 +661,11 @@ impl Run<'_> {
     /// until the new one is complete).
     fn checkpoint(&mut self) -> Result<()> {
         let out = &self.opts.out;
-        let (new, cur, old) = (out.join("checkpoint.new"), out.join("checkpoint"), out.join("checkpoint.old"));
+        let (new, cur, old) = (
+            out.join("checkpoint.new"),
+            out.join("checkpoint"),
+            out.join("checkpoint.old"),
+        );
         if new.exists() {
             std::fs::remove_dir_all(&new).with_context(|| format!("removing {}", new.display()))?;
         }

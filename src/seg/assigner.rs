@@ -51,7 +51,12 @@ pub struct TaskAlignedAssigner {
 
 impl Default for TaskAlignedAssigner {
     fn default() -> Self {
-        Self { topk: 10, alpha: 0.5, beta: 6.0, eps: 1e-9 }
+        Self {
+            topk: 10,
+            alpha: 0.5,
+            beta: 6.0,
+            eps: 1e-9,
+        }
     }
 }
 
@@ -130,11 +135,18 @@ impl TaskAlignedAssigner {
         let align_metric = align_metric * &mask_pos;
         let pos_align_metrics = align_metric.amax([-1].as_slice(), true); // (B, M, 1)
         let pos_overlaps = (&overlaps * &mask_pos).amax([-1].as_slice(), true); // (B, M, 1)
-        let norm_align_metric =
-            (align_metric * pos_overlaps / (pos_align_metrics + self.eps)).amax([-2].as_slice(), false).unsqueeze(-1); // (B, A, 1)
+        let norm_align_metric = (align_metric * pos_overlaps / (pos_align_metrics + self.eps))
+            .amax([-2].as_slice(), false)
+            .unsqueeze(-1); // (B, A, 1)
         let target_scores = target_scores * norm_align_metric;
 
-        Assignment { target_labels, target_bboxes, target_scores, fg_mask: fg_mask.gt(0.0), target_gt_idx }
+        Assignment {
+            target_labels,
+            target_bboxes,
+            target_scores,
+            fg_mask: fg_mask.gt(0.0),
+            target_gt_idx,
+        }
     }
 
     /// `(align_metric, overlaps)`, both `(B, M, A)`, zero outside `mask` (candidate and real GT).
@@ -155,8 +167,16 @@ impl TaskAlignedAssigner {
 
         // CIoU on the masked pairs only, as the reference does
         let mask4 = mask.unsqueeze(-1);
-        let pd = pd_bboxes.unsqueeze(1).expand([bs, n_max, na, 4], false).masked_select(&mask4).view([-1, 4]);
-        let gt = gt_bboxes.unsqueeze(2).expand([bs, n_max, na, 4], false).masked_select(&mask4).view([-1, 4]);
+        let pd = pd_bboxes
+            .unsqueeze(1)
+            .expand([bs, n_max, na, 4], false)
+            .masked_select(&mask4)
+            .view([-1, 4]);
+        let gt = gt_bboxes
+            .unsqueeze(2)
+            .expand([bs, n_max, na, 4], false)
+            .masked_select(&mask4)
+            .view([-1, 4]);
         let iou = bbox_ciou(&gt, &pd, 1e-7).squeeze_dim(-1).clamp_min(0.0);
         let overlaps =
             Tensor::zeros([bs, n_max, na], (pd_bboxes.kind(), pd_bboxes.device())).masked_scatter(mask, &iou);
@@ -173,7 +193,10 @@ impl TaskAlignedAssigner {
         let topk_mask = mask_gt.expand([-1, -1, k], false).to_kind(Kind::Bool);
         let topk_idxs = topk_idxs.masked_fill(&topk_mask.logical_not(), 0);
         let mut count = Tensor::zeros(metrics.size(), (Kind::Int8, metrics.device()));
-        let ones = Tensor::ones([metrics.size()[0], metrics.size()[1], 1], (Kind::Int8, metrics.device()));
+        let ones = Tensor::ones(
+            [metrics.size()[0], metrics.size()[1], 1],
+            (Kind::Int8, metrics.device()),
+        );
         for i in 0..k {
             let _ = count.scatter_add_(-1, &topk_idxs.narrow(-1, i, 1), &ones);
         }
@@ -199,7 +222,9 @@ fn highest_overlaps(mask_pos: &Tensor, overlaps: &Tensor, n_max: i64) -> (Tensor
     let fg = mask_pos.sum_dim_intlist([-2].as_slice(), false, mask_pos.kind()); // (B, A)
     let multi = fg.unsqueeze(1).gt(1.0).expand([-1, n_max, -1], false);
     let max_overlaps_idx = overlaps.argmax(1, false); // (B, A)
-    let is_max = mask_pos.zeros_like().scatter_value(1, &max_overlaps_idx.unsqueeze(1), 1.0);
+    let is_max = mask_pos
+        .zeros_like()
+        .scatter_value(1, &max_overlaps_idx.unsqueeze(1), 1.0);
     let mask_pos = is_max.where_self(&multi, mask_pos);
     let fg = mask_pos.sum_dim_intlist([-2].as_slice(), false, mask_pos.kind());
     let target_gt_idx = mask_pos.argmax(-2, false);
@@ -219,8 +244,12 @@ fn targets(
     let device = target_gt_idx.device();
     let batch_ind = Tensor::arange(bs, (Kind::Int64, device)).unsqueeze(-1);
     let flat_idx = (target_gt_idx + batch_ind * n_max).view([-1]);
-    let target_labels =
-        gt_labels.to_kind(Kind::Int64).view([-1]).index_select(0, &flat_idx).view([bs, na]).clamp_min(0);
+    let target_labels = gt_labels
+        .to_kind(Kind::Int64)
+        .view([-1])
+        .index_select(0, &flat_idx)
+        .view([bs, na])
+        .clamp_min(0);
     let target_bboxes = gt_bboxes.view([-1, 4]).index_select(0, &flat_idx).view([bs, na, 4]);
     let one_hot =
         Tensor::zeros([bs, na, nc], (Kind::Int64, device)).scatter_value(2, &target_labels.unsqueeze(-1), 1.0);
@@ -263,9 +292,15 @@ mod tests {
     /// target scores normalised so that the best one gets the GT's best IoU.
     #[test]
     fn top_k_foreground_and_normalised_scores() {
-        let assigner = TaskAlignedAssigner { topk: 3, ..Default::default() };
+        let assigner = TaskAlignedAssigner {
+            topk: 3,
+            ..Default::default()
+        };
         let na = 6;
-        let anchors = t(&[2.0, 2.0, 6.0, 2.0, 10.0, 2.0, 2.0, 6.0, 6.0, 6.0, 30.0, 30.0], &[na, 2]);
+        let anchors = t(
+            &[2.0, 2.0, 6.0, 2.0, 10.0, 2.0, 2.0, 6.0, 6.0, 6.0, 30.0, 30.0],
+            &[na, 2],
+        );
         let gt_box = [0.0f32, 0.0, 12.0, 8.0];
         // predictions: the GT box jittered by an amount growing with the anchor index
         let mut boxes = Vec::new();
@@ -286,8 +321,14 @@ mod tests {
         let fg: Vec<bool> = out.fg_mask.view([-1]).try_into().unwrap();
         assert_eq!(fg, vec![true, true, true, false, false, false]);
         let scores: Vec<f32> = out.target_scores.select(2, 1).view([-1]).try_into().unwrap();
-        assert!((scores[0] - 1.0).abs() < 1e-5, "best anchor: CIoU 1 → score 1, got {scores:?}");
-        assert!(scores[1] > scores[2] && scores[2] > 0.0 && scores[3] == 0.0, "{scores:?}");
+        assert!(
+            (scores[0] - 1.0).abs() < 1e-5,
+            "best anchor: CIoU 1 → score 1, got {scores:?}"
+        );
+        assert!(
+            scores[1] > scores[2] && scores[2] > 0.0 && scores[3] == 0.0,
+            "{scores:?}"
+        );
         let cls0: f64 = out.target_scores.select(2, 0).sum(Kind::Float).double_value(&[]);
         assert_eq!(cls0, 0.0);
         let labels: Vec<i64> = out.target_labels.view([-1]).try_into().unwrap();

@@ -20,7 +20,10 @@ pub struct Attention {
 
 impl Attention {
     pub fn new(p: &nn::Path, dim: i64, num_heads: i64, attn_ratio: f64) -> Self {
-        assert!(num_heads >= 1 && dim % num_heads == 0, "Attention: dim {dim} not divisible by {num_heads} heads");
+        assert!(
+            num_heads >= 1 && dim % num_heads == 0,
+            "Attention: dim {dim} not divisible by {num_heads} heads"
+        );
         let head_dim = dim / num_heads;
         let key_dim = (head_dim as f64 * attn_ratio) as i64;
         let h = dim + 2 * key_dim * num_heads;
@@ -104,8 +107,15 @@ impl C2Psa {
         // Ultralytics uses c // 64 heads, which is 0 (a crash) for c < 64; one head is the only
         // sensible reading there and changes nothing for the YOLO11 scales (c >= 128).
         let heads = (c / 64).max(1);
-        let m = (0..n).map(|i| PsaBlock::new(&(p / "m" / i), c, 0.5, heads, true)).collect();
-        Self { cv1: Conv::new(&(p / "cv1"), c1, 2 * c, 1, 1), cv2: Conv::new(&(p / "cv2"), 2 * c, c1, 1, 1), m, c }
+        let m = (0..n)
+            .map(|i| PsaBlock::new(&(p / "m" / i), c, 0.5, heads, true))
+            .collect();
+        Self {
+            cv1: Conv::new(&(p / "cv1"), c1, 2 * c, 1, 1),
+            cv2: Conv::new(&(p / "cv2"), 2 * c, c1, 1, 1),
+            m,
+            c,
+        }
     }
 }
 
@@ -113,7 +123,10 @@ impl ModuleT for C2Psa {
     /// `(B, c1, H, W) → (B, c1, H, W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let ab = xs.apply_t(&self.cv1, train).split_with_sizes([self.c, self.c], 1);
-        let b = self.m.iter().fold(ab[1].shallow_clone(), |y, blk| y.apply_t(blk, train));
+        let b = self
+            .m
+            .iter()
+            .fold(ab[1].shallow_clone(), |y, blk| y.apply_t(blk, train));
         Tensor::cat(&[&ab[0], &b], 1).apply_t(&self.cv2, train)
     }
 }

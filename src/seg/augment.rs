@@ -36,14 +36,30 @@ pub struct AugmentConfig {
 
 impl Default for AugmentConfig {
     fn default() -> Self {
-        Self { mosaic: 1.0, close_mosaic: 10, translate: 0.1, scale: 0.5, degrees: 0.0, gain: 0.4, contrast: 0.0 }
+        Self {
+            mosaic: 1.0,
+            close_mosaic: 10,
+            translate: 0.1,
+            scale: 0.5,
+            degrees: 0.0,
+            gain: 0.4,
+            contrast: 0.0,
+        }
     }
 }
 
 impl AugmentConfig {
     /// No augmentation at all (letterbox only).
     pub fn none() -> Self {
-        Self { mosaic: 0.0, close_mosaic: 0, translate: 0.0, scale: 0.0, degrees: 0.0, gain: 0.0, contrast: 0.0 }
+        Self {
+            mosaic: 0.0,
+            close_mosaic: 0,
+            translate: 0.0,
+            scale: 0.0,
+            degrees: 0.0,
+            gain: 0.0,
+            contrast: 0.0,
+        }
     }
 
     /// Checks ranges; returns a one-line description of the first bad value.
@@ -96,7 +112,10 @@ impl Affine {
             return None;
         }
         let (a, b, c, d) = (m[1][1] / det, -m[0][1] / det, -m[1][0] / det, m[0][0] / det);
-        Some(Self([[a, b, -(a * m[0][2] + b * m[1][2])], [c, d, -(c * m[0][2] + d * m[1][2])]]))
+        Some(Self([
+            [a, b, -(a * m[0][2] + b * m[1][2])],
+            [c, d, -(c * m[0][2] + d * m[1][2])],
+        ]))
     }
 
     /// Uniform scale factor (the determinant's square root).
@@ -199,7 +218,10 @@ pub fn warp(src: &InstanceImage, m: &Affine, out_w: usize, out_h: usize) -> Inst
 
 /// Ultralytics' `box_candidates(box1 * scale, box2, wh_thr=2, ar_thr=100, area_thr)`.
 pub fn box_candidate(before: &[f32; 4], after: &[f32; 4], scale: f64, area_thr: f64) -> bool {
-    let (w1, h1) = ((before[2] - before[0]) as f64 * scale, (before[3] - before[1]) as f64 * scale);
+    let (w1, h1) = (
+        (before[2] - before[0]) as f64 * scale,
+        (before[3] - before[1]) as f64 * scale,
+    );
     let (w2, h2) = ((after[2] - after[0]) as f64, (after[3] - after[1]) as f64);
     let eps = 1e-16;
     let ar = (w2 / (h2 + eps)).max(h2 / (w2 + eps));
@@ -245,7 +267,9 @@ pub fn gain_contrast(image: &mut [u8], cfg: &AugmentConfig, rng: &mut Rng) {
     if cfg.contrast > 0.0 {
         let c = 1.0 + rng.random_range(-1.0..1.0) * cfg.contrast;
         let mean = image.iter().map(|&v| v as f64).sum::<f64>() / image.len().max(1) as f64;
-        let lut: Vec<u8> = (0..256).map(|v| ((v as f64 - mean) * c + mean).round().clamp(0.0, 255.0) as u8).collect();
+        let lut: Vec<u8> = (0..256)
+            .map(|v| ((v as f64 - mean) * c + mean).round().clamp(0.0, 255.0) as u8)
+            .collect();
         image.iter_mut().for_each(|v| *v = lut[*v as usize]);
     }
 }
@@ -266,12 +290,25 @@ pub fn train_sample(
     let canvas = if use_mosaic {
         let partners: [usize; 3] = std::array::from_fn(|_| rng.random_range(0..n));
         let items = &dataset.items;
-        mosaic([&items[index], &items[partners[0]], &items[partners[1]], &items[partners[2]]], s, rng)
+        mosaic(
+            [
+                &items[index],
+                &items[partners[0]],
+                &items[partners[1]],
+                &items[partners[2]],
+            ],
+            s,
+            rng,
+        )
     } else {
         letterbox(&dataset.items[index], s)
     };
     let m = random_affine(canvas.width, canvas.height, s, cfg, rng);
-    let mut out = if use_mosaic || m != Affine::identity() { warp(&canvas, &m, s, s) } else { canvas };
+    let mut out = if use_mosaic || m != Affine::identity() {
+        warp(&canvas, &m, s, s)
+    } else {
+        canvas
+    };
     gain_contrast(&mut out.image, cfg, rng);
     out.to_sample()
 }
@@ -316,7 +353,10 @@ mod tests {
         let out = warp(&img, &Affine::centred(16.0, 16.0, 0.0, 2.0, 16.0, 16.0), 32, 32);
         assert_eq!(out.instances.len(), 1);
         let b = out.instances[0].box_xyxy_px;
-        assert!(b.iter().zip([0.0, 0.0, 16.0, 16.0]).all(|(g, w)| (g - w).abs() <= 1.0), "{b:?}");
+        assert!(
+            b.iter().zip([0.0, 0.0, 16.0, 16.0]).all(|(g, w)| (g - w).abs() <= 1.0),
+            "{b:?}"
+        );
         for (p, &id) in out.image.iter().zip(&out.ids) {
             if id > 0 {
                 assert!(*p > 100, "label pixels carry the object intensity");
@@ -334,7 +374,12 @@ mod tests {
 
     #[test]
     fn mosaic_keeps_all_classes_and_labels_follow_pixels() {
-        let imgs = [square(32, 1, 4, 4, 8), square(32, 2, 20, 20, 8), square(32, 3, 4, 20, 8), square(32, 4, 20, 4, 8)];
+        let imgs = [
+            square(32, 1, 4, 4, 8),
+            square(32, 2, 20, 20, 8),
+            square(32, 3, 4, 20, 8),
+            square(32, 4, 20, 4, 8),
+        ];
         let mut rng = util::rng(3, 0);
         let m = mosaic([&imgs[0], &imgs[1], &imgs[2], &imgs[3]], 32, &mut rng);
         assert_eq!((m.width, m.height), (64, 64));
@@ -352,7 +397,11 @@ mod tests {
             source: "toy".into(),
             items: (0..4).map(|i| square(64, 1 + i as u8, 8 + 4 * i, 10, 20)).collect(),
         };
-        let cfg = AugmentConfig { degrees: 10.0, contrast: 0.2, ..Default::default() };
+        let cfg = AugmentConfig {
+            degrees: 10.0,
+            contrast: 0.2,
+            ..Default::default()
+        };
         for mosaic_on in [true, false] {
             let a = train_sample(&ds, 1, 64, &cfg, mosaic_on, &mut util::rng(9, 1));
             let b = train_sample(&ds, 1, 64, &cfg, mosaic_on, &mut util::rng(9, 1));
@@ -367,7 +416,10 @@ mod tests {
     #[test]
     fn gain_scales_intensities() {
         let mut img = vec![100u8; 16];
-        let cfg = AugmentConfig { gain: 0.4, ..AugmentConfig::none() };
+        let cfg = AugmentConfig {
+            gain: 0.4,
+            ..AugmentConfig::none()
+        };
         gain_contrast(&mut img, &cfg, &mut util::rng(1, 1));
         assert!(img.iter().all(|&v| (60..=140).contains(&v) && v == img[0]));
     }

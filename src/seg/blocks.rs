@@ -49,7 +49,9 @@ pub struct C3k {
 impl C3k {
     pub fn new(p: &nn::Path, c1: i64, c2: i64, n: i64, shortcut: bool, e: f64, k: i64) -> Self {
         let c_ = hidden(c2, e);
-        let m = (0..n).map(|i| Bottleneck::new(&(p / "m" / i), c_, c_, shortcut, (k, k), 1.0)).collect();
+        let m = (0..n)
+            .map(|i| Bottleneck::new(&(p / "m" / i), c_, c_, shortcut, (k, k), 1.0))
+            .collect();
         Self {
             cv1: Conv::new(&(p / "cv1"), c1, c_, 1, 1),
             cv2: Conv::new(&(p / "cv2"), c1, c_, 1, 1),
@@ -62,7 +64,10 @@ impl C3k {
 impl ModuleT for C3k {
     /// `(B, c1, H, W) → (B, c2, H, W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        let a = self.m.iter().fold(xs.apply_t(&self.cv1, train), |y, b| y.apply_t(b, train));
+        let a = self
+            .m
+            .iter()
+            .fold(xs.apply_t(&self.cv1, train), |y, b| y.apply_t(b, train));
         let b = xs.apply_t(&self.cv2, train);
         Tensor::cat(&[a, b], 1).apply_t(&self.cv3, train)
     }
@@ -92,7 +97,11 @@ impl C3k2 {
                 }
             })
             .collect();
-        Self { cv1: Conv::new(&(p / "cv1"), c1, 2 * c, 1, 1), cv2: Conv::new(&(p / "cv2"), (2 + n) * c, c2, 1, 1), m }
+        Self {
+            cv1: Conv::new(&(p / "cv1"), c1, 2 * c, 1, 1),
+            cv2: Conv::new(&(p / "cv2"), (2 + n) * c, c2, 1, 1),
+            m,
+        }
     }
 }
 
@@ -120,7 +129,11 @@ pub struct Sppf {
 impl Sppf {
     pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64) -> Self {
         let c_ = c1 / 2;
-        Self { cv1: Conv::new(&(p / "cv1"), c1, c_, 1, 1), cv2: Conv::new(&(p / "cv2"), 4 * c_, c2, 1, 1), k }
+        Self {
+            cv1: Conv::new(&(p / "cv1"), c1, c_, 1, 1),
+            cv2: Conv::new(&(p / "cv2"), 4 * c_, c2, 1, 1),
+            k,
+        }
     }
 }
 

@@ -48,7 +48,11 @@ impl Scale {
             Scale::L => (1.00, 1.00, 512),
             Scale::X => (1.00, 1.50, 512),
         };
-        Multiples { depth, width, max_channels }
+        Multiples {
+            depth,
+            width,
+            max_channels,
+        }
     }
 
     /// m, l and x use C3k inner blocks in every C3k2 (Ultralytics forces `c3k = True`).
@@ -108,7 +112,13 @@ impl SegModelConfig {
     }
 
     pub fn with_scale(scale: Scale, num_classes: usize) -> Self {
-        Self { scale, num_classes, imgsz: DEFAULT_IMGSZ, in_channels: default_in_channels(), srg: None }
+        Self {
+            scale,
+            num_classes,
+            imgsz: DEFAULT_IMGSZ,
+            in_channels: default_in_channels(),
+            srg: None,
+        }
     }
 
     /// The same configuration at another input size.
@@ -168,10 +178,19 @@ mod tests {
     fn validate_rejects_bad_values() {
         assert_eq!(SegModelConfig::n(7).validate(), Ok(()));
         assert_eq!(SegModelConfig::n(0).validate(), Err(SegConfigError::NoClasses(0)));
-        assert_eq!(SegModelConfig::n(7).with_imgsz(250).validate(), Err(SegConfigError::BadImgsz(250)));
-        let grey = SegModelConfig { in_channels: 0, ..SegModelConfig::n(7) };
+        assert_eq!(
+            SegModelConfig::n(7).with_imgsz(250).validate(),
+            Err(SegConfigError::BadImgsz(250))
+        );
+        let grey = SegModelConfig {
+            in_channels: 0,
+            ..SegModelConfig::n(7)
+        };
         assert_eq!(grey.validate(), Err(SegConfigError::NoInputChannels(0)));
-        let srg = SrgConfig { heads: 0, ..SrgConfig::default() };
+        let srg = SrgConfig {
+            heads: 0,
+            ..SrgConfig::default()
+        };
         let bad = SegModelConfig::n(7).with_srg(Some(srg));
         assert_eq!(bad.validate(), Err(SegConfigError::Srg(SrgConfigError::NoHeads(0))));
     }
@@ -186,7 +205,10 @@ mod tests {
         let cfg: SegModelConfig = toml::from_str(text).unwrap();
         let srg = SrgConfig::with_switches(GlobalEncoding::Off, LocalRelation::Identity);
         assert_eq!(cfg, SegModelConfig::s(7).with_srg(Some(srg)));
-        assert_eq!(toml::from_str::<SegModelConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
+        assert_eq!(
+            toml::from_str::<SegModelConfig>(&toml::to_string(&cfg).unwrap()).unwrap(),
+            cfg
+        );
         assert!(toml::from_str::<SegModelConfig>(&format!("{text}glob = 1\n")).is_err());
     }
 }

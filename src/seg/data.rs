@@ -26,9 +26,20 @@ pub enum SegDataError {
     #[error("{path}: frame {frame} has no class map (/us/labels): a segmentation dataset needs labels")]
     NoLabels { path: String, frame: u32 },
     #[error("{path}: frame {frame}: class map has {got} bytes, the image {width}x{height}")]
-    LabelSize { path: String, frame: u32, got: usize, width: usize, height: usize },
+    LabelSize {
+        path: String,
+        frame: u32,
+        got: usize,
+        width: usize,
+        height: usize,
+    },
     #[error("{path}: frame {frame}: {count} instances, more than the {max} an instance map holds")]
-    TooManyInstances { path: String, frame: u32, count: usize, max: usize },
+    TooManyInstances {
+        path: String,
+        frame: u32,
+        count: usize,
+        max: usize,
+    },
     #[error("{path}: no frames")]
     Empty { path: String },
 }
@@ -72,7 +83,10 @@ impl InstanceImage {
         min_area_px: usize,
     ) -> Result<Self, usize> {
         assert_eq!(image.len(), width * height, "image size");
-        let masked: Vec<u8> = class_map.iter().map(|&c| if (c as usize) <= num_classes { c } else { 0 }).collect();
+        let masked: Vec<u8> = class_map
+            .iter()
+            .map(|&c| if (c as usize) <= num_classes { c } else { 0 })
+            .collect();
         let (comp_ids, comps) = polygon::components(&masked, width, height);
         let kept: Vec<&polygon::Component> = comps.iter().filter(|c| c.area >= min_area_px.max(1)).collect();
         if kept.len() >= u16::MAX as usize {
@@ -92,7 +106,13 @@ impl InstanceImage {
     /// areas are measured from the map, and instances without pixels are kept with an empty box.
     pub fn from_ids(image: Vec<u8>, ids: Vec<u16>, width: usize, height: usize, classes: &[usize]) -> Self {
         let instances = measure(&ids, width, classes);
-        Self { width, height, image, ids, instances }
+        Self {
+            width,
+            height,
+            image,
+            ids,
+            instances,
+        }
     }
 
     /// A blank (background, grey) image.
@@ -149,8 +169,12 @@ impl InstanceImage {
     /// side is already `imgsz`: scale to fit, never up, then pad grey split evenly). Returns the
     /// padded image and the geometry (source = `self`).
     pub fn letterboxed(&self, imgsz: usize) -> (Self, Letterbox) {
-        let lb = Letterbox::new((self.height as i64, self.width as i64), (imgsz as i64, imgsz as i64), false)
-            .expect("positive sizes");
+        let lb = Letterbox::new(
+            (self.height as i64, self.width as i64),
+            (imgsz as i64, imgsz as i64),
+            false,
+        )
+        .expect("positive sizes");
         let src = self.resized(lb.resized_hw.1 as usize, lb.resized_hw.0 as usize);
         let mut out = Self::blank(imgsz, imgsz);
         let (top, left) = (lb.pad_top as usize, lb.pad_left as usize);
@@ -189,9 +213,16 @@ fn measure(ids: &[u16], width: usize, classes: &[usize]) -> Vec<Instance> {
     (0..n)
         .map(|k| {
             let b = bx[k];
-            let box_xyxy_px =
-                if area[k] == 0 { [0.0; 4] } else { [b[0] as f32, b[1] as f32, b[2] as f32, b[3] as f32] };
-            Instance { class_id: classes[k], area_px: area[k], box_xyxy_px }
+            let box_xyxy_px = if area[k] == 0 {
+                [0.0; 4]
+            } else {
+                [b[0] as f32, b[1] as f32, b[2] as f32, b[3] as f32]
+            };
+            Instance {
+                class_id: classes[k],
+                area_px: area[k],
+                box_xyxy_px,
+            }
         })
         .collect()
 }
@@ -231,12 +262,18 @@ impl TrainSample {
     /// # Panics
     /// If `img` is not square or its side is not a multiple of [`MASK_RATIO`].
     pub fn from_image(img: &InstanceImage) -> Self {
-        assert!(img.width == img.height && img.width.is_multiple_of(MASK_RATIO), "square input, multiple of 4");
+        assert!(
+            img.width == img.height && img.width.is_multiple_of(MASK_RATIO),
+            "square input, multiple of 4"
+        );
         let s = img.width;
         let m = s / MASK_RATIO;
         let n = img.instances.len();
-        let centre: &[usize] =
-            if MASK_RATIO.is_multiple_of(2) { &[MASK_RATIO / 2 - 1, MASK_RATIO / 2] } else { &[(MASK_RATIO - 1) / 2] };
+        let centre: &[usize] = if MASK_RATIO.is_multiple_of(2) {
+            &[MASK_RATIO / 2 - 1, MASK_RATIO / 2]
+        } else {
+            &[(MASK_RATIO - 1) / 2]
+        };
         let need = (centre.len() * centre.len()).div_ceil(2);
         // per low-res pixel, the (at most a few) instances that cover it
         let mut cover: Vec<[u16; 4]> = vec![[0; 4]; m * m];
@@ -278,12 +315,23 @@ impl TrainSample {
         for (k, &i) in order.iter().enumerate() {
             rank[i + 1] = k as u16 + 1;
         }
-        let overlap = cover.iter().map(|ids| ids.iter().map(|&id| rank[id as usize]).max().unwrap_or(0)).collect();
+        let overlap = cover
+            .iter()
+            .map(|ids| ids.iter().map(|&id| rank[id as usize]).max().unwrap_or(0))
+            .collect();
         let instances = order
             .iter()
-            .map(|&i| GtInstance { class_id: img.instances[i].class_id, box_xyxy_px: img.instances[i].box_xyxy_px })
+            .map(|&i| GtInstance {
+                class_id: img.instances[i].class_id,
+                box_xyxy_px: img.instances[i].box_xyxy_px,
+            })
             .collect();
-        Self { imgsz: s, image: img.image.clone(), instances, overlap }
+        Self {
+            imgsz: s,
+            image: img.image.clone(),
+            instances,
+            overlap,
+        }
     }
 }
 
@@ -316,7 +364,10 @@ pub fn collate(samples: &[TrainSample]) -> SegBatch {
     let b = samples.len() as i64;
     let pixels: Vec<u8> = samples.iter().flat_map(|x| x.image.iter().copied()).collect();
     let m = (s / MASK_RATIO) as i64;
-    let overlap: Vec<i64> = samples.iter().flat_map(|x| x.overlap.iter().map(|&v| v as i64)).collect();
+    let overlap: Vec<i64> = samples
+        .iter()
+        .flat_map(|x| x.overlap.iter().map(|&v| v as i64))
+        .collect();
     SegBatch {
         images: Tensor::from_slice(&pixels).view([b, 1, s as i64, s as i64]),
         targets: SegTargets {
@@ -365,7 +416,10 @@ impl SegDataset {
         let mut items = Vec::new();
         for frame in src {
             let f = frame?;
-            let labels = f.labels.as_ref().ok_or(SegDataError::NoLabels { path: ps.clone(), frame: f.index })?;
+            let labels = f.labels.as_ref().ok_or(SegDataError::NoLabels {
+                path: ps.clone(),
+                frame: f.index,
+            })?;
             if labels.len() != f.width * f.height || f.image.len() != f.width * f.height {
                 return Err(SegDataError::LabelSize {
                     path: ps.clone(),

@@ -50,7 +50,14 @@ impl ModelEma {
                 }
             }
         }
-        Ok(Self { vs, model, updates: 0, decay, tau, pairs })
+        Ok(Self {
+            vs,
+            model,
+            updates: 0,
+            decay,
+            tau,
+            pairs,
+        })
     }
 
     /// One EMA step towards the source model's current values.

@@ -36,7 +36,11 @@ pub fn prepare(dataset: &SegDataset, imgsz: usize) -> Vec<ValItem> {
         .iter()
         .map(|item| {
             let (image, letterbox) = item.letterboxed(imgsz);
-            ValItem { sample: image.to_sample(), letterbox, image }
+            ValItem {
+                sample: image.to_sample(),
+                letterbox,
+                image,
+            }
         })
         .collect()
 }
@@ -53,7 +57,9 @@ fn gt_unions(img: &InstanceImage, nc: usize) -> Tensor {
             }
         }
     }
-    Tensor::from_slice(&u).view([nc as i64, img.height as i64, img.width as i64]).to_kind(Kind::Bool)
+    Tensor::from_slice(&u)
+        .view([nc as i64, img.height as i64, img.width as i64])
+        .to_kind(Kind::Bool)
 }
 
 /// Evaluates `model` (eval mode, no gradients) on `items` in batches of `batch`; `on_batch` is
@@ -97,8 +103,15 @@ pub fn evaluate(
             let gt_masks = masks_from_overlap(&overlap, m);
             let pred_masks = det.masks.to_device(Device::Cpu);
             ev.add_instances(
-                &Predictions { detections: &d_src, masks: &pred_masks },
-                &GroundTruth { boxes_xyxy: &gt_boxes, classes: &gt_cls, masks: &gt_masks },
+                &Predictions {
+                    detections: &d_src,
+                    masks: &pred_masks,
+                },
+                &GroundTruth {
+                    boxes_xyxy: &gt_boxes,
+                    classes: &gt_cls,
+                    masks: &gt_masks,
+                },
             )?;
             // semantic: full-resolution masks of the confident detections
             let keep = d.select(1, 4).ge(eval_cfg.semantic_conf).nonzero().squeeze_dim(1);

@@ -22,7 +22,10 @@ pub struct Dfl {
 impl Dfl {
     pub fn new(p: &nn::Path, c1: i64) -> Self {
         let w = Tensor::arange(c1, (Kind::Float, p.device())).view([1, c1, 1, 1]);
-        Self { weight: (p / "conv").add("weight", w, false), c1 }
+        Self {
+            weight: (p / "conv").add("weight", w, false),
+            c1,
+        }
     }
 }
 
@@ -31,7 +34,16 @@ impl Module for Dfl {
     fn forward(&self, xs: &Tensor) -> Tensor {
         let (b, _, a) = xs.size3().expect("DFL expects (B, 4*c1, A)");
         let probs = xs.view([b, 4, self.c1, a]).transpose(2, 1).softmax(1, xs.kind()); // [B, c1, 4, A]
-        probs.conv2d(&self.weight.to_kind(xs.kind()), None::<Tensor>, [1, 1], [0, 0], [1, 1], 1).view([b, 4, a])
+        probs
+            .conv2d(
+                &self.weight.to_kind(xs.kind()),
+                None::<Tensor>,
+                [1, 1],
+                [0, 0],
+                [1, 1],
+                1,
+            )
+            .view([b, 4, a])
     }
 }
 
@@ -65,7 +77,10 @@ impl Proto {
 impl ModuleT for Proto {
     /// `(B, c1, H, W) → (B, c2, 2H, 2W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        xs.apply_t(&self.cv1, train).apply(&self.upsample).apply_t(&self.cv2, train).apply_t(&self.cv3, train)
+        xs.apply_t(&self.cv1, train)
+            .apply(&self.upsample)
+            .apply_t(&self.cv2, train)
+            .apply_t(&self.cv3, train)
     }
 }
 
@@ -162,11 +177,22 @@ impl Detect {
         let mut cv2 = Vec::new();
         let mut cv3 = Vec::new();
         for (i, (&c, &stride)) in ch.iter().zip(STRIDES.iter()).enumerate() {
-            cv2.push(ConvBranch::new(&(p / "cv2" / i), c, c2, 4 * REG_MAX, Some(Init::Const(BOX_BIAS_INIT))));
+            cv2.push(ConvBranch::new(
+                &(p / "cv2" / i),
+                c,
+                c2,
+                4 * REG_MAX,
+                Some(Init::Const(BOX_BIAS_INIT)),
+            ));
             let cls_bias = Init::Const(class_bias_init(nc, stride));
             cv3.push(ClassBranch::new(&(p / "cv3" / i), c, c3, nc, Some(cls_bias)));
         }
-        Self { cv2, cv3, dfl: Dfl::new(&(p / "dfl"), REG_MAX), nc }
+        Self {
+            cv2,
+            cv3,
+            dfl: Dfl::new(&(p / "dfl"), REG_MAX),
+            nc,
+        }
     }
 
     pub fn num_classes(&self) -> i64 {
@@ -189,7 +215,11 @@ impl Detect {
             boxes.push(self.cv2[i].forward_t(x, train).flatten(2, 3));
             classes.push(self.cv3[i].forward_t(x, train).flatten(2, 3));
         }
-        DetectOutput { box_dist: Tensor::cat(&boxes, 2), cls_logits: Tensor::cat(&classes, 2), feature_sizes }
+        DetectOutput {
+            box_dist: Tensor::cat(&boxes, 2),
+            cls_logits: Tensor::cat(&classes, 2),
+            feature_sizes,
+        }
     }
 }
 
@@ -230,8 +260,16 @@ impl Segment {
     /// `nm` mask coefficients, `npr` prototype channels, `ch` the P3, P4, P5 channels.
     pub fn new(p: &nn::Path, nc: i64, nm: i64, npr: i64, ch: [i64; 3]) -> Self {
         let c4 = (ch[0] / 4).max(nm);
-        let cv4 = ch.iter().enumerate().map(|(i, &c)| ConvBranch::new(&(p / "cv4" / i), c, c4, nm, None)).collect();
-        Self { detect: Detect::new(p, nc, ch), cv4, proto: Proto::new(&(p / "proto"), ch[0], npr, nm) }
+        let cv4 = ch
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| ConvBranch::new(&(p / "cv4" / i), c, c4, nm, None))
+            .collect();
+        Self {
+            detect: Detect::new(p, nc, ch),
+            cv4,
+            proto: Proto::new(&(p / "proto"), ch[0], npr, nm),
+        }
     }
 
     pub fn detect(&self) -> &Detect {
@@ -241,8 +279,11 @@ impl Segment {
     /// `[P3, P4, P5]` (strides 8, 16, 32) → [`SegOutput`]; same tensors in train and eval mode.
     pub fn forward_t(&self, feats: &[Tensor; 3], train: bool) -> SegOutput {
         let proto = self.proto.forward_t(&feats[0], train);
-        let coeffs: Vec<Tensor> =
-            feats.iter().zip(&self.cv4).map(|(x, branch)| branch.forward_t(x, train).flatten(2, 3)).collect();
+        let coeffs: Vec<Tensor> = feats
+            .iter()
+            .zip(&self.cv4)
+            .map(|(x, branch)| branch.forward_t(x, train).flatten(2, 3))
+            .collect();
         let det = self.detect.forward_t(feats, train);
         SegOutput {
             box_dist: det.box_dist,

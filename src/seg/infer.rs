@@ -21,7 +21,9 @@ pub fn parse_device(s: &str) -> Result<Device, String> {
                 None => return Err(format!("--device {s}: expected cpu, cuda or cuda:N")),
             };
             if !tch::Cuda::is_available() {
-                return Err(format!("--device {s}: no CUDA device is available (libtorch sees none)"));
+                return Err(format!(
+                    "--device {s}: no CUDA device is available (libtorch sees none)"
+                ));
             }
             if index >= tch::Cuda::device_count() as usize {
                 return Err(format!("--device {s}: only {} CUDA devices", tch::Cuda::device_count()));
@@ -74,7 +76,10 @@ pub struct Segmenter {
 
 impl std::fmt::Debug for Segmenter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Segmenter").field("model", &self.loaded).field("device", &self.device).finish()
+        f.debug_struct("Segmenter")
+            .field("model", &self.loaded)
+            .field("device", &self.device)
+            .finish()
     }
 }
 
@@ -82,7 +87,12 @@ impl Segmenter {
     /// Loads weights (a file with its config beside it, or a run folder) onto `device`.
     pub fn load(weights: &Path, device: Device) -> Result<Self, WeightsError> {
         let loaded = LoadedModel::load(weights, device)?;
-        Ok(Self { loaded, device, nms: NmsConfig::predict(), mask_mode: MaskMode::default() })
+        Ok(Self {
+            loaded,
+            device,
+            nms: NmsConfig::predict(),
+            mask_mode: MaskMode::default(),
+        })
     }
 
     pub fn config(&self) -> &SegModelConfig {
@@ -104,7 +114,11 @@ impl Segmenter {
     /// Segments one mono8 frame (`width x height`, row-major).
     pub fn predict(&self, frame: &[u8], width: usize, height: usize) -> Result<Segmentation, InferError> {
         if frame.len() != width * height || width == 0 || height == 0 {
-            return Err(InferError::FrameSize { got: frame.len(), width, height });
+            return Err(InferError::FrameSize {
+                got: frame.len(),
+                width,
+                height,
+            });
         }
         let s = self.loaded.config.imgsz as i64;
         let lb = Letterbox::new((height as i64, width as i64), (s, s), true)?;
@@ -113,8 +127,15 @@ impl Segmenter {
         let c = self.loaded.config.in_channels as i64;
         let input = if c == 1 { x } else { x.repeat([1, c, 1, 1]) }.to_device(self.device);
         let out = tch::no_grad(|| self.loaded.model.forward_t(&input, false));
-        let mode = if self.mask_mode == MaskMode::Proto { MaskMode::CropThenUpsample } else { self.mask_mode };
-        let det = postprocess(&out, &self.nms, mode)?.into_iter().next().expect("one image in, one out");
+        let mode = if self.mask_mode == MaskMode::Proto {
+            MaskMode::CropThenUpsample
+        } else {
+            self.mask_mode
+        };
+        let det = postprocess(&out, &self.nms, mode)?
+            .into_iter()
+            .next()
+            .expect("one image in, one out");
         let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu);
         let dets = det.detections.to_device(Device::Cpu);
         let boxes = lb.boxes_to_source(&dets);
@@ -133,7 +154,12 @@ impl Segmenter {
             });
         }
         let class_map: Vec<u8> = Vec::try_from(map.contiguous().view([-1])).expect("uint8 class map");
-        Ok(Segmentation { width, height, instances, class_map })
+        Ok(Segmentation {
+            width,
+            height,
+            instances,
+            class_map,
+        })
     }
 }
 

@@ -34,7 +34,15 @@ pub struct SegLossConfig {
 
 impl Default for SegLossConfig {
     fn default() -> Self {
-        Self { box_gain: 7.5, cls_gain: 0.5, dfl_gain: 1.5, mask_gain: 7.5, topk: 10, alpha: 0.5, beta: 6.0 }
+        Self {
+            box_gain: 7.5,
+            cls_gain: 0.5,
+            dfl_gain: 1.5,
+            mask_gain: 7.5,
+            topk: 10,
+            alpha: 0.5,
+            beta: 6.0,
+        }
     }
 }
 
@@ -46,9 +54,18 @@ pub enum SegLossError {
     #[error("targets have {got} images, the model output {expected}")]
     BatchSize { got: usize, expected: usize },
     #[error("image {image}, instance {instance}: class id {class_id} is not below the {num_classes} classes")]
-    ClassId { image: usize, instance: usize, class_id: usize, num_classes: usize },
+    ClassId {
+        image: usize,
+        instance: usize,
+        class_id: usize,
+        num_classes: usize,
+    },
     #[error("image {image}, instance {instance}: box {box_xyxy_px:?} is not finite")]
-    BoxNotFinite { image: usize, instance: usize, box_xyxy_px: [f32; 4] },
+    BoxNotFinite {
+        image: usize,
+        instance: usize,
+        box_xyxy_px: [f32; 4],
+    },
     #[error("overlap masks have shape {got:?}, expected {expected:?} (batch, prototype height, width)")]
     MaskShape { got: Vec<i64>, expected: Vec<i64> },
 }
@@ -87,7 +104,12 @@ const DFL_TARGET_MAX: f64 = (REG_MAX - 1) as f64 - 0.01;
 
 impl SegLoss {
     pub fn new(cfg: &SegLossConfig) -> Self {
-        let assigner = TaskAlignedAssigner { topk: cfg.topk, alpha: cfg.alpha, beta: cfg.beta, eps: 1e-9 };
+        let assigner = TaskAlignedAssigner {
+            topk: cfg.topk,
+            alpha: cfg.alpha,
+            beta: cfg.beta,
+            eps: 1e-9,
+        };
         Self { cfg: *cfg, assigner }
     }
 
@@ -107,7 +129,10 @@ impl SegLoss {
         let (_, _, mask_h, mask_w) = out.proto.size4().map_err(|e| SegLossError::Output(e.to_string()))?;
         let got = targets.overlap_masks.size();
         if got != [bs, mask_h, mask_w] {
-            return Err(SegLossError::MaskShape { got, expected: vec![bs, mask_h, mask_w] });
+            return Err(SegLossError::MaskShape {
+                got,
+                expected: vec![bs, mask_h, mask_w],
+            });
         }
 
         let pred_scores = out.cls_logits.to_kind(Kind::Float).permute([0, 2, 1]).contiguous(); // [B, A, nc]
@@ -136,7 +161,10 @@ impl SegLoss {
             / &target_scores_sum;
 
         let fg_per_image = Vec::<i64>::try_from(
-            assigned.fg_mask.sum_dim_intlist([1].as_slice(), false, Kind::Int64).to_device(Device::Cpu),
+            assigned
+                .fg_mask
+                .sum_dim_intlist([1].as_slice(), false, Kind::Int64)
+                .to_device(Device::Cpu),
         )
         .map_err(|e| SegLossError::Output(e.to_string()))?;
         let n_fg: i64 = fg_per_image.iter().sum();
@@ -200,7 +228,10 @@ fn check_output(out: &SegOutput) -> Result<(i64, i64, i64), SegLossError> {
         return Err(bad("proto", &out.proto));
     }
     if out.num_anchors() != na {
-        return Err(SegLossError::Output(format!("{na} anchors but feature sizes {:?}", out.feature_sizes)));
+        return Err(SegLossError::Output(format!(
+            "{na} anchors but feature sizes {:?}",
+            out.feature_sizes
+        )));
     }
     Ok((bs, nc, na))
 }
@@ -218,7 +249,10 @@ struct GtTensors {
 impl GtTensors {
     fn new(targets: &SegTargets, bs: i64, nc: i64, device: Device) -> Result<Self, SegLossError> {
         if targets.instances.len() != bs as usize {
-            return Err(SegLossError::BatchSize { got: targets.instances.len(), expected: bs as usize });
+            return Err(SegLossError::BatchSize {
+                got: targets.instances.len(),
+                expected: bs as usize,
+            });
         }
         let m = targets.instances.iter().map(Vec::len).max().unwrap_or(0);
         let mut labels = vec![0i64; bs as usize * m];
@@ -235,7 +269,11 @@ impl GtTensors {
                     });
                 }
                 if gt.box_xyxy_px.iter().any(|v| !v.is_finite()) {
-                    return Err(SegLossError::BoxNotFinite { image, instance, box_xyxy_px: gt.box_xyxy_px });
+                    return Err(SegLossError::BoxNotFinite {
+                        image,
+                        instance,
+                        box_xyxy_px: gt.box_xyxy_px,
+                    });
                 }
                 let slot = image * m + instance;
                 labels[slot] = gt.class_id as i64;
@@ -275,7 +313,10 @@ fn bbox_loss(
     fg: &Tensor,
 ) -> (Tensor, Tensor) {
     let fg4 = fg.unsqueeze(-1);
-    let weight = target_scores.sum_dim_intlist([-1].as_slice(), false, Kind::Float).masked_select(fg).unsqueeze(-1); // [n, 1]
+    let weight = target_scores
+        .sum_dim_intlist([-1].as_slice(), false, Kind::Float)
+        .masked_select(fg)
+        .unsqueeze(-1); // [n, 1]
     let pb = pred_bboxes.masked_select(&fg4).view([-1, 4]);
     let tb = target_bboxes.masked_select(&fg4).view([-1, 4]);
     let iou = bbox_ciou(&pb, &tb, 1e-7); // [n, 1]
@@ -304,7 +345,9 @@ pub fn dfl_loss(pred_dist: &Tensor, target: &Tensor) -> Tensor {
     let wl = &tr - &target;
     let wr = wl.neg() + 1.0;
     let ce = |t: &Tensor| -> Tensor {
-        pred_dist.cross_entropy_loss::<Tensor>(&t.view([-1]), None, Reduction::None, -100, 0.0).view_as(&tl)
+        pred_dist
+            .cross_entropy_loss::<Tensor>(&t.view([-1]), None, Reduction::None, -100, 0.0)
+            .view_as(&tl)
     };
     (ce(&tl) * wl + ce(&tr) * wr).mean_dim([-1].as_slice(), true, Kind::Float)
 }
@@ -351,15 +394,26 @@ fn mask_loss(x: &MaskLossInputs<'_>) -> Tensor {
             }
             let fg_i = x.fg.get(i);
             let mask_idx = x.target_gt_idx.get(i).masked_select(&fg_i); // [n]
-            let gt_mask = overlap.get(i).unsqueeze(0).eq_tensor(&(mask_idx + 1).view([-1, 1, 1])).to_kind(Kind::Float); // [n, Hm, Wm]
-            let coeffs = x.pred_masks.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, NUM_MASKS]);
+            let gt_mask = overlap
+                .get(i)
+                .unsqueeze(0)
+                .eq_tensor(&(mask_idx + 1).view([-1, 1, 1]))
+                .to_kind(Kind::Float); // [n, Hm, Wm]
+            let coeffs = x
+                .pred_masks
+                .get(i)
+                .masked_select(&fg_i.unsqueeze(-1))
+                .view([-1, NUM_MASKS]);
             let xyxy = mxyxy.get(i).masked_select(&fg_i.unsqueeze(-1)).view([-1, 4]);
             let area = marea.get(i).masked_select(&fg_i);
             single_mask_loss(&gt_mask, &coeffs, &x.proto.get(i), &xyxy, &area)
         })
         .collect();
     // summed in image order, as the reference accumulates
-    terms.into_iter().reduce(|acc, t| acc + t).unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)))
+    terms
+        .into_iter()
+        .reduce(|acc, t| acc + t)
+        .unwrap_or_else(|| Tensor::zeros([], (Kind::Float, device)))
 }
 
 /// Mask loss of one image: per-pixel BCE of `coeffs (n, 32) @ proto (32, Hm, Wm)` against
@@ -417,7 +471,12 @@ mod tests {
         let logits = Tensor::randn([4, REG_MAX], (Kind::Float, Device::Cpu));
         let target = Tensor::from_slice(&[3.0f32, 3.0, 3.0, 3.0]).view([1, 4]);
         let got = dfl_loss(&logits, &target).double_value(&[0, 0]);
-        let want = logits.log_softmax(-1, Kind::Float).select(1, 3).neg().mean(Kind::Float).double_value(&[]);
+        let want = logits
+            .log_softmax(-1, Kind::Float)
+            .select(1, 3)
+            .neg()
+            .mean(Kind::Float)
+            .double_value(&[]);
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
     }
 
@@ -445,12 +504,27 @@ mod tests {
     fn bad_targets_are_errors() {
         let out = random_output(1, 2, 64, 64);
         let loss = SegLoss::new(&SegLossConfig::default());
-        let inst = |class_id, v: f32| GtInstance { class_id, box_xyxy_px: [1.0, 1.0, v, 20.0] };
+        let inst = |class_id, v: f32| GtInstance {
+            class_id,
+            box_xyxy_px: [1.0, 1.0, v, 20.0],
+        };
         let masks = Tensor::zeros([1, 16, 16], (Kind::Int64, Device::Cpu));
-        let t = |instances| SegTargets { instances, overlap_masks: masks.shallow_clone() };
-        assert!(matches!(loss.loss(&out, &t(vec![vec![inst(2, 9.0)]])), Err(SegLossError::ClassId { .. })));
-        assert!(matches!(loss.loss(&out, &t(vec![vec![inst(1, f32::NAN)]])), Err(SegLossError::BoxNotFinite { .. })));
-        assert!(matches!(loss.loss(&out, &t(vec![vec![], vec![]])), Err(SegLossError::BatchSize { .. })));
+        let t = |instances| SegTargets {
+            instances,
+            overlap_masks: masks.shallow_clone(),
+        };
+        assert!(matches!(
+            loss.loss(&out, &t(vec![vec![inst(2, 9.0)]])),
+            Err(SegLossError::ClassId { .. })
+        ));
+        assert!(matches!(
+            loss.loss(&out, &t(vec![vec![inst(1, f32::NAN)]])),
+            Err(SegLossError::BoxNotFinite { .. })
+        ));
+        assert!(matches!(
+            loss.loss(&out, &t(vec![vec![], vec![]])),
+            Err(SegLossError::BatchSize { .. })
+        ));
         let wrong = SegTargets {
             instances: vec![vec![inst(1, 9.0)]],
             overlap_masks: Tensor::zeros([1, 8, 8], (Kind::Int64, Device::Cpu)),

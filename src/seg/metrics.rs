@@ -195,8 +195,13 @@ pub fn compute_ap(recall: &[f64], precision: &[f64]) -> f64 {
         mpre[i] = mpre[i].max(mpre[i + 1]);
     }
     let x = linspace01(101);
-    let y: Vec<f64> = x.iter().map(|&xi| interp(xi, &mrec, &mpre, mpre[0], mpre[mpre.len() - 1])).collect();
-    let terms: Vec<f64> = (0..x.len() - 1).map(|i| (x[i + 1] - x[i]) * (y[i + 1] + y[i]) / 2.0).collect();
+    let y: Vec<f64> = x
+        .iter()
+        .map(|&xi| interp(xi, &mrec, &mpre, mpre[0], mpre[mpre.len() - 1]))
+        .collect();
+    let terms: Vec<f64> = (0..x.len() - 1)
+        .map(|i| (x[i + 1] - x[i]) * (y[i + 1] + y[i]) / 2.0)
+        .collect();
     numpy_sum(&terms)
 }
 
@@ -209,7 +214,9 @@ pub fn smooth(y: &[f64], f: f64) -> Vec<f64> {
     yp.extend_from_slice(y);
     yp.extend(std::iter::repeat_n(last, pad));
     let w = 1.0 / nf as f64;
-    (0..y.len()).map(|k| yp[k..k + nf].iter().fold(0.0, |s, v| s + v * w)).collect()
+    (0..y.len())
+        .map(|k| yp[k..k + nf].iter().fold(0.0, |s, v| s + v * w))
+        .collect()
 }
 
 /// AP and operating point of one class (Ultralytics `ap_per_class`, per class present in GT).
@@ -236,7 +243,10 @@ pub fn ap_per_class(tp: &[[bool; NUM_IOU]], conf: &[f64], pred_cls: &[i64], targ
     let mut classes: Vec<i64> = target_cls.to_vec();
     classes.sort_unstable();
     classes.dedup();
-    let counts: Vec<usize> = classes.iter().map(|c| target_cls.iter().filter(|t| *t == c).count()).collect();
+    let counts: Vec<usize> = classes
+        .iter()
+        .map(|c| target_cls.iter().filter(|t| *t == c).count())
+        .collect();
 
     let x = linspace01(1000);
     let mut p_curve = vec![vec![0.0; x.len()]; classes.len()];
@@ -285,7 +295,10 @@ pub fn ap_per_class(tp: &[[bool; NUM_IOU]], conf: &[f64], pred_cls: &[i64], targ
             .map(|j| numpy_sum(&f1_curve.iter().map(|row| row[j]).collect::<Vec<_>>()) / classes.len() as f64)
             .collect();
         let smoothed = smooth(&mean, 0.1);
-        smoothed.iter().enumerate().fold(0, |best, (j, &v)| if v > smoothed[best] { j } else { best })
+        smoothed
+            .iter()
+            .enumerate()
+            .fold(0, |best, (j, &v)| if v > smoothed[best] { j } else { best })
     };
     classes
         .iter()
@@ -336,9 +349,18 @@ impl TaskSummary {
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum EvalError {
     #[error("{what} has shape {got:?}, expected {expected}")]
-    Shape { what: &'static str, got: Vec<i64>, expected: String },
+    Shape {
+        what: &'static str,
+        got: Vec<i64>,
+        expected: String,
+    },
     #[error("{what} {index} has class {class_id}, not a class below {num_classes}")]
-    ClassId { what: &'static str, index: usize, class_id: i64, num_classes: usize },
+    ClassId {
+        what: &'static str,
+        index: usize,
+        class_id: i64,
+        num_classes: usize,
+    },
     #[error("prediction and GT masks differ in size: {pred:?} vs {gt:?}")]
     SemanticSize { pred: Vec<i64>, gt: Vec<i64> },
 }
@@ -362,7 +384,11 @@ fn default_semantic_conf() -> f64 {
 
 impl EvalConfig {
     pub fn new(num_classes: usize) -> Self {
-        Self { num_classes, class_names: Vec::new(), semantic_conf: default_semantic_conf() }
+        Self {
+            num_classes,
+            class_names: Vec::new(),
+            semantic_conf: default_semantic_conf(),
+        }
     }
 }
 
@@ -418,7 +444,10 @@ fn to_vec_f32(t: &Tensor) -> Vec<f32> {
 }
 
 fn boxes_of(t: &Tensor) -> Vec<[f32; 4]> {
-    to_vec_f32(&t.narrow(1, 0, 4)).chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect()
+    to_vec_f32(&t.narrow(1, 0, 4))
+        .chunks_exact(4)
+        .map(|b| [b[0], b[1], b[2], b[3]])
+        .collect()
 }
 
 impl Evaluator {
@@ -461,7 +490,10 @@ impl Evaluator {
         let nc = self.cfg.num_classes as i64;
         let ok = |t: &Tensor| matches!(t.size3(), Ok((c, _, _)) if c == nc);
         if !ok(pred_unions) || !ok(gt_unions) || pred_unions.size() != gt_unions.size() {
-            return Err(EvalError::SemanticSize { pred: pred_unions.size(), gt: gt_unions.size() });
+            return Err(EvalError::SemanticSize {
+                pred: pred_unions.size(),
+                gt: gt_unions.size(),
+            });
         }
         let p = pred_unions.ne(0).to_device(Device::Cpu);
         let g = gt_unions.ne(0).to_device(Device::Cpu);
@@ -485,7 +517,11 @@ impl Evaluator {
         gt: &GroundTruth<'_>,
     ) -> Result<(Vec<i64>, Tensor), EvalError> {
         let nc = self.cfg.num_classes;
-        let shape = |what, t: &Tensor, expected: String| EvalError::Shape { what, got: t.size(), expected };
+        let shape = |what, t: &Tensor, expected: String| EvalError::Shape {
+            what,
+            got: t.size(),
+            expected,
+        };
         let n = match pred.detections.size2() {
             Ok((n, c)) if c >= 6 => n,
             _ => return Err(shape("detections", pred.detections, "(N, >= 6)".into())),
@@ -514,18 +550,36 @@ impl Evaluator {
             }
             _ => return Err(shape("GT masks", gt.masks, format!("({m}, H, W)"))),
         };
-        let gt_masks = if m == 0 { Tensor::zeros([0, h, w], (Kind::Bool, pred.masks.device())) } else { gt_masks };
+        let gt_masks = if m == 0 {
+            Tensor::zeros([0, h, w], (Kind::Bool, pred.masks.device()))
+        } else {
+            gt_masks
+        };
         for (index, &class_id) in gt.classes.iter().enumerate() {
             if !(0..nc as i64).contains(&class_id) {
-                return Err(EvalError::ClassId { what: "GT instance", index, class_id, num_classes: nc });
+                return Err(EvalError::ClassId {
+                    what: "GT instance",
+                    index,
+                    class_id,
+                    num_classes: nc,
+                });
             }
         }
-        let rows = if n == 0 { Vec::new() } else { to_vec_f32(&pred.detections.narrow(1, 4, 2)) };
+        let rows = if n == 0 {
+            Vec::new()
+        } else {
+            to_vec_f32(&pred.detections.narrow(1, 4, 2))
+        };
         let mut pred_cls = Vec::with_capacity(n as usize);
         for (index, pair) in rows.chunks_exact(2).enumerate() {
             let class_id = pair[1].round() as i64;
             if !pair[1].is_finite() || !(0..nc as i64).contains(&class_id) {
-                return Err(EvalError::ClassId { what: "detection", index, class_id, num_classes: nc });
+                return Err(EvalError::ClassId {
+                    what: "detection",
+                    index,
+                    class_id,
+                    num_classes: nc,
+                });
             }
             pred_cls.push(class_id);
         }
@@ -545,13 +599,21 @@ impl Evaluator {
         let (tp_box, tp_mask) = if m > 0 {
             let biou = box_iou(&boxes_of(gt.boxes_xyxy), &boxes_of(pred.detections));
             let miou = to_vec_f32(&mask_iou(&gt_masks, pred.masks));
-            (match_predictions(&pred_cls, gt.classes, &biou), match_predictions(&pred_cls, gt.classes, &miou))
+            (
+                match_predictions(&pred_cls, gt.classes, &biou),
+                match_predictions(&pred_cls, gt.classes, &miou),
+            )
         } else {
             (vec![[false; NUM_IOU]; n as usize], vec![[false; NUM_IOU]; n as usize])
         };
         for (k, &cls) in pred_cls.iter().enumerate() {
             let conf = f64::from(rows[2 * k]);
-            self.stats.push(PredStat { conf, cls, tp_box: tp_box[k], tp_mask: tp_mask[k] });
+            self.stats.push(PredStat {
+                conf,
+                cls,
+                tp_box: tp_box[k],
+                tp_mask: tp_mask[k],
+            });
         }
         Ok((pred_cls, gt_masks))
     }
@@ -605,7 +667,13 @@ impl Evaluator {
                 }
             })
             .collect();
-        let mean = |v: Vec<f64>| if v.is_empty() { None } else { Some(v.iter().sum::<f64>() / v.len() as f64) };
+        let mean = |v: Vec<f64>| {
+            if v.is_empty() {
+                None
+            } else {
+                Some(v.iter().sum::<f64>() / v.len() as f64)
+            }
+        };
         let miou = mean(semantic.iter().filter_map(|s| s.0).collect());
         let mdice = mean(semantic.iter().filter_map(|s| s.1).collect());
 
@@ -658,12 +726,17 @@ fn unions(classes: &[i64], masks: &Tensor, keep: Option<&Tensor>, nc: i64, h: i6
     if n == 0 {
         return Tensor::zeros([nc, h, w], (Kind::Bool, masks.device()));
     }
-    let one_hot = Tensor::from_slice(classes).to_device(masks.device()).one_hot(nc).to_kind(Kind::Float); // [N, nc]
+    let one_hot = Tensor::from_slice(classes)
+        .to_device(masks.device())
+        .one_hot(nc)
+        .to_kind(Kind::Float); // [N, nc]
     let one_hot = match keep {
         Some(keep) => one_hot * keep.to_kind(Kind::Float).unsqueeze(1),
         None => one_hot,
     };
-    let counts = one_hot.transpose(0, 1).matmul(&masks.ne(0).to_kind(Kind::Float).view([n, h * w]));
+    let counts = one_hot
+        .transpose(0, 1)
+        .matmul(&masks.ne(0).to_kind(Kind::Float).view([n, h * w]));
     counts.gt(0.0).view([nc, h, w])
 }
 
@@ -752,7 +825,11 @@ mod tests {
         assert_eq!(interp(-1.0, &xp, &fp, -5.0, 99.0), -5.0);
         assert_eq!(interp(3.0, &xp, &fp, -5.0, 99.0), 99.0);
         assert_eq!(interp(0.5, &xp, &fp, -5.0, 99.0), 5.0);
-        assert_eq!(interp(1.0, &xp, &fp, -5.0, 99.0), 20.0, "exact hit on a duplicate: the last one");
+        assert_eq!(
+            interp(1.0, &xp, &fp, -5.0, 99.0),
+            20.0,
+            "exact hit on a duplicate: the last one"
+        );
         assert_eq!(interp(1.5, &xp, &fp, -5.0, 99.0), 30.0);
         assert_eq!(interp(2.0, &xp, &fp, -5.0, 99.0), 40.0);
         assert_eq!(interp(0.3, &[0.3], &[7.0], 1.0, 2.0), 7.0);
@@ -794,7 +871,11 @@ mod tests {
         let tp = vec![[true; NUM_IOU]];
         let res = ap_per_class(&tp, &[0.9], &[0], &[0, 0]);
         assert!(close(res[0].ap[0], 0.75), "{:?}", res[0].ap);
-        assert!(close(res[0].recall, 0.5) && close(res[0].precision, 1.0), "{:?}", res[0]);
+        assert!(
+            close(res[0].recall, 0.5) && close(res[0].precision, 1.0),
+            "{:?}",
+            res[0]
+        );
         // a class with GT but no prediction has AP 0 and counts in the mean (class 0: one GT, found)
         let res = ap_per_class(&tp, &[0.9], &[0], &[0, 1]);
         assert_eq!(res[1].ap, [0.0; NUM_IOU]);
@@ -809,7 +890,11 @@ mod tests {
         // class 1 with IoU .6 on GT 1 (TP below 0.65 only).
         let iou = [0.92, 0.8, 0.0, 0.0, /* GT 1 */ 0.0, 0.0, 0.97, 0.6];
         let c = match_predictions(&[0, 0, 0, 1], &[0, 1], &iou);
-        assert_eq!(c[0], [true, true, true, true, true, true, true, true, true, false], "IoU 0.92: up to 0.90");
+        assert_eq!(
+            c[0],
+            [true, true, true, true, true, true, true, true, true, false],
+            "IoU 0.92: up to 0.90"
+        );
         assert!(c[1].iter().all(|&b| !b), "duplicate of a matched GT");
         assert!(c[2].iter().all(|&b| !b), "class mismatch");
         assert!(c[3][0] && c[3][2] && !c[3][3], "IoU 0.6 passes 0.50, 0.55, 0.60");
@@ -817,7 +902,10 @@ mod tests {
 
     #[test]
     fn box_and_mask_iou() {
-        let v = box_iou(&[[0.0, 0.0, 10.0, 10.0]], &[[5.0, 0.0, 15.0, 10.0], [20.0, 20.0, 30.0, 30.0]]);
+        let v = box_iou(
+            &[[0.0, 0.0, 10.0, 10.0]],
+            &[[5.0, 0.0, 15.0, 10.0], [20.0, 20.0, 30.0, 30.0]],
+        );
         assert!((v[0] - 1.0 / 3.0).abs() < 1e-6 && v[1] == 0.0);
         let a = Tensor::from_slice(&[1u8, 1, 0, 0]).view([1, 2, 2]);
         let b = Tensor::from_slice(&[1u8, 0, 1, 0, 0, 0, 1, 1]).view([2, 2, 2]);
@@ -828,7 +916,11 @@ mod tests {
     fn rect_masks(rects: &[[i64; 4]], h: i64, w: i64) -> Tensor {
         let m = Tensor::zeros([rects.len() as i64, h, w], (Kind::Bool, Device::Cpu));
         for (i, r) in rects.iter().enumerate() {
-            let _ = m.get(i as i64).narrow(0, r[1], r[3] - r[1]).narrow(1, r[0], r[2] - r[0]).fill_(1);
+            let _ = m
+                .get(i as i64)
+                .narrow(0, r[1], r[3] - r[1])
+                .narrow(1, r[0], r[2] - r[0])
+                .fill_(1);
         }
         m
     }
@@ -844,9 +936,19 @@ mod tests {
         let masks = rect_masks(&rects, 24, 24);
         let gt_boxes = Tensor::from_slice(&[2.0f32, 2., 10., 10., 12., 4., 20., 14.]).view([2, 4]);
         let d = dets(&[[2., 2., 10., 10., 0.9, 0.], [12., 4., 20., 14., 0.8, 1.]]);
-        let mut ev = Evaluator::new(EvalConfig { class_names: vec!["RV".into(), "LV".into()], ..EvalConfig::new(3) });
-        let pred = Predictions { detections: &d, masks: &masks };
-        let gt = GroundTruth { boxes_xyxy: &gt_boxes, classes: &[0, 1], masks: &masks };
+        let mut ev = Evaluator::new(EvalConfig {
+            class_names: vec!["RV".into(), "LV".into()],
+            ..EvalConfig::new(3)
+        });
+        let pred = Predictions {
+            detections: &d,
+            masks: &masks,
+        };
+        let gt = GroundTruth {
+            boxes_xyxy: &gt_boxes,
+            classes: &[0, 1],
+            masks: &masks,
+        };
         ev.add_image(&pred, &gt).unwrap();
         let m = ev.finish();
         for v in [m.mask_map50, m.mask_map50_95, m.box_map50, m.box_map50_95] {
@@ -857,8 +959,16 @@ mod tests {
         assert_eq!(m.per_class[2].box_ap50, None, "class 2 has no GT");
         assert_eq!(m.per_class[2].iou, None);
         let json = serde_json::to_value(&m).unwrap();
-        for key in ["mask.mAP50", "mask.mAP50_95", "box.mAP50", "box.mAP50_95", "precision", "recall", "mIoU", "mDice"]
-        {
+        for key in [
+            "mask.mAP50",
+            "mask.mAP50_95",
+            "box.mAP50",
+            "box.mAP50_95",
+            "precision",
+            "recall",
+            "mIoU",
+            "mDice",
+        ] {
             assert!(json[key].is_number(), "{key} in {json}");
         }
         assert_eq!(json["per_class"][1]["name"], "LV");
@@ -873,24 +983,55 @@ mod tests {
         let pm = rect_masks(&[[11, 11, 15, 15], [2, 2, 10, 10]], 16, 16);
         let d = dets(&[[11., 11., 15., 15., 0.9, 0.], [2., 2., 10., 10., 0.8, 0.]]);
         let mut ev = Evaluator::new(EvalConfig::new(1));
-        let gt = GroundTruth { boxes_xyxy: &gt_boxes, classes: &[0], masks: &gt_masks };
-        ev.add_image(&Predictions { detections: &d, masks: &pm }, &gt).unwrap();
+        let gt = GroundTruth {
+            boxes_xyxy: &gt_boxes,
+            classes: &[0],
+            masks: &gt_masks,
+        };
+        ev.add_image(
+            &Predictions {
+                detections: &d,
+                masks: &pm,
+            },
+            &gt,
+        )
+        .unwrap();
         let m = ev.finish();
         assert!(close(m.box_map50, 0.4975) && close(m.mask_map50, 0.4975), "{m:?}");
         // semantic: predicted union 16 + 64 px, GT 64 px, intersection 64 → IoU 64/80, Dice 128/144
-        assert!(close(m.miou.unwrap(), 0.8) && close(m.mdice.unwrap(), 128.0 / 144.0), "{m:?}");
+        assert!(
+            close(m.miou.unwrap(), 0.8) && close(m.mdice.unwrap(), 128.0 / 144.0),
+            "{m:?}"
+        );
         // image 2: the object is missed (no detection): recall reaches 1/2 at precision 1/2,
         // envelope 1/2 up to recall 1/2, then linear to 0: AP = 0.25 + 0.125
         let none = Tensor::zeros([0, 6], (Kind::Float, Device::Cpu));
         let no_masks = Tensor::zeros([0, 16, 16], (Kind::Bool, Device::Cpu));
-        ev.add_image(&Predictions { detections: &none, masks: &no_masks }, &gt).unwrap();
+        ev.add_image(
+            &Predictions {
+                detections: &none,
+                masks: &no_masks,
+            },
+            &gt,
+        )
+        .unwrap();
         let m2 = ev.finish();
         assert_eq!(m2.instances, 2);
         assert!(close(m2.box_map50, 0.375), "{m2:?}");
         // errors name the problem
-        let bad = GroundTruth { boxes_xyxy: &gt_boxes, classes: &[3], masks: &gt_masks };
+        let bad = GroundTruth {
+            boxes_xyxy: &gt_boxes,
+            classes: &[3],
+            masks: &gt_masks,
+        };
         assert!(matches!(
-            ev.add_image(&Predictions { detections: &none, masks: &no_masks }, &bad),
+            ev.add_image(
+                &Predictions {
+                    detections: &none,
+                    masks: &no_masks
+                },
+                &bad
+            ),
             Err(EvalError::ClassId { .. })
         ));
     }
@@ -902,8 +1043,19 @@ mod tests {
         let pm = rect_masks(&[[10, 10, 14, 14]], 16, 16);
         let d = dets(&[[10., 10., 14., 14., 0.9, 0.]]);
         let mut ev = Evaluator::new(EvalConfig::new(1));
-        let gt = GroundTruth { boxes_xyxy: &gt_boxes, classes: &[0], masks: &gt_masks };
-        ev.add_instances(&Predictions { detections: &d, masks: &pm }, &gt).unwrap();
+        let gt = GroundTruth {
+            boxes_xyxy: &gt_boxes,
+            classes: &[0],
+            masks: &gt_masks,
+        };
+        ev.add_instances(
+            &Predictions {
+                detections: &d,
+                masks: &pm,
+            },
+            &gt,
+        )
+        .unwrap();
         let m = ev.finish();
         assert_eq!((m.box_map50, m.mask_map50_95, m.precision), (0.0, 0.0, 0.0));
         assert_eq!(m.miou, None, "no semantic data added");

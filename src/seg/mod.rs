@@ -2,8 +2,8 @@
 //! the training loss (assigner, targets), post-processing (NMS, masks, class maps) and metrics.
 //! (The SRG module plugs into [`YoloSeg::with_neck_modules`] between neck and head.)
 mod assigner;
-mod augment;
 mod attention;
+mod augment;
 mod blocks;
 mod config;
 mod conv;
@@ -23,22 +23,31 @@ mod targets;
 mod train;
 mod weights;
 
+pub use assigner::{bbox_ciou, candidates_in_gts, Assignment, TaskAlignedAssigner};
 pub use attention::{Attention, C2Psa, PsaBlock};
+pub use augment::{box_candidate, gain_contrast, mosaic, random_affine, train_sample, warp, Affine, AugmentConfig};
 pub use blocks::{Bottleneck, C3k, C3k2, Sppf};
 pub use config::{Multiples, Scale, SegConfigError, SegModelConfig, DEFAULT_IMGSZ};
 pub use conv::{torch_conv2d_1x1, torch_conv_bias_init, yolo_batch_norm_config, Conv, DwConv, TORCH_CONV_WEIGHT_INIT};
+pub use data::{
+    collate, epoch_order, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError,
+    SegDataset, TrainSample, MASK_RATIO, PAD_VALUE,
+};
 pub use decode::{anchor_points, decode_predictions, dfl_expectation, dist_to_xyxy, xyxy_to_xywh};
+pub use ema::{ema_decay, ModelEma};
+pub use eval::{evaluate, prepare, EvalRunError, ValItem};
 pub use head::{
     class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
 };
-pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};
-pub use assigner::{bbox_ciou, candidates_in_gts, Assignment, TaskAlignedAssigner};
+pub use infer::{parse_device, InferError, SegInstance, Segmentation, Segmenter};
 pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
-pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};
 pub use metrics::{
-    ap_per_class, box_iou, compute_ap, interp, iou_thresholds, linspace01, mask_iou, match_predictions, smooth, ClassAp,
-    ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary, NUM_IOU,
+    ap_per_class, box_iou, compute_ap, interp, iou_thresholds, linspace01, mask_iou, match_predictions, smooth,
+    ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary,
+    NUM_IOU,
 };
+pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};
+pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
 pub use postprocess::{
     class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
     NmsConfig, PostprocessError, LETTERBOX_FILL,
@@ -48,15 +57,7 @@ pub use srg::{
     table_index, CostPart, GlobalEncoding, LocalRelation, OffsetBias, OffsetBiasModule, RelationScorer, Srg, SrgConfig,
     SrgConfigError, SrgCost, FUSE_INIT_GAIN, LEAKY_SLOPE, MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
 };
-pub use augment::{box_candidate, gain_contrast, mosaic, random_affine, train_sample, warp, Affine, AugmentConfig};
-pub use data::{
-    collate, epoch_order, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError,
-    SegDataset, TrainSample, MASK_RATIO, PAD_VALUE,
-};
-pub use ema::{ema_decay, ModelEma};
-pub use eval::{evaluate, prepare, EvalRunError, ValItem};
-pub use infer::{parse_device, InferError, SegInstance, Segmentation, Segmenter};
-pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
+pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};
 pub use train::{
     lr_factor, mosaic_on, schedule_at, train, DataConfig, EpochRecord, ResolvedOptimizer, SegTrainConfig, TrainHyper,
     TrainOptions, TrainSummary, ValConfig, ValRecord,

@@ -84,9 +84,21 @@ impl YoloSeg {
         let (c8, c9, c10) = (ch(1024), ch(1024), ch(1024));
         let (c13, c16, c17, c19, c20, c22) = (ch(512), ch(256), ch(256), ch(512), ch(512), ch(1024));
         let levels = [
-            NeckLevel { index: 0, channels: c16, stride: STRIDES[0] },
-            NeckLevel { index: 1, channels: c19, stride: STRIDES[1] },
-            NeckLevel { index: 2, channels: c22, stride: STRIDES[2] },
+            NeckLevel {
+                index: 0,
+                channels: c16,
+                stride: STRIDES[0],
+            },
+            NeckLevel {
+                index: 1,
+                channels: c19,
+                stride: STRIDES[1],
+            },
+            NeckLevel {
+                index: 2,
+                channels: c22,
+                stride: STRIDES[2],
+            },
         ];
         Self {
             cfg: cfg.clone(),
@@ -131,12 +143,21 @@ impl YoloSeg {
     /// (outputs of layers 16, 19, 22, before any neck module).
     pub fn neck_t(&self, xs: &Tensor, train: bool) -> [Tensor; 3] {
         let (_, _, h, w) = xs.size4().expect("YoloSeg expects (B, C, H, W) input");
-        assert!(h % 32 == 0 && w % 32 == 0, "YoloSeg input {h}x{w} must be a multiple of 32 (letterbox first)");
-        let x = xs.apply_t(&self.l0, train).apply_t(&self.l1, train).apply_t(&self.l2, train); // [B, c2, H/4, W/4]
+        assert!(
+            h % 32 == 0 && w % 32 == 0,
+            "YoloSeg input {h}x{w} must be a multiple of 32 (letterbox first)"
+        );
+        let x = xs
+            .apply_t(&self.l0, train)
+            .apply_t(&self.l1, train)
+            .apply_t(&self.l2, train); // [B, c2, H/4, W/4]
         let x4 = x.apply_t(&self.l3, train).apply_t(&self.l4, train); // [B, c4, H/8, W/8]
         let x6 = x4.apply_t(&self.l5, train).apply_t(&self.l6, train); // [B, c6, H/16, W/16]
-        let x10 =
-            x6.apply_t(&self.l7, train).apply_t(&self.l8, train).apply_t(&self.l9, train).apply_t(&self.l10, train); // [B, c10, H/32, W/32]
+        let x10 = x6
+            .apply_t(&self.l7, train)
+            .apply_t(&self.l8, train)
+            .apply_t(&self.l9, train)
+            .apply_t(&self.l10, train); // [B, c10, H/32, W/32]
         let x13 = Tensor::cat(&[up2(&x10), x6], 1).apply_t(&self.l13, train); // [B, c13, H/16, W/16]
         let x16 = Tensor::cat(&[up2(&x13), x4], 1).apply_t(&self.l16, train); // [B, c16, H/8, W/8]
         let x19 = Tensor::cat(&[x16.apply_t(&self.l17, train), x13], 1).apply_t(&self.l19, train); // [B, c19, H/16, W/16]
@@ -151,7 +172,11 @@ impl YoloSeg {
             Some(m) => m.forward_t(&x, train),
             None => x,
         };
-        [apply(p3, &self.neck_modules[0]), apply(p4, &self.neck_modules[1]), apply(p5, &self.neck_modules[2])]
+        [
+            apply(p3, &self.neck_modules[0]),
+            apply(p4, &self.neck_modules[1]),
+            apply(p5, &self.neck_modules[2]),
+        ]
     }
 
     /// Segment head on `[P3, P4, P5]` → raw outputs.
@@ -295,7 +320,10 @@ mod tests {
             seen.push(*level);
             (level.index == 1).then(|| Box::new(Scale2) as NeckModule)
         });
-        assert_eq!(seen.iter().map(|l| (l.channels, l.stride)).collect::<Vec<_>>(), [(64, 8), (128, 16), (256, 32)]);
+        assert_eq!(
+            seen.iter().map(|l| (l.channels, l.stride)).collect::<Vec<_>>(),
+            [(64, 8), (128, 16), (256, 32)]
+        );
         let x = Tensor::rand([1, 3, 64, 64], (Kind::Float, Device::Cpu));
         tch::no_grad(|| {
             let feats = model.neck_t(&x, false);
@@ -307,7 +335,10 @@ mod tests {
 
     #[test]
     fn grey_input_channels() {
-        let cfg = SegModelConfig { in_channels: 1, ..SegModelConfig::n(7) };
+        let cfg = SegModelConfig {
+            in_channels: 1,
+            ..SegModelConfig::n(7)
+        };
         let (vs, model) = build(&cfg);
         assert_eq!(vs.variables()["model.0.conv.weight"].size(), vec![16, 1, 3, 3]);
         let out = tch::no_grad(|| model.forward_t(&Tensor::rand([1, 1, 64, 96], (Kind::Float, Device::Cpu)), false));

@@ -115,7 +115,15 @@ impl SegOptimizer {
                 v: None,
             })
             .collect();
-        Self { kind, params, lr: [lr; 3], weight_decay: [0.0, decay, 0.0], momentum, beta2: 0.999, eps: 1e-8 }
+        Self {
+            kind,
+            params,
+            lr: [lr; 3],
+            weight_decay: [0.0, decay, 0.0],
+            momentum,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 
     pub fn kind(&self) -> OptimizerChoice {
@@ -159,7 +167,12 @@ impl SegOptimizer {
     /// `min(1, max_norm / (total_norm + 1e-6))`; returns the total L2 norm before clipping.
     pub fn clip_grad_norm(&mut self, max_norm: f64) -> f64 {
         tch::no_grad(|| {
-            let grads: Vec<Tensor> = self.params.iter().map(|p| p.tensor.grad()).filter(Tensor::defined).collect();
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|p| p.tensor.grad())
+                .filter(Tensor::defined)
+                .collect();
             if grads.is_empty() {
                 return 0.0;
             }
@@ -189,7 +202,11 @@ impl SegOptimizer {
                 p.step += 1;
                 match kind {
                     OptimizerChoice::Sgd => {
-                        let d_p = if wd != 0.0 { &grad + &p.tensor * wd } else { grad.shallow_clone() };
+                        let d_p = if wd != 0.0 {
+                            &grad + &p.tensor * wd
+                        } else {
+                            grad.shallow_clone()
+                        };
                         let buf = match p.m.take() {
                             None => d_p.detach().copy(),
                             Some(mut b) => {
@@ -245,14 +262,20 @@ impl SegOptimizer {
     /// Restores a [`state`](Self::state); a parameter missing from `state` is an error naming it.
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<(), String> {
         for p in &mut self.params {
-            let step = state.get(&format!("{}.step", p.name)).ok_or_else(|| format!("no state for {}", p.name))?;
+            let step = state
+                .get(&format!("{}.step", p.name))
+                .ok_or_else(|| format!("no state for {}", p.name))?;
             p.step = step.int64_value(&[0]);
             let device = p.tensor.device();
             let load = |key: String| -> Result<Option<Tensor>, String> {
                 match state.get(&key) {
                     None => Ok(None),
                     Some(t) if t.size() == p.tensor.size() => Ok(Some(t.to_device(device).to_kind(p.tensor.kind()))),
-                    Some(t) => Err(format!("{key} has shape {:?}, the parameter {:?}", t.size(), p.tensor.size())),
+                    Some(t) => Err(format!(
+                        "{key} has shape {:?}, the parameter {:?}",
+                        t.size(),
+                        p.tensor.size()
+                    )),
                 }
             };
             p.m = load(format!("{}.m", p.name))?;
@@ -340,7 +363,10 @@ mod tests {
         let (vars, t) = param(&[30.0, 40.0]);
         let mut opt = SegOptimizer::new(&vars, OptimizerChoice::Adamw, 0.01, 0.9, 0.0);
         (&t * 1.0).sum(Kind::Float).backward();
-        let _ = t.grad().g_mul_scalar_(0.0).g_add_(&Tensor::from_slice(&[30.0f32, 40.0]));
+        let _ = t
+            .grad()
+            .g_mul_scalar_(0.0)
+            .g_add_(&Tensor::from_slice(&[30.0f32, 40.0]));
         let total = opt.clip_grad_norm(10.0);
         assert!((total - 50.0).abs() < 1e-4);
         assert!((t.grad().norm().double_value(&[]) - 10.0).abs() < 1e-3);

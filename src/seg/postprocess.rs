@@ -26,7 +26,11 @@ pub enum PostprocessError {
     #[error("prototypes have shape {got:?}, expected (masks, H, W)")]
     ProtoShape { got: Vec<i64> },
     #[error("detection {index} has class {class_id}, not a class below {num_classes}")]
-    ClassId { index: usize, class_id: i64, num_classes: i64 },
+    ClassId {
+        index: usize,
+        class_id: i64,
+        num_classes: i64,
+    },
     #[error("{name} = {value} is outside [0, 1]")]
     Threshold { name: &'static str, value: f64 },
     #[error("image size {got:?} must be positive")]
@@ -77,11 +81,18 @@ impl NmsConfig {
 
     /// Ultralytics' validation settings: conf 0.001, IoU 0.7, multi-label (what mAP is measured with).
     pub fn val() -> Self {
-        Self { conf_threshold: 0.001, multi_label: true, ..Self::predict() }
+        Self {
+            conf_threshold: 0.001,
+            multi_label: true,
+            ..Self::predict()
+        }
     }
 
     fn validate(&self) -> Result<(), PostprocessError> {
-        for (name, value) in [("conf_threshold", self.conf_threshold), ("iou_threshold", self.iou_threshold)] {
+        for (name, value) in [
+            ("conf_threshold", self.conf_threshold),
+            ("iou_threshold", self.iou_threshold),
+        ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(PostprocessError::Threshold { name, value });
             }
@@ -143,7 +154,10 @@ fn xywh_to_xyxy(xywh: &Tensor) -> Tensor {
 pub fn nms(pred: &Tensor, num_classes: usize, cfg: &NmsConfig) -> Result<Vec<Tensor>, PostprocessError> {
     cfg.validate()?;
     let nc = num_classes as i64;
-    let shape_err = || PostprocessError::PredictionShape { got: pred.size(), num_classes };
+    let shape_err = || PostprocessError::PredictionShape {
+        got: pred.size(),
+        num_classes,
+    };
     let (bs, ch, _) = pred.size3().map_err(|_| shape_err())?;
     if nc == 0 || ch < 4 + nc {
         return Err(shape_err());
@@ -189,7 +203,10 @@ fn suppress(rows: Tensor, cfg: &NmsConfig) -> Tensor {
         return rows;
     }
     let rows = if n as usize > cfg.max_candidates {
-        let order = rows.select(1, 4).argsort_stable(true, 0, true).narrow(0, 0, cfg.max_candidates as i64);
+        let order = rows
+            .select(1, 4)
+            .argsort_stable(true, 0, true)
+            .narrow(0, 0, cfg.max_candidates as i64);
         rows.index_select(0, &order)
     } else {
         rows
@@ -201,8 +218,10 @@ fn suppress(rows: Tensor, cfg: &NmsConfig) -> Tensor {
     let scores: Vec<f32> =
         Vec::try_from(rows.select(1, 4).to_device(Device::Cpu).contiguous()).expect("fp32 scores convert to Vec<f32>");
     let boxes: Vec<[f32; 4]> = boxes.chunks_exact(4).map(|b| [b[0], b[1], b[2], b[3]]).collect();
-    let keep: Vec<i64> =
-        nms_indices(&boxes, &scores, cfg.iou_threshold, cfg.max_det).into_iter().map(|k| k as i64).collect();
+    let keep: Vec<i64> = nms_indices(&boxes, &scores, cfg.iou_threshold, cfg.max_det)
+        .into_iter()
+        .map(|k| k as i64)
+        .collect();
     rows.index_select(0, &Tensor::from_slice(&keep).to_device(rows.device()))
 }
 
@@ -231,10 +250,18 @@ pub fn decode_masks(
     input_hw: (i64, i64),
     mode: MaskMode,
 ) -> Result<Tensor, PostprocessError> {
-    let (nm, mh, mw) = proto.size3().map_err(|_| PostprocessError::ProtoShape { got: proto.size() })?;
-    let (n, cols) = dets.size2().map_err(|_| PostprocessError::DetectionShape { got: dets.size(), num_masks: nm })?;
+    let (nm, mh, mw) = proto
+        .size3()
+        .map_err(|_| PostprocessError::ProtoShape { got: proto.size() })?;
+    let (n, cols) = dets.size2().map_err(|_| PostprocessError::DetectionShape {
+        got: dets.size(),
+        num_masks: nm,
+    })?;
     if cols != 6 + nm {
-        return Err(PostprocessError::DetectionShape { got: dets.size(), num_masks: nm });
+        return Err(PostprocessError::DetectionShape {
+            got: dets.size(),
+            num_masks: nm,
+        });
     }
     let (ih, iw) = input_hw;
     if ih <= 0 || iw <= 0 {
@@ -247,8 +274,14 @@ pub fn decode_masks(
     let dets = dets.to_kind(Kind::Float);
     let coeffs = dets.narrow(1, 6, nm);
     let boxes = dets.narrow(1, 0, 4);
-    let logits = coeffs.matmul(&proto.to_kind(Kind::Float).view([nm, -1])).view([n, mh, mw]);
-    let up = |m: &Tensor| m.unsqueeze(0).upsample_bilinear2d([ih, iw], false, None, None).squeeze_dim(0);
+    let logits = coeffs
+        .matmul(&proto.to_kind(Kind::Float).view([nm, -1]))
+        .view([n, mh, mw]);
+    let up = |m: &Tensor| {
+        m.unsqueeze(0)
+            .upsample_bilinear2d([ih, iw], false, None, None)
+            .squeeze_dim(0)
+    };
     let masks = match mode {
         MaskMode::Proto | MaskMode::CropThenUpsample => {
             let (rw, rh) = (mw as f32 / iw as f32, mh as f32 / ih as f32);
@@ -303,7 +336,10 @@ pub fn class_map(dets: &Tensor, masks: &Tensor) -> Result<Tensor, PostprocessErr
     }
     let inside = masks.ne(0);
     let scores = dets.select(1, 4).to_kind(Kind::Float).view([n, 1, 1]);
-    let score_map = scores.where_self(&inside, &Tensor::full([], f64::NEG_INFINITY, (Kind::Float, masks.device())));
+    let score_map = scores.where_self(
+        &inside,
+        &Tensor::full([], f64::NEG_INFINITY, (Kind::Float, masks.device())),
+    );
     let (_, best) = score_map.max_dim(0, false); // [H, W]
     let codes = Tensor::from_slice(&classes.iter().map(|&c| c + 1).collect::<Vec<i64>>()).to_device(masks.device());
     let map = codes.index_select(0, &best.view([-1])).view([h, w]);
@@ -318,26 +354,45 @@ pub fn class_unions(dets: &Tensor, masks: &Tensor, num_classes: usize) -> Result
     if n == 0 {
         return Ok(Tensor::zeros([nc, h, w], (Kind::Bool, masks.device())));
     }
-    let one_hot = Tensor::from_slice(&classes).to_device(masks.device()).one_hot(nc).to_kind(Kind::Float); // [N, nc]
-    let counts = one_hot.transpose(0, 1).matmul(&masks.ne(0).to_kind(Kind::Float).view([n, h * w])); // [nc, HW]
+    let one_hot = Tensor::from_slice(&classes)
+        .to_device(masks.device())
+        .one_hot(nc)
+        .to_kind(Kind::Float); // [N, nc]
+    let counts = one_hot
+        .transpose(0, 1)
+        .matmul(&masks.ne(0).to_kind(Kind::Float).view([n, h * w])); // [nc, HW]
     Ok(counts.gt(0.0).view([nc, h, w]))
 }
 
 fn check_masks(dets: &Tensor, masks: &Tensor) -> Result<(i64, i64, i64), PostprocessError> {
-    let (n, cols) = dets.size2().map_err(|_| PostprocessError::DetectionShape { got: dets.size(), num_masks: 0 })?;
+    let (n, cols) = dets.size2().map_err(|_| PostprocessError::DetectionShape {
+        got: dets.size(),
+        num_masks: 0,
+    })?;
     if cols < 6 {
-        return Err(PostprocessError::DetectionShape { got: dets.size(), num_masks: 0 });
+        return Err(PostprocessError::DetectionShape {
+            got: dets.size(),
+            num_masks: 0,
+        });
     }
     match masks.size3() {
         Ok((m, h, w)) if m == n => Ok((n, h, w)),
-        _ => Err(PostprocessError::MaskShape { got: masks.size(), expected: n }),
+        _ => Err(PostprocessError::MaskShape {
+            got: masks.size(),
+            expected: n,
+        }),
     }
 }
 
 /// Class ids of detection rows, each checked to lie in `0..num_classes`.
 fn detection_classes(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
-    let raw: Vec<f32> = Vec::try_from(dets.select(1, 5).to_kind(Kind::Float).to_device(Device::Cpu).contiguous())
-        .expect("fp32 classes convert to Vec<f32>");
+    let raw: Vec<f32> = Vec::try_from(
+        dets.select(1, 5)
+            .to_kind(Kind::Float)
+            .to_device(Device::Cpu)
+            .contiguous(),
+    )
+    .expect("fp32 classes convert to Vec<f32>");
     raw.iter()
         .enumerate()
         .map(|(index, &c)| {
@@ -345,7 +400,11 @@ fn detection_classes(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, Postpr
             if c.is_finite() && (0..num_classes).contains(&class_id) {
                 Ok(class_id)
             } else {
-                Err(PostprocessError::ClassId { index, class_id, num_classes })
+                Err(PostprocessError::ClassId {
+                    index,
+                    class_id,
+                    num_classes,
+                })
             }
         })
         .collect()
@@ -394,7 +453,14 @@ impl Letterbox {
         let dw = (dst_hw.1 - resized_hw.1) as f64 / 2.0;
         let pad_top = (dh - 0.1).round_ties_even() as i64;
         let pad_left = (dw - 0.1).round_ties_even() as i64;
-        Ok(Self { src_hw, dst_hw, scale, resized_hw, pad_top, pad_left })
+        Ok(Self {
+            src_hw,
+            dst_hw,
+            scale,
+            resized_hw,
+            pad_top,
+            pad_left,
+        })
     }
 
     /// Letterboxes `image` `(C, H, W)` or `(B, C, H, W)` with values 0..255 (any numeric kind) into a
@@ -402,11 +468,18 @@ impl Letterbox {
     /// OpenCV does for 8-bit images.
     pub fn apply(&self, image: &Tensor) -> Result<Tensor, PostprocessError> {
         let size = image.size();
-        let shape_err = || PostprocessError::ImageShape { got: image.size(), expected: self.src_hw };
+        let shape_err = || PostprocessError::ImageShape {
+            got: image.size(),
+            expected: self.src_hw,
+        };
         if !(size.len() == 3 || size.len() == 4) || size[size.len() - 2..] != [self.src_hw.0, self.src_hw.1] {
             return Err(shape_err());
         }
-        let batched = if size.len() == 3 { image.unsqueeze(0) } else { image.shallow_clone() };
+        let batched = if size.len() == 3 {
+            image.unsqueeze(0)
+        } else {
+            image.shallow_clone()
+        };
         let integer = !matches!(image.kind(), Kind::Float | Kind::Double | Kind::Half | Kind::BFloat16);
         let mut x = batched.to_kind(Kind::Float);
         if self.resized_hw != self.src_hw {
@@ -416,8 +489,14 @@ impl Letterbox {
             }
         }
         let (b, c) = (x.size()[0], x.size()[1]);
-        let out = Tensor::full([b, c, self.dst_hw.0, self.dst_hw.1], LETTERBOX_FILL, (Kind::Float, x.device()));
-        out.narrow(2, self.pad_top, self.resized_hw.0).narrow(3, self.pad_left, self.resized_hw.1).copy_(&x);
+        let out = Tensor::full(
+            [b, c, self.dst_hw.0, self.dst_hw.1],
+            LETTERBOX_FILL,
+            (Kind::Float, x.device()),
+        );
+        out.narrow(2, self.pad_top, self.resized_hw.0)
+            .narrow(3, self.pad_left, self.resized_hw.1)
+            .copy_(&x);
         let out = out / 255.0;
         Ok(if size.len() == 3 { out.squeeze_dim(0) } else { out })
     }
@@ -425,21 +504,33 @@ impl Letterbox {
     /// Boxes `(N, >= 4)` xyxy in input pixels → `(N, 4)` in source pixels, clipped to the source
     /// image (Ultralytics `scale_boxes`).
     pub fn boxes_to_source(&self, boxes: &Tensor) -> Tensor {
-        let pad =
-            Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
-                .to_device(boxes.device());
+        let pad = Tensor::from_slice(&[
+            self.pad_left as f32,
+            self.pad_top as f32,
+            self.pad_left as f32,
+            self.pad_top as f32,
+        ])
+        .to_device(boxes.device());
         let b = (boxes.narrow(1, 0, 4).to_kind(Kind::Float) - pad) / self.scale;
         let (h, w) = (self.src_hw.0 as f64, self.src_hw.1 as f64);
-        let x = b.index_select(1, &Tensor::from_slice(&[0i64, 2]).to_device(b.device())).clamp(0.0, w);
-        let y = b.index_select(1, &Tensor::from_slice(&[1i64, 3]).to_device(b.device())).clamp(0.0, h);
+        let x = b
+            .index_select(1, &Tensor::from_slice(&[0i64, 2]).to_device(b.device()))
+            .clamp(0.0, w);
+        let y = b
+            .index_select(1, &Tensor::from_slice(&[1i64, 3]).to_device(b.device()))
+            .clamp(0.0, h);
         Tensor::stack(&[x.select(1, 0), y.select(1, 0), x.select(1, 1), y.select(1, 1)], 1)
     }
 
     /// Boxes `(N, 4)` xyxy in source pixels → input pixels.
     pub fn boxes_to_input(&self, boxes: &Tensor) -> Tensor {
-        let pad =
-            Tensor::from_slice(&[self.pad_left as f32, self.pad_top as f32, self.pad_left as f32, self.pad_top as f32])
-                .to_device(boxes.device());
+        let pad = Tensor::from_slice(&[
+            self.pad_left as f32,
+            self.pad_top as f32,
+            self.pad_left as f32,
+            self.pad_top as f32,
+        ])
+        .to_device(boxes.device());
         boxes.narrow(1, 0, 4).to_kind(Kind::Float) * self.scale + pad
     }
 
@@ -448,7 +539,12 @@ impl Letterbox {
     pub fn masks_to_source(&self, masks: &Tensor) -> Result<Tensor, PostprocessError> {
         match masks.size3() {
             Ok((_, h, w)) if (h, w) == self.dst_hw => {}
-            _ => return Err(PostprocessError::ImageShape { got: masks.size(), expected: self.dst_hw }),
+            _ => {
+                return Err(PostprocessError::ImageShape {
+                    got: masks.size(),
+                    expected: self.dst_hw,
+                })
+            }
         }
         let inner = masks
             .narrow(1, self.pad_top, self.resized_hw.0)
@@ -457,7 +553,9 @@ impl Letterbox {
         if self.resized_hw == self.src_hw {
             return Ok(inner.gt(0.5));
         }
-        let resized = inner.unsqueeze(0).upsample_bilinear2d([self.src_hw.0, self.src_hw.1], false, None, None);
+        let resized = inner
+            .unsqueeze(0)
+            .upsample_bilinear2d([self.src_hw.0, self.src_hw.1], false, None, None);
         Ok(resized.squeeze_dim(0).gt(0.5))
     }
 }
@@ -495,7 +593,15 @@ mod tests {
         assert_eq!(out[0].size(), vec![2, 6]);
         assert_eq!((v[4], v[5], v[10], v[11]), (0.9, 0.0, 0.8, 1.0), "{v:?}");
         // class-agnostic NMS merges them
-        let agnostic = nms(&p, 2, &NmsConfig { agnostic: true, ..NmsConfig::predict() }).unwrap();
+        let agnostic = nms(
+            &p,
+            2,
+            &NmsConfig {
+                agnostic: true,
+                ..NmsConfig::predict()
+            },
+        )
+        .unwrap();
         assert_eq!(agnostic[0].size()[0], 1);
     }
 
@@ -508,16 +614,34 @@ mod tests {
         ]);
         let out = nms(&p, 2, &NmsConfig::predict()).unwrap();
         assert_eq!(values(&out[0].select(1, 4)), vec![0.7, 0.6]);
-        let one = nms(&p, 2, &NmsConfig { max_det: 1, ..NmsConfig::predict() }).unwrap();
+        let one = nms(
+            &p,
+            2,
+            &NmsConfig {
+                max_det: 1,
+                ..NmsConfig::predict()
+            },
+        )
+        .unwrap();
         assert_eq!(one[0].size()[0], 1);
         // val: every (box, class) above 0.001 is a row: 2 + 2 + 2
         let val = nms(&p, 2, &NmsConfig::val()).unwrap();
         assert_eq!(values(&val[0].select(1, 4)), vec![0.7, 0.6, 0.3, 0.2, 0.1, 0.05]);
         assert!(matches!(
-            nms(&p, 2, &NmsConfig { iou_threshold: 1.5, ..NmsConfig::predict() }),
+            nms(
+                &p,
+                2,
+                &NmsConfig {
+                    iou_threshold: 1.5,
+                    ..NmsConfig::predict()
+                }
+            ),
             Err(PostprocessError::Threshold { .. })
         ));
-        assert!(matches!(nms(&p, 5, &NmsConfig::predict()), Err(PostprocessError::PredictionShape { .. })));
+        assert!(matches!(
+            nms(&p, 5, &NmsConfig::predict()),
+            Err(PostprocessError::PredictionShape { .. })
+        ));
     }
 
     #[test]
@@ -545,11 +669,18 @@ mod tests {
         assert_eq!(crop_up.sum(Kind::Int64).int64_value(&[]), 100);
         let negative = Tensor::from_slice(&[0.0f32, 0.0, 8.0, 8.0, 0.9, 0.0, -1.0]).view([1, 7]);
         assert_eq!(
-            decode_masks(&proto, &negative, (16, 16), MaskMode::Proto).unwrap().sum(Kind::Int64).int64_value(&[]),
+            decode_masks(&proto, &negative, (16, 16), MaskMode::Proto)
+                .unwrap()
+                .sum(Kind::Int64)
+                .int64_value(&[]),
             0
         );
-        let empty =
-            decode_masks(&proto, &Tensor::zeros([0, 7], (Kind::Float, Device::Cpu)), (16, 16), MaskMode::default());
+        let empty = decode_masks(
+            &proto,
+            &Tensor::zeros([0, 7], (Kind::Float, Device::Cpu)),
+            (16, 16),
+            MaskMode::default(),
+        );
         assert_eq!(empty.unwrap().size(), vec![0, 16, 16]);
     }
 
@@ -568,14 +699,23 @@ mod tests {
         assert_eq!(unions.size(), vec![3, 2, 3]);
         let counts: Vec<i64> = Vec::try_from(unions.sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64)).unwrap();
         assert_eq!(counts, vec![1, 0, 4]);
-        assert!(matches!(class_unions(&dets, &masks, 2), Err(PostprocessError::ClassId { index: 0, .. })));
-        assert!(matches!(class_map(&dets, &masks.narrow(0, 0, 1)), Err(PostprocessError::MaskShape { .. })));
+        assert!(matches!(
+            class_unions(&dets, &masks, 2),
+            Err(PostprocessError::ClassId { index: 0, .. })
+        ));
+        assert!(matches!(
+            class_map(&dets, &masks.narrow(0, 0, 1)),
+            Err(PostprocessError::MaskShape { .. })
+        ));
     }
 
     #[test]
     fn letterbox_round_trip() {
         let lb = Letterbox::new((100, 200), (64, 64), true).unwrap();
-        assert_eq!((lb.scale, lb.resized_hw, lb.pad_top, lb.pad_left), (0.32, (32, 64), 16, 0));
+        assert_eq!(
+            (lb.scale, lb.resized_hw, lb.pad_top, lb.pad_left),
+            (0.32, (32, 64), 16, 0)
+        );
         let img = Tensor::full([1, 100, 200], 255, (Kind::Uint8, Device::Cpu));
         let x = lb.apply(&img).unwrap();
         assert_eq!(x.size(), vec![1, 64, 64]);
@@ -600,12 +740,17 @@ mod tests {
         let odd = Letterbox::new((33, 64), (64, 64), true).unwrap();
         assert_eq!((odd.resized_hw, odd.pad_top), ((33, 64), 15));
         assert!(Letterbox::new((0, 5), (64, 64), true).is_err());
-        assert!(lb.apply(&Tensor::zeros([3, 10, 10], (Kind::Uint8, Device::Cpu))).is_err());
+        assert!(lb
+            .apply(&Tensor::zeros([3, 10, 10], (Kind::Uint8, Device::Cpu)))
+            .is_err());
     }
 
     #[test]
     fn never_scale_up_in_val_mode() {
         let lb = Letterbox::new((32, 48), (64, 64), false).unwrap();
-        assert_eq!((lb.scale, lb.resized_hw, lb.pad_top, lb.pad_left), (1.0, (32, 48), 16, 8));
+        assert_eq!(
+            (lb.scale, lb.resized_hw, lb.pad_top, lb.pad_left),
+            (1.0, (32, 48), 16, 8)
+        );
     }
 }

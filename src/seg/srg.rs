@@ -169,7 +169,16 @@ pub struct Srg {
 }
 
 fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
-    nn::linear(p, c_in, c_out, nn::LinearConfig { ws_init: TORCH_CONV_WEIGHT_INIT, bs_init: None, bias: false })
+    nn::linear(
+        p,
+        c_in,
+        c_out,
+        nn::LinearConfig {
+            ws_init: TORCH_CONV_WEIGHT_INIT,
+            bs_init: None,
+            bias: false,
+        },
+    )
 }
 
 impl Srg {
@@ -182,7 +191,10 @@ impl Srg {
         if let Err(e) = cfg.validate() {
             panic!("invalid SrgConfig: {e}");
         }
-        assert!(channels >= 1 && stride >= 1, "SRG needs channels >= 1 and stride >= 1, got {channels}, {stride}");
+        assert!(
+            channels >= 1 && stride >= 1,
+            "SRG needs channels >= 1 and stride >= 1, got {channels}, {stride}"
+        );
         let c = channels;
         let c_g = match cfg.global {
             GlobalEncoding::On => c + 2,
@@ -194,11 +206,18 @@ impl Srg {
         };
         let fuse_bound = FUSE_INIT_GAIN / ((2 * c) as f64).sqrt();
         let fuse_cfg = nn::ConvConfig {
-            ws_init: Init::Uniform { lo: -fuse_bound, up: fuse_bound },
+            ws_init: Init::Uniform {
+                lo: -fuse_bound,
+                up: fuse_bound,
+            },
             bs_init: Init::Const(0.0),
             ..Default::default()
         };
-        let res_cfg = nn::ConvConfig { ws_init: Init::Const(0.0), bs_init: Init::Const(0.0), ..Default::default() };
+        let res_cfg = nn::ConvConfig {
+            ws_init: Init::Const(0.0),
+            bs_init: Init::Const(0.0),
+            ..Default::default()
+        };
         let res = nn::conv2d(p / "res", c, c, 1, res_cfg);
         let eye = Tensor::eye(c, (res.ws.kind(), res.ws.device())).view([c, c, 1, 1]);
         tch::no_grad(|| res.ws.shallow_clone().copy_(&eye)); // residual starts as the identity
@@ -273,7 +292,11 @@ impl Srg {
     fn encode(&self, xs: &Tensor, geo: &NodeGeometry) -> (Tensor, Tensor) {
         let (b, _, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
         let (hn, wn) = lattice_hw((h, w), self.cfg.nodes_hw);
-        let x_down = if (hn, wn) == (h, w) { xs.shallow_clone() } else { xs.adaptive_avg_pool2d([hn, wn]) }; // [B, C, H', W']
+        let x_down = if (hn, wn) == (h, w) {
+            xs.shallow_clone()
+        } else {
+            xs.adaptive_avg_pool2d([hn, wn])
+        }; // [B, C, H', W']
         let g = x_down.flatten(2, 3).transpose(1, 2); // [B, N, C]
         let gp = match self.cfg.global {
             GlobalEncoding::On => Tensor::cat(&[g, geo.polar.expand([b, hn * wn, 2], false)], 2), // [B, N, C + 2]
@@ -328,7 +351,11 @@ impl ModuleT for Srg {
         let y = m.apply(&self.w_o); // [B, N, C]
         let y_down = y.transpose(1, 2).reshape([b, c, hn, wn]); // [B, C, H', W']
         let z = Tensor::cat(&[x_down, y_down], 1).apply(&self.fuse); // [B, C, H', W']
-        let z_up = if (hn, wn) == (h, w) { z } else { z.upsample_bilinear2d([h, w], false, None, None) }; // [B, C, H, W]
+        let z_up = if (hn, wn) == (h, w) {
+            z
+        } else {
+            z.upsample_bilinear2d([h, w], false, None, None)
+        }; // [B, C, H, W]
         z_up + xs.apply(&self.res)
     }
 }

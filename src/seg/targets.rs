@@ -36,9 +36,12 @@ pub struct SegTargets {
 pub fn overlap_label_map(masks: &Tensor) -> (Tensor, Vec<usize>) {
     let (n, h, w) = masks.size3().expect("masks must be (N, H, W)");
     let binary = masks.ne(0);
-    let areas =
-        Vec::<i64>::try_from(binary.sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64).to_device(tch::Device::Cpu))
-            .expect("a 1-D Int64 tensor converts to Vec<i64>");
+    let areas = Vec::<i64>::try_from(
+        binary
+            .sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64)
+            .to_device(tch::Device::Cpu),
+    )
+    .expect("a 1-D Int64 tensor converts to Vec<i64>");
     let mut order: Vec<usize> = (0..n as usize).collect();
     order.sort_by_key(|&i| std::cmp::Reverse(areas[i]));
     let mut map = Tensor::zeros([h, w], (Kind::Int64, masks.device()));
@@ -72,7 +75,11 @@ mod tests {
         assert_eq!(map.int64_value(&[3, 3]), 0);
         let back = masks_from_overlap(&map, 2);
         assert_eq!(back.size(), vec![2, 4, 4]);
-        assert_eq!(back.get(0).sum(Kind::Int64).int64_value(&[]), 8, "large minus the covered pixel");
+        assert_eq!(
+            back.get(0).sum(Kind::Int64).int64_value(&[]),
+            8,
+            "large minus the covered pixel"
+        );
         assert_eq!(back.get(1).sum(Kind::Int64).int64_value(&[]), 1);
     }
 }

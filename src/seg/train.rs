@@ -121,7 +121,10 @@ pub struct DataConfig {
 
 impl Default for DataConfig {
     fn default() -> Self {
-        Self { min_area_px: 8, class_names: Entity::ALL.iter().map(|e| e.name().to_string()).collect() }
+        Self {
+            min_area_px: 8,
+            class_names: Entity::ALL.iter().map(|e| e.name().to_string()).collect(),
+        }
     }
 }
 
@@ -140,13 +143,24 @@ pub struct ValConfig {
 
 impl Default for ValConfig {
     fn default() -> Self {
-        Self { conf: 0.001, iou: 0.7, max_det: 300, batch: 16, semantic_conf: 0.25 }
+        Self {
+            conf: 0.001,
+            iou: 0.7,
+            max_det: 300,
+            batch: 16,
+            semantic_conf: 0.25,
+        }
     }
 }
 
 impl ValConfig {
     pub fn nms(&self) -> NmsConfig {
-        NmsConfig { conf_threshold: self.conf, iou_threshold: self.iou, max_det: self.max_det, ..NmsConfig::val() }
+        NmsConfig {
+            conf_threshold: self.conf,
+            iou_threshold: self.iou,
+            max_det: self.max_det,
+            ..NmsConfig::val()
+        }
     }
 }
 
@@ -177,12 +191,19 @@ impl SegTrainConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        self.model.validate().map_err(|e: SegConfigError| anyhow::anyhow!("model: {e}"))?;
+        self.model
+            .validate()
+            .map_err(|e: SegConfigError| anyhow::anyhow!("model: {e}"))?;
         let t = &self.train;
         if t.epochs == 0 || t.batch == 0 || t.nominal_batch == 0 {
             bail!("train.epochs, train.batch and train.nominal_batch must be >= 1");
         }
-        for (name, v) in [("lr0", t.lr0), ("lrf", t.lrf), ("momentum", t.momentum), ("weight_decay", t.weight_decay)] {
+        for (name, v) in [
+            ("lr0", t.lr0),
+            ("lrf", t.lrf),
+            ("momentum", t.momentum),
+            ("weight_decay", t.weight_decay),
+        ] {
             if !(v.is_finite() && v >= 0.0) {
                 bail!("train.{name} = {v} must be a finite number >= 0");
             }
@@ -242,9 +263,21 @@ impl ResolvedOptimizer {
             k => (k, t.lr0, t.momentum, t.warmup_bias_lr),
         };
         let nb = num_images.div_ceil(t.batch);
-        let warmup_iters =
-            if t.warmup_epochs > 0.0 { ((t.warmup_epochs * nb as f64).round_ties_even() as usize).max(100) } else { 0 };
-        Self { kind, lr0, momentum, weight_decay, warmup_bias_lr, accumulate, warmup_iters, batches_per_epoch: nb }
+        let warmup_iters = if t.warmup_epochs > 0.0 {
+            ((t.warmup_epochs * nb as f64).round_ties_even() as usize).max(100)
+        } else {
+            0
+        };
+        Self {
+            kind,
+            lr0,
+            momentum,
+            weight_decay,
+            warmup_bias_lr,
+            accumulate,
+            warmup_iters,
+            batches_per_epoch: nb,
+        }
     }
 }
 
@@ -279,9 +312,19 @@ pub fn schedule_at(cfg: &SegTrainConfig, opt: &ResolvedOptimizer, epoch: usize, 
     let nw = opt.warmup_iters;
     if nw > 0 && ni <= nw {
         let (x, x1) = (ni as f64, nw as f64);
-        let acc = interp(x, x1, 1.0, t.nominal_batch as f64 / t.batch as f64).round_ties_even().max(1.0) as usize;
-        let lrs = [interp(x, x1, opt.warmup_bias_lr, lr), interp(x, x1, 0.0, lr), interp(x, x1, 0.0, lr)];
-        let mom = if sgd { interp(x, x1, t.warmup_momentum, t.momentum) } else { opt.momentum };
+        let acc = interp(x, x1, 1.0, t.nominal_batch as f64 / t.batch as f64)
+            .round_ties_even()
+            .max(1.0) as usize;
+        let lrs = [
+            interp(x, x1, opt.warmup_bias_lr, lr),
+            interp(x, x1, 0.0, lr),
+            interp(x, x1, 0.0, lr),
+        ];
+        let mom = if sgd {
+            interp(x, x1, t.warmup_momentum, t.momentum)
+        } else {
+            opt.momentum
+        };
         (lrs, mom, acc)
     } else {
         let mom = if sgd && nw > 0 { t.momentum } else { opt.momentum };
@@ -411,7 +454,10 @@ fn save_tensors(named: &[(String, Tensor)], path: &Path) -> Result<()> {
 }
 
 fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
-    Ok(Tensor::read_safetensors(path).with_context(|| format!("reading {}", path.display()))?.into_iter().collect())
+    Ok(Tensor::read_safetensors(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .into_iter()
+        .collect())
 }
 
 /// Writes weights + the config beside them (`<stem>.safetensors`, `<stem>.toml`).
@@ -435,7 +481,10 @@ pub fn train(
     let s = cfg.model.imgsz;
     std::fs::create_dir_all(&run.0).with_context(|| format!("creating {}", run.0.display()))?;
     if !opts.resume && run.ckpt().join("state.json").exists() {
-        bail!("{} already holds a training run: pass --resume to continue it, or another --out", run.0.display());
+        bail!(
+            "{} already holds a training run: pass --resume to continue it, or another --out",
+            run.0.display()
+        );
     }
 
     tch::manual_seed(cfg.seed as i64);
@@ -480,7 +529,11 @@ pub fn train(
         opt.load_state(&read_tensors(&run.ckpt().join("optim.safetensors"))?)
             .map_err(|e| anyhow::anyhow!("checkpoint/optim.safetensors: {e}"))?;
         if state.epochs_done >= epochs {
-            eprintln!("train-seg: {} already finished {} epochs", run.0.display(), state.epochs_done);
+            eprintln!(
+                "train-seg: {} already finished {} epochs",
+                run.0.display(),
+                state.epochs_done
+            );
         }
     } else {
         util::write_atomic(&run.p("config.toml"), cfg.to_toml().as_bytes())?;
@@ -501,7 +554,11 @@ pub fn train(
         }
         let mosaic = mosaic_on(&cfg.augment, epoch, epochs);
         let order = epoch_order(train_ds.len(), cfg.seed, epoch);
-        let pb = if opts.progress { util::progress(nb as u64, &format!("{}/{}", epoch + 1, epochs)) } else { hidden() };
+        let pb = if opts.progress {
+            util::progress(nb as u64, &format!("{}/{}", epoch + 1, epochs))
+        } else {
+            hidden()
+        };
         let te = Instant::now();
         let mut sums = [0.0f64; 4];
         let mut seen_batches = 0usize;
@@ -533,7 +590,9 @@ pub fn train(
             let b = collate(&samples);
             let x = model_input(&b.images, cfg.model.in_channels, device);
             let out = model.forward_t(&x, true);
-            let parts = loss_fn.loss(&out, &b.targets).map_err(|e: SegLossError| anyhow::anyhow!("loss: {e}"))?;
+            let parts = loss_fn
+                .loss(&out, &b.targets)
+                .map_err(|e: SegLossError| anyhow::anyhow!("loss: {e}"))?;
             parts.total.backward();
             let comps = parts.components();
             if comps.iter().any(|v| !v.is_finite()) {
@@ -574,7 +633,11 @@ pub fn train(
         let metrics = if val_items.is_empty() {
             None
         } else {
-            let vpb = if opts.progress { util::progress(val_items.len() as u64, "val") } else { hidden() };
+            let vpb = if opts.progress {
+                util::progress(val_items.len() as u64, "val")
+            } else {
+                hidden()
+            };
             let m = evaluate(
                 &ema.model,
                 &cfg.model,
@@ -603,7 +666,10 @@ pub fn train(
             val: metrics.as_ref().map(ValRecord::from),
             val_secs,
         };
-        let fitness = metrics.as_ref().map(|m| m.fitness).unwrap_or(-(epochs as f64) + epoch as f64);
+        let fitness = metrics
+            .as_ref()
+            .map(|m| m.fitness)
+            .unwrap_or(-(epochs as f64) + epoch as f64);
         let is_best = state.best_fitness.is_none_or(|b| fitness >= b);
         eprintln!("{}", epoch_line(&rec, epochs, is_best));
         state.history.push(rec);
@@ -626,7 +692,10 @@ pub fn train(
     if interrupted {
         write_metrics(&run, &state.history)?;
     }
-    let best = state.best_epoch.and_then(|e| state.history.iter().find(|r| r.epoch == e)).and_then(|r| r.val);
+    let best = state
+        .best_epoch
+        .and_then(|e| state.history.iter().find(|r| r.epoch == e))
+        .and_then(|r| r.val);
     Ok(TrainSummary {
         out: run.0.clone(),
         epochs_done: state.epochs_done,
@@ -685,8 +754,11 @@ fn write_checkpoint(
     let tmp = run.p("checkpoint.tmp");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    vs.save(tmp.join("model.safetensors")).context("writing checkpoint/model.safetensors")?;
-    ema.vs.save(tmp.join("ema.safetensors")).context("writing checkpoint/ema.safetensors")?;
+    vs.save(tmp.join("model.safetensors"))
+        .context("writing checkpoint/model.safetensors")?;
+    ema.vs
+        .save(tmp.join("ema.safetensors"))
+        .context("writing checkpoint/ema.safetensors")?;
     save_tensors(&opt.state(), &tmp.join("optim.safetensors"))?;
     std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(state)?).context("writing state.json")?;
     let old = run.p("checkpoint.old");
@@ -701,7 +773,10 @@ fn write_checkpoint(
 
 /// `metrics.json`, `metrics.csv` and `curves.png` from the epoch history.
 fn write_metrics(run: &RunDir, history: &[EpochRecord]) -> Result<()> {
-    util::write_atomic(&run.p("metrics.json"), serde_json::to_string_pretty(history)?.as_bytes())?;
+    util::write_atomic(
+        &run.p("metrics.json"),
+        serde_json::to_string_pretty(history)?.as_bytes(),
+    )?;
     let mut csv = String::from(
         "epoch,lr_bias,lr_weight,lr_bn,box_loss,seg_loss,cls_loss,dfl_loss,mosaic,mask_mAP50,mask_mAP50_95,\
          box_mAP50,box_mAP50_95,precision,recall,mIoU,mDice,fitness,images_per_sec,train_secs,val_secs\n",
@@ -757,7 +832,11 @@ fn curve_panels(history: &[EpochRecord]) -> Vec<Panel> {
         panel(
             "training losses",
             "loss",
-            losses.iter().enumerate().map(|(i, n)| series(n, i, &|r: &EpochRecord| Some(r.loss[i]))).collect(),
+            losses
+                .iter()
+                .enumerate()
+                .map(|(i, n)| series(n, i, &|r: &EpochRecord| Some(r.loss[i])))
+                .collect(),
         ),
         panel(
             "mAP50 (val)",
@@ -791,7 +870,11 @@ fn curve_panels(history: &[EpochRecord]) -> Vec<Panel> {
                 series("recall", 5, &|r: &EpochRecord| r.val.map(|v| v.recall)),
             ],
         ),
-        panel("learning rate", "lr", vec![series("weights", 6, &|r: &EpochRecord| Some(r.lr[1]))]),
+        panel(
+            "learning rate",
+            "lr",
+            vec![series("weights", 6, &|r: &EpochRecord| Some(r.lr[1]))],
+        ),
     ]
 }
 
@@ -823,7 +906,10 @@ mod tests {
         assert!((lr_factor(20, 20, 0.01, false) - 0.01).abs() < 1e-12);
         assert!((lr_factor(20, 20, 0.01, true) - 0.01).abs() < 1e-12);
         assert!(mosaic_on(&cfg.augment, 9, 20) && !mosaic_on(&cfg.augment, 10, 20));
-        assert!(mosaic_on(&cfg.augment, 4, 5), "fewer epochs than close_mosaic: never closed");
+        assert!(
+            mosaic_on(&cfg.augment, 4, 5),
+            "fewer epochs than close_mosaic: never closed"
+        );
     }
 
     #[test]

@@ -26,13 +26,31 @@ pub enum WeightsError {
     #[error("{path}: not a safetensors file ({msg})")]
     Header { path: String, msg: String },
     #[error("{path}: tensor {tensor} has shape {got:?}, the model of {config} expects {expected:?}")]
-    Shape { path: String, tensor: String, got: Vec<i64>, expected: Vec<i64>, config: String },
+    Shape {
+        path: String,
+        tensor: String,
+        got: Vec<i64>,
+        expected: Vec<i64>,
+        config: String,
+    },
     #[error("{path}: tensor {tensor} is missing (the model of {config} has it)")]
-    Missing { path: String, tensor: String, config: String },
+    Missing {
+        path: String,
+        tensor: String,
+        config: String,
+    },
     #[error("{path}: tensor {tensor} is not part of the model of {config}")]
-    Unexpected { path: String, tensor: String, config: String },
+    Unexpected {
+        path: String,
+        tensor: String,
+        config: String,
+    },
     #[error("{path}: tensor {tensor} has dtype {dtype}, expected a float type")]
-    Dtype { path: String, tensor: String, dtype: String },
+    Dtype {
+        path: String,
+        tensor: String,
+        dtype: String,
+    },
     #[error("{path}: {err}")]
     Io { path: String, err: std::io::Error },
     #[error("{path}: {err}")]
@@ -55,18 +73,24 @@ impl WeightsPath {
                 .iter()
                 .map(|f| path.join(f))
                 .find(|p| p.is_file())
-                .ok_or_else(|| WeightsError::EmptyRun { dir: path.display().to_string() })?
+                .ok_or_else(|| WeightsError::EmptyRun {
+                    dir: path.display().to_string(),
+                })?
         } else if path.is_file() {
             path.to_path_buf()
         } else {
             return Err(WeightsError::NotFound(path.display().to_string()));
         };
-        let config =
-            ["toml", "json"].iter().map(|ext| weights.with_extension(ext)).find(|p| p.is_file()).ok_or_else(|| {
-                WeightsError::NoConfig {
-                    weights: weights.display().to_string(),
-                    stem: weights.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
-                }
+        let config = ["toml", "json"]
+            .iter()
+            .map(|ext| weights.with_extension(ext))
+            .find(|p| p.is_file())
+            .ok_or_else(|| WeightsError::NoConfig {
+                weights: weights.display().to_string(),
+                stem: weights
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
             })?;
         Ok(Self { weights, config })
     }
@@ -86,11 +110,15 @@ pub fn load_model_config(path: &Path) -> Result<SegModelConfig, WeightsError> {
     } else {
         let v: toml::Table = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
         match v.get("model") {
-            Some(t) => t.clone().try_into().map_err(|e: toml::de::Error| bad(format!("[model]: {}", e.message())))?,
+            Some(t) => t
+                .clone()
+                .try_into()
+                .map_err(|e: toml::de::Error| bad(format!("[model]: {}", e.message())))?,
             None => toml::from_str(&text).map_err(|e| bad(e.message().to_string()))?,
         }
     };
-    cfg.validate().map_err(|err| WeightsError::InvalidConfig { path: ps, err })?;
+    cfg.validate()
+        .map_err(|err| WeightsError::InvalidConfig { path: ps, err })?;
     Ok(cfg)
 }
 
@@ -106,15 +134,22 @@ pub fn read_header(path: &Path) -> Result<BTreeMap<String, TensorInfo>, WeightsE
     let ps = path.display().to_string();
     let header_err = |msg: String| WeightsError::Header { path: ps.clone(), msg };
     let mut f = std::fs::File::open(path).map_err(|err| WeightsError::Io { path: ps.clone(), err })?;
-    let file_len = f.metadata().map_err(|err| WeightsError::Io { path: ps.clone(), err })?.len();
+    let file_len = f
+        .metadata()
+        .map_err(|err| WeightsError::Io { path: ps.clone(), err })?
+        .len();
     let mut len = [0u8; 8];
-    f.read_exact(&mut len).map_err(|e| header_err(format!("cannot read the header length: {e}")))?;
+    f.read_exact(&mut len)
+        .map_err(|e| header_err(format!("cannot read the header length: {e}")))?;
     let n = u64::from_le_bytes(len);
     if n == 0 || n > file_len.saturating_sub(8) || n > 100_000_000 {
-        return Err(header_err(format!("header length {n} does not fit a file of {file_len} bytes")));
+        return Err(header_err(format!(
+            "header length {n} does not fit a file of {file_len} bytes"
+        )));
     }
     let mut buf = vec![0u8; n as usize];
-    f.read_exact(&mut buf).map_err(|e| header_err(format!("cannot read the header: {e}")))?;
+    f.read_exact(&mut buf)
+        .map_err(|e| header_err(format!("cannot read the header: {e}")))?;
     let raw: BTreeMap<String, serde_json::Value> =
         serde_json::from_slice(&buf).map_err(|e| header_err(format!("header is not JSON: {e}")))?;
     raw.into_iter()
@@ -138,7 +173,11 @@ pub fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), 
         let expected = vars[name].size();
         match header.get(name) {
             None => {
-                return Err(WeightsError::Missing { path, tensor: name.clone(), config: config.to_string() });
+                return Err(WeightsError::Missing {
+                    path,
+                    tensor: name.clone(),
+                    config: config.to_string(),
+                });
             }
             Some(info) if info.shape != expected => {
                 return Err(WeightsError::Shape {
@@ -150,13 +189,21 @@ pub fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), 
                 });
             }
             Some(info) if !matches!(info.dtype.as_str(), "F32" | "F16" | "BF16" | "F64") => {
-                return Err(WeightsError::Dtype { path, tensor: name.clone(), dtype: info.dtype.clone() });
+                return Err(WeightsError::Dtype {
+                    path,
+                    tensor: name.clone(),
+                    dtype: info.dtype.clone(),
+                });
             }
             Some(_) => {}
         }
     }
     if let Some(extra) = header.keys().find(|k| !vars.contains_key(*k)) {
-        return Err(WeightsError::Unexpected { path, tensor: extra.clone(), config: config.to_string() });
+        return Err(WeightsError::Unexpected {
+            path,
+            tensor: extra.clone(),
+            config: config.to_string(),
+        });
     }
     Ok(())
 }
@@ -165,7 +212,10 @@ pub fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), 
 pub fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), WeightsError> {
     check_tensors(vs, weights, config)?;
     let path = weights.display().to_string();
-    vs.load(weights).map_err(|err| WeightsError::Tch { path: path.clone(), err })?;
+    vs.load(weights).map_err(|err| WeightsError::Tch {
+        path: path.clone(),
+        err,
+    })?;
     vs.float();
     Ok(())
 }
@@ -173,11 +223,23 @@ pub fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), 
 /// Saves `vs` as safetensors atomically (temporary file in the same folder, then rename).
 pub fn save_atomic(vs: &VarStore, path: &Path) -> Result<(), WeightsError> {
     let ps = path.display().to_string();
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|err| WeightsError::Io { path: dir.display().to_string(), err })?;
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|err| WeightsError::Io {
+        path: dir.display().to_string(),
+        err,
+    })?;
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{stem}.tmp{}.safetensors", std::process::id()));
-    vs.save(&tmp).map_err(|err| WeightsError::Tch { path: tmp.display().to_string(), err })?;
+    vs.save(&tmp).map_err(|err| WeightsError::Tch {
+        path: tmp.display().to_string(),
+        err,
+    })?;
     std::fs::rename(&tmp, path).map_err(|err| WeightsError::Io { path: ps, err })
 }
 
@@ -191,7 +253,10 @@ pub struct LoadedModel {
 
 impl std::fmt::Debug for LoadedModel {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("LoadedModel").field("config", &self.config).field("paths", &self.paths).finish()
+        f.debug_struct("LoadedModel")
+            .field("config", &self.config)
+            .field("paths", &self.paths)
+            .finish()
     }
 }
 
@@ -205,7 +270,12 @@ impl LoadedModel {
         let model = YoloSeg::new(&vs.root(), &config);
         load_into(&mut vs, &paths.weights, &paths.config.display().to_string())?;
         vs.freeze();
-        Ok(Self { vs, model, config, paths })
+        Ok(Self {
+            vs,
+            model,
+            config,
+            paths,
+        })
     }
 }
 
@@ -235,10 +305,16 @@ mod tests {
     #[test]
     fn resolve_and_config_beside() {
         let dir = tempfile::tempdir().unwrap();
-        assert!(matches!(WeightsPath::resolve(dir.path()), Err(WeightsError::EmptyRun { .. })));
+        assert!(matches!(
+            WeightsPath::resolve(dir.path()),
+            Err(WeightsError::EmptyRun { .. })
+        ));
         let w = dir.path().join("best.safetensors");
         std::fs::write(&w, b"x").unwrap();
-        assert!(matches!(WeightsPath::resolve(dir.path()), Err(WeightsError::NoConfig { .. })));
+        assert!(matches!(
+            WeightsPath::resolve(dir.path()),
+            Err(WeightsError::NoConfig { .. })
+        ));
         std::fs::write(
             dir.path().join("best.toml"),
             "seed = 1\n[model]\nscale = \"n\"\nnum_classes = 7\nimgsz = 256\n",

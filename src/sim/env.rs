@@ -122,7 +122,10 @@ impl Default for EnvConfig {
 impl EnvConfig {
     pub fn validate(&self) -> Result<(), EnvError> {
         let bad = |field, message: String| Err(EnvError::Invalid { field, message });
-        self.geometry().validate().map_err(|message| EnvError::Invalid { field: "image_size", message })?;
+        self.geometry().validate().map_err(|message| EnvError::Invalid {
+            field: "image_size",
+            message,
+        })?;
         if !(self.delta_deg.is_finite() && self.delta_deg > 0.0 && self.delta_deg <= 45.0) {
             return bad("delta_deg", format!("must be in (0, 45], got {}", self.delta_deg));
         }
@@ -135,20 +138,35 @@ impl EnvConfig {
         if !(self.init_min_deg >= 0.0 && self.init_min_deg <= self.init_max_deg && self.init_max_deg <= 180.0) {
             return bad(
                 "init_min_deg/init_max_deg",
-                format!("need 0 <= min <= max <= 180, got {} and {}", self.init_min_deg, self.init_max_deg),
+                format!(
+                    "need 0 <= min <= max <= 180, got {} and {}",
+                    self.init_min_deg, self.init_max_deg
+                ),
             );
         }
         if !(self.init_shift_mm.is_finite() && self.init_shift_mm >= 0.0) {
-            return bad("init_shift_mm", format!("must be finite and >= 0, got {}", self.init_shift_mm));
+            return bad(
+                "init_shift_mm",
+                format!("must be finite and >= 0, got {}", self.init_shift_mm),
+            );
         }
         if !(self.move_cost.is_finite() && self.move_cost >= 0.0) {
             return bad("move_cost", format!("must be finite and >= 0, got {}", self.move_cost));
         }
         if self.init_min_visible > anatomy::a4c::C_IN.len() {
-            return bad("init_min_visible", format!("must be <= 4, got {}", self.init_min_visible));
+            return bad(
+                "init_min_visible",
+                format!("must be <= 4, got {}", self.init_min_visible),
+            );
         }
-        self.features.validate().map_err(|e| EnvError::Invalid { field: "features", message: e.to_string() })?;
-        self.reward.validate().map_err(|e| EnvError::Invalid { field: "reward", message: e.to_string() })?;
+        self.features.validate().map_err(|e| EnvError::Invalid {
+            field: "features",
+            message: e.to_string(),
+        })?;
+        self.reward.validate().map_err(|e| EnvError::Invalid {
+            field: "reward",
+            message: e.to_string(),
+        })?;
         Ok(())
     }
 
@@ -180,9 +198,16 @@ impl EnvVolume {
         vol: LabelVolume,
         rc: &ReferenceConfig,
     ) -> Result<Self, EnvError> {
-        let reference =
-            reference_a4c(&vol, rc).map_err(|e| EnvError::Volume { name: name.clone(), message: e.to_string() })?;
-        Ok(Self { name, phantom_seed, vol, reference })
+        let reference = reference_a4c(&vol, rc).map_err(|e| EnvError::Volume {
+            name: name.clone(),
+            message: e.to_string(),
+        })?;
+        Ok(Self {
+            name,
+            phantom_seed,
+            vol,
+            reference,
+        })
     }
 
     /// The generated phantom of `seed` and its reference pose.
@@ -286,8 +311,10 @@ impl ProbeEnv {
             return Err(EnvError::NoVolumes);
         }
         let geom = cfg.geometry();
-        let extractor = FeatureExtractor::new(&geom, &cfg.features)
-            .map_err(|e| EnvError::Invalid { field: "features", message: e.to_string() })?;
+        let extractor = FeatureExtractor::new(&geom, &cfg.features).map_err(|e| EnvError::Invalid {
+            field: "features",
+            message: e.to_string(),
+        })?;
         let pose = volumes[0].reference.pose;
         let mut env = Self {
             slicer: Slicer::new(geom),
@@ -303,7 +330,13 @@ impl ProbeEnv {
             t: 0,
             holds: 0,
             features: ViewFeatures::default(),
-            terms: anatomy::RewardTerms { r_in: 0.0, r_ex: 0.0, phi_term: 0.0, s_position: 0.0, total: 0.0 },
+            terms: anatomy::RewardTerms {
+                r_in: 0.0,
+                r_ex: 0.0,
+                phi_term: 0.0,
+                s_position: 0.0,
+                total: 0.0,
+            },
             state: [0.0; STATE_DIM],
             initial_level: DeviationLevel::Moderate,
             volumes,
@@ -370,7 +403,11 @@ impl ProbeEnv {
                 return Ok(Initial { volume, pose });
             }
         }
-        Err(EnvError::NoInitialView { name: v.name.clone(), need: self.cfg.init_min_visible, tries: MAX_INIT_TRIES })
+        Err(EnvError::NoInitialView {
+            name: v.name.clone(),
+            need: self.cfg.init_min_visible,
+            tries: MAX_INIT_TRIES,
+        })
     }
 
     /// Start an episode from a given initial condition.
@@ -395,7 +432,12 @@ impl ProbeEnv {
         let terminated = self.mode == EpisodeMode::Acquire && self.holds >= self.cfg.stop_holds;
         let truncated = !terminated && self.t >= self.cfg.horizon;
         let cost = if action.is_hold() { 0.0 } else { self.cfg.move_cost };
-        StepResult { next_state: self.state, reward: self.terms.total - cost, terminated, truncated }
+        StepResult {
+            next_state: self.state,
+            reward: self.terms.total - cost,
+            terminated,
+            truncated,
+        }
     }
 
     /// Reward the view after `action` would get (SPEC Sec. 5, without `move_cost`), without
@@ -495,14 +537,20 @@ impl VecEnv {
     /// `threads <= 1` steps in a plain loop; otherwise on a private rayon pool of that size.
     pub fn new(envs: Vec<ProbeEnv>, threads: usize) -> Result<Self, EnvError> {
         if envs.is_empty() {
-            return Err(EnvError::Invalid { field: "num_envs", message: "must be >= 1".into() });
+            return Err(EnvError::Invalid {
+                field: "num_envs",
+                message: "must be >= 1".into(),
+            });
         }
         let pool = if threads > 1 {
             Some(
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
-                    .map_err(|e| EnvError::Invalid { field: "threads", message: e.to_string() })?,
+                    .map_err(|e| EnvError::Invalid {
+                        field: "threads",
+                        message: e.to_string(),
+                    })?,
             )
         } else {
             None
@@ -559,8 +607,15 @@ impl VecEnv {
             let (plane_error_deg, in_plane_error_deg) =
                 (e.plane_error_rad().to_degrees(), e.in_plane_error_rad().to_degrees());
             let next_initial = e.reset()?;
-            let end =
-                EpisodeEnd { volume, steps, success, initial_level, plane_error_deg, in_plane_error_deg, next_initial };
+            let end = EpisodeEnd {
+                volume,
+                steps,
+                success,
+                initial_level,
+                plane_error_deg,
+                in_plane_error_deg,
+                next_initial,
+            };
             Ok((r, Some(end)))
         })
         .into_iter()
@@ -579,9 +634,16 @@ pub fn bench_throughput(
     threads: usize,
     priors: Arc<Priors>,
 ) -> Result<f64, EnvError> {
-    let cfg = EnvConfig { image_size, ..Default::default() };
-    let vols: Arc<[EnvVolume]> =
-        vec![EnvVolume::phantom(seed, &PhantomConfig::default(), &ReferenceConfig::default())?].into();
+    let cfg = EnvConfig {
+        image_size,
+        ..Default::default()
+    };
+    let vols: Arc<[EnvVolume]> = vec![EnvVolume::phantom(
+        seed,
+        &PhantomConfig::default(),
+        &ReferenceConfig::default(),
+    )?]
+    .into();
     let envs = (0..num_envs.max(1))
         .map(|i| {
             ProbeEnv::new(
@@ -597,8 +659,9 @@ pub fn bench_throughput(
     let mut venv = VecEnv::new(envs, threads)?;
     venv.reset()?;
     let mut rng = util::rng(seed, 1 << 32);
-    let actions: Vec<Vec<Action>> =
-        (0..steps).map(|_| (0..venv.len()).map(|_| Action(rng.random_range(0..6u8))).collect()).collect();
+    let actions: Vec<Vec<Action>> = (0..steps)
+        .map(|_| (0..venv.len()).map(|_| Action(rng.random_range(0..6u8))).collect())
+        .collect();
     let t0 = std::time::Instant::now();
     for a in &actions {
         venv.step(a)?;

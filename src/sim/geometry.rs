@@ -19,13 +19,22 @@ pub struct SectorGeometry {
 
 impl Default for SectorGeometry {
     fn default() -> Self {
-        Self { height: 256, width: 256, depth_mm: 160.0, half_angle_deg: 40.0 }
+        Self {
+            height: 256,
+            width: 256,
+            depth_mm: 160.0,
+            half_angle_deg: 40.0,
+        }
     }
 }
 
 impl SectorGeometry {
     pub fn with_size(height: usize, width: usize) -> Self {
-        Self { height, width, ..Default::default() }
+        Self {
+            height,
+            width,
+            ..Default::default()
+        }
     }
     pub fn half_angle_rad(&self) -> f64 {
         self.half_angle_deg.to_radians()
@@ -114,7 +123,10 @@ impl SectorGeometry {
             return Err(format!("depth_mm must be > 0, got {}", self.depth_mm));
         }
         if !(self.half_angle_deg > 0.0 && self.half_angle_deg < 89.0) {
-            return Err(format!("half_angle_deg must be in (0, 89), got {}", self.half_angle_deg));
+            return Err(format!(
+                "half_angle_deg must be in (0, 89), got {}",
+                self.half_angle_deg
+            ));
         }
         Ok(())
     }

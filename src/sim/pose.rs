@@ -1,7 +1,7 @@
 //! Probe pose and the 7 discrete actions (SPEC Sec. 6): rotations of +/-delta about the probe's own
 //! axes, pivoting about the probe origin (the skin contact point).
 
-use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Unit, Vector3};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// One of the 7 actions: a0/a1 = +/- about x_P, a2/a3 = +/- about y_P, a4/a5 = +/- about z_P, a6 hold.
@@ -52,8 +52,11 @@ impl ProbePose {
     pub fn from_axes(origin: Point3<f64>, x: Vector3<f64>, z: Vector3<f64>) -> Self {
         let y = z.cross(&x);
         let m = nalgebra::Matrix3::from_columns(&[x, y, z]);
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_eps(&m, 1e-12, 100, Rotation3::identity()));
-        Self { world_from_probe: Isometry3::from_parts(Translation3::from(origin.coords), rot) }
+        let rot =
+            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_eps(&m, 1e-12, 100, Rotation3::identity()));
+        Self {
+            world_from_probe: Isometry3::from_parts(Translation3::from(origin.coords), rot),
+        }
     }
     pub fn origin(&self) -> Point3<f64> {
         Point3::from(self.world_from_probe.translation.vector)
@@ -86,7 +89,9 @@ impl ProbePose {
     }
     /// Rotation angle between two poses' orientations (rad).
     pub fn angle_to(&self, other: &ProbePose) -> f64 {
-        self.world_from_probe.rotation.angle_to(&other.world_from_probe.rotation)
+        self.world_from_probe
+            .rotation
+            .angle_to(&other.world_from_probe.rotation)
     }
     /// Angle between the image-plane normals (rad, in [0, pi/2]: planes are unoriented).
     pub fn plane_angle_to(&self, other: &ProbePose) -> f64 {
@@ -112,7 +117,9 @@ impl ProbePose {
     }
     pub fn from_array(a: [f64; 7]) -> Self {
         let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(a[6], a[3], a[4], a[5]));
-        Self { world_from_probe: Isometry3::from_parts(Translation3::new(a[0], a[1], a[2]), q) }
+        Self {
+            world_from_probe: Isometry3::from_parts(Translation3::new(a[0], a[1], a[2]), q),
+        }
     }
 }
 
@@ -134,7 +141,10 @@ mod tests {
         let p0 = ProbePose::from_axes(
             Point3::new(1.0, 2.0, 3.0),
             Vector3::new(1.0, 1.0, 0.0).normalize(),
-            Vector3::new(-1.0, 1.0, 1.0).normalize().cross(&Vector3::new(1.0, 1.0, 0.0).normalize()).normalize(),
+            Vector3::new(-1.0, 1.0, 1.0)
+                .normalize()
+                .cross(&Vector3::new(1.0, 1.0, 0.0).normalize())
+                .normalize(),
         );
         for a in Action::all() {
             let p1 = p0.apply(a, 1f64.to_radians()).apply(a.inverse(), 1f64.to_radians());

@@ -160,7 +160,8 @@ pub struct Renderer {
 impl Renderer {
     /// A renderer for `geom` with `cfg`; both are validated.
     pub fn new(geom: SectorGeometry, cfg: RenderConfig) -> Result<Self, RenderConfigError> {
-        geom.validate().map_err(|e| RenderConfigError(format!("sector geometry: {e}")))?;
+        geom.validate()
+            .map_err(|e| RenderConfigError(format!("sector geometry: {e}")))?;
         cfg.validate()?;
         let (beams, samples) = (cfg.beams, cfg.samples);
         let half = geom.half_angle_rad();
@@ -168,7 +169,10 @@ impl Renderer {
         let dtheta_rad = 2.0 * half / (beams - 1) as f64;
         let theta_rad: Vec<f64> = (0..beams).map(|b| -half + b as f64 * dtheta_rad).collect();
         let r_mm: Vec<f32> = (0..samples).map(|s| ((s as f64 + 0.5) * dr_mm) as f32).collect();
-        let tgc_db = r_mm.iter().map(|&r| (cfg.tgc_db_per_cm * r as f64 / 10.0) as f32).collect();
+        let tgc_db = r_mm
+            .iter()
+            .map(|&r| (cfg.tgc_db_per_cm * r as f64 / 10.0) as f32)
+            .collect();
         let axial_kernel = gaussian_kernel(cfg.psf_axial_sigma_mm / dr_mm, samples / 2);
         let mut lateral_kernels = Vec::new();
         let mut lateral_spans = Vec::with_capacity(samples);
@@ -259,8 +263,17 @@ impl Renderer {
         seed: u64,
         out: &mut [u8],
     ) -> Artifacts {
-        assert_eq!(out.len(), self.geom.height * self.geom.width, "output buffer must be H x W");
-        let art = artifacts::draw(&self.cfg.artifacts, self.cfg.special_case, seed, self.geom.half_angle_deg);
+        assert_eq!(
+            out.len(),
+            self.geom.height * self.geom.width,
+            "output buffer must be H x W"
+        );
+        let art = artifacts::draw(
+            &self.cfg.artifacts,
+            self.cfg.special_case,
+            seed,
+            self.geom.half_angle_deg,
+        );
         let specular_gain = self.build_lut(&art);
         self.sample_labels(vol, pose);
         self.apply_lung(&art);
@@ -280,8 +293,11 @@ impl Renderer {
         let s = art.low_contrast as f64;
         for c in 0..=255u8 {
             let (p, blood) = tissue_of(t, c);
-            let echo_db =
-                if blood { p.echo_db + s * lc.blood_raise_db } else { p.echo_db * (1.0 - s * lc.tissue_compress) };
+            let echo_db = if blood {
+                p.echo_db + s * lc.blood_raise_db
+            } else {
+                p.echo_db * (1.0 - s * lc.tissue_compress)
+            };
             let i = c as usize;
             self.lut.amp[i] = 10f64.powf(echo_db / 20.0) as f32;
             self.lut.texture_np[i] = p.texture_db as f32 * DB_TO_NP;
@@ -369,14 +385,21 @@ impl Renderer {
         for (k, row) in self.texture.chunks_exact_mut(b_n).enumerate() {
             let r = (k * TEXTURE_ROW_STEP) as f32 * self.dr_mm as f32;
             for (v, d) in row.iter_mut().zip(&self.beam_dir_cell) {
-                let p = [(t.x + r * d[0]) * tex_scale, (t.y + r * d[1]) * tex_scale, (t.z + r * d[2]) * tex_scale];
+                let p = [
+                    (t.x + r * d[0]) * tex_scale,
+                    (t.y + r * d[1]) * tex_scale,
+                    (t.z + r * d[2]) * tex_scale,
+                ];
                 *v = smooth_value_noise(p, texture_seed);
             }
         }
         let lut = &*self.lut;
         for s in 0..self.samples {
             let r = self.r_mm[s];
-            let (k, frac) = (s / TEXTURE_ROW_STEP, (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32);
+            let (k, frac) = (
+                s / TEXTURE_ROW_STEP,
+                (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32,
+            );
             let tex0 = &self.texture[k * b_n..(k + 1) * b_n];
             let tex1 = &self.texture[(k + 1) * b_n..(k + 2) * b_n];
             let range = s * b_n..(s + 1) * b_n;
@@ -526,9 +549,14 @@ impl Renderer {
         self.tmp_re.fill(0.0);
         self.tmp_im.fill(0.0);
         for s in 0..s_n {
-            let (dst_re, dst_im) = (&mut self.tmp_re[s * b_n..(s + 1) * b_n], &mut self.tmp_im[s * b_n..(s + 1) * b_n]);
+            let (dst_re, dst_im) = (
+                &mut self.tmp_re[s * b_n..(s + 1) * b_n],
+                &mut self.tmp_im[s * b_n..(s + 1) * b_n],
+            );
             for (k, &w) in self.axial_kernel.iter().enumerate() {
-                let Some(src) = (s + k).checked_sub(ka).filter(|&v| v < s_n) else { continue };
+                let Some(src) = (s + k).checked_sub(ka).filter(|&v| v < s_n) else {
+                    continue;
+                };
                 axpy(dst_re, &self.re[src * b_n..(src + 1) * b_n], w);
                 axpy(dst_im, &self.im[src * b_n..(src + 1) * b_n], w);
             }
@@ -574,9 +602,17 @@ impl Renderer {
             let offset = self.tgc_db[s] + self.cfg.gain_db as f32 + extra_gain_db - lo_db;
             let (up, dn) = (s.saturating_sub(1), (s + 1).min(s_n - 1));
             let e = &self.tmp_im;
-            let (e_up, e_mid, e_dn) =
-                (&e[up * b_n..(up + 1) * b_n], &e[s * b_n..(s + 1) * b_n], &e[dn * b_n..(dn + 1) * b_n]);
-            for (((d, &u), &m), &n) in self.tmp_re[s * b_n..(s + 1) * b_n].iter_mut().zip(e_up).zip(e_mid).zip(e_dn) {
+            let (e_up, e_mid, e_dn) = (
+                &e[up * b_n..(up + 1) * b_n],
+                &e[s * b_n..(s + 1) * b_n],
+                &e[dn * b_n..(dn + 1) * b_n],
+            );
+            for (((d, &u), &m), &n) in self.tmp_re[s * b_n..(s + 1) * b_n]
+                .iter_mut()
+                .zip(e_up)
+                .zip(e_mid)
+                .zip(e_dn)
+            {
                 let db = TEN_LOG10_2 * (0.25 * (u + n) + 0.5 * m + 1e-30).log2() + offset;
                 *d = (db * scale).clamp(0.0, 255.0);
             }

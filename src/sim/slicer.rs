@@ -20,7 +20,10 @@ pub struct Slicer {
 
 impl Slicer {
     pub fn new(geom: SectorGeometry) -> Self {
-        Self { spans: geom.row_spans(), geom }
+        Self {
+            spans: geom.row_spans(),
+            geom,
+        }
     }
     pub fn geometry(&self) -> &SectorGeometry {
         &self.geom
@@ -44,7 +47,8 @@ impl Slicer {
         let (sx, sxy) = (vol.dims[0], vol.dims[0] * vol.dims[1]);
         // The run maths is in i32: fixed-point coordinates and flat indices must fit.
         assert!(
-            vol.dims.iter().all(|&d| (d as i64) << FRAC_BITS < i32::MAX as i64 / 2) && vol.data.len() < i32::MAX as usize,
+            vol.dims.iter().all(|&d| (d as i64) << FRAC_BITS < i32::MAX as i64 / 2)
+                && vol.data.len() < i32::MAX as usize,
             "volume {:?} too large for the fixed-point slicer",
             vol.dims
         );
@@ -139,7 +143,11 @@ fn gather_row_generic(out: &mut [u8], data: &[u8], v: [i32; 3], step: [i32; 3], 
 /// Integer range `[lo, hi)` of `t >= 0` with `0 <= v0 + t * s < limit` (unbounded above as i64::MAX).
 fn inside_range(v0: i64, s: i64, limit: i64) -> (i64, i64) {
     if s == 0 {
-        return if (0..limit).contains(&v0) { (0, i64::MAX) } else { (0, 0) };
+        return if (0..limit).contains(&v0) {
+            (0, i64::MAX)
+        } else {
+            (0, 0)
+        };
     }
     // t_first = smallest t with v >= 0 (s > 0) or v < limit (s < 0); t_end = first t beyond.
     if s > 0 {
@@ -219,7 +227,12 @@ mod tests {
     #[test]
     fn fast_slice_matches_reference() {
         let vol = noise_volume();
-        let g = SectorGeometry { height: 96, width: 80, depth_mm: 120.0, half_angle_deg: 40.0 };
+        let g = SectorGeometry {
+            height: 96,
+            width: 80,
+            depth_mm: 120.0,
+            half_angle_deg: 40.0,
+        };
         let s = Slicer::new(g);
         let pose = ProbePose::from_axes(
             Point3::new(-5.0, 3.0, -12.0),

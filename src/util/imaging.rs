@@ -28,7 +28,9 @@ pub fn label_rgb(c: u8) -> [u8; 3] {
 
 /// Colour image of a row-major class / label map.
 pub fn colorize(map: &[u8], height: usize, width: usize) -> RgbImage {
-    RgbImage::from_fn(width as u32, height as u32, |x, y| image::Rgb(label_rgb(map[y as usize * width + x as usize])))
+    RgbImage::from_fn(width as u32, height as u32, |x, y| {
+        image::Rgb(label_rgb(map[y as usize * width + x as usize]))
+    })
 }
 
 /// Grey image of a row-major mono8 buffer.
@@ -57,6 +59,7 @@ pub fn to_rgb(g: &GrayImage) -> RgbImage {
 /// Save a PNG atomically.
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).context("encoding PNG")?;
+    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .context("encoding PNG")?;
     super::write_atomic(path, &bytes)
 }

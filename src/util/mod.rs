@@ -22,25 +22,41 @@ pub fn rng(seed: u64, stream: u64) -> Rng {
 pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
     let s = s.trim();
     if let Some((a, b)) = s.split_once("..") {
-        let a: u64 = a.trim().parse().with_context(|| format!("bad seed range start in {s:?}"))?;
-        let b: u64 = b.trim().trim_start_matches('=').parse().with_context(|| format!("bad seed range end in {s:?}"))?;
+        let a: u64 = a
+            .trim()
+            .parse()
+            .with_context(|| format!("bad seed range start in {s:?}"))?;
+        let b: u64 = b
+            .trim()
+            .trim_start_matches('=')
+            .parse()
+            .with_context(|| format!("bad seed range end in {s:?}"))?;
         if b < a {
             bail!("empty seed range {s:?} (end before start)");
         }
         return Ok((a..=b).collect());
     }
     s.split(',')
-        .map(|t| t.trim().parse::<u64>().with_context(|| format!("bad seed {t:?} in {s:?}")))
+        .map(|t| {
+            t.trim()
+                .parse::<u64>()
+                .with_context(|| format!("bad seed {t:?} in {s:?}"))
+        })
         .collect()
 }
 
 /// Write a file atomically: temporary file in the same folder, then rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let tmp = dir.join(format!(
         ".{}.tmp{}",
-        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        path.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         std::process::id()
     ));
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
@@ -88,9 +104,11 @@ pub fn interrupted() -> bool {
 pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {prefix}")
-            .unwrap()
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {prefix}",
+        )
+        .unwrap()
+        .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
     pb
@@ -109,9 +127,24 @@ mod tests {
     #[test]
     fn rng_is_reproducible() {
         use rand::RngExt;
-        let a: Vec<u32> = (0..4).map({ let mut r = rng(7, 1); move |_| r.random() }).collect();
-        let b: Vec<u32> = (0..4).map({ let mut r = rng(7, 1); move |_| r.random() }).collect();
-        let c: Vec<u32> = (0..4).map({ let mut r = rng(7, 2); move |_| r.random() }).collect();
+        let a: Vec<u32> = (0..4)
+            .map({
+                let mut r = rng(7, 1);
+                move |_| r.random()
+            })
+            .collect();
+        let b: Vec<u32> = (0..4)
+            .map({
+                let mut r = rng(7, 1);
+                move |_| r.random()
+            })
+            .collect();
+        let c: Vec<u32> = (0..4)
+            .map({
+                let mut r = rng(7, 2);
+                move |_| r.random()
+            })
+            .collect();
         assert_eq!(a, b);
         assert_ne!(a, c);
     }

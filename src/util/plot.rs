@@ -63,7 +63,11 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, plotters::coord::Shift>
 where
     DB::ErrorType: 'static,
 {
-    let pts = p.series.iter().flat_map(|s| s.points.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
+    let pts = p
+        .series
+        .iter()
+        .flat_map(|s| s.points.iter())
+        .filter(|(x, y)| x.is_finite() && y.is_finite());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for &(x, y) in pts {
         x0 = x0.min(x);
@@ -95,7 +99,9 @@ where
         .draw()
         .map_err(|e| e.to_string())?;
     if let Some(m) = p.x_marker {
-        chart.draw_series(LineSeries::new([(m, y0), (m, y1)], BLACK.mix(0.4))).map_err(|e| e.to_string())?;
+        chart
+            .draw_series(LineSeries::new([(m, y0), (m, y1)], BLACK.mix(0.4)))
+            .map_err(|e| e.to_string())?;
     }
     for s in &p.series {
         let color = s.color;

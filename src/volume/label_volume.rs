@@ -33,14 +33,23 @@ impl LabelVolume {
         }
         let need = dims[0] * dims[1] * dims[2];
         if data.len() != need {
-            return Err(VolumeError::SizeMismatch { dims, got: data.len(), need });
+            return Err(VolumeError::SizeMismatch {
+                dims,
+                got: data.len(),
+                need,
+            });
         }
         let voxel_from_world = world_from_voxel.try_inverse().ok_or(VolumeError::SingularAffine)?;
         let lin = world_from_voxel.fixed_view::<3, 3>(0, 0);
         if lin.determinant().abs() < 1e-12 {
             return Err(VolumeError::SingularAffine);
         }
-        Ok(Self { dims, data, world_from_voxel, voxel_from_world })
+        Ok(Self {
+            dims,
+            data,
+            world_from_voxel,
+            voxel_from_world,
+        })
     }
 
     /// Spacing along each voxel axis in mm (column norms of the linear part).
@@ -126,7 +135,11 @@ impl LabelVolume {
         for &c in &self.data {
             h[c as usize] += 1;
         }
-        h.iter().enumerate().filter(|(_, &n)| n > 0).map(|(c, &n)| (c as u8, n)).collect()
+        h.iter()
+            .enumerate()
+            .filter(|(_, &n)| n > 0)
+            .map(|(c, &n)| (c as u8, n))
+            .collect()
     }
 }
 

@@ -6,5 +6,5 @@ pub mod phantom;
 pub mod reference;
 pub mod valves;
 
-pub use label_volume::*;
 pub use self::nifti::{load_label_nifti, load_label_nifti_with, save_label_nifti, LoadOptions, NiftiLoadError};
+pub use label_volume::*;

@@ -47,7 +47,13 @@ pub struct PhantomConfig {
 
 impl Default for PhantomConfig {
     fn default() -> Self {
-        Self { spacing_mm: 1.0, margin_mm: 10.0, window_offset_mm: 25.0, valve_half_width_mm: 2.5, irregularity: 1.0 }
+        Self {
+            spacing_mm: 1.0,
+            margin_mm: 10.0,
+            window_offset_mm: 25.0,
+            valve_half_width_mm: 2.5,
+            irregularity: 1.0,
+        }
     }
 }
 
@@ -60,10 +66,16 @@ impl PhantomConfig {
             return Err(format!("margin_mm must be >= 0, got {}", self.margin_mm));
         }
         if !(self.window_offset_mm > 5.0 && self.window_offset_mm < 80.0) {
-            return Err(format!("window_offset_mm must be in (5, 80), got {}", self.window_offset_mm));
+            return Err(format!(
+                "window_offset_mm must be in (5, 80), got {}",
+                self.window_offset_mm
+            ));
         }
         if !(self.valve_half_width_mm > 0.0 && self.valve_half_width_mm < 10.0) {
-            return Err(format!("valve_half_width_mm must be in (0, 10), got {}", self.valve_half_width_mm));
+            return Err(format!(
+                "valve_half_width_mm must be in (0, 10), got {}",
+                self.valve_half_width_mm
+            ));
         }
         if !(self.irregularity >= 0.0 && self.irregularity <= 3.0) {
             return Err(format!("irregularity must be in [0, 3], got {}", self.irregularity));
@@ -129,7 +141,12 @@ impl Blob {
     fn new(center: Vector3<f64>, axes: Vector3<f64>, wobble: Wobble) -> Self {
         let max_wobble = 1.0 + wobble.terms.iter().map(|t| t.1.abs()).sum::<f64>();
         let r = axes.max() * max_wobble + 1e-6;
-        Self { center, inv_axes: axes.map(|a| 1.0 / a), wobble, bound_sq: r * r }
+        Self {
+            center,
+            inv_axes: axes.map(|a| 1.0 / a),
+            wobble,
+            bound_sq: r * r,
+        }
     }
     /// Normalised radius divided by the wobble: < 1 inside.
     #[inline]
@@ -229,7 +246,8 @@ impl Heart {
             return code::RA;
         }
         // Walls: aortic / pulmonary wall, RV free wall, atrial walls.
-        let vessel_wall = self.aorta.distance(p) < self.aorta.radius + 2.0 || self.pa.distance(p) < self.pa.radius + 1.5;
+        let vessel_wall =
+            self.aorta.distance(p) < self.aorta.radius + 2.0 || self.pa.distance(p) < self.pa.radius + 1.5;
         if vessel_wall
             || (z >= self.tv_z - 3.0 && self.rv_outer.inside(p) && !in_lv_outer)
             || (z < 1.0 && self.la_outer.inside(p))
@@ -252,7 +270,11 @@ impl Heart {
 
 fn random_unit(r: &mut crate::util::Rng) -> Vector3<f64> {
     loop {
-        let v = Vector3::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0), r.random_range(-1.0..1.0));
+        let v = Vector3::new(
+            r.random_range(-1.0..1.0),
+            r.random_range(-1.0..1.0),
+            r.random_range(-1.0..1.0),
+        );
         let n = v.norm();
         if n > 1e-3 && n <= 1.0 {
             return v / n;
@@ -271,7 +293,11 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
     let rr = lv_d / 2.0;
     let c = 0.58 * lv_len;
     let zc = lv_len - c;
-    let lv_cavity = Blob::new(Vector3::new(0.0, 0.0, zc), Vector3::new(rr, rr * r.random_range(0.92..1.05), c), Wobble::new(&mut r, irr * 0.6));
+    let lv_cavity = Blob::new(
+        Vector3::new(0.0, 0.0, zc),
+        Vector3::new(rr, rr * r.random_range(0.92..1.05), c),
+        Wobble::new(&mut r, irr * 0.6),
+    );
     let lv_outer = Blob::new(
         lv_cavity.center,
         Vector3::new(rr + wall, 1.0 / lv_cavity.inv_axes.y + wall, c + 0.8 * wall),
@@ -288,10 +314,18 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
     let rv_xc = -0.5 * outer - rv_w / 2.0;
     let rv_yc = r.random_range(3.0..8.0);
     let rv_ay = r.random_range(30.0..38.0);
-    let rv = Blob::new(Vector3::new(rv_xc, rv_yc, rv_zc), Vector3::new(rv_ax, rv_ay, rv_c), Wobble::new(&mut r, irr));
+    let rv = Blob::new(
+        Vector3::new(rv_xc, rv_yc, rv_zc),
+        Vector3::new(rv_ax, rv_ay, rv_c),
+        Wobble::new(&mut r, irr),
+    );
     let rv_outer = rv.grown(r.random_range(3.0..5.0));
     // LA behind the mitral annulus: posterior, towards the base.
-    let la_axes = Vector3::new(r.random_range(18.0..23.0), r.random_range(15.0..20.0), r.random_range(22.0..28.0));
+    let la_axes = Vector3::new(
+        r.random_range(18.0..23.0),
+        r.random_range(15.0..20.0),
+        r.random_range(22.0..28.0),
+    );
     let la = Blob::new(
         Vector3::new(r.random_range(-2.0..4.0), r.random_range(-7.0..-3.0), -0.78 * la_axes.z),
         la_axes,
@@ -299,9 +333,17 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
     );
     let la_outer = la.grown(2.5);
     // RA behind the tricuspid annulus.
-    let ra_axes = Vector3::new(r.random_range(17.0..22.0), r.random_range(15.0..20.0), r.random_range(19.0..25.0));
+    let ra_axes = Vector3::new(
+        r.random_range(17.0..22.0),
+        r.random_range(15.0..20.0),
+        r.random_range(19.0..25.0),
+    );
     let ra = Blob::new(
-        Vector3::new(-outer - r.random_range(11.0..16.0), r.random_range(-3.0..3.0), tv_z - 0.74 * ra_axes.z),
+        Vector3::new(
+            -outer - r.random_range(11.0..16.0),
+            r.random_range(-3.0..3.0),
+            tv_z - 0.74 * ra_axes.z,
+        ),
         ra_axes,
         Wobble::new(&mut r, irr),
     );
@@ -310,18 +352,34 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
     let ao_r = r.random_range(12.0..15.5);
     let ao_start = Vector3::new(-0.25 * rr, ao_r + r.random_range(6.0..9.0), 2.0);
     let ao_dir = Vector3::new(-0.35, r.random_range(0.3..0.5), -0.87).normalize();
-    let aorta = Tube { a: ao_start, b: ao_start + ao_dir * 60.0, radius: ao_r };
+    let aorta = Tube {
+        a: ao_start,
+        b: ao_start + ao_dir * 60.0,
+        radius: ao_r,
+    };
     // Pulmonary artery: from the RV outflow (anterior, basal), crossing in front of the aorta.
     let pa_start = Vector3::new(rv_xc * 0.4, rv_yc + 0.75 * rv_ay, tv_z + 4.0);
     let pa_dir = Vector3::new(0.5, 0.15, -0.85).normalize();
-    let pa = Tube { a: pa_start, b: pa_start + pa_dir * 45.0, radius: r.random_range(10.0..12.5) };
+    let pa = Tube {
+        a: pa_start,
+        b: pa_start + pa_dir * 45.0,
+        radius: r.random_range(10.0..12.5),
+    };
     // Lungs lateral to both ventricles.
     let gap_l = r.random_range(14.0..22.0);
     let gap_r = r.random_range(14.0..22.0);
     let lung_axes = Vector3::new(35.0, 70.0, 90.0);
     let lungs = [
-        Blob::new(Vector3::new(outer + gap_l + lung_axes.x, -10.0, 0.2 * lv_len), lung_axes, Wobble::new(&mut r, 0.05)),
-        Blob::new(Vector3::new(rv_xc - rv_ax - gap_r - lung_axes.x, -10.0, 0.0), lung_axes, Wobble::new(&mut r, 0.05)),
+        Blob::new(
+            Vector3::new(outer + gap_l + lung_axes.x, -10.0, 0.2 * lv_len),
+            lung_axes,
+            Wobble::new(&mut r, 0.05),
+        ),
+        Blob::new(
+            Vector3::new(rv_xc - rv_ax - gap_r - lung_axes.x, -10.0, 0.0),
+            lung_axes,
+            Wobble::new(&mut r, 0.05),
+        ),
     ];
     let apex_z = lv_len + 0.8 * wall;
     let skin_z = lv_len + cfg.window_offset_mm;
@@ -378,7 +436,11 @@ pub fn generate_with_params(seed: u64, cfg: &PhantomConfig) -> (LabelVolume, Pha
     let heart_from_world = world_from_heart.inverse();
     // Heart-frame box that holds the heart, the atria and the apical window.
     let lo_h = Vector3::new(heart.ra.center.x - 1.0 / heart.ra.inv_axes.x - 8.0, -45.0, -62.0);
-    let hi_h = Vector3::new(heart.lv_outer.center.x + 1.0 / heart.lv_outer.inv_axes.x + 12.0, 55.0, heart.skin_z + 4.0);
+    let hi_h = Vector3::new(
+        heart.lv_outer.center.x + 1.0 / heart.lv_outer.inv_axes.x + 12.0,
+        55.0,
+        heart.skin_z + 4.0,
+    );
     let mut lo = Vector3::repeat(f64::MAX);
     let mut hi = Vector3::repeat(f64::MIN);
     for cx in [lo_h.x, hi_h.x] {
@@ -437,7 +499,10 @@ mod tests {
     use super::*;
     #[test]
     fn same_seed_same_volume_and_seeds_differ() {
-        let cfg = PhantomConfig { spacing_mm: 3.0, ..Default::default() };
+        let cfg = PhantomConfig {
+            spacing_mm: 3.0,
+            ..Default::default()
+        };
         let a = generate(3, &cfg);
         let b = generate(3, &cfg);
         let c = generate(4, &cfg);
@@ -447,7 +512,17 @@ mod tests {
     #[test]
     fn config_validation() {
         assert!(PhantomConfig::default().validate().is_ok());
-        assert!(PhantomConfig { spacing_mm: 0.0, ..Default::default() }.validate().is_err());
-        assert!(PhantomConfig { irregularity: f64::NAN, ..Default::default() }.validate().is_err());
+        assert!(PhantomConfig {
+            spacing_mm: 0.0,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
+        assert!(PhantomConfig {
+            irregularity: f64::NAN,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
     }
 }

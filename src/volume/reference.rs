@@ -25,7 +25,10 @@ pub struct ReferenceConfig {
 
 impl Default for ReferenceConfig {
     fn default() -> Self {
-        Self { window_offset_mm: 25.0, center_in_plane: true }
+        Self {
+            window_offset_mm: 25.0,
+            center_in_plane: true,
+        }
     }
 }
 
@@ -55,8 +58,12 @@ pub enum ReferenceError {
 
 /// Compute the reference A4C plane and probe pose of a volume (valves must have been derived).
 pub fn reference_a4c(vol: &LabelVolume, cfg: &ReferenceConfig) -> Result<ReferenceA4c, ReferenceError> {
-    let mv = vol.centroid_world(code::MV).ok_or(ReferenceError::Missing("MV (mitral valve)"))?;
-    let tv = vol.centroid_world(code::TV).ok_or(ReferenceError::Missing("TV (tricuspid valve)"))?;
+    let mv = vol
+        .centroid_world(code::MV)
+        .ok_or(ReferenceError::Missing("MV (mitral valve)"))?;
+    let tv = vol
+        .centroid_world(code::TV)
+        .ok_or(ReferenceError::Missing("TV (tricuspid valve)"))?;
     let apex = vol
         .voxels_world(code::LV)
         .into_iter()
@@ -64,7 +71,10 @@ pub fn reference_a4c(vol: &LabelVolume, cfg: &ReferenceConfig) -> Result<Referen
         .ok_or(ReferenceError::Missing("LV"))?;
     let long_axis = (apex - mv).try_normalize(1e-9).ok_or(ReferenceError::Degenerate)?;
     let window = apex + long_axis * cfg.window_offset_mm;
-    let n = (mv - apex).cross(&(tv - apex)).try_normalize(1e-9).ok_or(ReferenceError::Degenerate)?;
+    let n = (mv - apex)
+        .cross(&(tv - apex))
+        .try_normalize(1e-9)
+        .ok_or(ReferenceError::Degenerate)?;
     let z = -long_axis;
     // x_P = y_P x z_P; choose the sign of y_P so the mitral side lies towards +x_P (image right).
     let mut y = n;
@@ -77,7 +87,9 @@ pub fn reference_a4c(vol: &LabelVolume, cfg: &ReferenceConfig) -> Result<Referen
     if cfg.center_in_plane {
         let slicer = Slicer::new(SectorGeometry::with_size(128, 128));
         for _ in 0..6 {
-            let Some(phi) = chamber_polar_angle(&slicer, vol, &pose) else { break };
+            let Some(phi) = chamber_polar_angle(&slicer, vol, &pose) else {
+                break;
+            };
             if phi.abs() < 1e-4 {
                 break;
             }
@@ -86,7 +98,16 @@ pub fn reference_a4c(vol: &LabelVolume, cfg: &ReferenceConfig) -> Result<Referen
             centering_rad += phi;
         }
     }
-    Ok(ReferenceA4c { pose, apex, mv_center: mv, tv_center: tv, window, plane_normal: y, long_axis, centering_rad })
+    Ok(ReferenceA4c {
+        pose,
+        apex,
+        mv_center: mv,
+        tv_center: tv,
+        window,
+        plane_normal: y,
+        long_axis,
+        centering_rad,
+    })
 }
 
 /// Mean polar angle of the LV, RV, LA and RA pixels of a label slice (None when none is seen).

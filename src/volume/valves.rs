@@ -122,7 +122,9 @@ pub fn squared_edt(mask: &[bool], dims: [usize; 3], spacing_mm: [f64; 3]) -> Vec
             }
         }
     }
-    d.into_iter().map(|x| if x >= inf * 0.5 { f32::MAX } else { x as f32 }).collect()
+    d.into_iter()
+        .map(|x| if x >= inf * 0.5 { f32::MAX } else { x as f32 })
+        .collect()
 }
 
 /// 1D lower envelope of parabolas `w2 (t - s)^2 + f(s)` over the sites with finite `f`
@@ -194,7 +196,10 @@ mod tests {
                         }
                     }
                     let got = d[i + 9 * (j + 7 * k)] as f64;
-                    assert!((got - best).abs() < 1e-4 * best.max(1.0), "({i},{j},{k}) {got} vs {best}");
+                    assert!(
+                        (got - best).abs() < 1e-4 * best.max(1.0),
+                        "({i},{j},{k}) {got} vs {best}"
+                    );
                 }
             }
         }

@@ -19,7 +19,9 @@ impl OffsetBiasModule {
         match cfg {
             OffsetBias::Table { bins } => {
                 let n = bins as i64;
-                Self::Table { table: p.var("table", &[n, n], Init::Const(0.0)) }
+                Self::Table {
+                    table: p.var("table", &[n, n], Init::Const(0.0)),
+                }
             }
             OffsetBias::Mlp { hidden } => {
                 let h = hidden as i64;
@@ -29,8 +31,15 @@ impl OffsetBiasModule {
                     bs_init: Some(Init::Uniform { lo: -bound, up: bound }),
                     bias: true,
                 };
-                let fc2_cfg = nn::LinearConfig { ws_init: Init::Const(0.0), bs_init: None, bias: false };
-                Self::Mlp { fc1: nn::linear(p / "fc1", 2, h, fc1_cfg), fc2: nn::linear(p / "fc2", h, 1, fc2_cfg) }
+                let fc2_cfg = nn::LinearConfig {
+                    ws_init: Init::Const(0.0),
+                    bs_init: None,
+                    bias: false,
+                };
+                Self::Mlp {
+                    fc1: nn::linear(p / "fc1", 2, h, fc1_cfg),
+                    fc2: nn::linear(p / "fc2", h, 1, fc2_cfg),
+                }
             }
             OffsetBias::None => Self::None,
         }

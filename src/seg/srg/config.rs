@@ -134,7 +134,11 @@ pub enum SrgConfigError {
 impl SrgConfig {
     /// The paper's four ablation variants differ only in these two switches.
     pub fn with_switches(global: GlobalEncoding, local: LocalRelation) -> Self {
-        Self { global, local, ..Self::default() }
+        Self {
+            global,
+            local,
+            ..Self::default()
+        }
     }
 
     pub fn validate(&self) -> Result<(), SrgConfigError> {
@@ -163,7 +167,10 @@ mod tests {
     fn empty_table_is_the_paper_default() {
         let cfg: SrgConfig = toml::from_str("").unwrap();
         assert_eq!(cfg, SrgConfig::default());
-        assert_eq!((cfg.global, cfg.local, cfg.heads, cfg.nodes_hw), (GlobalEncoding::On, LocalRelation::Full, 4, 16));
+        assert_eq!(
+            (cfg.global, cfg.local, cfg.heads, cfg.nodes_hw),
+            (GlobalEncoding::On, LocalRelation::Full, 4, 16)
+        );
         assert_eq!(cfg.bias, OffsetBias::Table { bins: 31 });
         assert_eq!(cfg.validate(), Ok(()));
     }
@@ -175,7 +182,10 @@ mod tests {
         assert_eq!(cfg.global, GlobalEncoding::Off);
         assert_eq!(cfg.local, LocalRelation::Identity);
         assert_eq!(cfg.bias, OffsetBias::Mlp { hidden: 8 });
-        assert_eq!(toml::from_str::<SrgConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
+        assert_eq!(
+            toml::from_str::<SrgConfig>(&toml::to_string(&cfg).unwrap()).unwrap(),
+            cfg
+        );
         let none: SrgConfig = toml::from_str("bias = { kind = \"none\" }").unwrap();
         assert_eq!(none.bias, OffsetBias::None);
         let table: SrgConfig = toml::from_str("bias = { kind = \"table\" }").unwrap();
@@ -205,8 +215,17 @@ mod tests {
         };
         assert_eq!(bad(|c| c.heads = 0), Err(SrgConfigError::NoHeads(0)));
         assert_eq!(bad(|c| c.nodes_hw = 0), Err(SrgConfigError::NoNodes(0)));
-        assert_eq!(bad(|c| c.bias = OffsetBias::Table { bins: 30 }), Err(SrgConfigError::BadBins(30)));
-        assert_eq!(bad(|c| c.bias = OffsetBias::Mlp { hidden: 0 }), Err(SrgConfigError::NoHidden(0)));
-        assert!(matches!(bad(|c| c.sector.depth_mm = -1.0), Err(SrgConfigError::Sector(_))));
+        assert_eq!(
+            bad(|c| c.bias = OffsetBias::Table { bins: 30 }),
+            Err(SrgConfigError::BadBins(30))
+        );
+        assert_eq!(
+            bad(|c| c.bias = OffsetBias::Mlp { hidden: 0 }),
+            Err(SrgConfigError::NoHidden(0))
+        );
+        assert!(matches!(
+            bad(|c| c.sector.depth_mm = -1.0),
+            Err(SrgConfigError::Sector(_))
+        ));
     }
 }

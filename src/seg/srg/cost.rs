@@ -234,7 +234,11 @@ mod tests {
         let p3 = srg_cost(&cfg, 64, (32, 32));
         assert_eq!((p3.nodes, p3.width, p3.pair_elems), (256, 32, 256 * 256 * 32));
         assert_eq!(srg_cost(&cfg, 256, (8, 8)).nodes, 64);
-        let id = srg_cost(&SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity), 64, (32, 32));
+        let id = srg_cost(
+            &SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity),
+            64,
+            (32, 32),
+        );
         assert!(id.flops(1) < p3.flops(1) && id.saved_bytes(1, 4) < p3.saved_bytes(1, 4) && id.pair_elems == 0);
         assert_eq!(id.shared, CostPart::default());
         assert_eq!(p3.created_bytes(2, 4), 2 * p3.created_bytes(2, 2));

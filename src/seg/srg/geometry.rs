@@ -131,7 +131,11 @@ mod tests {
     #[test]
     fn letterboxed_input_maps_back_to_the_source() {
         // 128x256 source in a 256x256 input: scale 1, 64 rows of padding on top.
-        let g = SectorGeometry { height: 128, width: 256, ..Default::default() };
+        let g = SectorGeometry {
+            height: 128,
+            width: 256,
+            ..Default::default()
+        };
         let polar = node_polar(&g, (8, 8), (8, 8), 32);
         // node (2, 4): input centre (80, 144) -> source (16, 144)
         let want = g.polar_of_probe(g.x_of_col(143.5), g.z_of_row(15.5));
@@ -150,7 +154,14 @@ mod tests {
         assert_eq!(off[0], [0.0, 0.0]);
         assert!((off[1][0] - 0.3).abs() < 1e-12 && (off[1][1] - 0.25).abs() < 1e-12);
         assert!((off[2][0] + 0.3).abs() < 1e-12);
-        assert_eq!([offset_bin(0.0, 1.0, 31), offset_bin(-5.0, 1.0, 31), offset_bin(5.0, 1.0, 31)], [15, 0, 30]);
+        assert_eq!(
+            [
+                offset_bin(0.0, 1.0, 31),
+                offset_bin(-5.0, 1.0, 31),
+                offset_bin(5.0, 1.0, 31)
+            ],
+            [15, 0, 30]
+        );
         assert_eq!(offset_bin(1.0 / 30.0 + 1e-9, 1.0, 31), 16);
         assert_eq!(offset_bin(0.3, 1.0, 1), 0);
         let g = SectorGeometry::default();

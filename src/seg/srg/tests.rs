@@ -94,7 +94,11 @@ fn attention_is_row_stochastic_and_absent_for_identity() {
     assert_eq!(a.size(), vec![2, 16 * 12, 16 * 12]);
     let row_sums = a.sum_dim_intlist(-1, false, None::<Kind>);
     assert!((row_sums - 1.0).abs().max().double_value(&[]) < 1e-5);
-    let (_vs, id) = build(&SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity), 8, 16);
+    let (_vs, id) = build(
+        &SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity),
+        8,
+        16,
+    );
     assert!(id.attention(&x).is_none());
 }
 
@@ -125,9 +129,23 @@ fn switches_change_exactly_the_documented_variables() {
     assert_eq!(full, want);
     let off_id = names(&SrgConfig::with_switches(GlobalEncoding::Off, LocalRelation::Identity));
     let keys: Vec<&str> = off_id.iter().map(|(k, _)| k.as_str()).collect();
-    assert_eq!(keys, ["fuse.bias", "fuse.weight", "res.bias", "res.weight", "w_g.weight", "w_o.weight", "w_v.weight"]);
+    assert_eq!(
+        keys,
+        [
+            "fuse.bias",
+            "fuse.weight",
+            "res.bias",
+            "res.weight",
+            "w_g.weight",
+            "w_o.weight",
+            "w_v.weight"
+        ]
+    );
     assert_eq!(off_id[4].1, vec![8, 8]);
-    let mlp = names(&SrgConfig { bias: OffsetBias::Mlp { hidden: 5 }, ..SrgConfig::default() });
+    let mlp = names(&SrgConfig {
+        bias: OffsetBias::Mlp { hidden: 5 },
+        ..SrgConfig::default()
+    });
     assert!(mlp.contains(&("bias.fc1.weight".to_string(), vec![5, 2])));
     assert!(mlp.contains(&("bias.fc2.weight".to_string(), vec![1, 5])));
 }
@@ -138,8 +156,15 @@ fn parameter_formula_matches_the_store() {
         SrgConfig::default(),
         SrgConfig::with_switches(GlobalEncoding::Off, LocalRelation::Full),
         SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity),
-        SrgConfig { bias: OffsetBias::Mlp { hidden: 7 }, heads: 2, ..SrgConfig::default() },
-        SrgConfig { bias: OffsetBias::None, ..SrgConfig::default() },
+        SrgConfig {
+            bias: OffsetBias::Mlp { hidden: 7 },
+            heads: 2,
+            ..SrgConfig::default()
+        },
+        SrgConfig {
+            bias: OffsetBias::None,
+            ..SrgConfig::default()
+        },
     ] {
         for c in [8, 64, 13] {
             let (vs, _) = build(&cfg, c, 8);
@@ -211,7 +236,10 @@ fn srg_yolo11n_seg_builds_runs_and_backpropagates_into_srg() {
             for (name, t) in vars.iter().filter(|(k, _)| k.starts_with("srg.")) {
                 let g = t.grad();
                 assert!(g.defined(), "{name} has no gradient");
-                assert!(g.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} has a zero gradient");
+                assert!(
+                    g.abs().sum(Kind::Float).double_value(&[]) > 0.0,
+                    "{name} has a zero gradient"
+                );
             }
         }
     }
@@ -308,7 +336,14 @@ fn time_srg() {
             let t_srg = time(&|| drop(tch::no_grad(|| srg.forward_t(&x, false))));
             let t_mods = time(&|| {
                 drop(tch::no_grad(|| {
-                    srg.refine_t([feats[0].shallow_clone(), feats[1].shallow_clone(), feats[2].shallow_clone()], false)
+                    srg.refine_t(
+                        [
+                            feats[0].shallow_clone(),
+                            feats[1].shallow_clone(),
+                            feats[2].shallow_clone(),
+                        ],
+                        false,
+                    )
                 }))
             });
             println!("{scale:?} {kind:?}: plain {t_plain:.1} ms, SRG model {t_srg:.1} ms, the three SRG modules {t_mods:.1} ms");

@@ -40,7 +40,12 @@ impl Artifacts {
             self.clutter > 0.0,
             self.gain_db != 0.0,
         ];
-        ARTIFACT_TAGS.iter().zip(on).filter(|(_, o)| *o).map(|(t, _)| *t).collect()
+        ARTIFACT_TAGS
+            .iter()
+            .zip(on)
+            .filter(|(_, o)| *o)
+            .map(|(t, _)| *t)
+            .collect()
     }
     /// True when at least one artifact was applied.
     pub fn any(&self) -> bool {
@@ -54,7 +59,13 @@ impl Artifacts {
 /// Every artifact always consumes the same three uniforms (on/off, strength, geometry), so each
 /// one's draw does not depend on the other artifacts' settings.
 pub fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64) -> Artifacts {
-    let (l, c, d, k, g) = (&cfg.lung_shadow, &cfg.low_contrast, &cfg.dropout, &cfg.clutter, &cfg.gain);
+    let (l, c, d, k, g) = (
+        &cfg.lung_shadow,
+        &cfg.low_contrast,
+        &cfg.dropout,
+        &cfg.clutter,
+        &cfg.gain,
+    );
     // (probability, strength range) per artifact, in ARTIFACT_TAGS order.
     let chances = [
         (l.probability, l.special_probability, l.strength, l.special_strength),
@@ -131,11 +142,26 @@ mod tests {
         }
         assert!(counts.iter().all(|&c| c > 10), "{counts:?}");
         let none = ArtifactsConfig {
-            lung_shadow: super::super::LungShadowConfig { probability: 0.0, ..Default::default() },
-            low_contrast: super::super::LowContrastConfig { probability: 0.0, ..Default::default() },
-            dropout: super::super::DropoutConfig { probability: 0.0, ..Default::default() },
-            clutter: super::super::ClutterConfig { probability: 0.0, ..Default::default() },
-            gain: super::super::GainConfig { probability: 0.0, ..Default::default() },
+            lung_shadow: super::super::LungShadowConfig {
+                probability: 0.0,
+                ..Default::default()
+            },
+            low_contrast: super::super::LowContrastConfig {
+                probability: 0.0,
+                ..Default::default()
+            },
+            dropout: super::super::DropoutConfig {
+                probability: 0.0,
+                ..Default::default()
+            },
+            clutter: super::super::ClutterConfig {
+                probability: 0.0,
+                ..Default::default()
+            },
+            gain: super::super::GainConfig {
+                probability: 0.0,
+                ..Default::default()
+            },
         };
         assert!(!draw(&none, false, 9, 40.0).any());
     }

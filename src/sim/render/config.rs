@@ -33,12 +33,22 @@ pub struct TissueParams {
 
 impl TissueParams {
     const fn new(echo_db: f64, texture_db: f64, atten_db_cm_mhz: f64, impedance_mrayl: f64) -> Self {
-        Self { echo_db, texture_db, atten_db_cm_mhz, impedance_mrayl }
+        Self {
+            echo_db,
+            texture_db,
+            atten_db_cm_mhz,
+            impedance_mrayl,
+        }
     }
     fn validate(&self, name: &str) -> Result<(), RenderConfigError> {
         finite(&format!("render.tissue.{name}.echo_db"), self.echo_db)?;
         in_range(&format!("render.tissue.{name}.texture_db"), self.texture_db, 0.0, 12.0)?;
-        in_range(&format!("render.tissue.{name}.atten_db_cm_mhz"), self.atten_db_cm_mhz, 0.0, 200.0)?;
+        in_range(
+            &format!("render.tissue.{name}.atten_db_cm_mhz"),
+            self.atten_db_cm_mhz,
+            0.0,
+            200.0,
+        )?;
         positive(&format!("render.tissue.{name}.impedance_mrayl"), self.impedance_mrayl)
     }
 }
@@ -368,7 +378,9 @@ fn unit_range(key: &str, r: [f64; 2]) -> Result<(), RenderConfigError> {
     if r.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)) && r[0] <= r[1] {
         Ok(())
     } else {
-        Err(err(format!("{key} must be [min, max] with 0 <= min <= max <= 1, got {r:?}")))
+        Err(err(format!(
+            "{key} must be [min, max] with 0 <= min <= max <= 1, got {r:?}"
+        )))
     }
 }
 
@@ -382,7 +394,10 @@ fn chance(key: &str, p: f64, sp: f64, s: [f64; 2], ss: [f64; 2]) -> Result<(), R
 impl RenderConfig {
     /// The special-case benchmark preset: the shipped defaults with `special_case = true`.
     pub fn special_case() -> Self {
-        Self { special_case: true, ..Self::default() }
+        Self {
+            special_case: true,
+            ..Self::default()
+        }
     }
 
     /// This configuration with the special-case switch set to `on`.
@@ -395,8 +410,12 @@ impl RenderConfig {
     /// owners) and validate it.
     pub fn from_toml_str(text: &str) -> Result<Self, RenderConfigError> {
         let mut table: toml::Table = toml::from_str(text).map_err(|e| err(format!("sim config: {}", one_line(&e))))?;
-        let render = table.remove("render").ok_or_else(|| err("sim config has no [render] table".into()))?;
-        let cfg: Self = render.try_into().map_err(|e| err(format!("[render]: {}", one_line(&e))))?;
+        let render = table
+            .remove("render")
+            .ok_or_else(|| err("sim config has no [render] table".into()))?;
+        let cfg: Self = render
+            .try_into()
+            .map_err(|e| err(format!("[render]: {}", one_line(&e))))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -414,7 +433,10 @@ impl RenderConfig {
             return Err(err(format!("render.beams must be in 8..=4096, got {}", self.beams)));
         }
         if !(16..=8192).contains(&self.samples) {
-            return Err(err(format!("render.samples must be in 16..=8192, got {}", self.samples)));
+            return Err(err(format!(
+                "render.samples must be in 16..=8192, got {}",
+                self.samples
+            )));
         }
         in_range("render.speckle_cell_mm", self.speckle_cell_mm, 0.05, 5.0)?;
         in_range("render.texture_cell_mm", self.texture_cell_mm, 0.1, 50.0)?;
@@ -433,7 +455,13 @@ impl RenderConfig {
         }
         let a = &self.artifacts;
         let l = &a.lung_shadow;
-        chance("render.artifacts.lung_shadow", l.probability, l.special_probability, l.strength, l.special_strength)?;
+        chance(
+            "render.artifacts.lung_shadow",
+            l.probability,
+            l.special_probability,
+            l.strength,
+            l.special_strength,
+        )?;
         in_range("render.artifacts.lung_shadow.max_angle_deg", l.max_angle_deg, 0.0, 90.0)?;
         let [d0, d1] = l.pleura_depth_mm;
         if !(d0.is_finite() && d1.is_finite() && 0.0 <= d0 && d0 <= d1) {
@@ -442,26 +470,72 @@ impl RenderConfig {
                 l.pleura_depth_mm
             )));
         }
-        in_range("render.artifacts.lung_shadow.depth_spread_mm", l.depth_spread_mm, 0.0, 1000.0)?;
+        in_range(
+            "render.artifacts.lung_shadow.depth_spread_mm",
+            l.depth_spread_mm,
+            0.0,
+            1000.0,
+        )?;
         let c = &a.low_contrast;
-        chance("render.artifacts.low_contrast", c.probability, c.special_probability, c.strength, c.special_strength)?;
-        in_range("render.artifacts.low_contrast.blood_raise_db", c.blood_raise_db, 0.0, 60.0)?;
-        in_range("render.artifacts.low_contrast.tissue_compress", c.tissue_compress, 0.0, 1.0)?;
-        in_range("render.artifacts.low_contrast.specular_drop_db", c.specular_drop_db, 0.0, 100.0)?;
+        chance(
+            "render.artifacts.low_contrast",
+            c.probability,
+            c.special_probability,
+            c.strength,
+            c.special_strength,
+        )?;
+        in_range(
+            "render.artifacts.low_contrast.blood_raise_db",
+            c.blood_raise_db,
+            0.0,
+            60.0,
+        )?;
+        in_range(
+            "render.artifacts.low_contrast.tissue_compress",
+            c.tissue_compress,
+            0.0,
+            1.0,
+        )?;
+        in_range(
+            "render.artifacts.low_contrast.specular_drop_db",
+            c.specular_drop_db,
+            0.0,
+            100.0,
+        )?;
         let d = &a.dropout;
-        chance("render.artifacts.dropout", d.probability, d.special_probability, d.strength, d.special_strength)?;
+        chance(
+            "render.artifacts.dropout",
+            d.probability,
+            d.special_probability,
+            d.strength,
+            d.special_strength,
+        )?;
         in_range("render.artifacts.dropout.max_loss_db", d.max_loss_db, 0.0, 100.0)?;
         in_range("render.artifacts.dropout.width_deg", d.width_deg, 0.1, 90.0)?;
         if d.side == DropoutSide::None {
-            return Err(err("render.artifacts.dropout.side must be left, right, both or random, got none".into()));
+            return Err(err(
+                "render.artifacts.dropout.side must be left, right, both or random, got none".into(),
+            ));
         }
         in_range("render.artifacts.dropout.patch_mm", d.patch_mm, 0.1, 1000.0)?;
         let k = &a.clutter;
-        chance("render.artifacts.clutter", k.probability, k.special_probability, k.strength, k.special_strength)?;
+        chance(
+            "render.artifacts.clutter",
+            k.probability,
+            k.special_probability,
+            k.strength,
+            k.special_strength,
+        )?;
         in_range("render.artifacts.clutter.level_db", k.level_db, -100.0, 40.0)?;
         in_range("render.artifacts.clutter.decay_mm", k.decay_mm, 0.1, 1000.0)?;
         let g = &a.gain;
-        chance("render.artifacts.gain", g.probability, g.special_probability, g.strength, g.special_strength)?;
+        chance(
+            "render.artifacts.gain",
+            g.probability,
+            g.special_probability,
+            g.strength,
+            g.special_strength,
+        )?;
         in_range("render.artifacts.gain.max_db", g.max_db, 0.0, 60.0)
     }
 }

@@ -31,7 +31,10 @@ fn mix_fast(v: u64) -> u64 {
 /// Two independent uniform values in [-1, 1) from one hash.
 #[inline(always)]
 fn unit_pair(h: u64) -> (f32, f32) {
-    ((h >> 32) as u32 as i32 as f32 * I32_TO_UNIT, h as u32 as i32 as f32 * I32_TO_UNIT)
+    (
+        (h >> 32) as u32 as i32 as f32 * I32_TO_UNIT,
+        h as u32 as i32 as f32 * I32_TO_UNIT,
+    )
 }
 
 /// A zero-mean complex value with E|z|^2 = 1 from an index hash (for noise not tied to anatomy).
@@ -158,7 +161,11 @@ mod tests {
         let a = complex_value_noise([10.3, -4.2, 7.7], 3);
         let b = complex_value_noise([10.3001, -4.2, 7.7], 3);
         assert!((a.0 - b.0).abs() < 0.01 && (a.1 - b.1).abs() < 0.01);
-        assert_ne!(complex_value_noise([10.3, -4.2, 7.7], 4), a, "seed selects the realisation");
+        assert_ne!(
+            complex_value_noise([10.3, -4.2, 7.7], 4),
+            a,
+            "seed selects the realisation"
+        );
     }
 
     #[test]

@@ -82,7 +82,10 @@ fn mean_where(img: &[u8], w: usize, keep: impl Fn(usize, usize) -> bool) -> f64 
 
 fn correlation(a: &[u8], b: &[u8]) -> f64 {
     let n = a.len() as f64;
-    let (ma, mb) = (a.iter().map(|&v| v as f64).sum::<f64>() / n, b.iter().map(|&v| v as f64).sum::<f64>() / n);
+    let (ma, mb) = (
+        a.iter().map(|&v| v as f64).sum::<f64>() / n,
+        b.iter().map(|&v| v as f64).sum::<f64>() / n,
+    );
     let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
     for (&x, &y) in a.iter().zip(b) {
         let (x, y) = (x as f64 - ma, y as f64 - mb);
@@ -125,14 +128,27 @@ fn sector_mask_is_respected() {
         }
     }
     let inside = mask.iter().filter(|&&m| m == 1).count();
-    assert!(inside_nonzero * 10 > inside * 9, "{inside_nonzero} of {inside} inside pixels are lit");
+    assert!(
+        inside_nonzero * 10 > inside * 9,
+        "{inside_nonzero} of {inside} inside pixels are lit"
+    );
     // Another image size and sector shape.
-    let g = SectorGeometry { height: 96, width: 128, depth_mm: 120.0, half_angle_deg: 30.0 };
+    let g = SectorGeometry {
+        height: 96,
+        width: 128,
+        depth_mm: 120.0,
+        half_angle_deg: 30.0,
+    };
     let mut r = Renderer::new(g, RenderConfig::default()).expect("valid config");
     let mut img = vec![7u8; 96 * 128];
     r.render(&heart_volume(), &pose_at(0.0), 2, &mut img);
     for (i, (&v, &m)) in img.iter().zip(&g.sector_mask()).enumerate() {
-        assert!(m == 1 || v == 0, "pixel {i} outside the {}x{} sector", g.height, g.width);
+        assert!(
+            m == 1 || v == 0,
+            "pixel {i} outside the {}x{} sector",
+            g.height,
+            g.width
+        );
     }
     assert!(img.iter().filter(|&&v| v > 0).count() > 96 * 128 / 3);
 }
@@ -162,7 +178,10 @@ fn speckle_is_fixed_to_the_anatomy() {
     r.render(&vol, &pose_at(0.0), 6, &mut c);
     // Only the speckle differs between seeds; a 0.1 mm shift keeps most of it.
     let (moved, reseeded) = (correlation(&a, &b), correlation(&a, &c));
-    assert!((1.0 - moved) * 4.0 < 1.0 - reseeded, "shifted {moved:.4} vs other seed {reseeded:.4}");
+    assert!(
+        (1.0 - moved) * 4.0 < 1.0 - reseeded,
+        "shifted {moved:.4} vs other seed {reseeded:.4}"
+    );
 }
 
 /// Render clean and with one artifact forced at full strength.
@@ -189,7 +208,10 @@ fn lung_shadow_darkens_the_left() {
     let deep_right = |i: usize, j: usize| i > 110 && j > 176 && mask[i * w + j] == 1;
     let (l_on, l_off) = (mean_where(&on, w, deep_left), mean_where(&off, w, deep_left));
     let (r_on, r_off) = (mean_where(&on, w, deep_right), mean_where(&off, w, deep_right));
-    assert!(l_off > 40.0 && l_on < 0.25 * l_off, "left: {l_on:.1} with shadow vs {l_off:.1}");
+    assert!(
+        l_off > 40.0 && l_on < 0.25 * l_off,
+        "left: {l_on:.1} with shadow vs {l_off:.1}"
+    );
     assert!((r_on - r_off).abs() < 3.0, "right: {r_on:.1} vs {r_off:.1}");
 }
 
@@ -225,13 +247,20 @@ fn clutter_hazes_the_near_field() {
     let pose = ProbePose::from_axes(Point3::new(0.0, 0.0, 25.0), Vector3::x(), Vector3::z());
     let labels = Slicer::new(g).slice(&vol, &pose);
     let (mut on, mut off) = (vec![0u8; 256 * 256], vec![0u8; 256 * 256]);
-    let art = Renderer::new(g, cfg).expect("valid").render_with_artifacts(&vol, &pose, 4, &mut on);
-    Renderer::new(g, clean_config()).expect("valid").render(&vol, &pose, 4, &mut off);
+    let art = Renderer::new(g, cfg)
+        .expect("valid")
+        .render_with_artifacts(&vol, &pose, 4, &mut on);
+    Renderer::new(g, clean_config())
+        .expect("valid")
+        .render(&vol, &pose, 4, &mut off);
     assert!(art.clutter > 0.0);
     let near_blood = |i: usize, j: usize| i < 64 && labels[i * 256 + j] == code::LV; // < 40 mm
     let deep = |i: usize, _: usize| i > 200;
     let (n_on, n_off) = (mean_where(&on, 256, near_blood), mean_where(&off, 256, near_blood));
-    assert!(n_on > n_off + 25.0, "near-field blood {n_on:.1} with clutter vs {n_off:.1}");
+    assert!(
+        n_on > n_off + 25.0,
+        "near-field blood {n_on:.1} with clutter vs {n_off:.1}"
+    );
     assert!((mean_where(&on, 256, deep) - mean_where(&off, 256, deep)).abs() < 2.0);
 }
 
@@ -260,7 +289,12 @@ fn gain_and_low_contrast_change_levels() {
     let lv = |i: usize, j: usize| labels[i * 256 + j] == code::LV;
     let myo = |i: usize, j: usize| labels[i * 256 + j] == code::MYO;
     let contrast = |img: &[u8]| mean_where(img, 256, myo) - mean_where(img, 256, lv);
-    assert!(contrast(&on) + 40.0 < contrast(&off), "contrast {:.1} vs {:.1}", contrast(&on), contrast(&off));
+    assert!(
+        contrast(&on) + 40.0 < contrast(&off),
+        "contrast {:.1} vs {:.1}",
+        contrast(&on),
+        contrast(&off)
+    );
 }
 
 #[test]
@@ -269,8 +303,9 @@ fn special_case_applies_an_artifact_to_every_frame() {
         let a = artifacts::draw(&RenderConfig::special_case().artifacts, true, seed, 40.0);
         assert!(a.any(), "seed {seed}");
     }
-    let n_plain =
-        (0..200).filter(|&s| artifacts::draw(&RenderConfig::default().artifacts, false, s, 40.0).any()).count();
+    let n_plain = (0..200)
+        .filter(|&s| artifacts::draw(&RenderConfig::default().artifacts, false, s, 40.0).any())
+        .count();
     assert!(n_plain < 120, "{n_plain} of 200 plain frames have artifacts");
 }
 
@@ -303,6 +338,16 @@ fn config_rejects_bad_values() {
     let e = RenderConfig::from_toml_str("[render]\nbeems = 3\n").expect_err("unknown key");
     assert!(e.0.contains("beems") && !e.0.contains('\n'), "{e}");
     assert!(RenderConfig::from_toml_str("[render.artifacts.clutter]\nprobability = 2.0\n").is_err());
-    assert!(RenderConfig::from_toml_str("[other]\nx = 1\n").is_err(), "no [render] table");
-    assert!(Renderer::new(SectorGeometry { depth_mm: -1.0, ..Default::default() }, RenderConfig::default()).is_err());
+    assert!(
+        RenderConfig::from_toml_str("[other]\nx = 1\n").is_err(),
+        "no [render] table"
+    );
+    assert!(Renderer::new(
+        SectorGeometry {
+            depth_mm: -1.0,
+            ..Default::default()
+        },
+        RenderConfig::default()
+    )
+    .is_err());
 }
