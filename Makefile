@@ -40,13 +40,16 @@ acquire: build
 	@$(BIN) acquire --robot-sim
 
 ## weights/dqn-a4c.safetensors: train the shipped probe-adjustment agent from scratch (Double DQN,
-## configs/rl.toml, seeds 1-12, best on validation seeds 101-105) and copy its best weights + config
+## configs/rl.toml, seeds 1-12, best on validation seeds 101-105; ~3.5 min on the 2-core VM), copy its
+## best weights + agent config + training config, evaluate on the test seeds 106-120 (docs/rl.md)
 weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && cargo build --release
 	@rm -rf runs/rl-dqn-a4c
 	@$(ENV) && $(BIN) train-rl --config configs/rl.toml --priors configs/priors-a4c.toml --out runs/rl-dqn-a4c --threads 1
 	@mkdir -p weights && cp runs/rl-dqn-a4c/best.safetensors weights/dqn-a4c.safetensors && cp runs/rl-dqn-a4c/best.toml weights/dqn-a4c.toml
+	@cp runs/rl-dqn-a4c/config.toml weights/dqn-a4c.train-config.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --json runs/rl-dqn-a4c/eval-test-apex.json
+	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --init phantom-like --json runs/rl-dqn-a4c/eval-test-phantom-like.json
 
 ## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch (configs/seg-n.toml,
 ## 415 near-A4C views of phantoms 1-12, validation 50 views, 15 epochs, batch 8, seed 0, 1 thread),
