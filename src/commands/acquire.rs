@@ -112,27 +112,8 @@ pub struct Args {
 
 /// `runs/acquire-YYYYmmdd-HHMMSS.mcap` (UTC).
 fn default_out() -> PathBuf {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
-    // civil_from_days (H. Hinnant)
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    PathBuf::from(format!(
-        "runs/acquire-{y:04}{m:02}{d:02}-{:02}{:02}{:02}.mcap",
-        rem / 3600,
-        rem % 3600 / 60,
-        rem % 60
-    ))
+    let [y, m, d, hh, mm, ss] = crate::util::utc_now();
+    PathBuf::from(format!("runs/acquire-{y:04}{m:02}{d:02}-{hh:02}{mm:02}{ss:02}.mcap"))
 }
 
 fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {

@@ -79,6 +79,31 @@ pub fn python() -> String {
     "python3".into()
 }
 
+/// The current UTC time from the system clock as `[year, month, day, hour, minute, second]`
+/// (civil date from days since 1970-01-01, H. Hinnant's algorithm; no time-zone crate needed).
+pub fn utc_now() -> [i64; 6] {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    utc_from_unix(secs)
+}
+
+/// `[year, month, day, hour, minute, second]` of a Unix time in seconds.
+pub fn utc_from_unix(secs: i64) -> [i64; 6] {
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    [year, month, day, rem / 3600, rem % 3600 / 60, rem % 60]
+}
+
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
 /// Install the Ctrl-C handler once: long jobs poll [`interrupted`] and finish their logs.
@@ -117,6 +142,13 @@ pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[test]
+    fn civil_dates() {
+        assert_eq!(utc_from_unix(0), [1970, 1, 1, 0, 0, 0]);
+        assert_eq!(utc_from_unix(951_782_400), [2000, 2, 29, 0, 0, 0]);
+        assert_eq!(utc_from_unix(1_797_076_799), [2026, 12, 12, 11, 59, 59]);
+        assert_eq!(utc_from_unix(-1), [1969, 12, 31, 23, 59, 59]);
+    }
     #[test]
     fn seeds() {
         assert_eq!(parse_seeds("1..3").unwrap(), vec![1, 2, 3]);
