@@ -253,6 +253,46 @@ def cmd_val(a):
     print(json.dumps(res, indent=2))
 
 
+def cmd_predict_bench(a):
+    """Ultralytics `predict` (letterbox, forward, NMS, masks) timed per frame on the raw mono8
+    frames `usview bench seg` wrote; prints JSON. Weights: an Ultralytics .pt, or usview
+    safetensors loaded into yolo11{scale}-seg.yaml (then both libraries run identical weights)."""
+    set_threads(a.threads)
+    import numpy as np
+    import torch
+    from ultralytics import YOLO
+
+    raw = np.fromfile(a.frames, dtype=np.uint8).reshape(-1, a.size, a.size)
+    if a.weights.endswith(".safetensors"):
+        yolo = YOLO(str(model_yaml(a.nc, a.scale, Path(a.frames).parent)))
+        load_usview_into(yolo, a.weights)
+    else:
+        yolo = YOLO(a.weights)
+    kw = dict(imgsz=a.imgsz, conf=0.25, iou=0.7, verbose=False, device="cpu")
+    imgs = [np.repeat(f[:, :, None], 3, axis=2) for f in raw]  # BGR-like 3-channel, as a grey PNG reads
+    for f in imgs[: a.warmup]:
+        yolo.predict(f, **kw)
+    times, dets = [], 0
+    with torch.inference_mode():
+        for f in imgs:
+            t0 = time.perf_counter()
+            r = yolo.predict(f, **kw)[0]
+            if r.masks is not None:
+                r.masks.data.cpu()
+            times.append(1e3 * (time.perf_counter() - t0))
+            dets += len(r.boxes)
+    times.sort()
+    print(json.dumps({
+        "median_ms": times[len(times) // 2],
+        "mean_ms": sum(times) / len(times),
+        "frames": len(times),
+        "detections": dets,
+        "threads": torch.get_num_threads(),
+        "ultralytics": __import__("ultralytics").__version__,
+        "torch": torch.__version__,
+    }))
+
+
 def cmd_export(a):
     import torch
 
@@ -270,7 +310,7 @@ def cmd_export(a):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name in ("train", "val", "export"):
+    for name in ("train", "val", "export", "predict-bench"):
         s = sub.add_parser(name)
         s.add_argument("--nc", type=int, default=7)
         s.add_argument("--scale", default="n")
@@ -294,8 +334,14 @@ def main():
     e = sub.choices["export"]
     e.add_argument("--weights", required=True)
     e.add_argument("--out", required=True)
+    b = sub.choices["predict-bench"]
+    b.add_argument("--weights", required=True, help="Ultralytics .pt or usview .safetensors")
+    b.add_argument("--frames", required=True, help="raw mono8 frames, size x size each")
+    b.add_argument("--size", type=int, default=256)
+    b.add_argument("--warmup", type=int, default=5)
     a = p.parse_args()
-    {"train": cmd_train, "val": cmd_val, "export": cmd_export}[a.cmd](a)
+    cmds = {"train": cmd_train, "val": cmd_val, "export": cmd_export, "predict-bench": cmd_predict_bench}
+    cmds[a.cmd](a)
 
 
 if __name__ == "__main__":

@@ -86,6 +86,13 @@ impl RunLog {
         self.config("seg_weights").and_then(|v| v.as_str()).map(PathBuf::from)
     }
 
+    /// The segmenter precision the run used (`args.precision`; absent in runs before it existed).
+    pub fn seg_precision(&self) -> Option<crate::seg::Precision> {
+        use clap::ValueEnum;
+        let s = self.config("args")?.get("precision")?.as_str()?;
+        crate::seg::Precision::from_str(s, true).ok()
+    }
+
     /// The agent's config as logged (MDP settings and priors).
     pub fn agent_config(&self) -> Option<AgentConfig> {
         self.config("agent")

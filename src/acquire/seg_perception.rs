@@ -3,7 +3,7 @@
 
 use super::perception::{PerceivedInstance, Percept, Perception, PerceptionKind};
 use super::source::Frame;
-use crate::seg::Segmenter;
+use crate::seg::{Precision, Segmenter};
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
@@ -25,9 +25,10 @@ pub struct SegPerception {
 }
 
 impl SegPerception {
-    /// Load `weights` (a file with its config beside it, or a run folder) onto `device`.
-    pub fn load(weights: &Path, device: tch::Device) -> Result<Self> {
-        let segmenter = Segmenter::load(weights, device)
+    /// Load `weights` (a file with its config beside it, or a run folder) onto `device`, prepared
+    /// for inference at `precision`.
+    pub fn load(weights: &Path, device: tch::Device, precision: Precision) -> Result<Self> {
+        let segmenter = Segmenter::load_with(weights, device, precision)
             .with_context(|| format!("loading the segmentation model {}", weights.display()))?;
         Ok(Self {
             segmenter,
@@ -52,10 +53,11 @@ impl Perception for SegPerception {
     fn describe(&self) -> String {
         let c = self.segmenter.config();
         format!(
-            "seg ({}, {} classes, imgsz {})",
+            "seg ({}, {} classes, imgsz {}, {})",
             self.weights.display(),
             c.num_classes,
-            c.imgsz
+            c.imgsz,
+            self.segmenter.layout_description()
         )
     }
 

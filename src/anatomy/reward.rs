@@ -302,7 +302,7 @@ pub fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
 }
 
 /// Deviation level of an initial view (SPEC Sec. 6, paper Sec. III-B).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviationLevel {
     /// All of `c_in` visible and `|phi_all| <= phi_rad`.

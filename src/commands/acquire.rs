@@ -48,6 +48,10 @@ pub struct Args {
     /// weights/yolo11n-seg.safetensors).
     #[arg(long)]
     pub seg_weights: Option<PathBuf>,
+    /// Segmenter arithmetic: auto = bf16 (batch norm folded, channels-last) on CPUs with native
+    /// bf16 (AVX-512 BF16 / AMX) or on CUDA, fp32 (folded) elsewhere; exact = as trained.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub precision: crate::seg::Precision,
     /// One generated phantom for every episode.
     #[arg(long)]
     pub phantom_seed: Option<u64>,
@@ -68,6 +72,8 @@ pub struct Args {
     /// Seed of the initial poses (as eval-rl's --seed), the speckle and the robot noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub start: super::StartArgs,
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
@@ -166,7 +172,7 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
         (Some(PerceptionKind::Labels), _) => Ok(Box::new(LabelsPerception)),
         (Some(PerceptionKind::Seg) | None, Some(w)) => {
             let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
-            Ok(Box::new(SegPerception::load(&w, device)?))
+            Ok(Box::new(SegPerception::load(&w, device, a.precision)?))
         }
         (Some(PerceptionKind::Seg), None) => bail!(
             "--perception seg: no segmenter weights ({} nor {}); train them with `usview train-seg`, pass \
@@ -218,7 +224,16 @@ pub fn run(a: Args) -> Result<()> {
     let (volumes, anatomy) = load_volumes(&a)?;
     let volumes: Arc<[EnvVolume]> = volumes.into();
     let priors = Arc::new(agent_cfg.priors.clone());
-    let initials = EvalSet::new(volumes.clone(), priors, &agent_cfg.env, a.init, a.episodes, a.seed)?.initials;
+    let initials = EvalSet::with_starts(
+        volumes.clone(),
+        priors,
+        &agent_cfg.env,
+        a.init,
+        a.episodes,
+        a.seed,
+        &a.start.filter()?,
+    )?
+    .initials;
     let out = a.out.clone().unwrap_or_else(default_out);
     let settings = LoopSettings {
         env: agent_cfg.env,
@@ -327,6 +342,8 @@ pub fn run(a: Args) -> Result<()> {
                 "setup".into(),
                 serde_json::json!({
                     "weights": a.weights, "perception": detail, "anatomy": anatomy, "init": a.init.name(),
+                    "init_max_deg": a.start.init_max_deg.unwrap_or(agent_cfg.env.init_max_deg),
+                    "start_level": a.start.start_level.map(|l| l.name()),
                     "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
                     "out": out, "interrupted": interrupted,
                     "log_writer_ms_per_frame": write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64),

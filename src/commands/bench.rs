@@ -22,6 +22,16 @@ pub struct Args {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// `seg`: segmenter weights to time (repeatable; default: the shipped ones that exist).
+    #[arg(long = "seg-weights")]
+    pub seg_weights: Vec<PathBuf>,
+    /// `seg`: libtorch intra-op threads (ours and Ultralytics').
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// `seg`: Python of an Ultralytics environment for the baseline (default
+    /// $USVIEW_ULTRALYTICS_PYTHON, else ~/.cache/usview/ultralytics/bin/python; skipped if absent).
+    #[arg(long)]
+    pub ultralytics_python: Option<PathBuf>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
@@ -29,6 +39,9 @@ pub enum Which {
     All,
     Slice,
     Render,
+    /// Segmenter end to end (letterbox → model → NMS → masks → class map) per precision, against
+    /// Ultralytics `predict` on the same frames and the same weights.
+    Seg,
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -41,6 +54,9 @@ pub fn run(a: Args) -> Result<()> {
     }
     if matches!(a.what, Which::All | Which::Render) {
         out.insert("render".into(), bench_render(a.repeats.min(200))?);
+    }
+    if matches!(a.what, Which::All | Which::Seg) {
+        out.insert("seg".into(), bench_seg(&a)?);
     }
     if let Some(p) = &a.json {
         crate::util::write_atomic(p, serde_json::to_string_pretty(&out)?.as_bytes())?;
@@ -225,6 +241,176 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
         "render 256x256 B-mode (1 thread): {ms:.3} ms median over {frames} frames (target <= 10 ms); label slice alone {slice_ms:.4} ms"
     );
     Ok(json!({"size": 256, "render_ms": ms, "label_slice_ms": slice_ms, "frames": frames}))
+}
+
+/// Test-like B-mode frames: phantom 106 (a test seed) around its reference view, rotated by up to
+/// 20 deg (a mix of complete and partial views, as the closed loop sees).
+fn seg_bench_frames(n: usize) -> Result<Vec<u8>> {
+    use crate::sim::{RenderConfig, Renderer};
+    use nalgebra::{UnitQuaternion, Vector3};
+    use rand::RngExt;
+    let vol = generate(106, &PhantomConfig::default());
+    let pose0 = reference_a4c(&vol, &ReferenceConfig::default())?.pose;
+    let g = SectorGeometry::default();
+    let mut r = Renderer::new(g, RenderConfig::default())?;
+    let mut rng = crate::util::rng(5, 0);
+    let mut frames = vec![0u8; n * g.height * g.width];
+    for (k, out) in frames.chunks_mut(g.height * g.width).enumerate() {
+        let axis = nalgebra::Unit::new_normalize(Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ));
+        let mut iso = pose0.world_from_probe;
+        iso.rotation *= UnitQuaternion::from_axis_angle(&axis, rng.random_range(0.0f64..20.0).to_radians());
+        r.render(&vol, &ProbePose::new(iso), k as u64, out);
+    }
+    Ok(frames)
+}
+
+fn ultralytics_python(a: &Args) -> PathBuf {
+    a.ultralytics_python
+        .clone()
+        .or_else(|| std::env::var_os("USVIEW_ULTRALYTICS_PYTHON").map(PathBuf::from))
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/usview/ultralytics/bin/python")))
+        .unwrap_or_else(|| PathBuf::from("python3"))
+}
+
+/// Ultralytics `predict` on the frames (scripts/seg_parity.py predict-bench); `None` with a
+/// warning when that environment is missing or fails.
+fn ultralytics_predict_ms(
+    a: &Args,
+    weights: &std::path::Path,
+    frames: &std::path::Path,
+    scale: &str,
+    nc: usize,
+) -> Option<f64> {
+    let py = ultralytics_python(a);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/seg_parity.py");
+    let o = std::process::Command::new(&py)
+        .args([script, "predict-bench", "--weights"])
+        .arg(weights)
+        .arg("--frames")
+        .arg(frames)
+        .args([
+            "--threads",
+            &a.threads.to_string(),
+            "--scale",
+            scale,
+            "--nc",
+            &nc.to_string(),
+        ])
+        .output();
+    match o {
+        Ok(o) if o.status.success() => {
+            let v: serde_json::Value = serde_json::from_slice(&o.stdout).ok()?;
+            v["median_ms"].as_f64()
+        }
+        Ok(o) => {
+            let err = String::from_utf8_lossy(&o.stderr);
+            eprintln!(
+                "warning: Ultralytics baseline failed ({}): {}",
+                py.display(),
+                err.lines().last().unwrap_or("")
+            );
+            None
+        }
+        Err(e) => {
+            eprintln!("warning: Ultralytics baseline unavailable ({}: {e})", py.display());
+            None
+        }
+    }
+}
+
+fn bench_seg(a: &Args) -> Result<serde_json::Value> {
+    use crate::seg::{Precision, Segmenter};
+    if a.threads == 0 {
+        bail!("--threads must be >= 1");
+    }
+    tch::set_num_threads(a.threads as i32);
+    let weights: Vec<PathBuf> = if a.seg_weights.is_empty() {
+        crate::acquire::DEFAULT_SEG_WEIGHTS
+            .iter()
+            .map(PathBuf::from)
+            .filter(|p| p.is_file())
+            .collect()
+    } else {
+        a.seg_weights.clone()
+    };
+    if weights.is_empty() {
+        if a.what == Which::All {
+            eprintln!("bench: no segmenter weights: seg skipped");
+            return Ok(serde_json::Value::Null);
+        }
+        bail!("bench seg: no segmenter weights (pass --seg-weights)");
+    }
+    let n = a.repeats.clamp(10, 100);
+    let size = 256;
+    let frames = seg_bench_frames(n)?;
+    let dir = tempfile_dir()?;
+    let frames_path = dir.join("frames.u8");
+    std::fs::write(&frames_path, &frames)?;
+    let mut rows = Vec::new();
+    for w in &weights {
+        // Baseline first, in the same run: Ultralytics on the same weights. Only a plain model
+        // loads into Ultralytics' graph; an SRG model is compared with the plain baseline's time.
+        let seg = Segmenter::load(w, tch::Device::Cpu)?;
+        let cfg = seg.config().clone();
+        drop(seg);
+        let scale = format!("{:?}", cfg.scale).to_lowercase();
+        let baseline = if cfg.srg.is_none() {
+            ultralytics_predict_ms(a, w, &frames_path, &scale, cfg.num_classes)
+        } else {
+            None
+        };
+        let mut per = serde_json::Map::new();
+        for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
+            let seg = Segmenter::load_with(w, tch::Device::Cpu, p)?;
+            let frame = |k: usize| &frames[k * size * size..(k + 1) * size * size];
+            let mut instances = 0usize;
+            for k in 0..5.min(n) {
+                seg.predict(frame(k), size, size)?;
+            }
+            let ts: Vec<f64> = (0..n)
+                .map(|k| {
+                    let t = Instant::now();
+                    let s = seg.predict(frame(k), size, size);
+                    let ms = t.elapsed().as_secs_f64() * 1e3;
+                    instances += s.map(|s| s.instances.len()).unwrap_or(0);
+                    ms
+                })
+                .collect();
+            let ms = median_ms(ts);
+            println!(
+                "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({} threads; {}; {:.1} instances/frame){}",
+                w.display(),
+                p.name(),
+                a.threads,
+                seg.layout_description(),
+                instances as f64 / n as f64,
+                baseline
+                    .map(|b| format!(", {:.2}x Ultralytics predict", ms / b))
+                    .unwrap_or_default()
+            );
+            per.insert(
+                p.name().into(),
+                json!({"ms": ms, "instances_per_frame": instances as f64 / n as f64,
+                       "ratio_to_ultralytics": baseline.map(|b| ms / b)}),
+            );
+        }
+        if let Some(b) = baseline {
+            println!(
+                "seg {}: Ultralytics predict (same weights, same frames): {b:.2} ms/frame",
+                w.display()
+            );
+        }
+        rows.push(
+            json!({"weights": w, "srg": cfg.srg.is_some(), "threads": a.threads, "frames": n,
+                         "ultralytics_predict_ms": baseline, "usview": per}),
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(json!(rows))
 }
 
 fn tempfile_dir() -> Result<PathBuf> {

@@ -32,6 +32,8 @@ pub struct Args {
     /// Seed of the initial poses and of the random baseline.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub start: super::StartArgs,
     /// Skip the random and greedy baselines.
     #[arg(long)]
     pub no_baselines: bool,
@@ -79,7 +81,8 @@ pub fn run(a: Args) -> Result<()> {
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
     let vols: Arc<[_]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();
     let priors = Arc::new(cfg.priors.clone());
-    let mut set = EvalSet::new(vols, priors, &cfg.env, a.init, a.episodes, a.seed)?;
+    let filter = a.start.filter()?;
+    let mut set = EvalSet::with_starts(vols, priors, &cfg.env, a.init, a.episodes, a.seed, &filter)?;
     let dqn = EvalSummary::of(&set.run(&mut DqnPolicy::new(&agent))?);
     println!(
         "eval-rl: {} episodes on phantoms {} (init {}, seed {}), weights {}",
@@ -99,6 +102,8 @@ pub fn run(a: Args) -> Result<()> {
                 "phantom_seeds": seeds,
                 "init": a.init.name(),
                 "seed": a.seed,
+                "init_max_deg": filter.max_deg.unwrap_or(cfg.env.init_max_deg),
+                "start_level": filter.level.map(|l| l.name()),
                 "stop_holds": cfg.env.stop_holds,
                 "horizon": cfg.env.horizon,
             }),

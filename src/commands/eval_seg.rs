@@ -37,6 +37,11 @@ pub struct Args {
     /// Device: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Arithmetic: exact = the model as trained (default; the parity numbers); fp32 = batch norm
+    /// folded; bf16 = folded, bf16, channels-last (what `acquire` runs where bf16 is native);
+    /// auto = bf16 where native, else fp32.
+    #[arg(long, value_enum, default_value = "exact")]
+    pub precision: crate::seg::Precision,
     /// libtorch intra-op threads (default: libtorch's choice).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -109,7 +114,10 @@ pub fn run(a: Args) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be >= 1");
     }
-    let loaded = LoadedModel::load(&a.weights, device)?;
+    let mut loaded = LoadedModel::load(&a.weights, device)?;
+    if let Some(layout) = a.precision.layout(device) {
+        loaded.model.prepare_inference(&loaded.vs, layout);
+    }
     let cfg = loaded.config.clone();
     let (class_names, min_area_px) = data_settings(&loaded.paths.config);
     let opts = DataOptions {
@@ -191,6 +199,10 @@ pub fn run(a: Args) -> Result<()> {
         if let Some(obj) = v.as_object_mut() {
             obj.insert("weights".into(), loaded.paths.weights.display().to_string().into());
             obj.insert("data".into(), a.data.display().to_string().into());
+            obj.insert(
+                "precision".into(),
+                crate::seg::describe_layout(loaded.model.inference_layout()).into(),
+            );
         }
         util::write_atomic(p, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }

@@ -11,3 +11,29 @@ pub mod replay;
 pub mod simulate;
 pub mod train_rl;
 pub mod train_seg;
+
+/// Initial poses beyond the agent's training distribution (`eval-rl`, `acquire`).
+#[derive(clap::Args, Debug, Clone, Default, serde::Serialize)]
+pub struct StartArgs {
+    /// Largest initial rotation from the reference A4C pose (deg; default: the agent's
+    /// `init_max_deg`, 30). Severe starts (SPEC Sec. 6) need about 45 or more.
+    #[arg(long)]
+    pub init_max_deg: Option<f64>,
+    /// Keep only initial views of this deviation level (each episode redraws until it has one).
+    #[arg(long, value_enum)]
+    pub start_level: Option<crate::anatomy::DeviationLevel>,
+}
+
+impl StartArgs {
+    pub fn filter(&self) -> anyhow::Result<crate::rl::StartFilter> {
+        if let Some(m) = self.init_max_deg {
+            if !(m.is_finite() && m > 0.0 && m <= 180.0) {
+                anyhow::bail!("--init-max-deg must be in (0, 180], got {m}");
+            }
+        }
+        Ok(crate::rl::StartFilter {
+            max_deg: self.init_max_deg,
+            level: self.start_level,
+        })
+    }
+}

@@ -39,6 +39,9 @@ pub struct Args {
     /// Segmenter weights for --check of a seg run (default: the ones the run logged).
     #[arg(long)]
     pub seg_weights: Option<PathBuf>,
+    /// Segmenter arithmetic for --check (default: what the run logged; exact for older runs).
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::seg::Precision>,
     /// Threads for libtorch.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -99,7 +102,11 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
                 .or_else(|| probe.seg_weights())
                 .context("the run did not log its segmenter weights: pass --seg-weights")?;
             let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
-            Box::new(SegPerception::load(&w, device)?)
+            let precision = a
+                .precision
+                .or_else(|| probe.seg_precision())
+                .unwrap_or(crate::seg::Precision::Exact);
+            Box::new(SegPerception::load(&w, device, precision)?)
         }
         None => bail!("{}: the run did not log its perception", probe.path),
     };

@@ -242,6 +242,19 @@ impl EvalSummary {
     }
 }
 
+/// Draws of initial poses per episode before [`EvalSet::with_starts`] gives up on a level.
+pub const MAX_LEVEL_TRIES: usize = 5000;
+
+/// Which initial poses an evaluation uses beyond the agent's own `EnvConfig` (the paper's
+/// phantom trials include "severe" starts, which 5-30 deg rotations at the window never give).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct StartFilter {
+    /// Largest initial rotation from the reference (deg); `None`: the config's `init_max_deg`.
+    pub max_deg: Option<f64>,
+    /// Keep only starts of this deviation level (redrawn until one is found).
+    pub level: Option<DeviationLevel>,
+}
+
 /// A set of evaluation episodes: volumes, settings and the initial conditions.
 pub struct EvalSet {
     pub env: ProbeEnv,
@@ -259,18 +272,59 @@ impl EvalSet {
         episodes: usize,
         seed: u64,
     ) -> Result<Self, EnvError> {
+        Self::with_starts(volumes, priors, cfg, init, episodes, seed, &StartFilter::default())
+    }
+
+    /// As [`EvalSet::new`], with the initial poses widened and/or restricted by `filter`: episode
+    /// `i` keeps drawing from `util::rng(seed, i)` until its initial view has the wanted level.
+    /// With the default filter this is exactly [`EvalSet::new`].
+    pub fn with_starts(
+        volumes: Arc<[EnvVolume]>,
+        priors: Arc<Priors>,
+        cfg: &EnvConfig,
+        init: InitMode,
+        episodes: usize,
+        seed: u64,
+        filter: &StartFilter,
+    ) -> Result<Self, EnvError> {
         let n = volumes.len();
+        let mut cfg = cfg.clone();
+        if let Some(max) = filter.max_deg {
+            cfg.init_max_deg = max;
+            cfg.init_min_deg = cfg.init_min_deg.min(max);
+        }
+        cfg.validate()?;
         let mut env = ProbeEnv::new(
             volumes,
             priors,
-            cfg,
+            &cfg,
             EpisodeMode::Acquire,
             init,
             util::rng(seed, u64::MAX),
         )?;
-        let initials = (0..episodes)
-            .map(|i| env.draw_initial(i % n, init, &mut util::rng(seed, i as u64)))
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut initials = Vec::with_capacity(episodes);
+        for i in 0..episodes {
+            let mut rng = util::rng(seed, i as u64);
+            let mut tries = 0;
+            let initial = loop {
+                let drawn = env.draw_initial(i % n, init, &mut rng)?;
+                let Some(want) = filter.level else { break drawn };
+                env.reset_to(drawn);
+                if env.initial_level() == want {
+                    break drawn;
+                }
+                tries += 1;
+                if tries >= MAX_LEVEL_TRIES {
+                    return Err(EnvError::NoStartOfLevel {
+                        name: env.volume().name.clone(),
+                        level: want.name(),
+                        tries,
+                        max_deg: cfg.init_max_deg,
+                    });
+                }
+            };
+            initials.push(initial);
+        }
         Ok(Self { env, initials })
     }
 

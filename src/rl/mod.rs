@@ -24,7 +24,7 @@ pub use dqn::{
 };
 pub use eval::{
     run_episode, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary, Policy, RandomPolicy,
-    Stats,
+    StartFilter, Stats, MAX_LEVEL_TRIES,
 };
 pub use explore::EpsilonSchedule;
 pub use obs::{obs_dim, ObsBuilder};

@@ -1,5 +1,5 @@
 //! YOLO11's position-sensitive attention: Attention, PSABlock and the C2PSA block (layer 10).
-use super::conv::Conv;
+use super::conv::{Conv, FoldBn, InferLayout};
 use tch::nn::{self, ModuleT};
 use tch::Tensor;
 
@@ -38,13 +38,24 @@ impl Attention {
     }
 }
 
+impl FoldBn for Attention {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        for c in [&mut self.qkv, &mut self.proj, &mut self.pe] {
+            c.fold_bn(l);
+        }
+    }
+}
+
 impl ModuleT for Attention {
     /// `(B, dim, H, W) → (B, dim, H, W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         let (b, c, h, w) = xs.size4().expect("Attention expects (B, C, H, W)");
         let n = h * w;
         let (kd, hd) = (self.key_dim, self.head_dim);
-        let qkv = xs.apply_t(&self.qkv, train).view([b, self.num_heads, 2 * kd + hd, n]);
+        // reshape, not view: a channels-last input (fast inference) is not NCHW-contiguous.
+        let qkv = xs
+            .apply_t(&self.qkv, train)
+            .reshape([b, self.num_heads, 2 * kd + hd, n]);
         let parts = qkv.split_with_sizes([kd, kd, hd], 2);
         let (q, k, v) = (&parts[0], &parts[1], &parts[2]);
         // [B, heads, N, N]: softmax over the keys.
@@ -73,6 +84,14 @@ impl PsaBlock {
             ffn1: Conv::with_options(&(p / "ffn" / 1), 2 * c, c, 1, 1, 1, false),
             add: shortcut,
         }
+    }
+}
+
+impl FoldBn for PsaBlock {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.attn.fold_bn(l);
+        self.ffn0.fold_bn(l);
+        self.ffn1.fold_bn(l);
     }
 }
 
@@ -116,6 +135,14 @@ impl C2Psa {
             m,
             c,
         }
+    }
+}
+
+impl FoldBn for C2Psa {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.cv1.fold_bn(l);
+        self.cv2.fold_bn(l);
+        self.m.iter_mut().for_each(|b| b.fold_bn(l));
     }
 }
 

@@ -1,5 +1,5 @@
 //! YOLO11 CSP blocks: Bottleneck, C3k, C3k2 and SPPF (channel arithmetic as in Ultralytics 8.3.0).
-use super::conv::Conv;
+use super::conv::{Conv, FoldBn, InferLayout};
 use tch::nn::{self, ModuleT};
 use tch::Tensor;
 
@@ -20,6 +20,13 @@ impl Bottleneck {
             cv2: Conv::new(&(p / "cv2"), h, c2, k.1, 1),
             add: shortcut && c1 == c2,
         }
+    }
+}
+
+impl FoldBn for Bottleneck {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.cv1.fold_bn(l);
+        self.cv2.fold_bn(l);
     }
 }
 
@@ -61,6 +68,15 @@ impl C3k {
     }
 }
 
+impl FoldBn for C3k {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        for c in [&mut self.cv1, &mut self.cv2, &mut self.cv3] {
+            c.fold_bn(l);
+        }
+        self.m.iter_mut().for_each(|b| b.fold_bn(l));
+    }
+}
+
 impl ModuleT for C3k {
     /// `(B, c1, H, W) → (B, c2, H, W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
@@ -81,7 +97,23 @@ impl ModuleT for C3k {
 pub struct C3k2 {
     cv1: Conv,
     cv2: Conv,
-    m: Vec<Box<dyn ModuleT>>,
+    m: Vec<C3k2Inner>,
+}
+
+/// The inner block of a [`C3k2`].
+#[derive(Debug)]
+enum C3k2Inner {
+    Bottleneck(Bottleneck),
+    C3k(C3k),
+}
+
+impl C3k2Inner {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        match self {
+            C3k2Inner::Bottleneck(b) => b.forward_t(xs, train),
+            C3k2Inner::C3k(b) => b.forward_t(xs, train),
+        }
+    }
 }
 
 impl C3k2 {
@@ -91,9 +123,9 @@ impl C3k2 {
             .map(|i| {
                 let q = p / "m" / i;
                 if c3k {
-                    Box::new(C3k::new(&q, c, c, 2, shortcut, 0.5, 3)) as Box<dyn ModuleT>
+                    C3k2Inner::C3k(C3k::new(&q, c, c, 2, shortcut, 0.5, 3))
                 } else {
-                    Box::new(Bottleneck::new(&q, c, c, shortcut, (3, 3), 0.5))
+                    C3k2Inner::Bottleneck(Bottleneck::new(&q, c, c, shortcut, (3, 3), 0.5))
                 }
             })
             .collect();
@@ -101,6 +133,19 @@ impl C3k2 {
             cv1: Conv::new(&(p / "cv1"), c1, 2 * c, 1, 1),
             cv2: Conv::new(&(p / "cv2"), (2 + n) * c, c2, 1, 1),
             m,
+        }
+    }
+}
+
+impl FoldBn for C3k2 {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.cv1.fold_bn(l);
+        self.cv2.fold_bn(l);
+        for b in &mut self.m {
+            match b {
+                C3k2Inner::Bottleneck(b) => b.fold_bn(l),
+                C3k2Inner::C3k(b) => b.fold_bn(l),
+            }
         }
     }
 }
@@ -134,6 +179,13 @@ impl Sppf {
             cv2: Conv::new(&(p / "cv2"), 4 * c_, c2, 1, 1),
             k,
         }
+    }
+}
+
+impl FoldBn for Sppf {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.cv1.fold_bn(l);
+        self.cv2.fold_bn(l);
     }
 }
 

@@ -2,7 +2,48 @@
 //! PyTorch-default initialisers (tch's defaults differ: see `reference/yolo11-seg.md` Sec. 8).
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
-use tch::Tensor;
+use tch::{Kind, Tensor};
+
+/// Numeric layout of an inference model after [`FoldBn::fold_bn`]: the dtype of every weight and
+/// activation, and whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
+/// convolutions run faster in (bf16 especially).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InferLayout {
+    pub kind: Kind,
+    pub channels_last: bool,
+}
+
+impl InferLayout {
+    pub const FP32: InferLayout = InferLayout {
+        kind: Kind::Float,
+        channels_last: false,
+    };
+
+    /// `t` converted to this layout (4-d tensors to channels-last when asked; others as they are).
+    pub fn apply(&self, t: &Tensor) -> Tensor {
+        let t = t.to_kind(self.kind);
+        if self.channels_last && t.dim() == 4 {
+            to_channels_last(&t)
+        } else {
+            t
+        }
+    }
+}
+
+/// The same 4-d tensor with channels-last strides (NHWC in memory, NCHW shape): libtorch picks
+/// the memory format of a convolution from its input's and weight's strides. tch has no
+/// `to(memory_format=...)`; this is the same permute-copy-permute PyTorch does.
+pub fn to_channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// Inference preparation: fold every eval-mode BatchNorm into the convolution before it and
+/// convert the folded weights to an [`InferLayout`]. The fold is exact maths (done in fp32):
+/// `W' = W * gamma / sqrt(var + eps)`, `b' = beta - mean * gamma / sqrt(var + eps)`. A folded
+/// module no longer trains (its batch norm is gone): use it for inference only.
+pub trait FoldBn {
+    fn fold_bn(&mut self, layout: &InferLayout);
+}
 
 /// PyTorch's default conv weight init, `kaiming_uniform_(a = sqrt(5))` = U(±1/sqrt(fan_in)).
 pub const TORCH_CONV_WEIGHT_INIT: Init = Init::Kaiming {
@@ -52,6 +93,8 @@ pub struct Conv {
     conv: nn::Conv2D,
     bn: nn::BatchNorm,
     act: bool,
+    /// The batch norm lives in `conv`'s weight and bias ([`FoldBn`]).
+    folded: bool,
 }
 
 impl Conv {
@@ -74,6 +117,7 @@ impl Conv {
             conv: nn::conv2d(p / "conv", c1, c2, k, cfg),
             bn: nn::batch_norm2d(p / "bn", c2, yolo_batch_norm_config()),
             act,
+            folded: false,
         }
     }
 }
@@ -81,12 +125,38 @@ impl Conv {
 impl nn::ModuleT for Conv {
     /// `(B, c1, H, W) → (B, c2, H/s, W/s)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        let ys = xs.apply(&self.conv).apply_t(&self.bn, train);
+        let ys = if self.folded {
+            debug_assert!(!train, "a BN-folded Conv is for inference only");
+            xs.apply(&self.conv)
+        } else {
+            xs.apply(&self.conv).apply_t(&self.bn, train)
+        };
         if self.act {
             ys.silu()
         } else {
             ys
         }
+    }
+}
+
+impl FoldBn for Conv {
+    fn fold_bn(&mut self, layout: &InferLayout) {
+        if self.folded {
+            return;
+        }
+        let _guard = tch::no_grad_guard();
+        let f = |t: &Tensor| t.to_kind(Kind::Float);
+        let bn = &self.bn;
+        let n = bn.running_mean.size()[0];
+        let ones = || Tensor::ones([n], (Kind::Float, bn.running_mean.device()));
+        let gamma = bn.ws.as_ref().map(f).unwrap_or_else(ones);
+        let beta = bn.bs.as_ref().map(f).unwrap_or_else(|| ones() * 0.0);
+        let scale = gamma / (f(&bn.running_var) + yolo_batch_norm_config().eps).sqrt();
+        let w = f(&self.conv.ws) * scale.view([-1, 1, 1, 1]);
+        let b = beta - f(&bn.running_mean) * &scale;
+        self.conv.ws = layout.apply(&w);
+        self.conv.bs = Some(b.to_kind(layout.kind));
+        self.folded = true;
     }
 }
 
@@ -98,6 +168,12 @@ pub struct DwConv(Conv);
 impl DwConv {
     pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, act: bool) -> Self {
         Self(Conv::with_options(p, c1, c2, k, s, gcd(c1, c2), act))
+    }
+}
+
+impl FoldBn for DwConv {
+    fn fold_bn(&mut self, layout: &InferLayout) {
+        self.0.fold_bn(layout)
     }
 }
 

@@ -83,7 +83,7 @@ pub fn evaluate(
         let samples: Vec<TrainSample> = chunk.iter().map(|v| v.sample.clone()).collect();
         let b = collate(&samples);
         let x = model_input(&b.images, cfg.in_channels, device);
-        let out = tch::no_grad(|| model.forward_t(&x, false));
+        let out = model.infer(&x);
         let dets = tch::no_grad(|| postprocess(&out, nms, MaskMode::Proto))?;
         for (i, (item, det)) in chunk.iter().zip(dets).enumerate() {
             let d = det.detections.to_device(Device::Cpu);

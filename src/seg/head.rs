@@ -1,5 +1,5 @@
 //! The YOLO11 Segment head: Detect (box + class branches, DFL), mask coefficients, and Proto.
-use super::conv::{torch_conv2d_1x1, torch_conv_bias_init, Conv, DwConv, TORCH_CONV_WEIGHT_INIT};
+use super::conv::{torch_conv2d_1x1, torch_conv_bias_init, Conv, DwConv, FoldBn, InferLayout, TORCH_CONV_WEIGHT_INIT};
 use tch::nn::Init;
 use tch::nn::{self, Module, ModuleT};
 use tch::{Kind, Tensor};
@@ -74,6 +74,14 @@ impl Proto {
     }
 }
 
+impl FoldBn for Proto {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        for c in [&mut self.cv1, &mut self.cv2, &mut self.cv3] {
+            c.fold_bn(l);
+        }
+    }
+}
+
 impl ModuleT for Proto {
     /// `(B, c1, H, W) → (B, c2, 2H, 2W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
@@ -104,6 +112,22 @@ impl ConvBranch {
 
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         xs.apply_t(&self.c0, train).apply_t(&self.c1, train).apply(&self.pred)
+    }
+}
+
+impl FoldBn for ConvBranch {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.c0.fold_bn(l);
+        self.c1.fold_bn(l);
+    }
+}
+
+impl FoldBn for ClassBranch {
+    fn fold_bn(&mut self, l: &InferLayout) {
+        self.dw0.fold_bn(l);
+        self.pw0.fold_bn(l);
+        self.dw1.fold_bn(l);
+        self.pw1.fold_bn(l);
     }
 }
 
@@ -204,6 +228,11 @@ impl Detect {
         &self.dfl
     }
 
+    pub(crate) fn fold_bn(&mut self, l: &InferLayout) {
+        self.cv2.iter_mut().for_each(|b| b.fold_bn(l));
+        self.cv3.iter_mut().for_each(|b| b.fold_bn(l));
+    }
+
     /// `[P3 (B,ch0,H/8,W/8), P4, P5] → DetectOutput`.
     pub fn forward_t(&self, feats: &[Tensor; 3], train: bool) -> DetectOutput {
         let mut boxes = Vec::with_capacity(3);
@@ -274,6 +303,12 @@ impl Segment {
 
     pub fn detect(&self) -> &Detect {
         &self.detect
+    }
+
+    pub(crate) fn fold_bn(&mut self, l: &InferLayout) {
+        self.detect.fold_bn(l);
+        self.cv4.iter_mut().for_each(|b| b.fold_bn(l));
+        self.proto.fold_bn(l);
     }
 
     /// `[P3, P4, P5]` (strides 8, 16, 32) → [`SegOutput`]; same tensors in train and eval mode.

@@ -1,6 +1,7 @@
 //! Inference on single B-mode frames: letterbox → model → NMS → masks → per-class map, in the
 //! source image's frame, for the closed loop (`FeatureExtractor::from_class_map`) and tools.
 use super::config::SegModelConfig;
+use super::conv::InferLayout;
 use super::model::YoloSeg;
 use super::postprocess::{class_map, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError};
 use super::weights::{LoadedModel, WeightsError, WeightsPath};
@@ -30,6 +31,72 @@ pub fn parse_device(s: &str) -> Result<Device, String> {
             }
             Ok(Device::Cuda(index))
         }
+    }
+}
+
+/// Numeric precision of inference (`--precision`).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// bf16 where the hardware runs it natively (x86 AVX-512 BF16 / AMX, or CUDA), else fp32.
+    #[default]
+    Auto,
+    /// The model exactly as trained: fp32, batch norms unfolded, NCHW.
+    Exact,
+    /// fp32 with batch norms folded into the convolutions.
+    Fp32,
+    /// bf16 weights and activations, batch norms folded, channels-last; outputs decoded in fp32.
+    Bf16,
+}
+
+impl Precision {
+    /// The layout to prepare a model in on `device` (`None`: leave it exactly as trained).
+    pub fn layout(self, device: Device) -> Option<InferLayout> {
+        let bf16 = InferLayout {
+            kind: Kind::BFloat16,
+            channels_last: true,
+        };
+        match self {
+            Precision::Exact => None,
+            Precision::Fp32 => Some(InferLayout::FP32),
+            Precision::Bf16 => Some(bf16),
+            Precision::Auto if device != Device::Cpu || cpu_has_native_bf16() => Some(bf16),
+            Precision::Auto => Some(InferLayout::FP32),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Auto => "auto",
+            Precision::Exact => "exact",
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+/// Whether this CPU computes bf16 dot products natively (AVX-512 BF16; AMX-capable CPUs have it
+/// too). Without it libtorch emulates bf16 and is slower than fp32.
+pub fn cpu_has_native_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A short description of a prepared layout, for logs and reports.
+pub fn describe_layout(layout: Option<InferLayout>) -> String {
+    match layout {
+        None => "fp32 exact (batch norm unfolded, NCHW)".into(),
+        Some(l) => format!(
+            "{}, batch norm folded, {}",
+            if l.kind == Kind::BFloat16 { "bf16" } else { "fp32" },
+            if l.channels_last { "channels-last" } else { "NCHW" }
+        ),
     }
 }
 
@@ -84,9 +151,18 @@ impl std::fmt::Debug for Segmenter {
 }
 
 impl Segmenter {
-    /// Loads weights (a file with its config beside it, or a run folder) onto `device`.
+    /// Loads weights (a file with its config beside it, or a run folder) onto `device`, exactly as
+    /// trained ([`Precision::Exact`]).
     pub fn load(weights: &Path, device: Device) -> Result<Self, WeightsError> {
-        let loaded = LoadedModel::load(weights, device)?;
+        Self::load_with(weights, device, Precision::Exact)
+    }
+
+    /// Loads weights and prepares the model for fast inference at `precision`.
+    pub fn load_with(weights: &Path, device: Device, precision: Precision) -> Result<Self, WeightsError> {
+        let mut loaded = LoadedModel::load(weights, device)?;
+        if let Some(layout) = precision.layout(device) {
+            loaded.model.prepare_inference(&loaded.vs, layout);
+        }
         Ok(Self {
             loaded,
             device,
@@ -111,6 +187,11 @@ impl Segmenter {
         self.device
     }
 
+    /// What the model runs in (dtype, batch-norm folding, memory format).
+    pub fn layout_description(&self) -> String {
+        describe_layout(self.loaded.model.inference_layout())
+    }
+
     /// Segments one mono8 frame (`width x height`, row-major).
     pub fn predict(&self, frame: &[u8], width: usize, height: usize) -> Result<Segmentation, InferError> {
         if frame.len() != width * height || width == 0 || height == 0 {
@@ -126,7 +207,7 @@ impl Segmenter {
         let x = lb.apply(&img)?; // [1, 1, s, s] in [0, 1]
         let c = self.loaded.config.in_channels as i64;
         let input = if c == 1 { x } else { x.repeat([1, c, 1, 1]) }.to_device(self.device);
-        let out = tch::no_grad(|| self.loaded.model.forward_t(&input, false));
+        let out = self.loaded.model.infer(&input);
         let mode = if self.mask_mode == MaskMode::Proto {
             MaskMode::CropThenUpsample
         } else {

@@ -28,7 +28,10 @@ pub use attention::{Attention, C2Psa, PsaBlock};
 pub use augment::{box_candidate, gain_contrast, mosaic, random_affine, train_sample, warp, Affine, AugmentConfig};
 pub use blocks::{Bottleneck, C3k, C3k2, Sppf};
 pub use config::{Multiples, Scale, SegConfigError, SegModelConfig, DEFAULT_IMGSZ};
-pub use conv::{torch_conv2d_1x1, torch_conv_bias_init, yolo_batch_norm_config, Conv, DwConv, TORCH_CONV_WEIGHT_INIT};
+pub use conv::{
+    to_channels_last, torch_conv2d_1x1, torch_conv_bias_init, yolo_batch_norm_config, Conv, DwConv, FoldBn,
+    InferLayout, TORCH_CONV_WEIGHT_INIT,
+};
 pub use data::{
     collate, epoch_order, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError,
     SegDataset, TrainSample, MASK_RATIO, PAD_VALUE,
@@ -39,14 +42,16 @@ pub use eval::{evaluate, prepare, EvalRunError, ValItem};
 pub use head::{
     class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
 };
-pub use infer::{parse_device, InferError, SegInstance, Segmentation, Segmenter};
+pub use infer::{
+    cpu_has_native_bf16, describe_layout, parse_device, InferError, Precision, SegInstance, Segmentation, Segmenter,
+};
 pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
 pub use metrics::{
     ap_per_class, box_iou, compute_ap, interp, iou_thresholds, linspace01, mask_iou, match_predictions, smooth,
     ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary,
     NUM_IOU,
 };
-pub use model::{count_parameters, NeckLevel, NeckModule, YoloSeg};
+pub use model::{convert_var_store, count_parameters, NeckLevel, NeckModule, YoloSeg};
 pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
 pub use postprocess::{
     class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,

@@ -3,7 +3,7 @@
 use super::attention::C2Psa;
 use super::blocks::{C3k2, Sppf};
 use super::config::SegModelConfig;
-use super::conv::Conv;
+use super::conv::{Conv, FoldBn, InferLayout};
 use super::head::{SegOutput, Segment, NUM_MASKS, STRIDES};
 use tch::nn::{self, ModuleT};
 use tch::Tensor;
@@ -24,6 +24,8 @@ pub type NeckModule = Box<dyn ModuleT>;
 #[derive(Debug)]
 pub struct YoloSeg {
     cfg: SegModelConfig,
+    /// Numeric layout after [`YoloSeg::prepare_inference`] (`None`: as built, trainable).
+    inference: Option<InferLayout>,
     levels: [NeckLevel; 3],
     // backbone
     l0: Conv,
@@ -102,6 +104,7 @@ impl YoloSeg {
         ];
         Self {
             cfg: cfg.clone(),
+            inference: None,
             levels,
             l0: Conv::new(&m(0), cfg.in_channels as i64, c0, 3, 2),
             l1: Conv::new(&m(1), c0, c1, 3, 2),
@@ -127,6 +130,75 @@ impl YoloSeg {
 
     pub fn config(&self) -> &SegModelConfig {
         &self.cfg
+    }
+
+    /// Turns the model into an inference model: batch norms folded into the convolutions, every
+    /// variable of `vs` (the model's VarStore) converted to `layout`. [`YoloSeg::infer`] then
+    /// feeds inputs in that layout. Irreversible: reload the weights to train again.
+    pub fn prepare_inference(&mut self, vs: &nn::VarStore, layout: InferLayout) {
+        self.fold_bn(&layout);
+        convert_var_store(vs, &layout);
+        self.inference = Some(layout);
+    }
+
+    /// The layout set by [`YoloSeg::prepare_inference`], if any.
+    pub fn inference_layout(&self) -> Option<InferLayout> {
+        self.inference
+    }
+
+    /// Inference forward pass: `xs` (fp32, any layout) converted to the model's layout, eval
+    /// mode, no autograd; every output returned as contiguous fp32 (decode, NMS and masks run in
+    /// fp32 whatever the model's dtype: bf16 box decoding would cost about a pixel).
+    pub fn infer(&self, xs: &Tensor) -> SegOutput {
+        let layout = self.inference.unwrap_or(InferLayout::FP32);
+        let out = tch::no_grad(|| self.forward_t(&layout.apply(xs), false));
+        let f = |t: Tensor| {
+            if t.kind() == tch::Kind::Float && t.is_contiguous() {
+                t
+            } else {
+                t.to_kind(tch::Kind::Float).contiguous()
+            }
+        };
+        SegOutput {
+            box_dist: f(out.box_dist),
+            cls_logits: f(out.cls_logits),
+            mask_coeffs: f(out.mask_coeffs),
+            proto: f(out.proto),
+            ..out
+        }
+    }
+
+    /// Folds every batch norm into its convolution and converts the folded weights to `layout`
+    /// (inference only; see [`FoldBn`]). The other variables (prediction convs, the DFL, the
+    /// neck modules) stay in the VarStore: convert them with [`convert_var_store`] to the same
+    /// layout. [`crate::seg::Segmenter`] does both.
+    pub fn fold_bn(&mut self, layout: &InferLayout) {
+        for c in [
+            &mut self.l0,
+            &mut self.l1,
+            &mut self.l3,
+            &mut self.l5,
+            &mut self.l7,
+            &mut self.l17,
+            &mut self.l20,
+        ] {
+            c.fold_bn(layout);
+        }
+        for c in [
+            &mut self.l2,
+            &mut self.l4,
+            &mut self.l6,
+            &mut self.l8,
+            &mut self.l13,
+            &mut self.l16,
+            &mut self.l19,
+            &mut self.l22,
+        ] {
+            c.fold_bn(layout);
+        }
+        self.l9.fold_bn(layout);
+        self.l10.fold_bn(layout);
+        self.head.fold_bn(layout);
     }
 
     /// The three neck outputs (layers 16, 19, 22) the head reads.
@@ -191,6 +263,18 @@ impl YoloSeg {
     pub fn forward_t(&self, xs: &Tensor, train: bool) -> SegOutput {
         let feats = self.refine_t(self.neck_t(xs, train), train);
         self.head_t(&feats, train)
+    }
+}
+
+/// Converts every floating-point variable of `vs` to `layout` in place (dtype; 4-d weights to
+/// channels-last when asked), so the modules that hold them see the change.
+pub fn convert_var_store(vs: &nn::VarStore, layout: &InferLayout) {
+    let _guard = tch::no_grad_guard();
+    for (_, mut v) in vs.variables() {
+        if v.is_floating_point() {
+            let new = layout.apply(&v);
+            v.set_data(&new);
+        }
     }
 }
 
@@ -375,5 +459,79 @@ mod tests {
         assert_eq!(y.kind(), Kind::Float);
         assert_eq!(y.size(), vec![1, 4 + 7 + 32, 96 + 24 + 6]);
         assert!(y.isfinite().all().int64_value(&[]) == 1);
+    }
+
+    /// Gives every batch norm non-trivial statistics and affine parameters (fresh models have
+    /// mean 0, var 1, weight 1, bias 0, which would make a BN fold trivially right).
+    fn randomise_batch_norms(vs: &nn::VarStore) {
+        tch::manual_seed(7);
+        tch::no_grad(|| {
+            for (name, mut v) in vs.variables() {
+                if name.contains(".bn.") {
+                    let r = Tensor::rand_like(&v);
+                    let new = if name.ends_with("running_var") {
+                        r * 1.5 + 0.25
+                    } else if name.ends_with("weight") {
+                        r + 0.5
+                    } else {
+                        (r - 0.5) * 0.4
+                    };
+                    v.copy_(&new);
+                }
+            }
+        });
+    }
+
+    fn rel_err(a: &Tensor, b: &Tensor) -> f64 {
+        let d = (a - b).abs().max().double_value(&[]);
+        d / b.abs().max().double_value(&[]).max(1e-12)
+    }
+
+    #[test]
+    fn folded_inference_matches_the_trained_model_plain_and_srg() {
+        for srg in [None, Some(crate::seg::SrgConfig::default())] {
+            let cfg = SegModelConfig::n(3).with_imgsz(64).with_srg(srg.clone());
+            let x = Tensor::rand([2, 3, 64, 96], (Kind::Float, Device::Cpu));
+            let (vs, model) = build(&cfg);
+            randomise_batch_norms(&vs);
+            let exact = model.infer(&x);
+            for (layout, tol) in [
+                (InferLayout::FP32, 1e-4),
+                (
+                    InferLayout {
+                        kind: Kind::Float,
+                        channels_last: true,
+                    },
+                    1e-4,
+                ),
+                (
+                    InferLayout {
+                        kind: Kind::BFloat16,
+                        channels_last: true,
+                    },
+                    0.1,
+                ),
+            ] {
+                let (mut vs2, mut m2) = build(&cfg);
+                vs2.copy(&vs).unwrap();
+                m2.prepare_inference(&vs2, layout);
+                let got = m2.infer(&x);
+                for (name, a, b) in [
+                    ("box", &got.box_dist, &exact.box_dist),
+                    ("cls", &got.cls_logits, &exact.cls_logits),
+                    ("coeffs", &got.mask_coeffs, &exact.mask_coeffs),
+                    ("proto", &got.proto, &exact.proto),
+                ] {
+                    assert_eq!(a.kind(), Kind::Float);
+                    assert!(a.is_contiguous(), "{name} must come out contiguous");
+                    let e = rel_err(a, b);
+                    assert!(
+                        e < tol,
+                        "srg {} {layout:?} {name}: rel err {e:.2e} >= {tol}",
+                        srg.is_some()
+                    );
+                }
+            }
+        }
     }
 }

@@ -67,6 +67,15 @@ pub enum EnvError {
     Volume { name: String, message: String },
     #[error("volume {name}: no initial view with {need} of LV/RV/LA/RA visible in {tries} draws")]
     NoInitialView { name: String, need: usize, tries: usize },
+    #[error(
+        "volume {name}: no {level} initial view in {tries} draws of rotations up to {max_deg} deg (widen the range)"
+    )]
+    NoStartOfLevel {
+        name: String,
+        level: &'static str,
+        tries: usize,
+        max_deg: f64,
+    },
     #[error("the environment has no volumes")]
     NoVolumes,
 }
