@@ -47,6 +47,7 @@ fn dataset(n: usize, seed: u64) -> SegDataset {
         .collect();
     SegDataset {
         source: "synthetic".into(),
+        artifact_tags: vec![vec![]; n],
         items,
     }
 }

@@ -42,6 +42,10 @@ pub struct Args {
     /// auto = bf16 where native, else fp32.
     #[arg(long, value_enum, default_value = "exact")]
     pub precision: crate::seg::Precision,
+    /// Only the frames rendered with this artifact (a usview MCAP's artifacts record): lung_shadow,
+    /// low_contrast, dropout, clutter or gain; the special-case set's failure-mode subsets.
+    #[arg(long)]
+    pub artifact: Option<String>,
     /// libtorch intra-op threads (default: libtorch's choice).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -98,6 +102,19 @@ pub fn report(m: &SegMetrics) -> String {
             opt(c.mask_recall),
             opt(c.iou),
             opt(c.dice)
+        ));
+    }
+    let f = &m.failures;
+    if f.images > 0 {
+        s.push_str(&format!(
+            "failure modes (confident detections, mask IoU >= {}): missed structure {}, wrong class {}, duplicate instance {} over {} GT structures; {} of {} images with a failure\n",
+            crate::seg::FAILURE_IOU,
+            f.missed_structure,
+            f.wrong_class,
+            f.duplicate_instance,
+            f.gt_instances,
+            f.images_with_failure,
+            f.images
         ));
     }
     s
@@ -159,6 +176,20 @@ pub fn run(a: Args) -> Result<()> {
     if !(0.0..=1.0).contains(&a.conf) || !(0.0..=1.0).contains(&a.iou) {
         bail!("--conf and --iou must be in [0, 1]");
     }
+    let ds = match &a.artifact {
+        Some(tag) => {
+            use crate::sim::render::ARTIFACT_TAGS;
+            if !ARTIFACT_TAGS.contains(&tag.as_str()) {
+                bail!("--artifact {tag}: expected one of {}", ARTIFACT_TAGS.join(", "));
+            }
+            let ds = ds.with_artifact(tag);
+            if ds.is_empty() {
+                bail!("--artifact {tag}: no frame of {} has it", a.data.display());
+            }
+            ds
+        }
+        None => ds,
+    };
     let items = prepare(&ds, cfg.imgsz);
     let eval_cfg = EvalConfig {
         class_names,

@@ -396,6 +396,7 @@ mod tests {
         let ds = SegDataset {
             source: "toy".into(),
             items: (0..4).map(|i| square(64, 1 + i as u8, 8 + 4 * i, 10, 20)).collect(),
+            artifact_tags: vec![vec![]; 4],
         };
         let cfg = AugmentConfig {
             degrees: 10.0,

@@ -405,6 +405,9 @@ pub struct SegDataset {
     /// What it was read from (for messages).
     pub source: String,
     pub items: Vec<InstanceImage>,
+    /// Per item, the renderer's artifacts applied to the frame ([`crate::sim::render::ARTIFACT_TAGS`];
+    /// empty for data without an artifacts record, e.g. YOLO folders).
+    pub artifact_tags: Vec<Vec<&'static str>>,
 }
 
 impl SegDataset {
@@ -414,8 +417,14 @@ impl SegDataset {
         let ps = path.display().to_string();
         let src = DatasetSource::open_split(path, split)?;
         let mut items = Vec::new();
+        let mut artifact_tags = Vec::new();
         for frame in src {
             let f = frame?;
+            artifact_tags.push(
+                serde_json::from_value::<crate::sim::render::Artifacts>(f.artifacts.clone())
+                    .map(|a| a.tags())
+                    .unwrap_or_default(),
+            );
             let labels = f.labels.as_ref().ok_or(SegDataError::NoLabels {
                 path: ps.clone(),
                 frame: f.index,
@@ -448,7 +457,26 @@ impl SegDataset {
         if items.is_empty() {
             return Err(SegDataError::Empty { path: ps });
         }
-        Ok(Self { source: ps, items })
+        Ok(Self {
+            source: ps,
+            items,
+            artifact_tags,
+        })
+    }
+
+    /// Only the items whose frame had artifact `tag`.
+    pub fn with_artifact(self, tag: &str) -> Self {
+        let (items, artifact_tags) = self
+            .items
+            .into_iter()
+            .zip(self.artifact_tags)
+            .filter(|(_, t)| t.contains(&tag))
+            .unzip();
+        Self {
+            source: self.source,
+            items,
+            artifact_tags,
+        }
     }
 
     pub fn len(&self) -> usize {

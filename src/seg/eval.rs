@@ -3,7 +3,7 @@
 //! fed to the [`Evaluator`]; the semantic mIoU / mDice use full-resolution masks (input frame).
 use super::config::SegModelConfig;
 use super::data::{collate, model_input, InstanceImage, SegDataset, TrainSample};
-use super::metrics::{EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics};
+use super::metrics::{mask_iou, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics};
 use super::model::YoloSeg;
 use super::postprocess::{class_unions, decode_masks, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError};
 use super::targets::masks_from_overlap;
@@ -119,7 +119,27 @@ pub fn evaluate(
             let full = tch::no_grad(|| {
                 decode_masks(&out.proto.get(i as i64), &confident, (s, s), MaskMode::CropThenUpsample)
             })?;
-            let pred_u = class_unions(&confident.to_device(Device::Cpu), &full.to_device(Device::Cpu), nc)?;
+            let confident_cpu = confident.to_device(Device::Cpu);
+            let full_cpu = full.to_device(Device::Cpu);
+            // failure modes at full resolution: GT masks (at the overlap-mask resolution) resized
+            let n_conf = confident_cpu.size()[0];
+            let iou: Vec<f32> = if m > 0 && n_conf > 0 {
+                let g = gt_masks
+                    .ne(0)
+                    .to_kind(Kind::Float)
+                    .unsqueeze(0)
+                    .upsample_bilinear2d([s, s], false, None, None)
+                    .squeeze_dim(0)
+                    .gt(0.5);
+                Vec::try_from(mask_iou(&g, &full_cpu).contiguous().view([-1])).expect("fp32 IoU")
+            } else {
+                Vec::new()
+            };
+            let pred_cls: Vec<i64> = (0..n_conf)
+                .map(|k| confident_cpu.double_value(&[k, 5]).round() as i64)
+                .collect();
+            ev.add_failures(&gt_cls, &pred_cls, &iou);
+            let pred_u = class_unions(&confident_cpu, &full_cpu, nc)?;
             ev.add_semantic(&pred_u, &gt_unions(&item.image, nc))?;
         }
         done += chunk.len();

@@ -436,6 +436,7 @@ pub struct Evaluator {
     images_per_class: Vec<usize>,
     pixels: Vec<PixelCounts>,
     images: usize,
+    failures: crate::seg::FailureCounts,
 }
 
 fn to_vec_f32(t: &Tensor) -> Vec<f32> {
@@ -460,7 +461,14 @@ impl Evaluator {
             images_per_class: vec![0; nc],
             pixels: vec![PixelCounts::default(); nc],
             images: 0,
+            failures: crate::seg::FailureCounts::new(nc),
         }
+    }
+
+    /// Adds one image's failure-mode data ([`crate::seg::FailureCounts::add_image`]): the GT
+    /// classes, the confident detections' classes and their `(M, N)` mask IoU.
+    pub fn add_failures(&mut self, gt_classes: &[i64], pred_classes: &[i64], iou: &[f32]) {
+        self.failures.add_image(gt_classes, pred_classes, iou);
     }
 
     pub fn config(&self) -> &EvalConfig {
@@ -715,6 +723,7 @@ impl Evaluator {
             images: self.images,
             instances: self.target_cls.len(),
             per_class,
+            failures: self.failures.clone(),
         }
     }
 }
@@ -800,6 +809,10 @@ pub struct SegMetrics {
     pub images: usize,
     pub instances: usize,
     pub per_class: Vec<ClassMetrics>,
+    /// The paper's failure modes on the confident detections ([`crate::seg::FailureCounts`]);
+    /// empty when the caller added no failure data.
+    #[serde(default)]
+    pub failures: crate::seg::FailureCounts,
 }
 
 #[cfg(test)]

@@ -11,6 +11,7 @@ mod data;
 mod decode;
 mod ema;
 mod eval;
+mod failures;
 mod head;
 mod infer;
 mod loss;
@@ -39,6 +40,7 @@ pub use data::{
 pub use decode::{anchor_points, decode_predictions, dfl_expectation, dist_to_xyxy, xyxy_to_xywh};
 pub use ema::{ema_decay, ModelEma};
 pub use eval::{evaluate, prepare, EvalRunError, ValItem};
+pub use failures::{FailureCounts, FAILURE_IOU};
 pub use head::{
     class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
 };
