@@ -22,7 +22,8 @@ pub enum Command {
     FitPriors(commands::fit_priors::Args),
     /// Plot the reward landscape around the reference A4C pose for phantom seeds.
     PlotReward(commands::plot_reward::Args),
-    /// Benchmark hot paths against baselines in the same run (slicer vs scipy/numpy, renderer).
+    /// Benchmark hot paths against baselines in the same run (slicer vs scipy/numpy, renderer,
+    /// segmenter vs Ultralytics predict).
     Bench(commands::bench::Args),
     /// Render views (B-mode image + class map + pose) of phantoms or NIfTI volumes into a dataset MCAP.
     Simulate(commands::simulate::Args),
@@ -34,6 +35,8 @@ pub enum Command {
     TrainSeg(commands::train_seg::Args),
     /// Evaluate segmentation weights: mask/box mAP50 and mAP50-95, precision, recall, mIoU, mDice.
     EvalSeg(commands::eval_seg::Args),
+    /// Ground truth beside several segmenters on the same frames (PNG grid).
+    SegFigure(commands::seg_figure::Args),
     /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
     ExportYolo(commands::export_yolo::Args),
     /// The closed loop: simulated robot, rendered frames, segmentation, features, the agent,
@@ -58,5 +61,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(a) => commands::replay::run(a),
         Command::TrainSeg(a) => commands::train_seg::run(a),
         Command::EvalSeg(a) => commands::eval_seg::run(a),
+        Command::SegFigure(a) => commands::seg_figure::run(a),
     }
 }

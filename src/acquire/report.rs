@@ -5,7 +5,6 @@
 use super::records::{EpisodeRecord, StepRecord, StopReason};
 use super::replay::RunFrame;
 use crate::anatomy::DeviationLevel;
-use crate::logs::class_color;
 use crate::logs::polygon;
 use crate::sim::Action;
 use anyhow::{anyhow, Result};
@@ -106,30 +105,7 @@ fn to_rgb(gray: &[u8], w: usize, h: usize) -> RgbImage {
 fn segmented(frame: &RunFrame) -> RgbImage {
     let (w, h) = (frame.geometry.width, frame.geometry.height);
     let map = polygon::rasterize(&frame.outlines, w, h);
-    let mut img = to_rgb(&frame.image, w, h);
-    let rgb = |c: u8| {
-        let k = class_color(c as usize - 1, 1.0);
-        [(k.r * 255.0) as f32, (k.g * 255.0) as f32, (k.b * 255.0) as f32]
-    };
-    for y in 0..h {
-        for x in 0..w {
-            let c = map[y * w + x];
-            if c == 0 {
-                continue;
-            }
-            let edge = [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)].iter().any(|(dy, dx)| {
-                let (yy, xx) = (y as i64 + dy, x as i64 + dx);
-                yy < 0 || xx < 0 || yy >= h as i64 || xx >= w as i64 || map[yy as usize * w + xx as usize] != c
-            });
-            let k = rgb(c);
-            let p = img.get_pixel_mut(x as u32, y as u32);
-            let a = if edge { 1.0 } else { 0.4 };
-            for (ch, kc) in p.0.iter_mut().zip(k) {
-                *ch = ((1.0 - a) * *ch as f32 + a * kc).round() as u8;
-            }
-        }
-    }
-    img
+    crate::util::imaging::overlay_class_map(&frame.image, &map, w, h)
 }
 
 fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
@@ -153,7 +129,8 @@ fn plot(
     RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow!("report buffer size"))
 }
 
-fn text_strip(text: &str, w: u32, h: u32, size: u32) -> Result<RgbImage> {
+/// A white strip of `w x h` with `text` at font size `size`.
+pub(crate) fn text_strip(text: &str, w: u32, h: u32, size: u32) -> Result<RgbImage> {
     plot(w, h, |a| {
         a.draw(&Text::new(
             text.to_string(),

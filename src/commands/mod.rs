@@ -8,6 +8,7 @@ pub mod fit_priors;
 pub mod phantom;
 pub mod plot_reward;
 pub mod replay;
+pub mod seg_figure;
 pub mod simulate;
 pub mod train_rl;
 pub mod train_seg;

@@ -51,6 +51,30 @@ pub fn hstack(panels: &[RgbImage]) -> RgbImage {
     out
 }
 
+/// A mono8 frame with a class map (0 background, `1 + class id`) blended in: 40 % fill in the
+/// class colour ([`crate::logs::class_color`], as the Foxglove annotations), opaque boundaries.
+pub fn overlay_class_map(gray: &[u8], map: &[u8], width: usize, height: usize) -> RgbImage {
+    let rgb = |c: u8| {
+        let k = crate::logs::class_color(c as usize - 1, 1.0);
+        [(k.r * 255.0) as f32, (k.g * 255.0) as f32, (k.b * 255.0) as f32]
+    };
+    RgbImage::from_fn(width as u32, height as u32, |x, y| {
+        let (x, y) = (x as usize, y as usize);
+        let v = gray[y * width + x];
+        let c = map[y * width + x];
+        if c == 0 {
+            return image::Rgb([v, v, v]);
+        }
+        let edge = [(0i64, 1i64), (1, 0), (0, -1), (-1, 0)].iter().any(|(dy, dx)| {
+            let (yy, xx) = (y as i64 + dy, x as i64 + dx);
+            yy < 0 || xx < 0 || yy >= height as i64 || xx >= width as i64 || map[yy as usize * width + xx as usize] != c
+        });
+        let a = if edge { 1.0 } else { 0.4 };
+        let k = rgb(c);
+        image::Rgb(std::array::from_fn(|i| ((1.0 - a) * v as f32 + a * k[i]).round() as u8))
+    })
+}
+
 /// Grey → RGB.
 pub fn to_rgb(g: &GrayImage) -> RgbImage {
     image::DynamicImage::ImageLuma8(g.clone()).to_rgb8()
