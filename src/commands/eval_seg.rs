@@ -231,7 +231,7 @@ pub fn run(a: Args) -> Result<()> {
             obj.insert("weights".into(), loaded.paths.weights.display().to_string().into());
             obj.insert("data".into(), a.data.display().to_string().into());
             obj.insert(
-                "precision".into(),
+                "inference".into(),
                 crate::seg::describe_layout(loaded.model.inference_layout()).into(),
             );
         }

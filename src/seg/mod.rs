@@ -53,7 +53,7 @@ pub use metrics::{
     ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary,
     NUM_IOU,
 };
-pub use model::{convert_var_store, count_parameters, NeckLevel, NeckModule, YoloSeg};
+pub use model::{convert_var_store, count_parameters, NeckLevel, NeckModule, NeckOp, YoloSeg};
 pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
 pub use postprocess::{
     class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
@@ -62,7 +62,7 @@ pub use postprocess::{
 pub use srg::{
     lattice_hw, node_polar, pair_offsets, relation_scores, scorer_width, srg_cost, srg_neck_modules, srg_params,
     table_index, CostPart, GlobalEncoding, LocalRelation, OffsetBias, OffsetBiasModule, RelationScorer, Srg, SrgConfig,
-    SrgConfigError, SrgCost, FUSE_INIT_GAIN, LEAKY_SLOPE, MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
+    SrgConfigError, SrgCost, FUSE_INIT_GAIN, INFER_CHUNK_ELEMS, LEAKY_SLOPE, MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
 };
 pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};
 pub use train::{

@@ -18,7 +18,14 @@ pub struct NeckLevel {
 }
 
 /// A module applied to one neck output before the head; it must keep `(B, C, H, W)`.
-pub type NeckModule = Box<dyn ModuleT>;
+pub type NeckModule = Box<dyn NeckOp>;
+
+/// What a neck module must be: a module, told when the model becomes an inference model (after
+/// which its weights no longer change, so weight-only products may be cached).
+pub trait NeckOp: ModuleT {
+    /// Called by [`YoloSeg::prepare_inference`] after the weights were converted to `layout`.
+    fn prepare_inference(&mut self, _layout: &InferLayout) {}
+}
 
 /// YOLO11-seg: backbone (layers 0-10), PAN neck (11-22) and Segment head (23).
 #[derive(Debug)]
@@ -138,6 +145,9 @@ impl YoloSeg {
     pub fn prepare_inference(&mut self, vs: &nn::VarStore, layout: InferLayout) {
         self.fold_bn(&layout);
         convert_var_store(vs, &layout);
+        for m in self.neck_modules.iter_mut().flatten() {
+            m.prepare_inference(&layout);
+        }
         self.inference = Some(layout);
     }
 
@@ -397,6 +407,7 @@ mod tests {
                 xs * 2.0
             }
         }
+        impl NeckOp for Scale2 {}
         let cfg = SegModelConfig::n(3);
         let vs = nn::VarStore::new(Device::Cpu);
         let mut seen = Vec::new();

@@ -38,8 +38,9 @@ pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfig
 pub use cost::{srg_cost, srg_params, CostPart, SrgCost};
 pub use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
+use super::conv::InferLayout;
 use super::conv::TORCH_CONV_WEIGHT_INIT;
-use super::model::{NeckLevel, NeckModule, YoloSeg};
+use super::model::{NeckLevel, NeckModule, NeckOp, YoloSeg};
 use super::SegModelConfig;
 use std::sync::Mutex;
 use tch::nn::{self, Init, ModuleT};
@@ -71,6 +72,8 @@ struct NodeGeometry {
     table_index: Option<Tensor>,
     /// `(1,)`: the LeakyReLU slope as a PReLU weight.
     slope: Tensor,
+    /// The (feature size, dtype, device) it was built for.
+    key: GeometryKey,
 }
 
 impl NodeGeometry {
@@ -80,6 +83,7 @@ impl NodeGeometry {
             offsets: self.offsets.shallow_clone(),
             table_index: self.table_index.as_ref().map(Tensor::shallow_clone),
             slope: self.slope.shallow_clone(),
+            key: self.key,
         }
     }
 }
@@ -150,6 +154,50 @@ pub fn relation_scores(
     }
 }
 
+/// Rows of the pair stage per chunk at inference: `P N d` elements of about 1 MiB (fp32), so a
+/// chunk's pre-activation stays in the core's L2 cache through its add, ReLU and reduction.
+pub const INFER_CHUNK_ELEMS: i64 = 1 << 18;
+
+/// Weight-only products of a frozen scorer for one node geometry: the offset term
+/// `pos_pq = W_pos [dtheta_pq, dr_pq]` `(N, N, d)`, and `0.2 w_b^T pos_pq + b_pq` `(N, N)`.
+#[derive(Debug)]
+struct FrozenPairs {
+    pos: Tensor,
+    constant: Tensor,
+}
+
+/// Relation scores plus offset bias, `s_pq + b_pq` `(B, N, N)`, for frozen weights, with the same
+/// maths as [`relation_scores`] rearranged: `LeakyReLU_0.2(z) = 0.2 z + 0.8 ReLU(z)` and `z_pq =
+/// u_p + v_q + pos_pq` is linear, so `w_b^T LeakyReLU(z_pq) = 0.8 w_b^T ReLU(z_pq) + 0.2 (w_b^T u_p
+/// + w_b^T v_q) + 0.2 w_b^T pos_pq`; the last term (with `b_pq`) and `pos` are cached per geometry.
+/// Per frame only one `(B, P, N, d)` tensor per chunk is made, updated in place.
+fn frozen_scores(xt: &Tensor, w_a: &Tensor, w_b: &Tensor, frozen: &FrozenPairs, chunk_elems: i64) -> Tensor {
+    let (b, n, c) = xt.size3().expect("frozen_scores expects xt (B, N, C)");
+    let d = w_a.size()[0];
+    let u = xt.matmul(&w_a.narrow(1, 0, c).tr()); // [B, N, d]
+    let v = xt.matmul(&w_a.narrow(1, c, c).tr()); // [B, N, d]
+    let wb = w_b.tr(); // [d, 1]
+    let lin = u.matmul(&wb) + v.matmul(&wb).transpose(1, 2); // [B, N, 1] + [B, 1, N] -> [B, N, N]
+    let v1 = v.unsqueeze(1); // [B, 1, N, d]
+    let rows = (chunk_elems / (b * n * d).max(1)).clamp(1, n.max(1));
+    let chunks: Vec<Tensor> = (0..n)
+        .step_by(rows as usize)
+        .map(|p0| {
+            let pc = rows.min(n - p0);
+            let mut pre = frozen.pos.narrow(0, p0, pc).unsqueeze(0) + u.narrow(1, p0, pc).unsqueeze(2); // [B, P, N, d]
+            pre += &v1;
+            let _ = pre.relu_();
+            pre.matmul(&wb).squeeze_dim(-1) // [B, P, N]
+        })
+        .collect();
+    let relu_part = if chunks.len() == 1 {
+        chunks.into_iter().next().expect("one chunk")
+    } else {
+        Tensor::cat(&chunks, 1)
+    };
+    relu_part * (1.0 - LEAKY_SLOPE) + lin * LEAKY_SLOPE + &frozen.constant
+}
+
 /// The SRG module of one neck level.
 #[derive(Debug)]
 pub struct Srg {
@@ -166,6 +214,10 @@ pub struct Srg {
     res: nn::Conv2D,
     /// Node geometry of the last few (size, dtype, device) seen, most recent last.
     geometry: Mutex<Vec<(GeometryKey, NodeGeometry)>>,
+    /// Set by [`NeckOp::prepare_inference`]: the weights are final, so the scorer's weight-only
+    /// products are cached per geometry ([`FrozenPairs`]).
+    frozen: bool,
+    frozen_pairs: Mutex<Vec<(GeometryKey, FrozenPairs)>>,
 }
 
 fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
@@ -232,6 +284,8 @@ impl Srg {
             fuse: nn::conv2d(p / "fuse", 2 * c, c, 1, fuse_cfg),
             res,
             geometry: Mutex::new(Vec::new()),
+            frozen: false,
+            frozen_pairs: Mutex::new(Vec::new()),
         }
     }
 
@@ -274,6 +328,7 @@ impl Srg {
             offsets: to(Tensor::from_slice(&flat_offsets).view([n, n, 2])),
             table_index: table,
             slope: to(Tensor::from_slice(&[LEAKY_SLOPE])),
+            key,
         };
         let out = g.shallow_clone();
         if cache.len() >= GEOMETRY_CACHE_SIZE {
@@ -308,6 +363,32 @@ impl Srg {
     /// Attention `A = softmax_q(s_pq + b_pq)` `(B, N, N)` from `X~ (B, N, C)`; `None` for `A = I`.
     fn attention_from(&self, xt: &Tensor, geo: &NodeGeometry) -> Option<Tensor> {
         let scorer = self.scorer.as_ref()?;
+        if self.frozen && !xt.requires_grad() {
+            let (n, key) = (xt.size()[1], geo.key);
+            let mut cache = self.frozen_pairs.lock().unwrap_or_else(|p| p.into_inner());
+            if !cache.iter().any(|(k, _)| *k == key) {
+                let _guard = tch::no_grad_guard();
+                let d = scorer.w_a.size()[0];
+                let c = self.channels;
+                let f = |t: &Tensor| t.to_kind(Kind::Float);
+                let pos = f(&geo.offsets).matmul(&f(&scorer.w_a.narrow(1, 2 * c, 2)).tr()); // [N, N, d]
+                let mut constant = pos.matmul(&f(&scorer.w_b).tr()).squeeze_dim(-1) * LEAKY_SLOPE; // [N, N]
+                if let Some(b) = scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()) {
+                    constant += b.to_kind(Kind::Float);
+                }
+                debug_assert_eq!(pos.size(), [n, n, d]);
+                if cache.len() >= GEOMETRY_CACHE_SIZE {
+                    cache.remove(0);
+                }
+                cache.push((key, FrozenPairs { pos, constant }));
+            }
+            let frozen = &cache.iter().find(|(k, _)| *k == key).expect("just cached").1;
+            // The pair stage runs in fp32 whatever the model's dtype: on CPUs bf16 elementwise
+            // maths is converted to fp32 and back per op, so it is slower, not faster.
+            let f = |t: &Tensor| t.to_kind(Kind::Float);
+            let s = frozen_scores(&f(xt), &f(&scorer.w_a), &f(&scorer.w_b), frozen, INFER_CHUNK_ELEMS);
+            return Some(s.softmax(-1, Kind::Float).to_kind(xt.kind()));
+        }
         let s = relation_scores(xt, &scorer.w_a, &scorer.w_b, &geo.offsets, &geo.slope, PAIR_CHUNK_ELEMS); // [B, N, N]
         let s = match scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()) {
             Some(b) => s + b, // [N, N] broadcast over B
@@ -356,7 +437,16 @@ impl ModuleT for Srg {
         } else {
             z.upsample_bilinear2d([h, w], false, None, None)
         }; // [B, C, H, W]
-        z_up + xs.apply(&self.res)
+           // residual first: the sum takes its memory format, so a channels-last input (fast
+           // inference) gives a channels-last output for the head's convolutions
+        xs.apply(&self.res) + z_up
+    }
+}
+
+impl NeckOp for Srg {
+    fn prepare_inference(&mut self, _layout: &InferLayout) {
+        self.frozen = true;
+        self.frozen_pairs.lock().unwrap_or_else(|p| p.into_inner()).clear();
     }
 }
 

@@ -350,3 +350,49 @@ fn time_srg() {
         }
     }
 }
+
+#[test]
+fn frozen_scores_equal_the_direct_descriptor_for_any_chunking() {
+    tch::manual_seed(2);
+    let opts = (Kind::Double, Device::Cpu);
+    let (b, n, c, d) = (2, 18, 5, 4);
+    let xt = Tensor::randn([b, n, c], opts);
+    let w_a = Tensor::randn([d, 2 * c + 2], opts);
+    let w_b = Tensor::randn([1, d], opts);
+    let offsets = Tensor::randn([n, n, 2], opts);
+    let bias = Tensor::randn([n, n], opts);
+    let want = direct_scores(&xt, &w_a, &w_b, &offsets) + &bias;
+    let pos = offsets.matmul(&w_a.narrow(1, 2 * c, 2).tr());
+    let constant = pos.matmul(&w_b.tr()).squeeze_dim(-1) * LEAKY_SLOPE + &bias;
+    let frozen = FrozenPairs { pos, constant };
+    for chunk in [1, b * 5 * n * d, INFER_CHUNK_ELEMS] {
+        let got = frozen_scores(&xt, &w_a, &w_b, &frozen, chunk);
+        assert_eq!(got.size(), vec![b, n, n]);
+        assert!(rel_err(&got, &want) < 1e-12, "chunk {chunk}: {}", rel_err(&got, &want));
+    }
+}
+
+#[test]
+fn a_frozen_module_gives_the_same_output_with_a_learned_table() {
+    tch::manual_seed(3);
+    let cfg = SrgConfig::default();
+    let (vs, mut m) = build(&cfg, 16, 8);
+    tch::no_grad(|| {
+        for (_, mut v) in vs.variables() {
+            let r = Tensor::randn_like(&v) * 0.3;
+            v.copy_(&r);
+        }
+    });
+    let x = Tensor::randn([2, 16, 24, 32], (Kind::Float, Device::Cpu));
+    let want = tch::no_grad(|| m.forward_t(&x, false));
+    m.prepare_inference(&crate::seg::InferLayout::FP32);
+    for _ in 0..2 {
+        // second pass: from the cache
+        let got = tch::no_grad(|| m.forward_t(&x, false));
+        assert!(
+            rel_err(&got, &want) < 1e-5,
+            "frozen vs trained: {}",
+            rel_err(&got, &want)
+        );
+    }
+}
