@@ -51,6 +51,24 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --json runs/rl-dqn-a4c/eval-test-apex.json
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --init phantom-like --json runs/rl-dqn-a4c/eval-test-phantom-like.json
 
+## weights/srg-yolo11n-seg.safetensors: train the shipped SRG-YOLO11n-seg (configs/srg-n.toml = the
+## baseline's settings plus the paper's SRG module) on the same data, seed 0 (the better of seeds 0/1
+## on validation: docs/seg-benchmark.md), copy its best weights + config, evaluate on the test and
+## special-case sets
+weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
+	@$(ENV) && cargo build --release
+	@mkdir -p $(SEG_DATA)
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 50 --seed 2 --out $(SEG_DATA)/seg-val.mcap
+	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 100 --seed 3 --out $(SEG_DATA)/seg-test.mcap
+	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 145 --special-case --seed 4 --out $(SEG_DATA)/seg-special.mcap
+	@rm -rf runs/srg-n-256
+	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
+	  --out runs/srg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
+	@mkdir -p weights && cp runs/srg-n-256/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-256/best.toml weights/srg-yolo11n-seg.toml
+	@$(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/srg-n-256/eval-test.json --threads 1
+	@$(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/seg-special.mcap --json runs/srg-n-256/eval-special.json --threads 1
+
 ## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch (configs/seg-n.toml,
 ## 415 near-A4C views of phantoms 1-12, validation 50 views, 15 epochs, batch 8, seed 0, 1 thread),
 ## copy its best weights + config, and evaluate them on 100 views of the test phantoms 101-120
