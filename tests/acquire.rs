@@ -253,7 +253,7 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         priors: cfg.priors.clone(),
         special_case: false,
     };
-    let perception = SegPerception::load(&seg_weights, tch::Device::Cpu).unwrap();
+    let perception = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
     let path = dir.path().join("run.mcap");
     let config =
@@ -275,7 +275,7 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         frames += lp.run_episode(&spec).unwrap().unwrap().frames;
     }
     lp.finish_log().unwrap();
-    let mut again = SegPerception::load(&seg_weights, tch::Device::Cpu).unwrap();
+    let mut again = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     let (log, report) = check_run(&path, &agent, &settings, &mut again).unwrap();
     assert_eq!(log.perception(), Some(PerceptionKind::Seg));
     assert_eq!(report.frames, frames);

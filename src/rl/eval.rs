@@ -288,7 +288,7 @@ impl EvalSet {
         filter: &StartFilter,
     ) -> Result<Self, EnvError> {
         let n = volumes.len();
-        let mut cfg = cfg.clone();
+        let mut cfg = *cfg;
         if let Some(max) = filter.max_deg {
             cfg.init_max_deg = max;
             cfg.init_min_deg = cfg.init_min_deg.min(max);

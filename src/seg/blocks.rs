@@ -103,8 +103,8 @@ pub struct C3k2 {
 /// The inner block of a [`C3k2`].
 #[derive(Debug)]
 enum C3k2Inner {
-    Bottleneck(Bottleneck),
-    C3k(C3k),
+    Bottleneck(Box<Bottleneck>),
+    C3k(Box<C3k>),
 }
 
 impl C3k2Inner {
@@ -123,9 +123,9 @@ impl C3k2 {
             .map(|i| {
                 let q = p / "m" / i;
                 if c3k {
-                    C3k2Inner::C3k(C3k::new(&q, c, c, 2, shortcut, 0.5, 3))
+                    C3k2Inner::C3k(Box::new(C3k::new(&q, c, c, 2, shortcut, 0.5, 3)))
                 } else {
-                    C3k2Inner::Bottleneck(Bottleneck::new(&q, c, c, shortcut, (3, 3), 0.5))
+                    C3k2Inner::Bottleneck(Box::new(Bottleneck::new(&q, c, c, shortcut, (3, 3), 0.5)))
                 }
             })
             .collect();

@@ -150,9 +150,9 @@ mod tests {
     fn spans_match_mask() {
         let g = SectorGeometry::with_size(64, 64);
         let spans = g.row_spans();
-        for i in 0..64 {
+        for (i, span) in spans.iter().enumerate().take(64) {
             for j in 0..64 {
-                let inside = j >= spans[i].0 && j < spans[i].1;
+                let inside = j >= span.0 && j < span.1;
                 assert_eq!(inside, g.inside_pixel(i, j), "row {i} col {j}");
             }
         }

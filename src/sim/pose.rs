@@ -21,7 +21,7 @@ impl Action {
     /// Probe-frame axis index (0 = x, 1 = y, 2 = z) and sign, or None for hold.
     pub fn axis_sign(self) -> Option<(usize, f64)> {
         match self.0 {
-            0..=5 => Some(((self.0 / 2) as usize, if self.0 % 2 == 0 { 1.0 } else { -1.0 })),
+            0..=5 => Some(((self.0 / 2) as usize, if self.0.is_multiple_of(2) { 1.0 } else { -1.0 })),
             _ => None,
         }
     }

@@ -168,7 +168,7 @@ mod tests {
     fn sample_and_centroid() {
         let a = axis_aligned_affine([2.0; 3], [-2.0, 0.0, 0.0]);
         let mut d = vec![0u8; 27];
-        d[1 + 3 * (1 + 3 * 1)] = 5;
+        d[1 + 3 * (1 + 3)] = 5; // voxel (1, 1, 1)
         let v = LabelVolume::new([3, 3, 3], d, a).unwrap();
         let c = v.centroid_world(5).unwrap();
         assert!((c - Point3::new(0.0, 2.0, 2.0)).norm() < 1e-12);
