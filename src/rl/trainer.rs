@@ -286,9 +286,10 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
         .collect::<Result<Vec<_>, _>>()?;
     let mut venv = VecEnv::new(envs, opts.threads)?;
     let dim = obs_dim(cfg.network.history);
-    tch::manual_seed(cfg.seed as i64);
-    let online = QAgent::new(dim, &cfg.network);
-    let target = QAgent::new(dim, &cfg.network);
+    let (online, target) = util::with_torch_seed(cfg.seed, || {
+        let online = QAgent::new(dim, &cfg.network);
+        (online, QAgent::new(dim, &cfg.network))
+    });
     let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
     let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
     let mut rng = util::rng(cfg.seed, 1);

@@ -487,9 +487,11 @@ pub fn train(
         );
     }
 
-    tch::manual_seed(cfg.seed as i64);
-    let mut vs = VarStore::new(device);
-    let model = YoloSeg::new(&vs.root(), &cfg.model);
+    let (mut vs, model) = crate::util::with_torch_seed(cfg.seed, || {
+        let vs = VarStore::new(device);
+        let model = YoloSeg::new(&vs.root(), &cfg.model);
+        (vs, model)
+    });
     let parameters = count_parameters(&vs);
     let ropt = ResolvedOptimizer::new(cfg, train_ds.len());
     let mut opt = SegOptimizer::new(&vs.variables(), ropt.kind, ropt.lr0, ropt.momentum, ropt.weight_decay);

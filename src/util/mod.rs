@@ -11,6 +11,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 /// The one RNG type for every stochastic part (reproducible across rand versions).
 pub type Rng = ChaCha8Rng;
 
+/// Runs `f` right after `tch::manual_seed(seed)` while holding a process-wide lock, so that the
+/// tensors `f` draws from libtorch's global RNG (network initialisation) depend on `seed` only,
+/// even when other threads (tests running in parallel) seed and draw at the same time.
+pub fn with_torch_seed<T>(seed: u64, f: impl FnOnce() -> T) -> T {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = LOCK.lock().unwrap_or_else(|p| p.into_inner());
+    tch::manual_seed(seed as i64);
+    f()
+}
+
 /// RNG for `seed`, decorrelated per `stream` (e.g. one stream per phantom part or per episode).
 pub fn rng(seed: u64, stream: u64) -> Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
