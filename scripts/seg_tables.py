@@ -91,18 +91,25 @@ def main():
             )
     lines = []
     keys = ["mAP50", "mAP50-95", "mIoU", "mDice", "P", "R", "chambers", "valves", "missed", "wrong", "dup"]
-    for set_name, _, _ in SETS:
-        if set_name not in results:
-            continue
-        lines.append(
-            f"\n**{set_name}** (mask metrics; chambers / valves = mean mask AP50 of RV, LV, RA, LA / of MV, TV;"
-            " failure modes counted on RV/LV/RA/LA, confident detections)\n"
-        )
-        lines.append("| model | seeds | " + " | ".join(keys) + " |")
-        lines.append("|---|---|" + "---|" * len(keys))
-        for model, vals in results[set_name].items():
-            seeds = ",".join(str(v["seed"]) for v in vals)
-            lines.append(f"| {model} | {seeds} | " + " | ".join(fmt(vals, k) for k in keys) + " |")
+    tables_of = {m["model"]: m.get("tables", ["I"]) for m in models}
+    for table, title in (("I", "Table I (models)"), ("II", "Table II (SRG ablation, full module first)")):
+        lines.append(f"\n### {title}")
+        for set_name, _, _ in SETS:
+            rows = [(k, v) for k, v in results.get(set_name, {}).items() if table in tables_of.get(k, ["I"])]
+            if not rows:
+                continue
+            lines.append(f"\n**{set_name}**\n")
+            lines.append("| model | seeds | " + " | ".join(keys) + " |")
+            lines.append("|---|---|" + "---|" * len(keys))
+            for model, vals in rows:
+                seeds = ",".join(str(v["seed"]) for v in vals)
+                lines.append(f"| {model} | {seeds} | " + " | ".join(fmt(vals, k) for k in keys) + " |")
+    lines.insert(
+        0,
+        "Mask metrics (`usview eval-seg`, exact fp32); mean ± sd over seeds where there are two. chambers /"
+        " valves: mean mask AP50 of RV, LV, RA, LA / of MV, TV. missed / wrong / dup: failure modes on the four"
+        " chambers (confident detections, mask IoU 0.5), summed over the set's images.",
+    )
     text = "\n".join(lines) + "\n"
     (out / "tables.md").write_text(text)
     (out / "results.json").write_text(json.dumps(results, indent=1))
