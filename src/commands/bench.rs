@@ -247,7 +247,7 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
 /// 20 deg (a mix of complete and partial views, as the closed loop sees).
 fn seg_bench_frames(n: usize) -> Result<Vec<u8>> {
     use crate::sim::{RenderConfig, Renderer};
-    use nalgebra::{UnitQuaternion, Vector3};
+    use nalgebra::UnitQuaternion;
     use rand::RngExt;
     let vol = generate(106, &PhantomConfig::default());
     let pose0 = reference_a4c(&vol, &ReferenceConfig::default())?.pose;
@@ -256,11 +256,7 @@ fn seg_bench_frames(n: usize) -> Result<Vec<u8>> {
     let mut rng = crate::util::rng(5, 0);
     let mut frames = vec![0u8; n * g.height * g.width];
     for (k, out) in frames.chunks_mut(g.height * g.width).enumerate() {
-        let axis = nalgebra::Unit::new_normalize(Vector3::new(
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        ));
+        let axis = crate::util::random_axis(&mut rng);
         let mut iso = pose0.world_from_probe;
         iso.rotation *= UnitQuaternion::from_axis_angle(&axis, rng.random_range(0.0f64..20.0).to_radians());
         r.render(&vol, &ProbePose::new(iso), k as u64, out);
@@ -303,8 +299,16 @@ fn ultralytics_predict_ms(
         .output();
     match o {
         Ok(o) if o.status.success() => {
-            let v: serde_json::Value = serde_json::from_slice(&o.stdout).ok()?;
-            v["median_ms"].as_f64()
+            // the last JSON line (Ultralytics may print notices on stdout before it)
+            let out = String::from_utf8_lossy(&o.stdout);
+            let v = out
+                .lines()
+                .rev()
+                .find_map(|l| serde_json::from_str::<serde_json::Value>(l).ok());
+            if v.is_none() {
+                eprintln!("warning: Ultralytics baseline printed no result ({})", py.display());
+            }
+            v?["median_ms"].as_f64()
         }
         Ok(o) => {
             let err = String::from_utf8_lossy(&o.stderr);
@@ -351,18 +355,28 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     let frames_path = dir.join("frames.u8");
     std::fs::write(&frames_path, &frames)?;
     let mut rows = Vec::new();
-    for w in &weights {
-        // Baseline first, in the same run: Ultralytics on the same weights. Only a plain model
-        // loads into Ultralytics' graph; an SRG model is compared with the plain baseline's time.
-        let seg = Segmenter::load(w, tch::Device::Cpu)?;
-        let cfg = seg.config().clone();
-        drop(seg);
-        let scale = format!("{:?}", cfg.scale).to_lowercase();
-        let baseline = if cfg.srg.is_none() {
-            ultralytics_predict_ms(a, w, &frames_path, &scale, cfg.num_classes)
-        } else {
-            None
-        };
+    // Baseline first, in the same run: Ultralytics `predict` on the first plain model's weights
+    // (only a plain model loads into Ultralytics' graph). SRG models are compared with it too:
+    // the target is "SRG for free", i.e. no slower than Ultralytics' plain model.
+    let configs: Vec<_> = weights
+        .iter()
+        .map(|w| {
+            Ok((
+                w,
+                crate::seg::load_model_config(&crate::seg::WeightsPath::resolve(w)?.config)?,
+            ))
+        })
+        .collect::<Result<_, crate::seg::WeightsError>>()?;
+    let baseline = configs.iter().find(|(_, c)| c.srg.is_none()).and_then(|(w, c)| {
+        let scale = format!("{:?}", c.scale).to_lowercase();
+        let ms = ultralytics_predict_ms(a, w, &frames_path, &scale, c.num_classes)?;
+        println!(
+            "seg: Ultralytics predict of {} (same frames): {ms:.2} ms/frame",
+            w.display()
+        );
+        Some(ms)
+    });
+    for (w, cfg) in configs {
         let mut per = serde_json::Map::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let seg = Segmenter::load_with(w, tch::Device::Cpu, p)?;
@@ -396,12 +410,6 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 p.name().into(),
                 json!({"ms": ms, "instances_per_frame": instances as f64 / n as f64,
                        "ratio_to_ultralytics": baseline.map(|b| ms / b)}),
-            );
-        }
-        if let Some(b) = baseline {
-            println!(
-                "seg {}: Ultralytics predict (same weights, same frames): {b:.2} ms/frame",
-                w.display()
             );
         }
         rows.push(

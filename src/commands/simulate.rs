@@ -9,7 +9,7 @@ use crate::volume::phantom::{self, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
 use crate::volume::LabelVolume;
 use anyhow::{bail, Context, Result};
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::UnitQuaternion;
 use rand::RngExt;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
@@ -105,13 +105,7 @@ pub struct SimVolume {
     pub reference: ReferenceA4c,
 }
 
-/// Uniform random unit vector.
-fn random_axis(rng: &mut util::Rng) -> Unit<Vector3<f64>> {
-    let z: f64 = rng.random_range(-1.0..=1.0);
-    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-    let s = (1.0 - z * z).max(0.0).sqrt();
-    Unit::new_normalize(Vector3::new(s * phi.cos(), s * phi.sin(), z))
-}
+use crate::util::random_axis;
 
 /// Uniform random rotation (Shoemake).
 fn random_rotation(rng: &mut util::Rng) -> UnitQuaternion<f64> {

@@ -16,7 +16,7 @@ use crate::util::{self, Rng};
 use crate::volume::phantom::{self, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
 use crate::volume::LabelVolume;
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::UnitQuaternion;
 use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -271,13 +271,7 @@ pub struct Initial {
     pub pose: ProbePose,
 }
 
-/// Uniform random unit vector.
-fn random_axis(rng: &mut Rng) -> Unit<Vector3<f64>> {
-    let z: f64 = rng.random_range(-1.0..=1.0);
-    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
-    let s = (1.0 - z * z).max(0.0).sqrt();
-    Unit::new_normalize(Vector3::new(s * phi.cos(), s * phi.sin(), z))
-}
+use crate::util::random_axis;
 
 /// Most redraws of an initial view before giving up on a volume.
 const MAX_INIT_TRIES: usize = 10_000;

@@ -21,6 +21,15 @@ pub fn with_torch_seed<T>(seed: u64, f: impl FnOnce() -> T) -> T {
     f()
 }
 
+/// Uniform random unit vector (uniform `z` in [-1, 1] and azimuth: Archimedes' hat-box).
+pub fn random_axis(rng: &mut Rng) -> nalgebra::Unit<nalgebra::Vector3<f64>> {
+    use rand::RngExt;
+    let z: f64 = rng.random_range(-1.0..=1.0);
+    let phi: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let s = (1.0 - z * z).max(0.0).sqrt();
+    nalgebra::Unit::new_normalize(nalgebra::Vector3::new(s * phi.cos(), s * phi.sin(), z))
+}
+
 /// RNG for `seed`, decorrelated per `stream` (e.g. one stream per phantom part or per episode).
 pub fn rng(seed: u64, stream: u64) -> Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
