@@ -259,3 +259,50 @@ fn same_seed_gives_identical_curve_weights_and_eval_and_resume_is_exact() {
     rl::train(&RlConfig { seed: 8, ..cfg.clone() }, &priors, &opts(d.path())).unwrap();
     assert!(read(a.path(), "curve.json") != read(d.path(), "curve.json"));
 }
+
+#[test]
+fn start_filter_widens_and_stratifies_the_initial_views() {
+    use usview::anatomy::DeviationLevel;
+    use usview::rl::StartFilter;
+    let vols = volumes(&[1]);
+    let priors = Arc::new(priors_for(&[1], 64));
+    let env = EnvConfig {
+        image_size: 64,
+        ..EnvConfig::default()
+    };
+    let plain = EvalSet::new(vols.clone(), priors.clone(), &env, InitMode::Apex, 12, 3).unwrap();
+    let same = EvalSet::with_starts(
+        vols.clone(),
+        priors.clone(),
+        &env,
+        InitMode::Apex,
+        12,
+        3,
+        &StartFilter::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        plain.initials, same.initials,
+        "the default filter draws exactly what new() draws"
+    );
+    for level in [DeviationLevel::Moderate, DeviationLevel::Severe] {
+        let filter = StartFilter {
+            max_deg: Some(60.0),
+            level: Some(level),
+        };
+        let mut set = EvalSet::with_starts(vols.clone(), priors.clone(), &env, InitMode::Apex, 6, 3, &filter).unwrap();
+        for init in set.initials.clone() {
+            set.env.reset_to(init);
+            assert_eq!(set.env.initial_level(), level);
+        }
+    }
+    // a range too narrow for any severe view: a clear error, not a hang
+    let narrow = StartFilter {
+        max_deg: Some(2.0),
+        level: Some(DeviationLevel::Severe),
+    };
+    let err = EvalSet::with_starts(vols, priors, &env, InitMode::Apex, 1, 3, &narrow)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("no severe initial view"), "{err}");
+}
