@@ -106,7 +106,7 @@ def main():
                 lines.append(f"| {model} | {seeds} | " + " | ".join(fmt(vals, k) for k in keys) + " |")
     lines.insert(
         0,
-        "Mask metrics (`usview eval-seg`, exact fp32); mean ± sd over seeds where there are two. chambers /"
+        "Mask metrics (`usview eval-seg`, exact fp32); mean ± sd over seeds where there are several. chambers /"
         " valves: mean mask AP50 of RV, LV, RA, LA / of MV, TV. missed / wrong / dup: failure modes on the four"
         " chambers (confident detections, mask IoU 0.5), summed over the set's images.",
     )
