@@ -52,7 +52,7 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --init phantom-like --json runs/rl-dqn-a4c/eval-test-phantom-like.json
 
 ## weights/srg-yolo11n-seg.safetensors: train the shipped SRG-YOLO11n-seg (configs/srg-n.toml = the
-## baseline's settings plus the paper's SRG module) on the same data, seed 0 (the better of seeds 0/1
+## baseline's settings plus the paper's SRG module) on the same data, seed 0 (the best of seeds 0-2
 ## on validation: docs/seg-benchmark.md), copy its best weights + config, evaluate on the test and
 ## special-case sets
 weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
