@@ -388,12 +388,12 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             let ts: Vec<f64> = (0..n)
                 .map(|k| {
                     let t = Instant::now();
-                    let s = seg.predict(frame(k), size, size);
+                    let s = seg.predict(frame(k), size, size)?;
                     let ms = t.elapsed().as_secs_f64() * 1e3;
-                    instances += s.map(|s| s.instances.len()).unwrap_or(0);
-                    ms
+                    instances += s.instances.len();
+                    Ok(ms)
                 })
-                .collect();
+                .collect::<Result<_>>()?;
             let ms = median_ms(ts);
             println!(
                 "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({} threads; {}; {:.1} instances/frame){}",

@@ -52,11 +52,7 @@ pub fn run(a: Args) -> Result<()> {
     if frames.is_empty() {
         bail!("{}: no frames", a.data.display());
     }
-    let tags = |f: &crate::logs::DatasetFrame| {
-        serde_json::from_value::<crate::sim::Artifacts>(f.artifacts.clone())
-            .map(|x| x.tags())
-            .unwrap_or_default()
-    };
+    let tags = crate::logs::DatasetFrame::artifact_tags;
     let chosen: Vec<usize> = if a.frames.is_empty() {
         let mut out = Vec::new();
         for tag in crate::sim::render::ARTIFACT_TAGS.iter().cycle().take(5 * a.rows) {

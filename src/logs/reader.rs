@@ -285,6 +285,16 @@ pub struct DatasetFrame {
     pub sample: Option<SampleRecord>,
 }
 
+impl DatasetFrame {
+    /// Tags of the renderer's artifacts on this frame ([`crate::sim::render::ARTIFACT_TAGS`]);
+    /// empty when the frame has no artifacts record (e.g. YOLO folders).
+    pub fn artifact_tags(&self) -> Vec<&'static str> {
+        serde_json::from_value::<crate::sim::Artifacts>(self.artifacts.clone())
+            .map(|a| a.tags())
+            .unwrap_or_default()
+    }
+}
+
 #[derive(Default)]
 struct FrameBuilder {
     index: u32,

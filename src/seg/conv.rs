@@ -148,9 +148,9 @@ impl FoldBn for Conv {
         let f = |t: &Tensor| t.to_kind(Kind::Float);
         let bn = &self.bn;
         let n = bn.running_mean.size()[0];
-        let ones = || Tensor::ones([n], (Kind::Float, bn.running_mean.device()));
-        let gamma = bn.ws.as_ref().map(f).unwrap_or_else(ones);
-        let beta = bn.bs.as_ref().map(f).unwrap_or_else(|| ones() * 0.0);
+        let opts = (Kind::Float, bn.running_mean.device());
+        let gamma = bn.ws.as_ref().map(f).unwrap_or_else(|| Tensor::ones([n], opts));
+        let beta = bn.bs.as_ref().map(f).unwrap_or_else(|| Tensor::zeros([n], opts));
         let scale = gamma / (f(&bn.running_var) + yolo_batch_norm_config().eps).sqrt();
         let w = f(&self.conv.ws) * scale.view([-1, 1, 1, 1]);
         let b = beta - f(&bn.running_mean) * &scale;

@@ -420,11 +420,7 @@ impl SegDataset {
         let mut artifact_tags = Vec::new();
         for frame in src {
             let f = frame?;
-            artifact_tags.push(
-                serde_json::from_value::<crate::sim::render::Artifacts>(f.artifacts.clone())
-                    .map(|a| a.tags())
-                    .unwrap_or_default(),
-            );
+            artifact_tags.push(f.artifact_tags());
             let labels = f.labels.as_ref().ok_or(SegDataError::NoLabels {
                 path: ps.clone(),
                 frame: f.index,

@@ -501,16 +501,16 @@ impl Letterbox {
         Ok(if size.len() == 3 { out.squeeze_dim(0) } else { out })
     }
 
+    /// The padding offsets as an xyxy row `[left, top, left, top]`.
+    fn pad_xyxy(&self, device: tch::Device) -> Tensor {
+        let (l, t) = (self.pad_left as f32, self.pad_top as f32);
+        Tensor::from_slice(&[l, t, l, t]).to_device(device)
+    }
+
     /// Boxes `(N, >= 4)` xyxy in input pixels → `(N, 4)` in source pixels, clipped to the source
     /// image (Ultralytics `scale_boxes`).
     pub fn boxes_to_source(&self, boxes: &Tensor) -> Tensor {
-        let pad = Tensor::from_slice(&[
-            self.pad_left as f32,
-            self.pad_top as f32,
-            self.pad_left as f32,
-            self.pad_top as f32,
-        ])
-        .to_device(boxes.device());
+        let pad = self.pad_xyxy(boxes.device());
         let b = (boxes.narrow(1, 0, 4).to_kind(Kind::Float) - pad) / self.scale;
         let (h, w) = (self.src_hw.0 as f64, self.src_hw.1 as f64);
         let x = b
@@ -524,13 +524,7 @@ impl Letterbox {
 
     /// Boxes `(N, 4)` xyxy in source pixels → input pixels.
     pub fn boxes_to_input(&self, boxes: &Tensor) -> Tensor {
-        let pad = Tensor::from_slice(&[
-            self.pad_left as f32,
-            self.pad_top as f32,
-            self.pad_left as f32,
-            self.pad_top as f32,
-        ])
-        .to_device(boxes.device());
+        let pad = self.pad_xyxy(boxes.device());
         boxes.narrow(1, 0, 4).to_kind(Kind::Float) * self.scale + pad
     }
 

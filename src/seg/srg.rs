@@ -164,6 +164,9 @@ pub const INFER_CHUNK_ELEMS: i64 = 1 << 18;
 struct FrozenPairs {
     pos: Tensor,
     constant: Tensor,
+    /// fp32 copies of the scorer's `W_a` and `w_b` (the pair stage runs in fp32).
+    w_a: Tensor,
+    w_b: Tensor,
 }
 
 /// Relation scores plus offset bias, `s_pq + b_pq` `(B, N, N)`, for frozen weights, with the same
@@ -171,7 +174,8 @@ struct FrozenPairs {
 /// u_p + v_q + pos_pq` is linear, so `w_b^T LeakyReLU(z_pq) = 0.8 w_b^T ReLU(z_pq) + 0.2 (w_b^T u_p
 /// + w_b^T v_q) + 0.2 w_b^T pos_pq`; the last term (with `b_pq`) and `pos` are cached per geometry.
 /// Per frame only one `(B, P, N, d)` tensor per chunk is made, updated in place.
-fn frozen_scores(xt: &Tensor, w_a: &Tensor, w_b: &Tensor, frozen: &FrozenPairs, chunk_elems: i64) -> Tensor {
+fn frozen_scores(xt: &Tensor, frozen: &FrozenPairs, chunk_elems: i64) -> Tensor {
+    let (w_a, w_b) = (&frozen.w_a, &frozen.w_b);
     let (b, n, c) = xt.size3().expect("frozen_scores expects xt (B, N, C)");
     let d = w_a.size()[0];
     let u = xt.matmul(&w_a.narrow(1, 0, c).tr()); // [B, N, d]
@@ -370,9 +374,9 @@ impl Srg {
                 let _guard = tch::no_grad_guard();
                 let d = scorer.w_a.size()[0];
                 let c = self.channels;
-                let f = |t: &Tensor| t.to_kind(Kind::Float);
-                let pos = f(&geo.offsets).matmul(&f(&scorer.w_a.narrow(1, 2 * c, 2)).tr()); // [N, N, d]
-                let mut constant = pos.matmul(&f(&scorer.w_b).tr()).squeeze_dim(-1) * LEAKY_SLOPE; // [N, N]
+                let (w_a, w_b) = (scorer.w_a.to_kind(Kind::Float), scorer.w_b.to_kind(Kind::Float));
+                let pos = geo.offsets.to_kind(Kind::Float).matmul(&w_a.narrow(1, 2 * c, 2).tr()); // [N, N, d]
+                let mut constant = pos.matmul(&w_b.tr()).squeeze_dim(-1) * LEAKY_SLOPE; // [N, N]
                 if let Some(b) = scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()) {
                     constant += b.to_kind(Kind::Float);
                 }
@@ -380,13 +384,20 @@ impl Srg {
                 if cache.len() >= GEOMETRY_CACHE_SIZE {
                     cache.remove(0);
                 }
-                cache.push((key, FrozenPairs { pos, constant }));
+                cache.push((
+                    key,
+                    FrozenPairs {
+                        pos,
+                        constant,
+                        w_a,
+                        w_b,
+                    },
+                ));
             }
             let frozen = &cache.iter().find(|(k, _)| *k == key).expect("just cached").1;
             // The pair stage runs in fp32 whatever the model's dtype: on CPUs bf16 elementwise
             // maths is converted to fp32 and back per op, so it is slower, not faster.
-            let f = |t: &Tensor| t.to_kind(Kind::Float);
-            let s = frozen_scores(&f(xt), &f(&scorer.w_a), &f(&scorer.w_b), frozen, INFER_CHUNK_ELEMS);
+            let s = frozen_scores(&xt.to_kind(Kind::Float), frozen, INFER_CHUNK_ELEMS);
             return Some(s.softmax(-1, Kind::Float).to_kind(xt.kind()));
         }
         let s = relation_scores(xt, &scorer.w_a, &scorer.w_b, &geo.offsets, &geo.slope, PAIR_CHUNK_ELEMS); // [B, N, N]

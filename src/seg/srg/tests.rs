@@ -364,9 +364,14 @@ fn frozen_scores_equal_the_direct_descriptor_for_any_chunking() {
     let want = direct_scores(&xt, &w_a, &w_b, &offsets) + &bias;
     let pos = offsets.matmul(&w_a.narrow(1, 2 * c, 2).tr());
     let constant = pos.matmul(&w_b.tr()).squeeze_dim(-1) * LEAKY_SLOPE + &bias;
-    let frozen = FrozenPairs { pos, constant };
+    let frozen = FrozenPairs {
+        pos,
+        constant,
+        w_a: w_a.shallow_clone(),
+        w_b: w_b.shallow_clone(),
+    };
     for chunk in [1, b * 5 * n * d, INFER_CHUNK_ELEMS] {
-        let got = frozen_scores(&xt, &w_a, &w_b, &frozen, chunk);
+        let got = frozen_scores(&xt, &frozen, chunk);
         assert_eq!(got.size(), vec![b, n, n]);
         assert!(rel_err(&got, &want) < 1e-12, "chunk {chunk}: {}", rel_err(&got, &want));
     }
