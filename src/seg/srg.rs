@@ -32,6 +32,7 @@ mod bias;
 mod config;
 mod cost;
 mod geometry;
+mod pairs;
 
 pub use bias::OffsetBiasModule;
 pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError, MAX_BIAS_BINS};
@@ -42,6 +43,7 @@ use super::conv::InferLayout;
 use super::conv::TORCH_CONV_WEIGHT_INIT;
 use super::model::{NeckLevel, NeckModule, NeckOp, YoloSeg};
 use super::SegModelConfig;
+use pairs::PairWeights;
 use std::sync::Mutex;
 use tch::nn::{self, Init, ModuleT};
 use tch::{Device, Kind, Tensor};
@@ -202,6 +204,30 @@ fn frozen_scores(xt: &Tensor, frozen: &FrozenPairs, chunk_elems: i64) -> Tensor 
     relu_part * (1.0 - LEAKY_SLOPE) + lin * LEAKY_SLOPE + &frozen.constant
 }
 
+/// What a frozen module caches per node geometry: the fused CPU loop's inputs ([`pairs`]), or the
+/// tensor form's products on other devices.
+#[derive(Debug)]
+enum FrozenStage {
+    Tensor(FrozenPairs),
+    Fused {
+        /// fp32 `W_a` and `w_b` (for `u = X~ A^T`, `v = X~ B^T`).
+        w_a: Tensor,
+        weights: PairWeights,
+    },
+}
+
+/// `s_pq + b_pq` `(B, N, N)` fp32 on the CPU through [`pairs::fused_scores`].
+fn fused_frozen_scores(xt: &Tensor, w_a: &Tensor, weights: &PairWeights) -> Tensor {
+    let (b, n, c) = xt.size3().expect("fused_frozen_scores expects xt (B, N, C)");
+    let host = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view(-1)).expect("fp32 CPU tensor");
+    let u = host(xt.matmul(&w_a.narrow(1, 0, c).tr())); // [B, N, d]
+    let v = host(xt.matmul(&w_a.narrow(1, c, c).tr()).transpose(1, 2)); // [B, d, N]
+    let mut out = vec![0f32; (b * n * n) as usize];
+    let threads = tch::get_num_threads().max(1) as usize;
+    pairs::fused_scores(&u, &v, weights, b as usize, threads, &mut out);
+    Tensor::from_slice(&out).view([b, n, n])
+}
+
 /// The SRG module of one neck level.
 #[derive(Debug)]
 pub struct Srg {
@@ -219,9 +245,9 @@ pub struct Srg {
     /// Node geometry of the last few (size, dtype, device) seen, most recent last.
     geometry: Mutex<Vec<(GeometryKey, NodeGeometry)>>,
     /// Set by [`NeckOp::prepare_inference`]: the weights are final, so the scorer's weight-only
-    /// products are cached per geometry ([`FrozenPairs`]).
+    /// products are cached per geometry ([`FrozenStage`]).
     frozen: bool,
-    frozen_pairs: Mutex<Vec<(GeometryKey, FrozenPairs)>>,
+    frozen_pairs: Mutex<Vec<(GeometryKey, FrozenStage)>>,
 }
 
 fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
@@ -375,29 +401,51 @@ impl Srg {
                 let d = scorer.w_a.size()[0];
                 let c = self.channels;
                 let (w_a, w_b) = (scorer.w_a.to_kind(Kind::Float), scorer.w_b.to_kind(Kind::Float));
-                let pos = geo.offsets.to_kind(Kind::Float).matmul(&w_a.narrow(1, 2 * c, 2).tr()); // [N, N, d]
-                let mut constant = pos.matmul(&w_b.tr()).squeeze_dim(-1) * LEAKY_SLOPE; // [N, N]
-                if let Some(b) = scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()) {
-                    constant += b.to_kind(Kind::Float);
-                }
-                debug_assert_eq!(pos.size(), [n, n, d]);
-                if cache.len() >= GEOMETRY_CACHE_SIZE {
-                    cache.remove(0);
-                }
-                cache.push((
-                    key,
-                    FrozenPairs {
+                let offsets = geo.offsets.to_kind(Kind::Float);
+                let bias = scorer
+                    .bias
+                    .forward(&geo.offsets, geo.table_index.as_ref())
+                    .map(|b| b.to_kind(Kind::Float));
+                let stage = if geo.key.2 == Device::Cpu {
+                    let host = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().view(-1)).expect("fp32 CPU tensor");
+                    let weights = PairWeights {
+                        n: n as usize,
+                        d: d as usize,
+                        w_theta: host(&w_a.select(1, 2 * c)),
+                        w_r: host(&w_a.select(1, 2 * c + 1)),
+                        w_b: host(&w_b),
+                        dtheta: host(&offsets.select(2, 0)),
+                        dr: host(&offsets.select(2, 1)),
+                        bias: bias.as_ref().map_or_else(|| vec![0f32; (n * n) as usize], host),
+                    };
+                    FrozenStage::Fused { w_a, weights }
+                } else {
+                    let pos = offsets.matmul(&w_a.narrow(1, 2 * c, 2).tr()); // [N, N, d]
+                    let mut constant = pos.matmul(&w_b.tr()).squeeze_dim(-1) * LEAKY_SLOPE; // [N, N]
+                    if let Some(b) = &bias {
+                        constant += b;
+                    }
+                    debug_assert_eq!(pos.size(), [n, n, d]);
+                    FrozenStage::Tensor(FrozenPairs {
                         pos,
                         constant,
                         w_a,
                         w_b,
-                    },
-                ));
+                    })
+                };
+                if cache.len() >= GEOMETRY_CACHE_SIZE {
+                    cache.remove(0);
+                }
+                cache.push((key, stage));
             }
-            let frozen = &cache.iter().find(|(k, _)| *k == key).expect("just cached").1;
+            let stage = &cache.iter().find(|(k, _)| *k == key).expect("just cached").1;
             // The pair stage runs in fp32 whatever the model's dtype: on CPUs bf16 elementwise
             // maths is converted to fp32 and back per op, so it is slower, not faster.
-            let s = frozen_scores(&xt.to_kind(Kind::Float), frozen, INFER_CHUNK_ELEMS);
+            let xt32 = xt.to_kind(Kind::Float);
+            let s = match stage {
+                FrozenStage::Fused { w_a, weights } => fused_frozen_scores(&xt32, w_a, weights),
+                FrozenStage::Tensor(frozen) => frozen_scores(&xt32, frozen, INFER_CHUNK_ELEMS),
+            };
             return Some(s.softmax(-1, Kind::Float).to_kind(xt.kind()));
         }
         let s = relation_scores(xt, &scorer.w_a, &scorer.w_b, &geo.offsets, &geo.slope, PAIR_CHUNK_ELEMS); // [B, N, N]

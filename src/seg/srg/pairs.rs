@@ -1,0 +1,282 @@
+//! The frozen pair stage as one fused CPU loop (inference only).
+//!
+//! For frozen weights the scores are
+//!
+//! ```text
+//! s_pq + b_pq = sum_k w_b[k] LeakyReLU_0.2(u_p[k] + v_q[k] + a_theta[k] dtheta_pq + a_r[k] dr_pq) + b_pq
+//! ```
+//!
+//! with `u = X~ A^T`, `v = X~ B^T` (two small matmuls done by libtorch). The tensor form makes the
+//! `(B, P, N, d)` pre-activation and runs three passes over it (add, activation, reduction); here
+//! each element lives in a register: the offset term is recomputed from the two offsets instead of
+//! read from an `(N, N, d)` cache, so the loop reads `O(N d)` floats from L1/L2 and writes `O(N^2)`.
+//! Sixteen columns `q` go in the 16 lanes of one accumulator (`v` is passed transposed, so a lane
+//! block of `v_q[k]` is contiguous) and each lane sums over `k` in order: no horizontal reduction,
+//! and the loop is compiled for AVX-512 or AVX2 when the CPU has them (runtime detection, portable
+//! binary; both use fused multiply-adds, the portable path separate ones). Each path does its
+//! operations in a fixed order, so its result does not depend on the thread count.
+
+use super::LEAKY_SLOPE;
+
+/// Lanes of the accumulator: one AVX-512 register of f32.
+const LANES: usize = 16;
+
+/// Rows `(b, p)` per thread below which the fused loop stays on the calling thread.
+const MIN_ROWS_PER_THREAD: usize = 16;
+
+/// Weight-only inputs of the fused loop for one node geometry, fp32, host memory.
+#[derive(Debug, Clone)]
+pub(super) struct PairWeights {
+    /// Nodes `N`.
+    pub n: usize,
+    /// Scorer width `d`.
+    pub d: usize,
+    /// `(d,)` columns `dtheta` and `dr` of `W_a`, and `w_b`.
+    pub w_theta: Vec<f32>,
+    pub w_r: Vec<f32>,
+    pub w_b: Vec<f32>,
+    /// `(N, N)` each: `dtheta_pq` and `dr_pq`, row-major.
+    pub dtheta: Vec<f32>,
+    pub dr: Vec<f32>,
+    /// `(N, N)`: the offset bias `b_pq` (zeros without a bias).
+    pub bias: Vec<f32>,
+}
+
+/// `out[b, p, q] = s_pq + b_pq` for `u` `(B, N, d)` and `v_t` `(B, d, N)` (`v` transposed),
+/// row-major; `out` is `(B, N, N)`.
+/// Splits the `B N` rows over up to `threads` scoped threads.
+///
+/// # Panics
+/// If the slice lengths do not match `batch`, `n` and `d`.
+pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, threads: usize, out: &mut [f32]) {
+    let (n, d) = (w.n, w.d);
+    assert_eq!(u.len(), batch * n * d, "u must be (B, N, d)");
+    assert_eq!(v_t.len(), batch * n * d, "v_t must be (B, d, N)");
+    assert_eq!(out.len(), batch * n * n, "out must be (B, N, N)");
+    assert!(w.w_theta.len() == d && w.w_r.len() == d && w.w_b.len() == d);
+    assert!(w.dtheta.len() == n * n && w.dr.len() == n * n && w.bias.len() == n * n);
+    let rows = batch * n;
+    if rows == 0 || n == 0 {
+        return;
+    }
+    let threads = threads.clamp(1, (rows / MIN_ROWS_PER_THREAD).max(1));
+    if threads == 1 {
+        rows_dispatch(u, v_t, w, 0, out);
+        return;
+    }
+    let per = rows.div_ceil(threads);
+    std::thread::scope(|s| {
+        for (i, chunk) in out.chunks_mut(per * n).enumerate() {
+            s.spawn(move || rows_dispatch(u, v_t, w, i * per, chunk));
+        }
+    });
+}
+
+/// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the best ISA.
+fn rows_dispatch(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { rows_avx512(u, v_t, w, first, out) };
+            return;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            unsafe { rows_avx2(u, v_t, w, first, out) };
+            return;
+        }
+    }
+    rows_generic(u, v_t, w, first, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn rows_avx512(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
+    rows::<true>(u, v_t, w, first, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn rows_avx2(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
+    rows::<true>(u, v_t, w, first, out)
+}
+
+/// The portable path: separate multiply and add (a software `fma` would be far slower).
+fn rows_generic(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
+    rows::<false>(u, v_t, w, first, out)
+}
+
+/// `a b + c`, fused when `FMA` (only inside functions compiled with the `fma` feature).
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// One scorer term: `acc + w_b[k] LeakyReLU(u_p[k] + v_q[k] + a_theta[k] dtheta + a_r[k] dr)`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn term<const FMA: bool>(acc: f32, uk: f32, vk: f32, tk: f32, dt: f32, rk: f32, dr: f32, wk: f32) -> f32 {
+    let z = madd::<FMA>(rk, dr, madd::<FMA>(tk, dt, uk + vk));
+    let slope = LEAKY_SLOPE as f32;
+    let a = if z > slope * z { z } else { slope * z };
+    madd::<FMA>(wk, a, acc)
+}
+
+#[inline(always)]
+fn rows<const FMA: bool>(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
+    let (n, d) = (w.n, w.d);
+    for (i, out_row) in out.chunks_exact_mut(n).enumerate() {
+        let row = first + i; // b * N + p
+        let (b, p) = (row / n, row % n);
+        let u_p = &u[row * d..(row + 1) * d];
+        let v_b = &v_t[b * d * n..(b + 1) * d * n]; // (d, N)
+        let theta_p = &w.dtheta[p * n..(p + 1) * n];
+        let r_p = &w.dr[p * n..(p + 1) * n];
+        let bias_p = &w.bias[p * n..(p + 1) * n];
+        // 64, then 16 columns q at a time, one per lane, each lane summing over k in order (four
+        // independent accumulators hide the add latency)
+        let mut q0 = 0;
+        while q0 + 4 * LANES <= n {
+            column_block::<4, FMA>(u_p, v_b, w, theta_p, r_p, bias_p, q0, &mut out_row[q0..q0 + 4 * LANES]);
+            q0 += 4 * LANES;
+        }
+        while q0 + LANES <= n {
+            column_block::<1, FMA>(u_p, v_b, w, theta_p, r_p, bias_p, q0, &mut out_row[q0..q0 + LANES]);
+            q0 += LANES;
+        }
+        // the last N mod 16 columns: the same operations in the same order
+        for q in q0..n {
+            let mut acc = 0f32;
+            for k in 0..d {
+                let (tk, rk, wk) = (w.w_theta[k], w.w_r[k], w.w_b[k]);
+                acc = term::<FMA>(acc, u_p[k], v_b[k * n + q], tk, theta_p[q], rk, r_p[q], wk);
+            }
+            out_row[q] = acc + bias_p[q];
+        }
+    }
+}
+
+/// Scores of row `p` for the columns `q0..q0 + 16 BLOCKS` (`out`), `BLOCKS` accumulators of 16 lanes.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn column_block<const BLOCKS: usize, const FMA: bool>(
+    u_p: &[f32],
+    v_b: &[f32],
+    w: &PairWeights,
+    theta_p: &[f32],
+    r_p: &[f32],
+    bias_p: &[f32],
+    q0: usize,
+    out: &mut [f32],
+) {
+    let (n, d) = (w.n, w.d);
+    let mut dt = [[0f32; LANES]; BLOCKS];
+    let mut dr = [[0f32; LANES]; BLOCKS];
+    for j in 0..BLOCKS {
+        let q = q0 + j * LANES;
+        dt[j].copy_from_slice(&theta_p[q..q + LANES]);
+        dr[j].copy_from_slice(&r_p[q..q + LANES]);
+    }
+    let mut acc = [[0f32; LANES]; BLOCKS];
+    for k in 0..d {
+        let (uk, tk, rk, wk) = (u_p[k], w.w_theta[k], w.w_r[k], w.w_b[k]);
+        let vk = &v_b[k * n + q0..k * n + q0 + BLOCKS * LANES];
+        for j in 0..BLOCKS {
+            for l in 0..LANES {
+                acc[j][l] = term::<FMA>(acc[j][l], uk, vk[j * LANES + l], tk, dt[j][l], rk, dr[j][l], wk);
+            }
+        }
+    }
+    for j in 0..BLOCKS {
+        for l in 0..LANES {
+            out[j * LANES + l] = acc[j][l] + bias_p[q0 + j * LANES + l];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    /// The scores straight from the equation, in f64.
+    fn reference(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize) -> Vec<f64> {
+        let (n, d) = (w.n, w.d);
+        let mut out = vec![0f64; batch * n * n];
+        for b in 0..batch {
+            for p in 0..n {
+                for q in 0..n {
+                    let (dt, dr) = (w.dtheta[p * n + q] as f64, w.dr[p * n + q] as f64);
+                    let mut s = w.bias[p * n + q] as f64;
+                    for k in 0..d {
+                        let z = u[(b * n + p) * d + k] as f64
+                            + v_t[(b * d + k) * n + q] as f64
+                            + w.w_theta[k] as f64 * dt
+                            + w.w_r[k] as f64 * dr;
+                        s += w.w_b[k] as f64 * if z > 0.0 { z } else { LEAKY_SLOPE * z };
+                    }
+                    out[(b * n + p) * n + q] = s;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fused_scores_match_the_equation_for_any_width_and_thread_count() {
+        let mut seed = 7u64;
+        // node counts below, at and above the lane count, with and without a remainder
+        for (batch, n, d) in [
+            (1usize, 5usize, 3usize),
+            (2, 16, 9),
+            (2, 40, 37),
+            (1, 64, 128),
+            (1, 256, 32),
+        ] {
+            let mut r = |len: usize| (0..len).map(|_| lcg(&mut seed)).collect::<Vec<f32>>();
+            let w = PairWeights {
+                n,
+                d,
+                w_theta: r(d),
+                w_r: r(d),
+                w_b: r(d),
+                dtheta: r(n * n),
+                dr: r(n * n),
+                bias: r(n * n),
+            };
+            let (u, v) = (r(batch * n * d), r(batch * n * d));
+            let want = reference(&u, &v, &w, batch);
+            let scale = want.iter().fold(0f64, |m, x| m.max(x.abs()));
+            let mut single = vec![0f32; batch * n * n];
+            fused_scores(&u, &v, &w, batch, 1, &mut single);
+            let err = single
+                .iter()
+                .zip(&want)
+                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
+                / scale;
+            assert!(err < 1e-5, "B {batch} N {n} d {d}: relative error {err}");
+            for threads in [2, 3, 8] {
+                let mut multi = vec![0f32; batch * n * n];
+                fused_scores(&u, &v, &w, batch, threads, &mut multi);
+                assert_eq!(multi, single, "threads {threads} changed the result");
+            }
+            let mut generic = vec![0f32; batch * n * n];
+            rows_generic(&u, &v, &w, 0, &mut generic);
+            let err = generic
+                .iter()
+                .zip(&want)
+                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
+                / scale;
+            assert!(err < 1e-5, "portable path, B {batch} N {n} d {d}: relative error {err}");
+        }
+    }
+}
