@@ -395,6 +395,12 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 })
                 .collect::<Result<_>>()?;
             let ms = median_ms(ts);
+            // stage split, in a separate pass so the timer calls do not touch the median above
+            let mut stages = crate::seg::StageTimes::default();
+            for k in 0..n {
+                seg.predict_timed(frame(k), size, size, Some(&mut stages))?;
+            }
+            let stages = stages.per_call(n);
             println!(
                 "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({} threads; {}; {:.1} instances/frame){}",
                 w.display(),
@@ -406,10 +412,14 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                     .map(|b| format!(", {:.2}x Ultralytics predict", ms / b))
                     .unwrap_or_default()
             );
+            println!(
+                "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
+                stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
+            );
             per.insert(
                 p.name().into(),
                 json!({"ms": ms, "instances_per_frame": instances as f64 / n as f64,
-                       "ratio_to_ultralytics": baseline.map(|b| ms / b)}),
+                       "ratio_to_ultralytics": baseline.map(|b| ms / b), "mean_stage_ms": stages}),
             );
         }
         rows.push(

@@ -3,7 +3,9 @@
 use super::config::SegModelConfig;
 use super::conv::InferLayout;
 use super::model::YoloSeg;
-use super::postprocess::{class_map, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError};
+use super::postprocess::{
+    class_map_host, detection_class_ids, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError,
+};
 use super::weights::{LoadedModel, WeightsError, WeightsPath};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
@@ -131,6 +133,32 @@ pub struct Segmentation {
     pub class_map: Vec<u8>,
 }
 
+/// Wall time of the stages of [`Segmenter::predict_timed`], in milliseconds (summed over calls).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StageTimes {
+    /// Letterbox and channel replication.
+    pub letterbox_ms: f64,
+    /// The network ([`YoloSeg::infer`]).
+    pub forward_ms: f64,
+    /// Box decoding, NMS and instance masks at input resolution.
+    pub nms_masks_ms: f64,
+    /// Masks and boxes back to the source frame, class map, host copies.
+    pub to_source_ms: f64,
+}
+
+impl StageTimes {
+    /// Every stage divided by `n` (sums over `n` calls to means).
+    pub fn per_call(&self, n: usize) -> Self {
+        let k = 1.0 / n.max(1) as f64;
+        Self {
+            letterbox_ms: self.letterbox_ms * k,
+            forward_ms: self.forward_ms * k,
+            nms_masks_ms: self.nms_masks_ms * k,
+            to_source_ms: self.to_source_ms * k,
+        }
+    }
+}
+
 /// A loaded segmentation model with its post-processing settings.
 pub struct Segmenter {
     loaded: LoadedModel,
@@ -194,6 +222,25 @@ impl Segmenter {
 
     /// Segments one mono8 frame (`width x height`, row-major).
     pub fn predict(&self, frame: &[u8], width: usize, height: usize) -> Result<Segmentation, InferError> {
+        self.predict_timed(frame, width, height, None)
+    }
+
+    /// [`predict`](Self::predict), adding the wall time of each stage to `times` when given.
+    pub fn predict_timed(
+        &self,
+        frame: &[u8],
+        width: usize,
+        height: usize,
+        mut times: Option<&mut StageTimes>,
+    ) -> Result<Segmentation, InferError> {
+        let mut clock = std::time::Instant::now();
+        let mut lap = |slot: fn(&mut StageTimes) -> &mut f64| {
+            if let Some(t) = times.as_deref_mut() {
+                let now = std::time::Instant::now();
+                *slot(t) += (now - clock).as_secs_f64() * 1e3;
+                clock = now;
+            }
+        };
         if frame.len() != width * height || width == 0 || height == 0 {
             return Err(InferError::FrameSize {
                 got: frame.len(),
@@ -207,7 +254,9 @@ impl Segmenter {
         let x = lb.apply(&img)?; // [1, 1, s, s] in [0, 1]
         let c = self.loaded.config.in_channels as i64;
         let input = if c == 1 { x } else { x.repeat([1, c, 1, 1]) }.to_device(self.device);
+        lap(|t| &mut t.letterbox_ms);
         let out = self.loaded.model.infer(&input);
+        lap(|t| &mut t.forward_ms);
         let mode = if self.mask_mode == MaskMode::Proto {
             MaskMode::CropThenUpsample
         } else {
@@ -217,24 +266,27 @@ impl Segmenter {
             .into_iter()
             .next()
             .expect("one image in, one out");
-        let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu);
+        lap(|t| &mut t.nms_masks_ms);
+        let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu); // [N, h, w] Bool
         let dets = det.detections.to_device(Device::Cpu);
-        let boxes = lb.boxes_to_source(&dets);
-        let map = class_map(&dets, &masks)?;
-        let n = dets.size()[0];
-        let mut instances = Vec::with_capacity(n as usize);
-        for i in 0..n {
-            let b: Vec<f32> = Vec::try_from(boxes.get(i).contiguous()).expect("fp32 box row");
-            let mask: Vec<u8> =
-                Vec::try_from(masks.get(i).to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 mask");
-            instances.push(SegInstance {
-                class_id: dets.double_value(&[i, 5]).round().max(0.0) as usize,
-                score: dets.double_value(&[i, 4]) as f32,
-                box_xyxy_px: [b[0], b[1], b[2], b[3]],
-                mask,
-            });
-        }
-        let class_map: Vec<u8> = Vec::try_from(map.contiguous().view([-1])).expect("uint8 class map");
+        let n = dets.size()[0] as usize;
+        let class_ids = detection_class_ids(&dets, 255)?;
+        let host_f32 = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view([-1])).expect("fp32");
+        let scores = host_f32(dets.select(1, 4));
+        let boxes = host_f32(lb.boxes_to_source(&dets)); // [N, 4]
+        let hw = width * height;
+        let mask_bytes: Vec<u8> =
+            Vec::try_from(masks.to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 masks");
+        let class_map = class_map_host(&scores, &class_ids, &mask_bytes, hw);
+        let instances = (0..n)
+            .map(|i| SegInstance {
+                class_id: class_ids[i] as usize,
+                score: scores[i],
+                box_xyxy_px: [boxes[4 * i], boxes[4 * i + 1], boxes[4 * i + 2], boxes[4 * i + 3]],
+                mask: mask_bytes[i * hw..(i + 1) * hw].to_vec(),
+            })
+            .collect();
+        lap(|t| &mut t.to_source_ms);
         Ok(Segmentation {
             width,
             height,

@@ -16,6 +16,7 @@ mod head;
 mod infer;
 mod loss;
 mod metrics;
+mod mixed;
 mod model;
 mod optim;
 mod postprocess;
@@ -46,6 +47,7 @@ pub use head::{
 };
 pub use infer::{
     cpu_has_native_bf16, describe_layout, parse_device, InferError, Precision, SegInstance, Segmentation, Segmenter,
+    StageTimes,
 };
 pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
 pub use metrics::{
@@ -53,11 +55,12 @@ pub use metrics::{
     ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions, SegMetrics, TaskSummary,
     NUM_IOU,
 };
+pub use mixed::{TrainPrecision, WorkingCopy};
 pub use model::{convert_var_store, count_parameters, NeckLevel, NeckModule, NeckOp, YoloSeg};
 pub use optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
 pub use postprocess::{
-    class_map, class_unions, decode_masks, nms, nms_indices, postprocess, ImageDetections, Letterbox, MaskMode,
-    NmsConfig, PostprocessError, LETTERBOX_FILL,
+    class_map, class_map_host, class_unions, decode_masks, detection_class_ids, nms, nms_indices, postprocess,
+    ImageDetections, Letterbox, MaskMode, NmsConfig, PostprocessError, LETTERBOX_FILL,
 };
 pub use srg::{
     lattice_hw, node_polar, pair_offsets, relation_scores, scorer_width, srg_cost, srg_neck_modules, srg_params,

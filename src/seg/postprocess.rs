@@ -346,6 +346,35 @@ pub fn class_map(dets: &Tensor, masks: &Tensor) -> Result<Tensor, PostprocessErr
     Ok(map.where_scalarother(&inside.any_dim(0, false), 0).to_kind(Kind::Uint8))
 }
 
+/// [`class_map`] on host memory: `masks` `(N, H W)` row-major (nonzero = inside), `scores` and
+/// `class_ids` `(N,)` with ids in `0..255` → the `(H W)` map (0 background, `1 + class id`; where
+/// instances overlap the highest score wins, ties to the lower index). One pass per instance.
+///
+/// # Panics
+/// If the lengths disagree or an id is outside `0..255` (use [`detection_class_ids`]).
+pub fn class_map_host(scores: &[f32], class_ids: &[i64], masks: &[u8], hw: usize) -> Vec<u8> {
+    assert_eq!(scores.len(), class_ids.len(), "one score per class id");
+    assert_eq!(masks.len(), scores.len() * hw, "masks must be (N, H W)");
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    // stable, highest first; painted lowest first so the highest (then the lowest index) stays
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    let mut map = vec![0u8; hw];
+    for &i in order.iter().rev() {
+        let code = u8::try_from(class_ids[i] + 1).expect("class id in 0..255");
+        for (m, &inside) in map.iter_mut().zip(&masks[i * hw..(i + 1) * hw]) {
+            if inside != 0 {
+                *m = code;
+            }
+        }
+    }
+    map
+}
+
+/// Class ids of detection rows `(N, >= 6)`, each checked to lie in `0..num_classes`.
+pub fn detection_class_ids(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
+    detection_classes(dets, num_classes)
+}
+
 /// Per-class unions of instance masks `(nc, H, W)` Bool (a pixel may belong to several classes).
 pub fn class_unions(dets: &Tensor, masks: &Tensor, num_classes: usize) -> Result<Tensor, PostprocessError> {
     let (n, h, w) = check_masks(dets, masks)?;
@@ -542,14 +571,20 @@ impl Letterbox {
         }
         let inner = masks
             .narrow(1, self.pad_top, self.resized_hw.0)
-            .narrow(2, self.pad_left, self.resized_hw.1)
-            .to_kind(Kind::Float);
+            .narrow(2, self.pad_left, self.resized_hw.1);
         if self.resized_hw == self.src_hw {
-            return Ok(inner.gt(0.5));
+            return Ok(if inner.kind() == Kind::Bool {
+                inner.contiguous()
+            } else {
+                inner.gt(0.5)
+            });
         }
-        let resized = inner
-            .unsqueeze(0)
-            .upsample_bilinear2d([self.src_hw.0, self.src_hw.1], false, None, None);
+        let resized = inner.to_kind(Kind::Float).unsqueeze(0).upsample_bilinear2d(
+            [self.src_hw.0, self.src_hw.1],
+            false,
+            None,
+            None,
+        );
         Ok(resized.squeeze_dim(0).gt(0.5))
     }
 }
@@ -679,6 +714,31 @@ mod tests {
     }
 
     #[test]
+    fn host_class_map_equals_the_tensor_one() {
+        tch::manual_seed(4);
+        for n in [0i64, 1, 5, 12] {
+            let (h, w) = (7i64, 9i64);
+            let masks = Tensor::rand([n, h, w], (Kind::Float, Device::Cpu)).gt(0.6);
+            // a few tied scores, classes 0..6
+            let scores = (Tensor::randint(4, [n], (Kind::Float, Device::Cpu)) + 1.0) / 5.0;
+            let classes = Tensor::randint(7, [n], (Kind::Float, Device::Cpu));
+            let dets = Tensor::cat(
+                &[
+                    Tensor::zeros([n, 4], (Kind::Float, Device::Cpu)),
+                    scores.view([n, 1]),
+                    classes.view([n, 1]),
+                ],
+                1,
+            );
+            let want: Vec<u8> = Vec::try_from(class_map(&dets, &masks).unwrap().view([-1])).unwrap();
+            let s: Vec<f32> = Vec::try_from(&scores).unwrap();
+            let ids = detection_class_ids(&dets, 7).unwrap();
+            let m: Vec<u8> = Vec::try_from(masks.to_kind(Kind::Uint8).view([-1])).unwrap();
+            assert_eq!(class_map_host(&s, &ids, &m, (h * w) as usize), want, "{n} instances");
+        }
+    }
+
+    #[test]
     fn class_map_highest_score_wins_and_unions_overlap() {
         let dets = Tensor::from_slice(&[0f32, 0., 4., 4., 0.6, 2., 0., 0., 4., 4., 0.9, 0.]).view([2, 6]);
         let mut m = vec![0u8; 2 * 2 * 3];
@@ -689,6 +749,7 @@ mod tests {
         assert_eq!(map.kind(), Kind::Uint8);
         let v: Vec<u8> = Vec::try_from(map.view([-1])).unwrap();
         assert_eq!(v, vec![3, 1, 3, 3, 0, 0]);
+        assert_eq!(class_map_host(&[0.6, 0.9], &[2, 0], &m, 6), v);
         let unions = class_unions(&dets, &masks, 3).unwrap();
         assert_eq!(unions.size(), vec![3, 2, 3]);
         let counts: Vec<i64> = Vec::try_from(unions.sum_dim_intlist([1, 2].as_slice(), false, Kind::Int64)).unwrap();

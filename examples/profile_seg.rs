@@ -1,0 +1,69 @@
+//! Where a prepared model's forward time goes: backbone + neck, the neck modules (SRG), the head.
+//! Batch 1, 256 x 256, one thread, median of 40 after 5 warm-up calls.
+//! `cargo run --release --example profile_seg -- weights/yolo11n-seg.safetensors weights/srg-yolo11n-seg.safetensors`
+use std::path::PathBuf;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+use usview::seg::{Precision, Segmenter};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time(f: &dyn Fn()) -> f64 {
+    for _ in 0..5 {
+        f();
+    }
+    median(
+        (0..40)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+fn main() -> anyhow::Result<()> {
+    tch::set_num_threads(1);
+    let _g = tch::no_grad_guard();
+    for w in std::env::args().skip(1).map(PathBuf::from) {
+        for p in [Precision::Fp32, Precision::Bf16] {
+            let seg = Segmenter::load_with(&w, Device::Cpu, p)?;
+            let m = seg.model();
+            let layout = m.inference_layout().expect("prepared");
+            let x = layout.apply(&Tensor::rand([1, 3, 256, 256], (Kind::Float, Device::Cpu)));
+            let feats = m.neck_t(&x, false);
+            let refined = m.refine_t(
+                [
+                    feats[0].shallow_clone(),
+                    feats[1].shallow_clone(),
+                    feats[2].shallow_clone(),
+                ],
+                false,
+            );
+            let t_all = time(&|| drop(m.infer(&x)));
+            let t_neck = time(&|| drop(m.neck_t(&x, false)));
+            let t_mods = time(&|| {
+                drop(m.refine_t(
+                    [
+                        feats[0].shallow_clone(),
+                        feats[1].shallow_clone(),
+                        feats[2].shallow_clone(),
+                    ],
+                    false,
+                ))
+            });
+            let t_head = time(&|| drop(m.head_t(&refined, false)));
+            let t_head_plain = time(&|| drop(m.head_t(&feats, false)));
+            println!(
+                "{} {:>5}: infer {t_all:.2} ms = backbone + neck {t_neck:.2} + neck modules {t_mods:.2} + head {t_head:.2} (head on the unrefined features {t_head_plain:.2})",
+                w.display(),
+                p.name()
+            );
+        }
+    }
+    Ok(())
+}
