@@ -10,7 +10,7 @@ use tch::nn::VarStore;
 use tch::{Device, Tensor};
 use usview::seg::{
     save_atomic, train, AugmentConfig, InstanceImage, LoadedModel, OptimizerChoice, SegDataset, SegModelConfig,
-    SegTrainConfig, TrainOptions, WeightsError, YoloSeg,
+    SegTrainConfig, TrainOptions, TrainPrecision, WeightsError, YoloSeg,
 };
 
 /// `tch::manual_seed` is process-global: runs that must be reproducible do not overlap.
@@ -86,18 +86,23 @@ fn opts(out: &Path, resume: bool, stop_after_epochs: Option<usize>) -> TrainOpti
 
 #[test]
 fn tiny_training_loss_decreases() {
+    tiny_training_loss_decreases_in(TrainPrecision::Fp32);
+}
+
+#[test]
+fn tiny_training_loss_decreases_in_bf16() {
+    tiny_training_loss_decreases_in(TrainPrecision::Bf16);
+}
+
+fn tiny_training_loss_decreases_in(precision: TrainPrecision) {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     tch::set_num_threads(1);
     let dir = tempfile::tempdir().unwrap();
     let train_ds = dataset(8, 1);
     let val_ds = dataset(4, 2);
-    let s = train(
-        &tiny_config(6),
-        &train_ds,
-        Some(&val_ds),
-        &opts(dir.path(), false, None),
-    )
-    .unwrap();
+    let mut cfg = tiny_config(6);
+    cfg.train.precision = precision;
+    let s = train(&cfg, &train_ds, Some(&val_ds), &opts(dir.path(), false, None)).unwrap();
     assert_eq!(s.epochs_done, 6);
     let text = std::fs::read_to_string(dir.path().join("metrics.json")).unwrap();
     let hist: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
@@ -106,11 +111,11 @@ fn tiny_training_loss_decreases() {
     // mask term is a mean over the assigned anchors and must fall.
     let part = |r: &serde_json::Value, k: usize| r["loss"][k].as_f64().unwrap();
     let seg: Vec<f64> = hist.iter().map(|r| part(r, 1)).collect();
-    eprintln!("mask loss per epoch: {seg:?}");
+    eprintln!("{precision:?}: mask loss per epoch: {seg:?}");
     let last = (seg[4] + seg[5]) / 2.0;
     assert!(
         last < 0.75 * seg[0],
-        "mask loss did not fall: first epoch {:.3}, last two {last:.3}",
+        "{precision:?}: mask loss did not fall: first epoch {:.3}, last two {last:.3}",
         seg[0]
     );
     assert!(
@@ -132,10 +137,18 @@ fn tiny_training_loss_decreases() {
 
 #[test]
 fn checkpoint_resumes_to_the_same_state() {
+    // bf16: the working copy is rebuilt from the master on resume, so it must match too
+    for precision in [TrainPrecision::Fp32, TrainPrecision::Bf16] {
+        checkpoint_resumes_to_the_same_state_in(precision);
+    }
+}
+
+fn checkpoint_resumes_to_the_same_state_in(precision: TrainPrecision) {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     tch::set_num_threads(1);
     let train_ds = dataset(8, 5);
-    let cfg = tiny_config(2);
+    let mut cfg = tiny_config(2);
+    cfg.train.precision = precision;
     let straight = tempfile::tempdir().unwrap();
     train(&cfg, &train_ds, None, &opts(straight.path(), false, None)).unwrap();
     let split = tempfile::tempdir().unwrap();
@@ -159,7 +172,7 @@ fn checkpoint_resumes_to_the_same_state() {
             .collect();
         assert_eq!(a.len(), b.len(), "{f}");
         for (name, t) in a {
-            assert!(t.equal(&b[&name]), "{f}: {name} differs after resume");
+            assert!(t.equal(&b[&name]), "{precision:?} {f}: {name} differs after resume");
         }
     }
 }

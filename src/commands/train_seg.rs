@@ -40,6 +40,11 @@ pub struct Args {
     /// Override the config's seed (model initialisation, sample order, augmentation).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Override `train.precision`: fp32, or bf16 (bf16 channels-last forward and backward with fp32
+    /// batch norm and fp32 master weights; about 2x faster on CPUs with AMX / AVX-512-BF16, see
+    /// docs/benchmarks.md).
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::seg::TrainPrecision>,
     /// Device: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -93,8 +98,13 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(s) = a.seed {
         cfg.seed = s;
     }
+    if let Some(p) = a.precision {
+        cfg.train.precision = p;
+    }
     if a.resume && cfg != before {
-        bail!("--resume continues the saved config: --epochs / --batch / --seed must match it or be left out");
+        bail!(
+            "--resume continues the saved config: --epochs / --batch / --seed / --precision must match it or be left out"
+        );
     }
     cfg.validate()?;
 
@@ -117,7 +127,7 @@ pub fn run(a: Args) -> Result<()> {
     };
     let counts = train_ds.class_counts(cfg.model.num_classes);
     eprintln!(
-        "train-seg: {} training images ({} instances per class {:?}), {} validation images; {:?} {} classes at {} px, {} epochs, batch {}, {} threads, {:?}",
+        "train-seg: {} training images ({} instances per class {:?}), {} validation images; {:?} {} classes at {} px, {} epochs, batch {}, {}, {} threads, {:?}",
         train_ds.len(),
         counts.iter().sum::<usize>(),
         counts,
@@ -127,6 +137,7 @@ pub fn run(a: Args) -> Result<()> {
         cfg.model.imgsz,
         cfg.train.epochs,
         cfg.train.batch,
+        cfg.train.precision.name(),
         tch::get_num_threads(),
         device
     );

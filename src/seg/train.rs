@@ -19,6 +19,7 @@ use super::ema::ModelEma;
 use super::eval::{evaluate, prepare, EvalRunError, ValItem};
 use super::loss::{SegLoss, SegLossConfig, SegLossError};
 use super::metrics::{EvalConfig, SegMetrics};
+use super::mixed::{TrainPrecision, WorkingCopy};
 use super::model::{count_parameters, YoloSeg};
 use super::optim::{auto_optimizer, OptimizerChoice, ParamGroup, SegOptimizer};
 use super::postprocess::NmsConfig;
@@ -85,6 +86,9 @@ pub struct TrainHyper {
     pub ema_tau: f64,
     /// Gradient L2-norm clip (10).
     pub grad_clip: f64,
+    /// Arithmetic of the forward and backward passes: `fp32`, or `bf16` (channels-last, fp32
+    /// batch norm and master weights; [`super::mixed`]).
+    pub precision: TrainPrecision,
 }
 
 impl Default for TrainHyper {
@@ -105,6 +109,7 @@ impl Default for TrainHyper {
             ema_decay: 0.9999,
             ema_tau: 2000.0,
             grad_clip: 10.0,
+            precision: TrainPrecision::Fp32,
         }
     }
 }
@@ -541,6 +546,12 @@ pub fn train(
         util::write_atomic(&run.p("config.toml"), cfg.to_toml().as_bytes())?;
     }
 
+    // bf16 training: a working copy runs forward and backward, the master (vs) is what the
+    // optimizer, the EMA and the checkpoints see
+    let working = match cfg.train.precision {
+        TrainPrecision::Fp32 => None,
+        TrainPrecision::Bf16 => Some(WorkingCopy::new(&vs, &cfg.model, device)),
+    };
     let val_items: Vec<ValItem> = val_ds.map(|d| prepare(d, s)).unwrap_or_default();
     let nb = ropt.batches_per_epoch;
     let batch = cfg.train.batch;
@@ -591,11 +602,17 @@ pub fn train(
                 .collect();
             let b = collate(&samples);
             let x = model_input(&b.images, cfg.model.in_channels, device);
-            let out = model.forward_t(&x, true);
+            let out = match &working {
+                Some(w) => w.forward(&x),
+                None => model.forward_t(&x, true),
+            };
             let parts = loss_fn
                 .loss(&out, &b.targets)
                 .map_err(|e: SegLossError| anyhow::anyhow!("loss: {e}"))?;
             parts.total.backward();
+            if let Some(w) = &working {
+                w.grads_to_master();
+            }
             let comps = parts.components();
             if comps.iter().any(|v| !v.is_finite()) {
                 bail!("epoch {}, batch {i}: loss is not finite ({comps:?})", epoch + 1);
@@ -608,6 +625,9 @@ pub fn train(
                 opt.clip_grad_norm(cfg.train.grad_clip);
                 opt.step();
                 opt.zero_grad();
+                if let Some(w) = &working {
+                    w.sync_from_master();
+                }
                 ema.update();
                 state.optimizer_steps += 1;
                 state.last_opt_step = ni as i64;
