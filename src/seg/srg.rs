@@ -223,8 +223,7 @@ fn fused_frozen_scores(xt: &Tensor, w_a: &Tensor, weights: &PairWeights) -> Tens
     let u = host(xt.matmul(&w_a.narrow(1, 0, c).tr())); // [B, N, d]
     let v = host(xt.matmul(&w_a.narrow(1, c, c).tr()).transpose(1, 2)); // [B, d, N]
     let mut out = vec![0f32; (b * n * n) as usize];
-    let threads = tch::get_num_threads().max(1) as usize;
-    pairs::fused_scores(&u, &v, weights, b as usize, threads, &mut out);
+    pairs::fused_scores(&u, &v, weights, b as usize, &mut out);
     Tensor::from_slice(&out).view([b, n, n])
 }
 

@@ -13,16 +13,12 @@
 //! Sixteen columns `q` go in the 16 lanes of one accumulator (`v` is passed transposed, so a lane
 //! block of `v_q[k]` is contiguous) and each lane sums over `k` in order: no horizontal reduction,
 //! and the loop is compiled for AVX-512 or AVX2 when the CPU has them (runtime detection, portable
-//! binary; both use fused multiply-adds, the portable path separate ones). Each path does its
-//! operations in a fixed order, so its result does not depend on the thread count.
+//! binary; both use fused multiply-adds, the portable path separate ones).
 
 use super::LEAKY_SLOPE;
 
 /// Lanes of the accumulator: one AVX-512 register of f32.
 const LANES: usize = 16;
-
-/// Rows `(b, p)` per thread below which the fused loop stays on the calling thread.
-const MIN_ROWS_PER_THREAD: usize = 16;
 
 /// Weight-only inputs of the fused loop for one node geometry, fp32, host memory.
 #[derive(Debug, Clone)]
@@ -43,33 +39,21 @@ pub(super) struct PairWeights {
 }
 
 /// `out[b, p, q] = s_pq + b_pq` for `u` `(B, N, d)` and `v_t` `(B, d, N)` (`v` transposed),
-/// row-major; `out` is `(B, N, N)`.
-/// Splits the `B N` rows over up to `threads` scoped threads.
+/// row-major; `out` is `(B, N, N)`. On the calling thread: spawning threads next to libtorch's
+/// spinning OpenMP workers made a 2-thread frame slower, not faster (measured, docs/srg.md).
 ///
 /// # Panics
 /// If the slice lengths do not match `batch`, `n` and `d`.
-pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, threads: usize, out: &mut [f32]) {
+pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, out: &mut [f32]) {
     let (n, d) = (w.n, w.d);
     assert_eq!(u.len(), batch * n * d, "u must be (B, N, d)");
     assert_eq!(v_t.len(), batch * n * d, "v_t must be (B, d, N)");
     assert_eq!(out.len(), batch * n * n, "out must be (B, N, N)");
     assert!(w.w_theta.len() == d && w.w_r.len() == d && w.w_b.len() == d);
     assert!(w.dtheta.len() == n * n && w.dr.len() == n * n && w.bias.len() == n * n);
-    let rows = batch * n;
-    if rows == 0 || n == 0 {
-        return;
-    }
-    let threads = threads.clamp(1, (rows / MIN_ROWS_PER_THREAD).max(1));
-    if threads == 1 {
+    if batch * n > 0 {
         rows_dispatch(u, v_t, w, 0, out);
-        return;
     }
-    let per = rows.div_ceil(threads);
-    std::thread::scope(|s| {
-        for (i, chunk) in out.chunks_mut(per * n).enumerate() {
-            s.spawn(move || rows_dispatch(u, v_t, w, i * per, chunk));
-        }
-    });
 }
 
 /// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the best ISA.
@@ -232,7 +216,7 @@ mod tests {
     }
 
     #[test]
-    fn fused_scores_match_the_equation_for_any_width_and_thread_count() {
+    fn fused_scores_match_the_equation_for_any_width() {
         let mut seed = 7u64;
         // node counts below, at and above the lane count, with and without a remainder
         for (batch, n, d) in [
@@ -257,18 +241,13 @@ mod tests {
             let want = reference(&u, &v, &w, batch);
             let scale = want.iter().fold(0f64, |m, x| m.max(x.abs()));
             let mut single = vec![0f32; batch * n * n];
-            fused_scores(&u, &v, &w, batch, 1, &mut single);
+            fused_scores(&u, &v, &w, batch, &mut single);
             let err = single
                 .iter()
                 .zip(&want)
                 .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
                 / scale;
             assert!(err < 1e-5, "B {batch} N {n} d {d}: relative error {err}");
-            for threads in [2, 3, 8] {
-                let mut multi = vec![0f32; batch * n * n];
-                fused_scores(&u, &v, &w, batch, threads, &mut multi);
-                assert_eq!(multi, single, "threads {threads} changed the result");
-            }
             let mut generic = vec![0f32; batch * n * n];
             rows_generic(&u, &v, &w, 0, &mut generic);
             let err = generic
