@@ -455,6 +455,12 @@ impl Srg {
         Some(s.softmax(-1, s.kind()))
     }
 
+    /// The residual path `Conv1x1(X_input)` alone, for inspection: the module's output minus this
+    /// is the graph branch `Up(Z)`.
+    pub fn residual(&self, xs: &Tensor) -> Tensor {
+        xs.apply(&self.res)
+    }
+
     /// The attention matrix `A` `(B, N, N)` the module uses on `xs` `(B, C, H, W)` (`None` when
     /// `local = identity`), for inspection.
     pub fn attention(&self, xs: &Tensor) -> Option<Tensor> {
