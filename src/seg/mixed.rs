@@ -288,10 +288,11 @@ mod tests {
         };
         let (want, want_stats) = master_grads(None, &inputs, &init);
         // fp32 NCHW working copy: the mechanism alone (transfer, accumulation over two batches,
-        // batch-norm statistics copied back) must be exact
+        // batch-norm statistics copied back) must match to rounding (libtorch's reduction order
+        // follows the intra-op thread count, which parallel tests change; a bug is O(1))
         let (got, stats) = master_grads(Some((Kind::Float, false)), &inputs, &init);
         let (rel, _) = compare(&got, &want);
-        assert!(rel < 1e-6, "fp32 working copy: gradients differ by {rel}");
+        assert!(rel < 1e-5, "fp32 working copy: gradients differ by {rel}");
         assert!(
             stats.allclose(&want_stats, 1e-6, 1e-7, false),
             "running statistics not copied back"
@@ -319,5 +320,34 @@ mod tests {
             Kind::Float,
             "the loss runs on fp32 outputs"
         );
+    }
+
+    #[test]
+    fn an_srg_model_trains_through_the_working_copy() {
+        let cfg = tiny().with_srg(Some(crate::seg::SrgConfig::default()));
+        let master = VarStore::new(Device::Cpu);
+        let _m = YoloSeg::new(&master.root(), &cfg);
+        let w = WorkingCopy::new(&master, &cfg, Device::Cpu);
+        let x = Tensor::rand([2, 3, 64, 64], (Kind::Float, Device::Cpu));
+        let out = w.forward(&x);
+        (out.cls_logits.sigmoid().mean(Kind::Float) + out.proto.square().mean(Kind::Float)).backward();
+        w.grads_to_master();
+        let vars = master.variables();
+        let srg: Vec<_> = vars
+            .iter()
+            .filter(|(n, v)| n.starts_with("srg.") && v.requires_grad())
+            .collect();
+        assert!(!srg.is_empty());
+        for (name, v) in srg {
+            let g = v.grad();
+            assert!(
+                g.defined() && g.kind() == Kind::Float,
+                "{name}: no fp32 master gradient"
+            );
+            assert!(
+                bool::try_from(g.isfinite().all()).unwrap(),
+                "{name}: gradient not finite"
+            );
+        }
     }
 }
