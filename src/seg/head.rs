@@ -274,6 +274,25 @@ impl SegOutput {
     pub fn num_anchors(&self) -> i64 {
         self.feature_sizes.iter().map(|(h, w)| h * w).sum()
     }
+
+    /// Every output as contiguous fp32 (a no-op for outputs that already are): what decoding, NMS,
+    /// masks and the loss take from a bf16 or channels-last model.
+    pub fn into_fp32(self) -> Self {
+        let f = |t: Tensor| {
+            if t.kind() == tch::Kind::Float && t.is_contiguous() {
+                t
+            } else {
+                t.to_kind(tch::Kind::Float).contiguous()
+            }
+        };
+        Self {
+            box_dist: f(self.box_dist),
+            cls_logits: f(self.cls_logits),
+            mask_coeffs: f(self.mask_coeffs),
+            proto: f(self.proto),
+            ..self
+        }
+    }
 }
 
 /// The YOLO11 Segment head = [`Detect`] + mask-coefficient branch `cv4.i` + [`Proto`] on P3.

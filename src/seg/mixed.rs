@@ -141,15 +141,7 @@ impl WorkingCopy {
     pub fn forward(&self, x: &Tensor) -> SegOutput {
         let x = x.to_kind(self.kind);
         let x = if self.channels_last { to_channels_last(&x) } else { x };
-        let out = self.model.forward_t(&x, true);
-        let f = |t: Tensor| t.to_kind(Kind::Float).contiguous();
-        SegOutput {
-            box_dist: f(out.box_dist),
-            cls_logits: f(out.cls_logits),
-            mask_coeffs: f(out.mask_coeffs),
-            proto: f(out.proto),
-            ..out
-        }
+        self.model.forward_t(&x, true).into_fp32()
     }
 
     /// Adds the working copy's gradients (fp32) to the master's, zeroes the working ones, and

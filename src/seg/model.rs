@@ -161,21 +161,7 @@ impl YoloSeg {
     /// fp32 whatever the model's dtype: bf16 box decoding would cost about a pixel).
     pub fn infer(&self, xs: &Tensor) -> SegOutput {
         let layout = self.inference.unwrap_or(InferLayout::FP32);
-        let out = tch::no_grad(|| self.forward_t(&layout.apply(xs), false));
-        let f = |t: Tensor| {
-            if t.kind() == tch::Kind::Float && t.is_contiguous() {
-                t
-            } else {
-                t.to_kind(tch::Kind::Float).contiguous()
-            }
-        };
-        SegOutput {
-            box_dist: f(out.box_dist),
-            cls_logits: f(out.cls_logits),
-            mask_coeffs: f(out.mask_coeffs),
-            proto: f(out.proto),
-            ..out
-        }
+        tch::no_grad(|| self.forward_t(&layout.apply(xs), false)).into_fp32()
     }
 
     /// Folds every batch norm into its convolution and converts the folded weights to `layout`
