@@ -218,3 +218,14 @@ mod tests {
         assert_eq!(gcd(12, 18), 6);
     }
 }
+
+/// Every element of `t` as fp32 on the host, row-major (any dtype, device, layout).
+pub(crate) fn host_f32(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(
+        t.to_kind(Kind::Float)
+            .to_device(tch::Device::Cpu)
+            .contiguous()
+            .view([-1]),
+    )
+    .expect("an fp32 CPU tensor converts to Vec<f32>")
+}

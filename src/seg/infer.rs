@@ -1,7 +1,7 @@
 //! Inference on single B-mode frames: letterbox → model → NMS → masks → per-class map, in the
 //! source image's frame, for the closed loop (`FeatureExtractor::from_class_map`) and tools.
 use super::config::SegModelConfig;
-use super::conv::InferLayout;
+use super::conv::{host_f32, InferLayout};
 use super::model::YoloSeg;
 use super::postprocess::{
     class_map_host, detection_class_ids, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError,
@@ -271,9 +271,8 @@ impl Segmenter {
         let dets = det.detections.to_device(Device::Cpu);
         let n = dets.size()[0] as usize;
         let class_ids = detection_class_ids(&dets, 255)?;
-        let host_f32 = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view([-1])).expect("fp32");
-        let scores = host_f32(dets.select(1, 4));
-        let boxes = host_f32(lb.boxes_to_source(&dets)); // [N, 4]
+        let scores = host_f32(&dets.select(1, 4));
+        let boxes = host_f32(&lb.boxes_to_source(&dets)); // [N, 4]
         let hw = width * height;
         let mask_bytes: Vec<u8> =
             Vec::try_from(masks.to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 masks");

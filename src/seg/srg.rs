@@ -39,8 +39,8 @@ pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfig
 pub use cost::{srg_cost, srg_params, CostPart, SrgCost};
 pub use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
-use super::conv::InferLayout;
 use super::conv::TORCH_CONV_WEIGHT_INIT;
+use super::conv::{host_f32, InferLayout};
 use super::model::{NeckLevel, NeckModule, NeckOp, YoloSeg};
 use super::SegModelConfig;
 use pairs::PairWeights;
@@ -219,9 +219,8 @@ enum FrozenStage {
 /// `s_pq + b_pq` `(B, N, N)` fp32 on the CPU through [`pairs::fused_scores`].
 fn fused_frozen_scores(xt: &Tensor, w_a: &Tensor, weights: &PairWeights) -> Tensor {
     let (b, n, c) = xt.size3().expect("fused_frozen_scores expects xt (B, N, C)");
-    let host = |t: Tensor| Vec::<f32>::try_from(t.contiguous().view(-1)).expect("fp32 CPU tensor");
-    let u = host(xt.matmul(&w_a.narrow(1, 0, c).tr())); // [B, N, d]
-    let v = host(xt.matmul(&w_a.narrow(1, c, c).tr()).transpose(1, 2)); // [B, d, N]
+    let u = host_f32(&xt.matmul(&w_a.narrow(1, 0, c).tr())); // [B, N, d]
+    let v = host_f32(&xt.matmul(&w_a.narrow(1, c, c).tr()).transpose(1, 2)); // [B, d, N]
     let mut out = vec![0f32; (b * n * n) as usize];
     pairs::fused_scores(&u, &v, weights, b as usize, &mut out);
     Tensor::from_slice(&out).view([b, n, n])
@@ -406,16 +405,15 @@ impl Srg {
                     .forward(&geo.offsets, geo.table_index.as_ref())
                     .map(|b| b.to_kind(Kind::Float));
                 let stage = if geo.key.2 == Device::Cpu {
-                    let host = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().view(-1)).expect("fp32 CPU tensor");
                     let weights = PairWeights {
                         n: n as usize,
                         d: d as usize,
-                        w_theta: host(&w_a.select(1, 2 * c)),
-                        w_r: host(&w_a.select(1, 2 * c + 1)),
-                        w_b: host(&w_b),
-                        dtheta: host(&offsets.select(2, 0)),
-                        dr: host(&offsets.select(2, 1)),
-                        bias: bias.as_ref().map_or_else(|| vec![0f32; (n * n) as usize], host),
+                        w_theta: host_f32(&w_a.select(1, 2 * c)),
+                        w_r: host_f32(&w_a.select(1, 2 * c + 1)),
+                        w_b: host_f32(&w_b),
+                        dtheta: host_f32(&offsets.select(2, 0)),
+                        dr: host_f32(&offsets.select(2, 1)),
+                        bias: bias.as_ref().map_or_else(|| vec![0f32; (n * n) as usize], host_f32),
                     };
                     FrozenStage::Fused { w_a, weights }
                 } else {
