@@ -191,6 +191,17 @@ fn gcd(a: i64, b: i64) -> i64 {
     }
 }
 
+/// Every element of `t` as fp32 on the host, row-major (any dtype, device, layout).
+pub(crate) fn host_f32(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(
+        t.to_kind(Kind::Float)
+            .to_device(tch::Device::Cpu)
+            .contiguous()
+            .view([-1]),
+    )
+    .expect("an fp32 CPU tensor converts to Vec<f32>")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -217,15 +228,4 @@ mod tests {
         assert_eq!(y.size(), vec![1, 32, 8, 6]);
         assert_eq!(gcd(12, 18), 6);
     }
-}
-
-/// Every element of `t` as fp32 on the host, row-major (any dtype, device, layout).
-pub(crate) fn host_f32(t: &Tensor) -> Vec<f32> {
-    Vec::<f32>::try_from(
-        t.to_kind(Kind::Float)
-            .to_device(tch::Device::Cpu)
-            .contiguous()
-            .view([-1]),
-    )
-    .expect("an fp32 CPU tensor converts to Vec<f32>")
 }
