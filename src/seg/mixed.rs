@@ -82,8 +82,13 @@ impl WorkingCopy {
     }
 
     fn with_layout(master: &VarStore, cfg: &SegModelConfig, device: Device, kind: Kind, channels_last: bool) -> Self {
-        let vs = VarStore::new(device);
-        let model = YoloSeg::new(&vs.root(), cfg);
+        // the initial values are overwritten by the master's below; building under the seed lock
+        // keeps this draw from the global RNG out of any concurrent seeded initialisation
+        let (vs, model) = crate::util::with_torch_seed(0, || {
+            let vs = VarStore::new(device);
+            let model = YoloSeg::new(&vs.root(), cfg);
+            (vs, model)
+        });
         let working = vs.variables();
         let master_vars = master.variables();
         assert_eq!(working.len(), master_vars.len(), "working copy and master differ");
@@ -184,6 +189,11 @@ mod tests {
     use super::*;
     use crate::seg::Scale;
 
+    /// A model drawn under the seed lock (the global RNG is shared with parallel tests).
+    fn seeded(vs: &VarStore, cfg: &SegModelConfig) -> YoloSeg {
+        crate::util::with_torch_seed(1, || YoloSeg::new(&vs.root(), cfg))
+    }
+
     fn tiny() -> SegModelConfig {
         let mut cfg = SegModelConfig::with_scale(Scale::N, 3);
         cfg.imgsz = 64;
@@ -194,7 +204,7 @@ mod tests {
     fn weights_are_bf16_and_batch_norm_stays_fp32() {
         let master = VarStore::new(Device::Cpu);
         let cfg = tiny();
-        let _m = YoloSeg::new(&master.root(), &cfg);
+        let _m = seeded(&master, &cfg);
         let w = WorkingCopy::new(&master, &cfg, Device::Cpu);
         let mut saw = (false, false);
         for p in &w.pairs {
@@ -225,7 +235,7 @@ mod tests {
     ) -> (Vec<Tensor>, Tensor) {
         let cfg = tiny();
         let master = VarStore::new(Device::Cpu);
-        let model = YoloSeg::new(&master.root(), &cfg);
+        let model = seeded(&master, &cfg);
         tch::no_grad(|| {
             for (name, v) in master.variables() {
                 v.shallow_clone().copy_(&init[&name]);
@@ -272,7 +282,7 @@ mod tests {
             .collect();
         let init: std::collections::HashMap<String, Tensor> = {
             let vs = VarStore::new(Device::Cpu);
-            let _m = YoloSeg::new(&vs.root(), &tiny());
+            let _m = seeded(&vs, &tiny());
             vs.variables()
                 .into_iter()
                 .map(|(k, v)| (k, v.detach().copy()))
@@ -304,7 +314,7 @@ mod tests {
         );
         let w = {
             let master = VarStore::new(Device::Cpu);
-            let _m = YoloSeg::new(&master.root(), &tiny());
+            let _m = seeded(&master, &tiny());
             WorkingCopy::new(&master, &tiny(), Device::Cpu)
         };
         assert_eq!(
@@ -318,7 +328,7 @@ mod tests {
     fn an_srg_model_trains_through_the_working_copy() {
         let cfg = tiny().with_srg(Some(crate::seg::SrgConfig::default()));
         let master = VarStore::new(Device::Cpu);
-        let _m = YoloSeg::new(&master.root(), &cfg);
+        let _m = seeded(&master, &cfg);
         let w = WorkingCopy::new(&master, &cfg, Device::Cpu);
         let x = Tensor::rand([2, 3, 64, 64], (Kind::Float, Device::Cpu));
         let out = w.forward(&x);

@@ -330,7 +330,7 @@ pub fn postprocess(out: &SegOutput, cfg: &NmsConfig, mode: MaskMode) -> Result<V
 /// `dets (N, >= 6)` rows `[x1, y1, x2, y2, conf, cls, …]`, `masks (N, H, W)` (nonzero = inside).
 pub fn class_map(dets: &Tensor, masks: &Tensor) -> Result<Tensor, PostprocessError> {
     let (n, h, w) = check_masks(dets, masks)?;
-    let classes = detection_classes(dets, 255)?;
+    let classes = detection_class_ids(dets, 255)?;
     if n == 0 {
         return Ok(Tensor::zeros([h, w], (Kind::Uint8, masks.device())));
     }
@@ -370,16 +370,11 @@ pub fn class_map_host(scores: &[f32], class_ids: &[i64], masks: &[u8], hw: usize
     map
 }
 
-/// Class ids of detection rows `(N, >= 6)`, each checked to lie in `0..num_classes`.
-pub fn detection_class_ids(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
-    detection_classes(dets, num_classes)
-}
-
 /// Per-class unions of instance masks `(nc, H, W)` Bool (a pixel may belong to several classes).
 pub fn class_unions(dets: &Tensor, masks: &Tensor, num_classes: usize) -> Result<Tensor, PostprocessError> {
     let (n, h, w) = check_masks(dets, masks)?;
     let nc = num_classes as i64;
-    let classes = detection_classes(dets, nc)?;
+    let classes = detection_class_ids(dets, nc)?;
     if n == 0 {
         return Ok(Tensor::zeros([nc, h, w], (Kind::Bool, masks.device())));
     }
@@ -413,8 +408,8 @@ fn check_masks(dets: &Tensor, masks: &Tensor) -> Result<(i64, i64, i64), Postpro
     }
 }
 
-/// Class ids of detection rows, each checked to lie in `0..num_classes`.
-fn detection_classes(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
+/// Class ids of detection rows `(N, >= 6)`, each checked to lie in `0..num_classes`.
+pub fn detection_class_ids(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
     let raw: Vec<f32> = Vec::try_from(
         dets.select(1, 5)
             .to_kind(Kind::Float)

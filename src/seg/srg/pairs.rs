@@ -240,21 +240,19 @@ mod tests {
             let (u, v) = (r(batch * n * d), r(batch * n * d));
             let want = reference(&u, &v, &w, batch);
             let scale = want.iter().fold(0f64, |m, x| m.max(x.abs()));
-            let mut single = vec![0f32; batch * n * n];
-            fused_scores(&u, &v, &w, batch, &mut single);
-            let err = single
-                .iter()
-                .zip(&want)
-                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
-                / scale;
+            let rel_err = |got: &[f32]| {
+                got.iter()
+                    .zip(&want)
+                    .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
+                    / scale
+            };
+            let mut dispatched = vec![0f32; batch * n * n];
+            fused_scores(&u, &v, &w, batch, &mut dispatched);
+            let err = rel_err(&dispatched);
             assert!(err < 1e-5, "B {batch} N {n} d {d}: relative error {err}");
             let mut generic = vec![0f32; batch * n * n];
             rows_generic(&u, &v, &w, 0, &mut generic);
-            let err = generic
-                .iter()
-                .zip(&want)
-                .fold(0f64, |m, (g, w)| m.max((*g as f64 - w).abs()))
-                / scale;
+            let err = rel_err(&generic);
             assert!(err < 1e-5, "portable path, B {batch} N {n} d {d}: relative error {err}");
         }
     }
