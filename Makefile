@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := source scripts/env.sh
 BIN := target/release/usview
 
-.PHONY: setup build test lint fmt phantom-previews clean-env acquire
+.PHONY: setup build test lint fmt phantom-previews clean-env acquire seg-data
 
 ## setup: create the PyTorch 2.13.0 environment (~/.cache/usview/torch-2.13.0) if missing
 setup:
@@ -84,3 +84,34 @@ weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	  --out runs/seg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
 	@mkdir -p weights && cp runs/seg-n-256/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-256/best.toml weights/yolo11n-seg.toml
 	@$(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/seg-n-256/eval-test.json --threads 1
+
+## seg-data: the segmenter's converged training set and its validation and test sets (docs/seg-benchmark.md,
+## "Converged protocol"). Training frames come from the training phantoms 1-12 only: the protocol's 415
+## near-A4C views, near-A4C views through shifted windows, wide views up to 60 deg, special-case frames,
+## and the frames the closed loop visits from every start level (run logs of `acquire` with ideal
+## perception and with the shipped segmenter: a run log is a dataset). Validation (model selection):
+## phantoms 101-105; test: phantoms 106-120 (near-A4C, special case, random views, loop-visited frames).
+SEG_LOOP := $(SEG_DATA)/loop
+SEG_SHIPPED := $(firstword $(wildcard weights/srg-yolo11n-seg.safetensors) $(wildcard weights/yolo11n-seg.safetensors))
+seg-data: build
+	@mkdir -p $(SEG_LOOP)
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 500 --shift-mm 10 --seed 11 --out $(SEG_LOOP)/train-near-shift.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views random --max-angle-deg 60 --count 500 --shift-mm 10 --seed 12 --out $(SEG_LOOP)/train-wide.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 250 --shift-mm 10 --special-case --seed 13 --out $(SEG_LOOP)/train-special.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --perception labels --seed 101 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-labels.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 24 --perception labels --init-max-deg 60 --seed 102 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-wide.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --perception seg --seg-weights $(SEG_SHIPPED) --seed 103 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-seg.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-train.mcap --data $(SEG_LOOP)/train-near-shift.mcap --data $(SEG_LOOP)/train-wide.mcap \
+	  --data $(SEG_LOOP)/train-special.mcap --data $(SEG_LOOP)/train-visit-labels.mcap --data $(SEG_LOOP)/train-visit-wide.mcap \
+	  --data $(SEG_LOOP)/train-visit-seg.mcap --every 1,1,1,1,3,3,3 --out $(SEG_DATA)/seg-loop-train.mcap --json $(SEG_LOOP)/train.json
+	@$(BIN) simulate --phantom-seeds 101..105 --views near-a4c --count 60 --shift-mm 10 --seed 21 --out $(SEG_LOOP)/val-near.mcap
+	@$(BIN) simulate --phantom-seeds 101..105 --views random --max-angle-deg 60 --count 40 --shift-mm 10 --seed 22 --out $(SEG_LOOP)/val-wide.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 101..105 --episodes 15 --perception labels --seed 23 --max-tilt-deg 80 --out $(SEG_LOOP)/val-visit.mcap
+	@$(BIN) merge-data --data $(SEG_LOOP)/val-near.mcap --data $(SEG_LOOP)/val-wide.mcap --data $(SEG_LOOP)/val-visit.mcap \
+	  --every 1,1,4 --out $(SEG_DATA)/seg-loop-val.mcap --json $(SEG_LOOP)/val.json
+	@$(BIN) simulate --phantom-seeds 106..120 --views near-a4c --count 100 --seed 31 --out $(SEG_DATA)/seg-test106.mcap
+	@$(BIN) simulate --phantom-seeds 106..120 --views near-a4c --count 145 --special-case --seed 32 --out $(SEG_DATA)/seg-special106.mcap
+	@$(BIN) simulate --phantom-seeds 106..120 --views random --count 100 --seed 33 --out $(SEG_DATA)/seg-random106.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 106..120 --episodes 30 --perception labels --seed 34 --max-tilt-deg 80 --out $(SEG_LOOP)/test-visit.mcap
+	@$(BIN) merge-data --data $(SEG_LOOP)/test-visit.mcap --every 3 --out $(SEG_DATA)/seg-visit106.mcap

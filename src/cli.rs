@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 /// usview: autonomous robotic cardiac ultrasound. Teaches a robot-held probe to find the apical
 /// four-chamber (A4C) view from anatomical priors.
 ///
-/// Pipeline: phantom/simulate → train-seg / fit-priors / train-rl → acquire --robot-sim → replay.
+/// Pipeline: phantom/simulate (+ merge-data) → train-seg / fit-priors / train-rl → acquire --robot-sim → replay.
 #[derive(Parser, Debug)]
 #[command(name = "usview", version, about, long_about = None, propagate_version = true)]
 pub struct Cli {
@@ -37,6 +37,8 @@ pub enum Command {
     EvalSeg(commands::eval_seg::Args),
     /// Ground truth beside several segmenters on the same frames (PNG grid).
     SegFigure(commands::seg_figure::Args),
+    /// Merge dataset MCAPs (simulated views, closed-loop run logs) into one, with provenance.
+    MergeData(commands::merge_data::Args),
     /// Export a dataset MCAP as an Ultralytics YOLO-seg folder (data.yaml, images, polygon labels).
     ExportYolo(commands::export_yolo::Args),
     /// The closed loop: simulated robot, rendered frames, segmentation, features, the agent,
@@ -55,6 +57,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::FitPriors(a) => commands::fit_priors::run(a),
         Command::Simulate(a) => commands::simulate::run(a),
         Command::ExportYolo(a) => commands::export_yolo::run(a),
+        Command::MergeData(a) => commands::merge_data::run(a),
         Command::TrainRl(a) => commands::train_rl::run(a),
         Command::EvalRl(a) => commands::eval_rl::run(a),
         Command::Acquire(a) => commands::acquire::run(a),

@@ -56,6 +56,7 @@ fn write_synthetic(path: &Path, geom: SectorGeometry, flush_every: usize) {
             special_case: false,
             artifacts: serde_json::json!({}),
             visible: vec!["LV".into(), "RV".into()],
+            source: None,
         };
         w.write_sample(st, &rec).unwrap();
     }

@@ -289,6 +289,7 @@ fn start_filter_widens_and_stratifies_the_initial_views() {
         let filter = StartFilter {
             max_deg: Some(60.0),
             level: Some(level),
+            ..Default::default()
         };
         let mut set = EvalSet::with_starts(vols.clone(), priors.clone(), &env, InitMode::Apex, 6, 3, &filter).unwrap();
         for init in set.initials.clone() {
@@ -300,9 +301,89 @@ fn start_filter_widens_and_stratifies_the_initial_views() {
     let narrow = StartFilter {
         max_deg: Some(2.0),
         level: Some(DeviationLevel::Severe),
+        ..Default::default()
     };
     let err = EvalSet::with_starts(vols, priors, &env, InitMode::Apex, 1, 3, &narrow)
         .err()
         .unwrap();
     assert!(err.to_string().contains("no severe initial view"), "{err}");
+}
+
+#[test]
+fn paper_start_mix_gives_the_papers_level_counts() {
+    use usview::anatomy::DeviationLevel::{self, Mild, Moderate, Severe};
+    use usview::rl::{stratified_levels, StartFilter, StartMix, PAPER_TRIAL_LEVELS};
+    let count = |v: &[DeviationLevel], l: DeviationLevel| v.iter().filter(|&&x| x == l).count();
+    // 15 episodes: exactly the paper's 2 mild, 7 moderate, 6 severe, interleaved
+    let l15 = stratified_levels(15, &PAPER_TRIAL_LEVELS);
+    assert_eq!(
+        [count(&l15, Mild), count(&l15, Moderate), count(&l15, Severe)],
+        [2, 7, 6]
+    );
+    assert_ne!(&l15[..2], &[Mild, Mild], "levels are interleaved, not in blocks");
+    // other counts in proportion (largest remainder), every prefix close to the proportions
+    for (n, want) in [
+        (30, [4, 14, 12]),
+        (1, [0, 1, 0]),
+        (7, [1, 3, 3]),
+        (105, [14, 49, 42]),
+        (16, [2, 8, 6]),
+    ] {
+        let l = stratified_levels(n, &PAPER_TRIAL_LEVELS);
+        assert_eq!(l.len(), n);
+        assert_eq!(
+            [count(&l, Mild), count(&l, Moderate), count(&l, Severe)],
+            want,
+            "n = {n}"
+        );
+        for k in 1..=n {
+            let prefix = &l[..k];
+            for (level, w) in PAPER_TRIAL_LEVELS {
+                let share = w as f64 / 15.0 * k as f64;
+                assert!(
+                    (count(prefix, level) as f64 - share).abs() < 1.5,
+                    "n = {n}, prefix {k}: {level} {} vs {share:.2}",
+                    count(prefix, level)
+                );
+            }
+        }
+    }
+    assert!(stratified_levels(0, &PAPER_TRIAL_LEVELS).is_empty());
+
+    // drawn starts have the planned levels; --start-level overrides the mix
+    let vols = volumes(&[1, 2]);
+    let priors = Arc::new(priors_for(&[1, 2], 64));
+    let env = EnvConfig {
+        image_size: 64,
+        ..EnvConfig::default()
+    };
+    let paper = StartFilter {
+        mix: StartMix::Paper,
+        ..Default::default()
+    };
+    let mut set =
+        EvalSet::with_starts(vols.clone(), priors.clone(), &env, InitMode::PhantomLike, 15, 4, &paper).unwrap();
+    let mut levels = Vec::new();
+    for init in set.initials.clone() {
+        set.env.reset_to(init);
+        levels.push(set.env.initial_level());
+    }
+    assert_eq!(levels, l15);
+    let only = StartFilter {
+        level: Some(Mild),
+        mix: StartMix::Paper,
+        ..Default::default()
+    };
+    assert_eq!(only.levels(3), vec![Some(Mild); 3]);
+    assert_eq!(StartFilter::default().levels(2), vec![None, None]);
+    // an explicit range too narrow for a severe start is an error naming the level, not a hang
+    let narrow = StartFilter {
+        max_deg: Some(2.0),
+        mix: StartMix::Paper,
+        ..Default::default()
+    };
+    let err = EvalSet::with_starts(vols, priors, &env, InitMode::Apex, 3, 4, &narrow)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("initial view in"), "{err}");
 }

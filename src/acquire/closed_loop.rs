@@ -21,7 +21,7 @@ use super::records::{
 use super::robot::{Command, Robot, Workspace};
 use super::source::{Frame, ImageSource};
 use crate::anatomy::{self, FeatureExtractor, Priors, RewardTerms, ViewFeatures};
-use crate::logs::{SampleRecord, Stamp, ViewKind};
+use crate::logs::{SampleRecord, SampleSource, Stamp, ViewKind};
 use crate::rl::{argmax, DqnPolicy, Policy, QAgent};
 use crate::sim::env::State;
 use crate::sim::{Action, EnvConfig, ProbePose, HOLD, NUM_ACTIONS};
@@ -294,8 +294,20 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             in_plane_angle_from_reference_deg: r.map(|r| pose.in_plane_angle_to(r).to_degrees()).unwrap_or(0.0),
             render_seed: spec.render_seed,
             special_case: self.settings.special_case,
-            artifacts: serde_json::Value::Null,
+            artifacts: view
+                .frame
+                .artifacts
+                .as_ref()
+                .and_then(|a| serde_json::to_value(a).ok())
+                .unwrap_or_else(|| serde_json::json!({})),
             visible: view.ground_truth.as_ref().map(visible_in).unwrap_or_default(),
+            source: Some(SampleSource {
+                command: Some("acquire".into()),
+                episode: u32::try_from(spec.episode).ok(),
+                step: u32::try_from(step).ok(),
+                perception: Some(self.perception.kind().name().into()),
+                ..Default::default()
+            }),
         };
         let step_rec = StepRecord {
             episode: spec.episode,

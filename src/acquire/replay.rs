@@ -42,6 +42,7 @@ impl RunFrame {
             geometry: self.geometry,
             image: self.image.clone(),
             labels: self.labels.clone(),
+            artifacts: None,
         }
     }
 }

@@ -16,6 +16,8 @@ pub struct Frame {
     pub image: Vec<u8>,
     /// Ground-truth class map (0 background, 1 + class id), when the source knows it.
     pub labels: Option<Vec<u8>>,
+    /// The artifacts a simulated source rendered into the image (logged in `/dataset/sample`).
+    pub artifacts: Option<crate::sim::Artifacts>,
 }
 
 /// A source of B-mode frames.
@@ -90,7 +92,9 @@ impl ImageSource for RenderSource {
         let g = *self.renderer.geometry();
         let v = &self.volumes[self.volume];
         let mut image = vec![0u8; g.height * g.width];
-        self.renderer.render(&v.vol, pose, self.render_seed, &mut image);
+        let artifacts = self
+            .renderer
+            .render_with_artifacts(&v.vol, pose, self.render_seed, &mut image);
         let mut labels = vec![0u8; g.height * g.width];
         self.slicer.slice_into(&v.vol, pose, &mut labels);
         to_class_map(&mut labels);
@@ -98,6 +102,7 @@ impl ImageSource for RenderSource {
             geometry: g,
             image,
             labels: Some(labels),
+            artifacts: Some(artifacts),
         })
     }
 }

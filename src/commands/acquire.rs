@@ -20,6 +20,8 @@ use std::sync::Arc;
 
 /// The shipped agent.
 pub const DEFAULT_WEIGHTS: &str = "weights/dqn-a4c.safetensors";
+/// The robot's tilt limit (deg) when the starts include severe ones.
+pub const SEVERE_MAX_TILT_DEG: f64 = 80.0;
 /// The test phantoms (1-12 train, 101-105 validation).
 pub const TEST_SEEDS: &str = "106..120";
 
@@ -92,9 +94,11 @@ pub struct Args {
     /// Robot: contact-point error per motion, std dev per skin axis (mm).
     #[arg(long, default_value_t = SimRobotConfig::default().pos_noise_mm)]
     pub pos_noise_mm: f64,
-    /// Robot workspace: largest tilt of the beam axis from the window normal (deg).
-    #[arg(long, default_value_t = SimRobotConfig::default().max_tilt_deg)]
-    pub max_tilt_deg: f64,
+    /// Robot workspace: largest tilt of the beam axis from the window normal (deg). Default 80
+    /// when the starts include severe ones (`--start-mix paper`, the default, or `--start-level
+    /// severe`: their recovery swings the probe wide), else 45.
+    #[arg(long)]
+    pub max_tilt_deg: Option<f64>,
     /// Voxel size of generated phantoms (mm).
     #[arg(long, default_value_t = 1.0)]
     pub spacing_mm: f64,
@@ -206,11 +210,20 @@ pub fn run(a: Args) -> Result<()> {
     tch::set_num_threads(a.threads as i32);
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
+    let filter = a.start.filter(rl::StartMix::Paper)?;
+    let severe_starts = match filter.level {
+        Some(l) => l == crate::anatomy::DeviationLevel::Severe,
+        None => filter.mix == rl::StartMix::Paper,
+    };
     let robot_cfg = SimRobotConfig {
         latency_ms: a.latency_ms,
         rot_noise_deg: a.rot_noise_deg,
         pos_noise_mm: a.pos_noise_mm,
-        max_tilt_deg: a.max_tilt_deg,
+        max_tilt_deg: a.max_tilt_deg.unwrap_or(if severe_starts {
+            SEVERE_MAX_TILT_DEG
+        } else {
+            SimRobotConfig::default().max_tilt_deg
+        }),
         ..Default::default()
     };
     robot_cfg.validate()?;
@@ -231,7 +244,7 @@ pub fn run(a: Args) -> Result<()> {
         a.init,
         a.episodes,
         a.seed,
-        &a.start.filter()?,
+        &filter,
     )?
     .initials;
     let out = a.out.clone().unwrap_or_else(default_out);
@@ -259,10 +272,15 @@ pub fn run(a: Args) -> Result<()> {
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
     println!(
-        "acquire: {} episodes on {anatomy} ({} starts, seed {}), simulated robot (latency {} ms, noise {} deg / {} mm, \
+        "acquire: {} episodes on {anatomy} ({} starts, {}, seed {}), simulated robot (latency {} ms, noise {} deg / {} mm, \
          max tilt {} deg)",
         a.episodes,
         a.init.name(),
+        match (filter.level, filter.mix) {
+            (Some(l), _) => format!("{l} only"),
+            (None, rl::StartMix::Paper) => "paper's level mix 2:7:6".to_string(),
+            (None, rl::StartMix::Spec) => "levels as drawn".to_string(),
+        },
         a.seed,
         robot_cfg.latency_ms,
         robot_cfg.rot_noise_deg,
@@ -343,7 +361,8 @@ pub fn run(a: Args) -> Result<()> {
                 serde_json::json!({
                     "weights": a.weights, "perception": detail, "anatomy": anatomy, "init": a.init.name(),
                     "init_max_deg": a.start.init_max_deg.unwrap_or(agent_cfg.env.init_max_deg),
-                    "start_level": a.start.start_level.map(|l| l.name()),
+                    "start_level": filter.level.map(|l| l.name()),
+                    "start_mix": filter.level.is_none().then(|| filter.mix.name()),
                     "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
                     "out": out, "interrupted": interrupted,
                     "log_writer_ms_per_frame": write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64),

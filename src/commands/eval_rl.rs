@@ -81,7 +81,7 @@ pub fn run(a: Args) -> Result<()> {
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
     let vols: Arc<[_]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();
     let priors = Arc::new(cfg.priors.clone());
-    let filter = a.start.filter()?;
+    let filter = a.start.filter(rl::StartMix::Spec)?;
     let mut set = EvalSet::with_starts(vols, priors, &cfg.env, a.init, a.episodes, a.seed, &filter)?;
     let dqn = EvalSummary::of(&set.run(&mut DqnPolicy::new(&agent))?);
     println!(
@@ -104,6 +104,7 @@ pub fn run(a: Args) -> Result<()> {
                 "seed": a.seed,
                 "init_max_deg": filter.max_deg.unwrap_or(cfg.env.init_max_deg),
                 "start_level": filter.level.map(|l| l.name()),
+                "start_mix": filter.level.is_none().then(|| filter.mix.name()),
                 "stop_holds": cfg.env.stop_holds,
                 "horizon": cfg.env.horizon,
             }),

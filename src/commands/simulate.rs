@@ -80,6 +80,11 @@ pub struct Args {
     /// 180 (any orientation) for random.
     #[arg(long)]
     pub max_angle_deg: Option<f64>,
+    /// Shift the probe origin in the skin plane by up to this (mm; area-uniform in the disc, as the
+    /// `phantom-like` starts of `eval-rl` and `acquire`): views through a neighbouring window.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(skip_serializing_if = "is_zero")]
+    pub shift_mm: f64,
     /// Simulator config (its `[render]` table); the built-in defaults when the default path is absent.
     #[arg(long, default_value = "configs/sim.toml")]
     pub config: PathBuf,
@@ -95,6 +100,10 @@ pub struct Args {
     /// Write a JSON summary here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// A volume with its reference A4C geometry.
@@ -152,6 +161,16 @@ fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
         .collect()
 }
 
+/// `pose` with its origin moved in the skin plane of `reference` (its x and y axes) to a point
+/// area-uniform in the disc of radius `shift_mm` (the draw of `ProbeEnv::draw_initial`).
+pub fn shifted_pose(pose: &ProbePose, reference: &ProbePose, shift_mm: f64, rng: &mut util::Rng) -> ProbePose {
+    let r = shift_mm * rng.random_range(0.0f64..=1.0).sqrt();
+    let a = rng.random_range(0.0..std::f64::consts::TAU);
+    let mut iso = pose.world_from_probe;
+    iso.translation.vector += reference.axis(0) * (r * a.cos()) + reference.axis(1) * (r * a.sin());
+    ProbePose::new(iso)
+}
+
 /// Most redraws of a random view before giving up on a volume.
 const MAX_RANDOM_TRIES: usize = 20_000;
 
@@ -161,6 +180,7 @@ fn draw_view(
     v: &SimVolume,
     views: Views,
     max_angle_rad: f64,
+    shift_mm: f64,
     slicer: &Slicer,
     threshold_px: f64,
     rng: &mut util::Rng,
@@ -175,6 +195,13 @@ fn draw_view(
                 ProbePose::new(iso)
             }
             _ => perturbed_pose(&v.reference.pose, max_angle_rad, rng),
+        };
+        // no draw (and no `shift_mm` in the metadata) without a shift: the datasets of earlier
+        // versions stay byte-identical
+        let pose = if shift_mm > 0.0 {
+            shifted_pose(&pose, &v.reference.pose, shift_mm, rng)
+        } else {
+            pose
         };
         slicer.slice_into(&v.vol, &pose, &mut map);
         to_class_map(&mut map);
@@ -290,6 +317,9 @@ pub fn run(a: Args) -> Result<()> {
     if !(max_angle_deg.is_finite() && (0.0..=180.0).contains(&max_angle_deg)) {
         bail!("--max-angle-deg must be in [0, 180], got {max_angle_deg}");
     }
+    if !(a.shift_mm.is_finite() && (0.0..=50.0).contains(&a.shift_mm)) {
+        bail!("--shift-mm must be in [0, 50], got {}", a.shift_mm);
+    }
     let rcfg = load_render_config(&a.config, a.special_case)?;
     let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
     util::install_ctrlc();
@@ -320,7 +350,7 @@ pub fn run(a: Args) -> Result<()> {
     let make = |k: usize| -> Result<Sample> {
         let v = &volumes[k % volumes.len()];
         let mut rng = util::rng(a.seed, k as u64);
-        let (pose, labels, tries) = draw_view(v, a.views, max_angle_rad, &slicer, threshold_px, &mut rng)?;
+        let (pose, labels, tries) = draw_view(v, a.views, max_angle_rad, a.shift_mm, &slicer, threshold_px, &mut rng)?;
         let render_seed: u64 = rng.random();
         let mut image = vec![0u8; geom.height * geom.width];
         let slot = rayon::current_thread_index().unwrap_or(0) % pool.len();
@@ -352,6 +382,7 @@ pub fn run(a: Args) -> Result<()> {
                 .into_iter()
                 .map(String::from)
                 .collect(),
+            source: None,
         };
         Ok(Sample {
             pose,
@@ -451,6 +482,21 @@ mod tests {
         }
         let q = random_rotation(&mut rng);
         assert!((q.norm() - 1.0).abs() < 1e-12);
+    }
+    #[test]
+    fn shift_moves_the_origin_in_the_skin_plane_only() {
+        let r = ProbePose::new(nalgebra::Isometry3::rotation(nalgebra::Vector3::new(0.3, -0.2, 0.1)));
+        let mut rng = util::rng(3, 4);
+        let mut farthest: f64 = 0.0;
+        for _ in 0..500 {
+            let p = shifted_pose(&r, &r, 10.0, &mut rng);
+            let d = p.origin() - r.origin();
+            assert!(d.norm() <= 10.0 + 1e-9);
+            assert!(d.dot(&r.axis(2)).abs() < 1e-9, "no move along the beam axis");
+            assert_eq!(p.world_from_probe.rotation, r.world_from_probe.rotation);
+            farthest = farthest.max(d.norm());
+        }
+        assert!(farthest > 9.0, "the disc is covered: {farthest}");
     }
     #[test]
     fn class_map_keeps_entities_only() {

@@ -67,4 +67,32 @@ pub struct SampleRecord {
     /// Names of the visible entities of `c_in` in the label slice.
     #[serde(default)]
     pub visible: Vec<String>,
+    /// Where the frame comes from, beyond the file it is in: the closed-loop episode and step of
+    /// an `acquire` frame, the file and frame of a `merge-data` input. Absent in `simulate` files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source: Option<SampleSource>,
+}
+
+/// Provenance of a dataset frame ([`SampleRecord::source`]); every field is optional and absent
+/// fields are not written.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SampleSource {
+    /// The command that rendered the frame (`simulate`, `acquire`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<String>,
+    /// `acquire`: the episode of the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode: Option<u32>,
+    /// `acquire`: the step of the episode (0 = the initial view).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step: Option<u32>,
+    /// `acquire`: the perception that chose the actions (`labels`, `seg`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub perception: Option<String>,
+    /// `merge-data`: the input file (its name) and the frame's index there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file_index: Option<u32>,
 }

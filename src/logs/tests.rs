@@ -31,6 +31,7 @@ fn sample(i: u32) -> SampleRecord {
         special_case: false,
         artifacts: serde_json::json!({"gain_db": 1.0}),
         visible: vec!["LV".into()],
+        source: None,
     }
 }
 

@@ -245,14 +245,103 @@ impl EvalSummary {
 /// Draws of initial poses per episode before [`EvalSet::with_starts`] gives up on a level.
 pub const MAX_LEVEL_TRIES: usize = 5000;
 
+/// How the deviation levels of an evaluation's starts are distributed (`--start-mix`).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StartMix {
+    /// As the agent's initial-pose distribution draws them (SPEC Sec. 6): about half mild and half
+    /// moderate, severe rare.
+    #[default]
+    Spec,
+    /// The paper's 15 phantom trials: mild, moderate and severe in the proportions 2 : 7 : 6,
+    /// stratified (15 episodes give exactly 2, 7 and 6; other counts in proportion).
+    Paper,
+}
+
+impl StartMix {
+    pub fn name(self) -> &'static str {
+        match self {
+            StartMix::Spec => "spec",
+            StartMix::Paper => "paper",
+        }
+    }
+}
+
+/// The deviation levels of the paper's 15 phantom trials (2 mild, 7 moderate, 6 severe).
+pub const PAPER_TRIAL_LEVELS: [(DeviationLevel, usize); 3] = [
+    (DeviationLevel::Mild, 2),
+    (DeviationLevel::Moderate, 7),
+    (DeviationLevel::Severe, 6),
+];
+
+/// The level of each of `episodes` starts, stratified by `weights`: the counts are the
+/// largest-remainder apportionment of `episodes` (exact when `episodes` is a multiple of the
+/// weights' sum; ties go to the earlier level), and the levels are interleaved so that every
+/// prefix of the episodes is as close to the proportions as whole episodes allow (at step `k`
+/// the level furthest behind its share `count * (k + 1) / episodes` comes next).
+pub fn stratified_levels(episodes: usize, weights: &[(DeviationLevel, usize)]) -> Vec<DeviationLevel> {
+    let total: usize = weights.iter().map(|(_, w)| w).sum();
+    if episodes == 0 || total == 0 {
+        return Vec::new();
+    }
+    let mut counts: Vec<usize> = weights.iter().map(|(_, w)| episodes * w / total).collect();
+    let mut order: Vec<usize> = (0..weights.len()).collect();
+    // largest remainder first; stable, so ties keep the weights' order
+    order.sort_by_key(|&i| std::cmp::Reverse((episodes * weights[i].1) % total));
+    let mut left = episodes - counts.iter().sum::<usize>();
+    for &i in order.iter().cycle() {
+        if left == 0 {
+            break;
+        }
+        counts[i] += 1;
+        left -= 1;
+    }
+    let mut assigned = vec![0usize; weights.len()];
+    (0..episodes)
+        .map(|k| {
+            let deficit = |i: usize| (counts[i] * (k + 1)) as f64 / episodes as f64 - assigned[i] as f64;
+            let next = (0..weights.len())
+                .filter(|&i| assigned[i] < counts[i])
+                .fold(None, |best: Option<usize>, i| match best {
+                    Some(b) if deficit(b) >= deficit(i) => Some(b),
+                    _ => Some(i),
+                })
+                .expect("the counts sum to the episodes");
+            assigned[next] += 1;
+            weights[next].0
+        })
+        .collect()
+}
+
+/// With [`StartMix::Paper`] and no explicit `--init-max-deg`: the wider ranges (deg) tried in turn
+/// for a volume that has no start of the wanted level in the agent's own range.
+pub const PAPER_WIDER_STARTS_DEG: [f64; 2] = [45.0, 60.0];
+
 /// Which initial poses an evaluation uses beyond the agent's own `EnvConfig` (the paper's
-/// phantom trials include "severe" starts, which 5-30 deg rotations at the window never give).
+/// phantom trials include "severe" starts, which 5-30 deg rotations at the window rarely give).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StartFilter {
     /// Largest initial rotation from the reference (deg); `None`: the config's `init_max_deg`.
     pub max_deg: Option<f64>,
     /// Keep only starts of this deviation level (redrawn until one is found).
     pub level: Option<DeviationLevel>,
+    /// The levels' mix when `level` is not set: `Paper` redraws episode `i` until it has the
+    /// `i`-th level of [`stratified_levels`] of [`PAPER_TRIAL_LEVELS`].
+    pub mix: StartMix,
+}
+
+impl StartFilter {
+    /// The wanted level of each episode (`None`: whatever the draw gives).
+    pub fn levels(&self, episodes: usize) -> Vec<Option<DeviationLevel>> {
+        match (self.level, self.mix) {
+            (Some(l), _) => vec![Some(l); episodes],
+            (None, StartMix::Paper) => stratified_levels(episodes, &PAPER_TRIAL_LEVELS)
+                .into_iter()
+                .map(Some)
+                .collect(),
+            (None, StartMix::Spec) => vec![None; episodes],
+        }
+    }
 }
 
 /// A set of evaluation episodes: volumes, settings and the initial conditions.
@@ -276,7 +365,8 @@ impl EvalSet {
     }
 
     /// As [`EvalSet::new`], with the initial poses widened and/or restricted by `filter`: episode
-    /// `i` keeps drawing from `util::rng(seed, i)` until its initial view has the wanted level.
+    /// `i` keeps drawing from `util::rng(seed, i)` until its initial view has its wanted level
+    /// ([`StartFilter::levels`]).
     /// With the default filter this is exactly [`EvalSet::new`].
     pub fn with_starts(
         volumes: Arc<[EnvVolume]>,
@@ -302,26 +392,41 @@ impl EvalSet {
             init,
             util::rng(seed, u64::MAX),
         )?;
+        // The paper's mix widens the range for a volume that has no start of a level in it (severe
+        // views need one or two chambers out of sight, which 30 deg rarely gives on some anatomies);
+        // an explicit range is kept as given.
+        let ranges: Vec<f64> = std::iter::once(cfg.init_max_deg)
+            .chain(
+                PAPER_WIDER_STARTS_DEG
+                    .into_iter()
+                    .filter(|&d| filter.mix == StartMix::Paper && filter.max_deg.is_none() && d > cfg.init_max_deg),
+            )
+            .collect();
         let mut initials = Vec::with_capacity(episodes);
-        for i in 0..episodes {
+        for (i, wanted) in filter.levels(episodes).into_iter().enumerate() {
             let mut rng = util::rng(seed, i as u64);
-            let mut tries = 0;
-            let initial = loop {
-                let drawn = env.draw_initial(i % n, init, &mut rng)?;
-                let Some(want) = filter.level else { break drawn };
-                env.reset_to(drawn);
-                if env.initial_level() == want {
-                    break drawn;
+            let Some(want) = wanted else {
+                initials.push(env.draw_initial(i % n, init, &mut rng)?);
+                continue;
+            };
+            let mut found = None;
+            'ranges: for &max_deg in &ranges {
+                for _ in 0..MAX_LEVEL_TRIES {
+                    let drawn = env.draw_initial_within(i % n, init, cfg.init_min_deg, max_deg, &mut rng)?;
+                    env.reset_to(drawn);
+                    if env.initial_level() == want {
+                        found = Some(drawn);
+                        break 'ranges;
+                    }
                 }
-                tries += 1;
-                if tries >= MAX_LEVEL_TRIES {
-                    return Err(EnvError::NoStartOfLevel {
-                        name: env.volume().name.clone(),
-                        level: want.name(),
-                        tries,
-                        max_deg: cfg.init_max_deg,
-                    });
-                }
+            }
+            let Some(initial) = found else {
+                return Err(EnvError::NoStartOfLevel {
+                    name: env.volume().name.clone(),
+                    level: want.name(),
+                    tries: MAX_LEVEL_TRIES * ranges.len(),
+                    max_deg: ranges.last().copied().unwrap_or(cfg.init_max_deg),
+                });
             };
             initials.push(initial);
         }

@@ -23,8 +23,8 @@ pub use dqn::{
     clip_grad_norm, double_dqn_target, n_step_return, polyak_update, td_loss, Adam, DqnLearner, UpdateStats,
 };
 pub use eval::{
-    run_episode, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary, Policy, RandomPolicy,
-    StartFilter, Stats, MAX_LEVEL_TRIES,
+    run_episode, stratified_levels, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary,
+    Policy, RandomPolicy, StartFilter, StartMix, Stats, MAX_LEVEL_TRIES, PAPER_TRIAL_LEVELS,
 };
 pub use explore::EpsilonSchedule;
 pub use obs::{obs_dim, ObsBuilder};

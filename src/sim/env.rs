@@ -385,9 +385,23 @@ impl ProbeEnv {
     /// rotation about a uniform axis by an angle uniform in `[init_min_deg, init_max_deg]`;
     /// redrawn while fewer than `init_min_visible` of `c_in` are visible.
     pub fn draw_initial(&mut self, volume: usize, init: InitMode, rng: &mut Rng) -> Result<Initial, EnvError> {
+        let (lo, hi) = (self.cfg.init_min_deg, self.cfg.init_max_deg);
+        self.draw_initial_within(volume, init, lo, hi, rng)
+    }
+
+    /// As [`ProbeEnv::draw_initial`] with the rotation angle drawn in `[min_deg, max_deg]` instead of
+    /// the config's range (wider starts for evaluation).
+    pub fn draw_initial_within(
+        &mut self,
+        volume: usize,
+        init: InitMode,
+        min_deg: f64,
+        max_deg: f64,
+        rng: &mut Rng,
+    ) -> Result<Initial, EnvError> {
         let v = &self.volumes[volume];
         let reference = v.reference.pose;
-        let (lo, hi) = (self.cfg.init_min_deg.to_radians(), self.cfg.init_max_deg.to_radians());
+        let (lo, hi) = (min_deg.to_radians(), max_deg.to_radians());
         for _ in 0..MAX_INIT_TRIES {
             let mut iso = reference.world_from_probe;
             if init == InitMode::PhantomLike && self.cfg.init_shift_mm > 0.0 {

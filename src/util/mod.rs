@@ -5,7 +5,7 @@ pub mod plot;
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The one RNG type for every stochastic part (reproducible across rand versions).
@@ -62,6 +62,38 @@ pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
                 .with_context(|| format!("bad seed {t:?} in {s:?}"))
         })
         .collect()
+}
+
+/// The path a file would have after resolving symbolic links: the file itself when it exists,
+/// else its (resolved) folder joined with its name, so a not-yet-written output compares too.
+pub fn resolved_path(p: &Path) -> PathBuf {
+    if let Ok(c) = std::fs::canonicalize(p) {
+        return c;
+    }
+    let dir = p
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    match (std::fs::canonicalize(dir), p.file_name()) {
+        (Ok(d), Some(n)) => d.join(n),
+        _ => p.to_path_buf(),
+    }
+}
+
+/// Refuse an output path (`flag` names it in the message) that is one of `inputs`, symbolic
+/// links resolved: writing it would destroy the input it is computed from.
+pub fn refuse_output_onto_inputs<'a>(out: &Path, inputs: impl IntoIterator<Item = &'a Path>, flag: &str) -> Result<()> {
+    let o = resolved_path(out);
+    for i in inputs {
+        if resolved_path(i) == o {
+            anyhow::bail!(
+                "{flag} {} is also an input ({}): refusing to overwrite it; choose another output path",
+                out.display(),
+                i.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 /// Write a file atomically: temporary file in the same folder, then rename.
