@@ -1,10 +1,39 @@
 //! The `usview` binary: parse, dispatch, print errors on one line, map to an exit code.
 use clap::Parser;
 
+/// The first line of a panic's message (libtorch appends a C++ backtrace to its exceptions).
+fn first_line(info: &std::panic::PanicHookInfo<'_>) -> String {
+    let p = info.payload();
+    let s = p
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| p.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic");
+    s.lines().next().unwrap_or(s).to_string()
+}
+
 fn main() {
+    // A bug must still end in one readable line, not a backtrace dump (RUST_BACKTRACE=1 keeps
+    // the full report for developers).
+    if std::env::var_os("RUST_BACKTRACE").is_none() {
+        std::panic::set_hook(Box::new(|info| {
+            let at = info
+                .location()
+                .map(|l| format!(" at {}:{}", l.file(), l.line()))
+                .unwrap_or_default();
+            eprintln!(
+                "usview: internal error{at}: {} (please report it with the command line)",
+                first_line(info)
+            );
+        }));
+    }
     let cli = usview::cli::Cli::parse();
-    if let Err(e) = usview::cli::run(cli) {
-        eprintln!("usview: error: {e:#}");
-        std::process::exit(if usview::util::interrupted() { 130 } else { 1 });
+    match std::panic::catch_unwind(|| usview::cli::run(cli)) {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => {
+            eprintln!("usview: error: {e:#}");
+            std::process::exit(if usview::util::interrupted() { 130 } else { 1 });
+        }
+        Err(_) => std::process::exit(101),
     }
 }

@@ -195,13 +195,10 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
     }
 
     /// Log a line on `/log` (and nothing when there is no log).
-    pub fn log_line(&self, level: Level, msg: String) -> Result<()> {
-        match &self.logger {
-            Some(l) => l.send(LogItem::Line(
-                Stamp::new(self.next_frame, self.clock.now_ns()),
-                level,
-                msg,
-            )),
+    pub fn log_line(&mut self, level: Level, msg: String) -> Result<()> {
+        let stamp = Stamp::new(self.next_frame, self.clock.now_ns());
+        match &mut self.logger {
+            Some(l) => l.send(LogItem::Line(stamp, level, msg)),
             None => Ok(()),
         }
     }
@@ -264,7 +261,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         self.next_frame += 1;
         self.totals.frames += 1;
         self.totals.stages.add(&view.times);
-        let Some(logger) = &self.logger else { return Ok(()) };
+        if self.logger.is_none() {
+            return Ok(());
+        }
         let t = Instant::now();
         let stamp = Stamp::new(index, self.clock.now_ns());
         let reward_cfg = &self.settings.env.reward;
@@ -345,7 +344,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             sample,
             scene,
         };
-        logger.send(LogItem::Frame(Box::new(item)))?;
+        if let Some(logger) = &mut self.logger {
+            logger.send(LogItem::Frame(Box::new(item)))?;
+        }
         let log_ms = ms_since(t);
         self.totals.stages.log_ms += log_ms;
         Ok(())
@@ -387,6 +388,14 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             }
             let t_policy = Instant::now();
             let q = self.policy.q_values()?;
+            if let Some(i) = q.iter().position(|v| !v.is_finite()) {
+                anyhow::bail!(
+                    "episode {} step {t}: the agent's Q-value of action {i} is {} (state {:?}); not acting on it",
+                    spec.episode,
+                    q[i],
+                    view.state
+                );
+            }
             let action = choose_action(&q, &masked);
             view.times.policy_ms += ms_since(t_policy);
             let mut refused = None;
@@ -483,11 +492,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             final_pose_mm_xyzw: final_pose.to_array(),
             render_seed: spec.render_seed,
         };
-        if let Some(l) = &self.logger {
-            l.send(LogItem::Episode(
-                Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns()),
-                Box::new(rec.clone()),
-            ))?;
+        let stamp = Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns());
+        if let Some(l) = &mut self.logger {
+            l.send(LogItem::Episode(stamp, Box::new(rec.clone())))?;
         }
         Ok(Some(rec))
     }

@@ -150,15 +150,24 @@ impl RunLogger {
         })
     }
 
-    /// Queue an item (blocks while the channel is full). Fails when the writer thread stopped;
-    /// [`RunLogger::finish`] then returns its error.
-    pub fn send(&self, item: LogItem) -> Result<()> {
+    /// Queue an item (blocks while the channel is full). When the writer thread stopped on an
+    /// error (a full disk, say), that error is returned here, with its cause.
+    pub fn send(&mut self, item: LogItem) -> Result<()> {
         let tx = self
             .tx
             .as_ref()
             .ok_or_else(|| anyhow!("the run log is already finished"))?;
-        tx.send(item)
-            .map_err(|_| anyhow!("the log writer stopped (see the error at the end of the run)"))
+        if tx.send(item).is_ok() {
+            return Ok(());
+        }
+        self.tx.take();
+        let cause = match self.handle.take().map(JoinHandle::join) {
+            Some(Ok(Err(e))) => e,
+            Some(Ok(Ok(_))) => anyhow!("the log writer finished early"),
+            Some(Err(_)) => anyhow!("the log writer thread panicked"),
+            None => anyhow!("the run log is already finished"),
+        };
+        Err(cause.context("writing the run log"))
     }
 
     /// Close the channel, let the thread write what is queued and finish the file.

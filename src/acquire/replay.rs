@@ -280,7 +280,7 @@ pub fn scan_run(path: &Path, mut on_frame: impl FnMut(RunFrame) -> Result<()>) -
             _ => {}
         }
     }
-    log.truncation = scan.truncation().cloned().map(|t| Truncation {
+    log.truncation = scan.truncation().map(|t| Truncation {
         frames_recovered: log.frames,
         ..t
     });
@@ -302,8 +302,10 @@ pub struct CheckReport {
 }
 
 impl CheckReport {
+    /// Every re-decided action agrees with the log, and there was at least one to re-decide (a
+    /// check of nothing confirms nothing).
     pub fn ok(&self) -> bool {
-        self.mismatches.is_empty()
+        self.mismatches.is_empty() && self.actions > 0
     }
 }
 

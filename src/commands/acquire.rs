@@ -120,10 +120,31 @@ pub struct Args {
     pub json: Option<PathBuf>,
 }
 
-/// `runs/acquire-YYYYmmdd-HHMMSS.mcap` (UTC).
+/// `runs/acquire-YYYYmmdd-HHMMSS-<pid>.mcap` (UTC), with `-2`, `-3`, ... if that exists: runs
+/// started in the same second never share a file.
 fn default_out() -> PathBuf {
     let [y, m, d, hh, mm, ss] = crate::util::utc_now();
-    PathBuf::from(format!("runs/acquire-{y:04}{m:02}{d:02}-{hh:02}{mm:02}{ss:02}.mcap"))
+    let base = format!(
+        "runs/acquire-{y:04}{m:02}{d:02}-{hh:02}{mm:02}{ss:02}-{}",
+        std::process::id()
+    );
+    (1..)
+        .map(|k| match k {
+            1 => PathBuf::from(format!("{base}.mcap")),
+            k => PathBuf::from(format!("{base}-{k}.mcap")),
+        })
+        .find(|p| !p.exists())
+        .expect("an unused name")
+}
+
+/// The message of a caught panic (its first line: libtorch appends a C++ backtrace).
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    let s = p
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| p.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic");
+    s.lines().next().unwrap_or(s).to_string()
 }
 
 fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
@@ -195,19 +216,24 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    {
+        let mut inputs = crate::util::with_sidecars(&a.weights);
+        if let Some(w) = &a.seg_weights {
+            inputs.extend(crate::util::with_sidecars(w));
+        }
+        inputs.extend(a.volume.iter().cloned().chain([a.config.clone()]));
+        crate::util::check_outputs(&[("--out", a.out.as_deref()), ("--json", a.json.as_deref())], &inputs)?;
+    }
     if !a.robot_sim {
         bail!("only the simulated robot is available: pass --robot-sim (a real arm plugs in behind acquire::Robot)");
     }
     if a.episodes == 0 {
         bail!("--episodes must be >= 1");
     }
-    if a.threads == 0 {
-        bail!("--threads must be >= 1");
-    }
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
     }
-    tch::set_num_threads(a.threads as i32);
+    util::set_threads(a.threads)?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
     let filter = a.start.filter(rl::StartMix::Paper)?;
@@ -322,11 +348,32 @@ pub fn run(a: Args) -> Result<()> {
                 0,
             )),
         };
-        match lp.run_episode(&spec)? {
-            Some(r) => records.push(r),
-            None => {
+        // A failure in any stage (robot, image, perception, policy, log) ends the run with the
+        // MCAP finished and a /log line saying what failed; a panic is caught the same way.
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| lp.run_episode(&spec)))
+            .unwrap_or_else(|p| Err(anyhow::anyhow!("internal error: {}", panic_message(&*p))));
+        match outcome {
+            Ok(Some(r)) => records.push(r),
+            Ok(None) => {
                 interrupted = true;
                 break;
+            }
+            Err(e) => {
+                pb.finish_and_clear();
+                let msg = format!("episode {i} failed: {e:#}");
+                let logged = lp.log_line(Level::Error, msg.clone()).and_then(|_| lp.finish_log());
+                if !records.is_empty() {
+                    println!("{}", AcquireSummary::of(&records, None).table());
+                }
+                return Err(match logged {
+                    Ok(_) => e.context(format!(
+                        "episode {i} of {}: the run log {} is finished, its last /log line says what failed",
+                        a.episodes,
+                        out.display()
+                    )),
+                    // the log itself failed (a full disk): its error names the partial file
+                    Err(_) => e.context(format!("episode {i} of {}", a.episodes)),
+                });
             }
         }
         let ok = records.iter().filter(|r| r.success).count();

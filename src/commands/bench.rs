@@ -45,6 +45,13 @@ pub enum Which {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--json", a.json.as_deref())],
+        &a.seg_weights
+            .iter()
+            .flat_map(|w| crate::util::with_sidecars(w))
+            .collect::<Vec<_>>(),
+    )?;
     if a.repeats == 0 {
         bail!("--repeats must be >= 1");
     }
@@ -328,10 +335,7 @@ fn ultralytics_predict_ms(
 
 fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     use crate::seg::{Precision, Segmenter};
-    if a.threads == 0 {
-        bail!("--threads must be >= 1");
-    }
-    tch::set_num_threads(a.threads as i32);
+    crate::util::set_threads(a.threads)?;
     let weights: Vec<PathBuf> = if a.seg_weights.is_empty() {
         crate::acquire::DEFAULT_SEG_WEIGHTS
             .iter()

@@ -70,13 +70,14 @@ fn line(name: &str, s: &EvalSummary) -> String {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--json", a.json.as_deref())],
+        &crate::util::with_sidecars(&a.weights),
+    )?;
     if a.episodes == 0 {
         bail!("--episodes must be >= 1");
     }
-    if a.threads == 0 {
-        bail!("--threads must be >= 1");
-    }
-    tch::set_num_threads(a.threads as i32);
+    util::set_threads(a.threads)?;
     let (agent, cfg) = rl::load_agent(&a.weights)?;
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
     let vols: Arc<[_]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();

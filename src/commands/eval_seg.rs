@@ -4,7 +4,7 @@
 use crate::seg::{evaluate, parse_device, prepare, DataOptions, LoadedModel, SegDataset, SegTrainConfig, ValConfig};
 use crate::seg::{EvalConfig, SegMetrics};
 use crate::util;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
 
 /// Evaluate segmentation weights on a dataset the way Ultralytics validates (NMS conf 0.001,
@@ -121,12 +121,13 @@ pub fn report(m: &SegMetrics) -> String {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--json", a.json.as_deref())],
+        &[crate::util::with_sidecars(&a.weights), vec![a.data.clone()]].concat(),
+    )?;
     let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
     if let Some(n) = a.threads {
-        if n == 0 {
-            bail!("--threads must be >= 1");
-        }
-        tch::set_num_threads(n as i32);
+        crate::util::set_threads(n)?;
     }
     if a.batch == 0 {
         bail!("--batch must be >= 1");
@@ -161,11 +162,11 @@ pub fn run(a: Args) -> Result<()> {
         }
         match (found, last_err) {
             (Some(d), _) => d,
-            (None, Some(e)) => return Err(e).with_context(|| format!("loading {}", a.data.display())),
+            (None, Some(e)) => return Err(e.into()),
             (None, None) => bail!("{}: no split to evaluate", a.data.display()),
         }
     } else {
-        SegDataset::load(&a.data, None, &opts).with_context(|| format!("loading {}", a.data.display()))?
+        SegDataset::load(&a.data, None, &opts)?
     };
     let val = ValConfig {
         conf: a.conf,

@@ -49,6 +49,7 @@ pub fn is_val_frame(k: u64, f: f64) -> bool {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(&[("--json", a.json.as_deref())], std::slice::from_ref(&a.data))?;
     if !(0.0..=1.0).contains(&a.val_fraction) {
         bail!("--val-fraction must be in [0, 1], got {}", a.val_fraction);
     }
@@ -132,8 +133,8 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(t) = reader.truncation() {
         println!(
-            "export-yolo: input was cut short: exported the {} whole frames before the damage",
-            t.frames_recovered
+            "export-yolo: input was cut short or damaged ({}): exported the {} whole frames of its intact chunks",
+            t.cause, t.frames_recovered
         );
     }
     if let Some(j) = &a.json {

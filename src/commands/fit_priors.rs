@@ -40,6 +40,11 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    {
+        let mut inputs = a.data.clone();
+        inputs.extend(a.yolo.iter().chain(&a.geometry).cloned());
+        crate::util::check_outputs(&[("--out", Some(a.out.as_path()))], &inputs)?;
+    }
     if !(a.sigma_min.is_finite() && a.sigma_min > 0.0) {
         bail!("--sigma-min must be a positive number, got {}", a.sigma_min);
     }
@@ -49,7 +54,7 @@ pub fn run(a: Args) -> Result<()> {
     let fcfg = FeatureConfig::default();
     for path in &a.data {
         let before = views.len();
-        let reader = DatasetReader::open(path).with_context(|| format!("reading {}", path.display()))?;
+        let reader = DatasetReader::open(path)?;
         let geom = *reader.geometry();
         let fx = FeatureExtractor::new(&geom, &fcfg)?;
         let (mut skipped_view, mut no_labels) = (0usize, 0usize);
@@ -82,7 +87,7 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     if let Some(y) = &a.yolo {
-        let samples = crate::logs::yolo::read_dataset(y).with_context(|| format!("reading {}", y.display()))?;
+        let samples = crate::logs::yolo::read_dataset(y)?;
         let n = samples.len();
         for s in samples {
             let g = ext_geom.unwrap_or(SectorGeometry {

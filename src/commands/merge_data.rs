@@ -120,13 +120,13 @@ fn is_repeat(prev: Option<&SampleRecord>, rec: &SampleRecord) -> bool {
 
 pub fn run(a: Args) -> Result<()> {
     let every = strides(&a.every, a.data.len())?;
-    util::refuse_output_onto_inputs(&a.out, a.data.iter().map(PathBuf::as_path), "--out")?;
-    if let Some(j) = &a.json {
-        util::refuse_output_onto_inputs(j, a.data.iter().chain([&a.out]).map(PathBuf::as_path), "--json")?;
-    }
+    util::check_outputs(
+        &[("--out", Some(a.out.as_path())), ("--json", a.json.as_deref())],
+        &a.data,
+    )?;
     let mut readers = Vec::with_capacity(a.data.len());
     for p in &a.data {
-        readers.push(DatasetReader::open(p).with_context(|| format!("--data {}", p.display()))?);
+        readers.push(DatasetReader::open(p)?);
     }
     let geom = *readers[0].geometry();
     for r in &readers[1..] {
@@ -187,7 +187,7 @@ pub fn run(a: Args) -> Result<()> {
             }
             prev = Some(rec.clone());
             position += 1;
-            if (position - 1) % *k as u64 != 0 {
+            if !(position - 1).is_multiple_of(*k as u64) {
                 continue;
             }
             let st = Stamp::periodic(next, 100_000_000);

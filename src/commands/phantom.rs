@@ -29,6 +29,10 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--out", Some(a.out.as_path())), ("--preview", a.preview.as_deref())],
+        &[],
+    )?;
     let cfg = PhantomConfig {
         spacing_mm: a.spacing_mm,
         ..Default::default()

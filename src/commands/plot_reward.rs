@@ -36,6 +36,12 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--out", Some(a.out.as_path()))],
+        &std::iter::once(a.priors.clone())
+            .chain(a.reward.clone())
+            .collect::<Vec<_>>(),
+    )?;
     if !(a.step_deg > 0.0 && a.range_deg > 0.0 && a.range_deg <= 180.0) {
         bail!("need 0 < --step-deg and 0 < --range-deg <= 180");
     }

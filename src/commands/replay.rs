@@ -55,8 +55,16 @@ pub struct Args {
 
 fn warn_truncation(log: &RunLog) {
     if let Some(t) = &log.truncation {
+        let lost = if t.chunks_skipped > 0 {
+            format!(
+                "; skipped {} damaged chunks ({} messages lost)",
+                t.chunks_skipped, t.messages_lost
+            )
+        } else {
+            String::new()
+        };
         eprintln!(
-            "replay: warning: {} is cut short or damaged ({}); recovered {} messages ({} frames, {} finished episodes)",
+            "replay: warning: {} is cut short or damaged ({}); recovered {} messages ({} frames, {} finished episodes){lost}",
             log.path,
             t.cause,
             t.messages_recovered,
@@ -128,6 +136,9 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
         "frames": report.frames, "actions": report.actions, "mismatches": report.mismatches.len(),
         "max_q_diff": report.max_q_diff, "max_state_diff": report.max_state_diff, "ok": report.ok(),
     });
+    if report.actions == 0 {
+        bail!("check failed: the run has no logged action to re-decide");
+    }
     if !report.ok() {
         bail!(
             "check failed: {} of {} actions differ from the log",
@@ -205,15 +216,28 @@ fn run_report(a: &Args, log: &RunLog, out: &Path) -> Result<()> {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    if a.threads == 0 {
-        bail!("--threads must be >= 1");
+    {
+        let mut inputs = vec![a.run.clone()];
+        for w in a.weights.iter().chain(&a.seg_weights) {
+            inputs.extend(crate::util::with_sidecars(w));
+        }
+        crate::util::check_outputs(
+            &[("--report", a.report.as_deref()), ("--json", a.json.as_deref())],
+            &inputs,
+        )?;
     }
-    tch::set_num_threads(a.threads as i32);
+    crate::util::set_threads(a.threads)?;
     let probe = scan_run(&a.run, |_| Ok(()))?;
     warn_truncation(&probe);
     println!("replay: {}: {}", a.run.display(), describe(&probe));
     for (e, frames) in probe.incomplete_episodes() {
         println!("replay: episode {e} did not finish ({frames} frames logged); not in the table");
+    }
+    if probe.frames == 0 {
+        bail!(
+            "{}: no whole frame could be read (nothing to summarise or check)",
+            a.run.display()
+        );
     }
     let summary = probe.summary();
     println!("{}", summary.table());
@@ -233,6 +257,7 @@ pub fn run(a: Args) -> Result<()> {
                 "truncation".into(),
                 serde_json::json!(probe.truncation.as_ref().map(|t| serde_json::json!({
                     "cause": t.cause, "messages_recovered": t.messages_recovered, "frames_recovered": t.frames_recovered,
+                    "chunks_skipped": t.chunks_skipped, "messages_lost": t.messages_lost,
                 }))),
             );
         }

@@ -38,17 +38,22 @@ pub struct Args {
 const TITLE_H: u32 = 26;
 
 pub fn run(a: Args) -> Result<()> {
+    {
+        let mut inputs = vec![a.data.clone()];
+        for w in &a.weights {
+            inputs.extend(crate::util::with_sidecars(w));
+        }
+        crate::util::check_outputs(&[("--out", Some(a.out.as_path()))], &inputs)?;
+    }
     if !a.names.is_empty() && a.names.len() != a.weights.len() {
         bail!("--name given {} times for {} --weights", a.names.len(), a.weights.len());
     }
-    if a.threads == 0 || a.rows == 0 {
-        bail!("--threads and --rows must be >= 1");
+    if a.rows == 0 {
+        bail!("--rows must be >= 1");
     }
-    tch::set_num_threads(a.threads as i32);
-    let frames: Vec<_> = DatasetSource::open(&a.data)
-        .with_context(|| format!("opening {}", a.data.display()))?
-        .collect::<Result<_, _>>()
-        .with_context(|| format!("reading {}", a.data.display()))?;
+    crate::util::set_threads(a.threads)?;
+    // the readers' errors name the file
+    let frames: Vec<_> = DatasetSource::open(&a.data)?.collect::<Result<_, _>>()?;
     if frames.is_empty() {
         bail!("{}: no frames", a.data.display());
     }

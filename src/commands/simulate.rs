@@ -308,6 +308,18 @@ fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
 }
 
 pub fn run(a: Args) -> Result<()> {
+    {
+        let mut inputs = vec![a.config.clone()];
+        if let Some(dir) = &a.volumes {
+            if let Ok(rd) = std::fs::read_dir(dir) {
+                inputs.extend(rd.filter_map(|e| e.ok().map(|e| e.path())));
+            }
+        }
+        crate::util::check_outputs(
+            &[("--out", Some(a.out.as_path())), ("--json", a.json.as_deref())],
+            &inputs,
+        )?;
+    }
     if a.count == 0 {
         bail!("--count must be at least 1");
     }

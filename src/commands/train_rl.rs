@@ -47,15 +47,49 @@ pub struct Args {
     pub json: Option<PathBuf>,
 }
 
+/// A fresh run never replaces an earlier one; `--resume` continues only with the run's priors
+/// (its config is compared by the trainer).
+fn check_run_folder(a: &Args, priors: &Priors) -> Result<()> {
+    let saved_priors = a.out.join("priors.toml");
+    if !a.resume {
+        for f in ["config.toml", "checkpoint", "best.safetensors", "last.safetensors"] {
+            if a.out.join(f).exists() {
+                bail!(
+                    "{} already holds a training run ({f}): pass --resume to continue it, or another --out",
+                    a.out.display()
+                );
+            }
+        }
+        return Ok(());
+    }
+    if saved_priors.exists() {
+        let saved = Priors::load(&saved_priors)?;
+        if saved.to_toml_string()? != priors.to_toml_string()? {
+            bail!(
+                "--resume: the priors differ from the run's ({}){}",
+                saved_priors.display(),
+                match &a.priors {
+                    Some(p) => format!("; --priors {} is another file's", p.display()),
+                    None => "; it was trained with --priors: pass the same file".into(),
+                }
+            );
+        }
+    }
+    Ok(())
+}
+
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--json", a.json.as_deref())],
+        &std::iter::once(a.config.clone())
+            .chain(a.priors.clone())
+            .collect::<Vec<_>>(),
+    )?;
     if a.device != "cpu" {
         bail!(
             "--device {}: train-rl runs on the CPU only (a 7-input MLP gains nothing from a GPU)",
             a.device
         );
-    }
-    if a.threads == 0 {
-        bail!("--threads must be >= 1");
     }
     let mut cfg = if a.config.is_file() || a.config != Path::new("configs/rl.toml") {
         RlConfig::load(&a.config)?
@@ -66,10 +100,13 @@ pub fn run(a: Args) -> Result<()> {
         cfg.seed = s;
     }
     if let Some(n) = a.steps {
+        if n == 0 {
+            bail!("--steps must be >= 1 (0 would write untrained weights)");
+        }
         cfg.train.total_steps = n;
     }
     cfg.validate()?;
-    tch::set_num_threads(a.threads as i32);
+    crate::util::set_threads(a.threads)?;
     let priors = match &a.priors {
         Some(p) => Priors::load(p)?,
         None => {
@@ -86,6 +123,7 @@ pub fn run(a: Args) -> Result<()> {
             priors
         }
     };
+    check_run_folder(&a, &priors)?;
     util::install_ctrlc();
     let opts = TrainOptions {
         out: a.out.clone(),

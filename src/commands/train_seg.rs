@@ -62,16 +62,65 @@ fn is_yaml(p: &Path) -> bool {
 
 fn load(path: &Path, split: &str, opts: &DataOptions) -> Result<SegDataset> {
     let split = is_yaml(path).then_some(split);
-    SegDataset::load(path, split, opts).with_context(|| format!("loading {}", path.display()))
+    SegDataset::load(path, split, opts).map_err(anyhow::Error::from)
+}
+
+/// What the run was trained on: source, frame count and digest of each split.
+fn data_identity(train: &SegDataset, val: Option<&SegDataset>) -> serde_json::Value {
+    let id = |d: &SegDataset| serde_json::json!({"source": d.source, "frames": d.len(), "digest": format!("{:016x}", d.digest())});
+    serde_json::json!({"train": id(train), "val": val.map(id)})
+}
+
+/// `data.json` of the run folder: written when a run starts, compared on `--resume` (a resumed
+/// run on other data would not be the run it continues).
+fn record_or_check_data(a: &Args, train: &SegDataset, val: Option<&SegDataset>) -> Result<()> {
+    let path = a.out.join("data.json");
+    let now = data_identity(train, val);
+    if a.resume {
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            return Ok(()); // a run of an earlier version: nothing recorded to compare
+        };
+        let saved: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        for split in ["train", "val"] {
+            if saved[split] != now[split] {
+                let show = |v: &serde_json::Value| match v {
+                    serde_json::Value::Null => "none".to_string(),
+                    v => format!(
+                        "{} frames of {} (digest {})",
+                        v["frames"],
+                        v["source"],
+                        v["digest"].as_str().unwrap_or("?")
+                    ),
+                };
+                bail!(
+                    "--resume: the {split} data differ from the run's: it was trained on {}, now {} ({})",
+                    show(&saved[split]),
+                    show(&now[split]),
+                    path.display()
+                );
+            }
+        }
+        return Ok(());
+    }
+    if a.out.join("checkpoint/state.json").exists() {
+        return Ok(()); // train() refuses the folder; leave its record alone
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    util::write_atomic(&path, serde_json::to_string_pretty(&now)?.as_bytes())
 }
 
 pub fn run(a: Args) -> Result<()> {
+    crate::util::check_outputs(
+        &[("--json", a.json.as_deref())],
+        &[Some(a.data.clone()), a.val.clone(), a.config.clone()]
+            .into_iter()
+            .flatten()
+            .collect::<Vec<_>>(),
+    )?;
     let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
     if let Some(n) = a.threads {
-        if n == 0 {
-            bail!("--threads must be >= 1");
-        }
-        tch::set_num_threads(n as i32);
+        util::set_threads(n)?;
     }
     let mut cfg = if a.resume {
         let saved = a.out.join("config.toml");
@@ -141,6 +190,7 @@ pub fn run(a: Args) -> Result<()> {
         tch::get_num_threads(),
         device
     );
+    record_or_check_data(&a, &train_ds, val_ds.as_ref())?;
     util::install_ctrlc();
     let topts = TrainOptions {
         out: a.out.clone(),

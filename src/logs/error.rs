@@ -5,7 +5,7 @@
 pub enum LogError {
     #[error("{path}: {err}")]
     Io { path: String, err: std::io::Error },
-    #[error("{path}: MCAP error: {err}")]
+    #[error("{path}: MCAP error: {}", mcap_message(.err))]
     Mcap { path: String, err: mcap::McapError },
     #[error("{path}: not an MCAP file ({cause})")]
     NotMcap { path: String, cause: String },
@@ -34,4 +34,17 @@ pub enum LogError {
     Finished { path: String },
     #[error("{0}")]
     Yolo(String),
+}
+
+/// An MCAP error with its cause: the crate's I/O variants hide the operating system's message
+/// ("No space left on device", "File too large") in their source.
+fn mcap_message(err: &mcap::McapError) -> String {
+    let mut msg = err.to_string();
+    let mut source = std::error::Error::source(err);
+    while let Some(s) = source {
+        msg.push_str(": ");
+        msg.push_str(&s.to_string());
+        source = s.source();
+    }
+    msg
 }

@@ -6,10 +6,9 @@ use super::{fox, LogError, SampleRecord, UsviewMetadata, ViewKind};
 use crate::sim::SectorGeometry;
 use foxglove::Decode;
 use mcap::records::{op, Record};
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use std::collections::{HashMap, VecDeque};
 use std::fs::File;
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -25,14 +24,20 @@ pub struct RawMessage {
     pub data: Vec<u8>,
 }
 
-/// Why and where reading stopped early: the file was cut short or damaged after `messages`
-/// messages (all of them from whole chunks).
+/// What was lost while reading a file cut short or damaged: every whole, intact chunk was read
+/// (`messages_recovered` messages), damaged chunks were skipped (`chunks_skipped`, holding
+/// `messages_lost` messages where their message indexes say), and the scan may have ended early.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Truncation {
-    /// Messages recovered before the damage.
+    /// Messages recovered (all of them from whole, CRC-checked chunks).
     pub messages_recovered: u64,
     /// Frames recovered (set by [`DatasetReader`]; 0 from a bare [`McapScan`]).
     pub frames_recovered: u64,
+    /// Damaged chunks skipped.
+    pub chunks_skipped: u64,
+    /// Messages of the skipped chunks, counted from their message indexes (a lower bound when a
+    /// chunk's index is damaged too).
+    pub messages_lost: u64,
     pub cause: String,
 }
 
@@ -49,34 +54,36 @@ struct ChannelInfo {
     message_encoding: Arc<str>,
 }
 
-/// Streams the metadata records and messages of an MCAP file in file order, pulling bytes as
-/// needed (memory scales with one chunk). Chunks are CRC-checked whole before any of their
-/// messages is yielded, so a file cut short or damaged yields exactly its whole chunks; the scan
-/// then ends and [`McapScan::truncation`] says why.
+/// Streams the metadata records and messages of an MCAP file in file order, one top-level record
+/// at a time (memory scales with one chunk). Each chunk is decompressed and CRC-checked whole
+/// before any of its messages is yielded. A damaged chunk is skipped (its messages counted as
+/// lost from the message indexes that follow it) and the scan goes on with the next record; where
+/// the record framing itself is damaged, the scan jumps to the next chunk listed in the file's
+/// summary index when the file has an intact one, and otherwise ends. A file cut short yields
+/// exactly its whole chunks. [`McapScan::truncation`] says what was lost and why.
 pub struct McapScan {
     path: String,
     file: BufReader<File>,
-    lin: LinearReader,
     schemas: HashMap<u16, Arc<str>>,
     channels: HashMap<u16, Arc<ChannelInfo>>,
-    saw_footer: bool,
+    /// Items of the chunk being yielded.
+    pending: VecDeque<ScanItem>,
+    /// Chunk start offsets from the summary index (empty without an intact one).
+    chunk_starts: Vec<u64>,
+    /// Offset of the next top-level record.
+    pos: u64,
+    saw_end: bool,
     done: bool,
+    last_chunk_damaged: bool,
     messages: u64,
-    bytes: u64,
     file_len: u64,
-    truncation: Option<Truncation>,
+    chunks_skipped: u64,
+    messages_lost: u64,
+    causes: Vec<String>,
 }
 
-enum PullError {
-    Io(std::io::Error),
-    Mcap(mcap::McapError),
-}
-
-impl From<mcap::McapError> for PullError {
-    fn from(e: mcap::McapError) -> Self {
-        PullError::Mcap(e)
-    }
-}
+/// Record framing: opcode byte + u64 length.
+const RECORD_HEAD: u64 = 9;
 
 impl McapScan {
     /// Open `path`; fails when it cannot be read or does not start like an MCAP file.
@@ -99,28 +106,33 @@ impl McapScan {
             };
             return Err(LogError::NotMcap { path: ps, cause });
         }
-        // Records larger than the file cannot be whole; chunks may decompress to more.
-        let limit = usize::try_from(len.saturating_mul(8).clamp(64 << 20, 2 << 30)).unwrap_or(usize::MAX);
-        let lin = LinearReader::new_with_options(
-            LinearReaderOptions::default()
-                .with_skip_start_magic(true)
-                .with_skip_end_magic(true)
-                .with_prevalidate_chunk_crcs(true)
-                .with_record_length_limit(limit),
-        );
-        Ok(Self {
+        let mut scan = Self {
             path: ps,
             file: head,
-            lin,
             schemas: HashMap::new(),
             channels: HashMap::new(),
-            saw_footer: false,
+            pending: VecDeque::new(),
+            chunk_starts: Vec::new(),
+            pos: magic.len() as u64,
+            saw_end: false,
             done: false,
+            last_chunk_damaged: false,
             messages: 0,
-            bytes: magic.len() as u64,
             file_len: len,
-            truncation: None,
-        })
+            chunks_skipped: 0,
+            messages_lost: 0,
+            causes: Vec::new(),
+        };
+        // The summary (when intact) lists every chunk and repeats the schemas and channels, so a
+        // damaged chunk holding a channel's definition does not orphan the later chunks.
+        if let Ok(Some(index)) = scan.read_summary() {
+            scan.chunk_starts = index;
+        }
+        scan.file.seek(SeekFrom::Start(scan.pos)).map_err(|err| LogError::Io {
+            path: scan.path.clone(),
+            err,
+        })?;
+        Ok(scan)
     }
 
     pub fn path(&self) -> &str {
@@ -134,119 +146,264 @@ impl McapScan {
 
     /// Bytes of the file consumed so far and the file's length (for progress bars).
     pub fn progress_bytes(&self) -> (u64, u64) {
-        (self.bytes, self.file_len)
+        (self.pos.min(self.file_len), self.file_len)
     }
 
-    /// Set once the scan ended early (file cut short or damaged).
-    pub fn truncation(&self) -> Option<&Truncation> {
-        self.truncation.as_ref()
+    /// Set when the file was cut short or damaged (final once the scan ended).
+    pub fn truncation(&self) -> Option<Truncation> {
+        if self.causes.is_empty() {
+            return None;
+        }
+        Some(Truncation {
+            messages_recovered: self.messages,
+            frames_recovered: 0,
+            chunks_skipped: self.chunks_skipped,
+            messages_lost: self.messages_lost,
+            cause: self.causes.join("; "),
+        })
     }
 
     /// The next metadata record or message; `Ok(None)` at the end of the data, including an
     /// early end (see [`McapScan::truncation`]). Only I/O errors are errors.
     pub fn next_item(&mut self) -> Result<Option<ScanItem>, LogError> {
-        if self.done {
-            return Ok(None);
-        }
-        match self.pull() {
-            Ok(Some(item)) => {
+        loop {
+            if let Some(item) = self.pending.pop_front() {
                 if matches!(item, ScanItem::Message(_)) {
                     self.messages += 1;
                 }
-                Ok(Some(item))
+                return Ok(Some(item));
             }
-            Ok(None) => {
-                self.done = true;
-                if !self.saw_footer {
-                    self.stop("the file ends before its footer (not finished)".to_string());
-                }
-                Ok(None)
+            if self.done {
+                return Ok(None);
             }
-            Err(PullError::Mcap(e)) => {
-                self.done = true;
-                self.stop(e.to_string());
-                Ok(None)
-            }
-            Err(PullError::Io(err)) => {
-                self.done = true;
-                Err(LogError::Io {
-                    path: self.path.clone(),
-                    err,
-                })
-            }
+            self.read_record().map_err(|err| LogError::Io {
+                path: self.path.clone(),
+                err,
+            })?;
         }
     }
 
-    fn stop(&mut self, cause: String) {
-        self.truncation = Some(Truncation {
-            messages_recovered: self.messages,
-            frames_recovered: 0,
-            cause,
-        });
-    }
-
-    fn pull(&mut self) -> Result<Option<ScanItem>, PullError> {
-        loop {
-            let event = match self.lin.next_event() {
-                None => return Ok(None),
-                Some(e) => e?,
+    /// The chunk offsets of the summary index (and its schemas and channels), when the file ends
+    /// with an intact footer and summary.
+    fn read_summary(&mut self) -> std::io::Result<Option<Vec<u64>>> {
+        const FOOTER_BODY: u64 = 20;
+        let tail = 8 + RECORD_HEAD + FOOTER_BODY;
+        if self.file_len < 8 + tail {
+            return Ok(None);
+        }
+        let mut buf = vec![0u8; tail as usize];
+        self.file.seek(SeekFrom::Start(self.file_len - tail))?;
+        read_full(&mut self.file, &mut buf)?;
+        if buf[..1] != [op::FOOTER] || buf[tail as usize - 8..] != *mcap::MAGIC {
+            return Ok(None);
+        }
+        let Ok(Record::Footer(footer)) = mcap::parse_record(op::FOOTER, &buf[RECORD_HEAD as usize..tail as usize - 8])
+        else {
+            return Ok(None);
+        };
+        let end = self.file_len - tail;
+        if footer.summary_start == 0 || footer.summary_start >= end {
+            return Ok(None);
+        }
+        let mut summary = vec![0u8; (end - footer.summary_start) as usize];
+        self.file.seek(SeekFrom::Start(footer.summary_start))?;
+        read_full(&mut self.file, &mut summary)?;
+        let (mut at, mut starts) = (0usize, Vec::new());
+        while at + RECORD_HEAD as usize <= summary.len() {
+            let opcode = summary[at];
+            let len = u64::from_le_bytes(summary[at + 1..at + 9].try_into().expect("8 bytes"));
+            let body_at = at + RECORD_HEAD as usize;
+            let Some(body) = usize::try_from(len)
+                .ok()
+                .and_then(|l| summary.get(body_at..body_at.checked_add(l)?))
+            else {
+                return Ok(None); // a damaged summary is no index
             };
-            match event {
-                LinearReadEvent::ReadRequest(need) => {
-                    let buf = self.lin.insert(need);
-                    let got = loop {
-                        match self.file.read(buf) {
-                            Ok(n) => break n,
-                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                            Err(e) => return Err(PullError::Io(e)),
-                        }
-                    };
-                    self.bytes += got as u64;
-                    self.lin.notify_read(got);
+            match mcap::parse_record(opcode, body) {
+                Ok(Record::ChunkIndex(ci)) => starts.push(ci.chunk_start_offset),
+                Ok(Record::Schema { header, .. }) => {
+                    self.schemas.insert(header.id, Arc::from(header.name.as_str()));
                 }
-                LinearReadEvent::Record { opcode, data } => match opcode {
-                    op::FOOTER => self.saw_footer = true,
-                    op::SCHEMA | op::CHANNEL | op::MESSAGE | op::METADATA => match mcap::parse_record(opcode, data)? {
-                        Record::Schema { header, .. } => {
-                            self.schemas.insert(header.id, Arc::from(header.name.as_str()));
-                        }
-                        Record::Channel(c) => {
-                            let schema_name = match c.schema_id {
-                                0 => Arc::from(""),
-                                id => self
-                                    .schemas
-                                    .get(&id)
-                                    .cloned()
-                                    .ok_or(mcap::McapError::UnknownSchema(c.topic.clone(), id))?,
-                            };
-                            let info = ChannelInfo {
-                                topic: Arc::from(c.topic.as_str()),
-                                schema_name,
-                                message_encoding: Arc::from(c.message_encoding.as_str()),
-                            };
-                            self.channels.insert(c.id, Arc::new(info));
-                        }
-                        Record::Message { header, data } => {
-                            let ch = self
-                                .channels
-                                .get(&header.channel_id)
-                                .ok_or(mcap::McapError::UnknownChannel(header.sequence, header.channel_id))?;
-                            return Ok(Some(ScanItem::Message(RawMessage {
-                                topic: ch.topic.clone(),
-                                schema_name: ch.schema_name.clone(),
-                                message_encoding: ch.message_encoding.clone(),
-                                sequence: header.sequence,
-                                log_time_ns: header.log_time,
-                                data: data.into_owned(),
-                            })));
-                        }
-                        Record::Metadata(m) => return Ok(Some(ScanItem::Metadata(m))),
-                        _ => {}
-                    },
-                    _ => {}
-                },
+                Ok(Record::Channel(c)) => {
+                    if let Some(info) = self.channel_info(&c) {
+                        self.channels.insert(c.id, Arc::new(info));
+                    }
+                }
+                Ok(_) => {}
+                Err(_) => return Ok(None),
+            }
+            at = body_at + body.len();
+        }
+        starts.sort_unstable();
+        Ok(Some(starts))
+    }
+
+    fn channel_info(&self, c: &mcap::records::Channel) -> Option<ChannelInfo> {
+        let schema_name = match c.schema_id {
+            0 => Arc::from(""),
+            id => self.schemas.get(&id)?.clone(),
+        };
+        Some(ChannelInfo {
+            topic: Arc::from(c.topic.as_str()),
+            schema_name,
+            message_encoding: Arc::from(c.message_encoding.as_str()),
+        })
+    }
+
+    /// The framing at `self.pos` is damaged: go on at the next indexed chunk, or end the scan.
+    fn resync(&mut self, what: String) -> std::io::Result<()> {
+        match self.chunk_starts.iter().find(|&&s| s > self.pos) {
+            Some(&next) => {
+                self.causes
+                    .push(format!("{what}; went on at the next indexed chunk (byte {next})"));
+                self.chunks_skipped += 1;
+                self.pos = next;
+                self.file.seek(SeekFrom::Start(next))?;
+            }
+            None => {
+                self.causes.push(what);
+                self.done = true;
             }
         }
+        Ok(())
+    }
+
+    /// Read the top-level record at `self.pos` and queue what it yields.
+    fn read_record(&mut self) -> std::io::Result<()> {
+        let mut head = [0u8; RECORD_HEAD as usize];
+        let got = read_full(&mut self.file, &mut head)?;
+        if got == 0 {
+            if !self.saw_end {
+                self.causes
+                    .push("the file ends before its footer (not finished)".to_string());
+            }
+            self.done = true;
+            return Ok(());
+        }
+        if got < head.len() {
+            self.causes.push(format!(
+                "the file ends inside a record header at byte {} (cut short)",
+                self.pos
+            ));
+            self.done = true;
+            return Ok(());
+        }
+        let opcode = head[0];
+        let len = u64::from_le_bytes(head[1..].try_into().expect("8 bytes"));
+        let room = self.file_len.saturating_sub(self.pos + RECORD_HEAD);
+        let known = (op::HEADER..=op::DATA_END).contains(&opcode);
+        if !known || len > room {
+            let what = if !known {
+                format!("damaged record framing at byte {} (opcode {opcode:#04x})", self.pos)
+            } else {
+                format!(
+                    "a record at byte {} runs past the end of the file ({len} bytes, {room} left: cut short or damaged)",
+                    self.pos
+                )
+            };
+            return self.resync(what);
+        }
+        let mut body = vec![0u8; len as usize];
+        let got = read_full(&mut self.file, &mut body)?;
+        let at = self.pos;
+        self.pos += RECORD_HEAD + got as u64;
+        if got < body.len() {
+            self.causes
+                .push(format!("the file ends inside the record at byte {at} (cut short)"));
+            self.done = true;
+            return Ok(());
+        }
+        match opcode {
+            op::CHUNK => match self.read_chunk(&body) {
+                Ok(items) => {
+                    self.last_chunk_damaged = false;
+                    self.pending.extend(items);
+                }
+                Err(e) => {
+                    self.last_chunk_damaged = true;
+                    self.chunks_skipped += 1;
+                    self.causes.push(format!("damaged chunk at byte {at} skipped ({e})"));
+                }
+            },
+            op::MESSAGE_INDEX => {
+                if self.last_chunk_damaged {
+                    if let Ok(Record::MessageIndex(mi)) = mcap::parse_record(opcode, &body) {
+                        self.messages_lost += mi.records.len() as u64;
+                    }
+                }
+            }
+            op::DATA_END | op::FOOTER => {
+                // the data section is complete; the summary after it was read at open
+                self.saw_end = true;
+                self.done = true;
+            }
+            _ => {
+                self.last_chunk_damaged = false;
+                let item = mcap::parse_record(opcode, &body).and_then(|r| self.handle(r));
+                match item {
+                    Ok(Some(item)) => self.pending.push_back(item),
+                    Ok(None) => {}
+                    Err(e) => self.causes.push(format!("damaged record at byte {at} skipped ({e})")),
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// A schema, channel, message or metadata record (in a chunk or at the top level).
+    fn handle(&mut self, record: Record<'_>) -> Result<Option<ScanItem>, mcap::McapError> {
+        Ok(match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+                None
+            }
+            Record::Channel(c) => {
+                let info = self
+                    .channel_info(&c)
+                    .ok_or_else(|| mcap::McapError::UnknownSchema(c.topic.clone(), c.schema_id))?;
+                self.channels.insert(c.id, Arc::new(info));
+                None
+            }
+            Record::Message { header, data } => {
+                let ch = self
+                    .channels
+                    .get(&header.channel_id)
+                    .ok_or(mcap::McapError::UnknownChannel(header.sequence, header.channel_id))?;
+                Some(ScanItem::Message(RawMessage {
+                    topic: ch.topic.clone(),
+                    schema_name: ch.schema_name.clone(),
+                    message_encoding: ch.message_encoding.clone(),
+                    sequence: header.sequence,
+                    log_time_ns: header.log_time,
+                    data: data.into_owned(),
+                }))
+            }
+            Record::Metadata(m) => Some(ScanItem::Metadata(m)),
+            _ => None,
+        })
+    }
+
+    /// Every item of a chunk, or why it is damaged (nothing of it is used then). Schemas and
+    /// channels of a damaged chunk are not registered either.
+    fn read_chunk(&mut self, body: &[u8]) -> Result<Vec<ScanItem>, mcap::McapError> {
+        let Record::Chunk { header, data } = mcap::parse_record(op::CHUNK, body)? else {
+            return Err(mcap::McapError::UnexpectedEoc);
+        };
+        let records: Vec<Record<'_>> = mcap::read::ChunkReader::new(header, &data)?.collect::<Result<_, _>>()?;
+        let (schemas, channels) = (self.schemas.clone(), self.channels.clone());
+        let mut items = Vec::new();
+        for r in records {
+            match self.handle(r) {
+                Ok(Some(item)) => items.push(item),
+                Ok(None) => {}
+                Err(e) => {
+                    self.schemas = schemas;
+                    self.channels = channels;
+                    return Err(e);
+                }
+            }
+        }
+        Ok(items)
     }
 }
 

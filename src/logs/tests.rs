@@ -124,6 +124,68 @@ fn cut_file_recovers_whole_frames() {
     assert_eq!(t.frames_recovered, frames.len() as u64);
 }
 
+/// Start offsets and lengths of the chunks of a finished file (from its summary).
+fn chunk_spans(bytes: &[u8]) -> Vec<(usize, usize)> {
+    let summary = mcap::Summary::read(bytes).unwrap().expect("a summary");
+    summary
+        .chunk_indexes
+        .iter()
+        .map(|c| (c.chunk_start_offset as usize, c.chunk_length as usize))
+        .collect()
+}
+
+#[test]
+fn damaged_chunks_are_skipped_and_the_rest_is_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("a.mcap");
+    write_file(&p, 20, 6); // one chunk per frame (6 messages)
+    let bytes = std::fs::read(&p).unwrap();
+    let spans = chunk_spans(&bytes);
+    assert_eq!(spans.len(), 20);
+    let read = |b: &[u8], name: &str| {
+        let f = dir.path().join(name);
+        std::fs::write(&f, b).unwrap();
+        let mut r = DatasetReader::open(&f).unwrap().quiet();
+        let frames: Vec<_> = r.by_ref().collect::<Result<_, _>>().unwrap();
+        (frames, r.truncation())
+    };
+    // one flipped byte inside the compressed data of chunk 1 (and, variant, of chunks 5 and 6)
+    for damaged in [vec![1usize], vec![5, 6]] {
+        let mut b = bytes.clone();
+        for &c in &damaged {
+            let (start, len) = spans[c];
+            b[start + len - 10] ^= 0x5a;
+        }
+        let (frames, t) = read(&b, "flipped.mcap");
+        let indices: Vec<u32> = frames.iter().map(|f| f.index).collect();
+        let want: Vec<u32> = (0..20).filter(|i| !damaged.contains(&(*i as usize))).collect();
+        assert_eq!(indices, want, "every intact chunk is read, in order");
+        assert!(frames.iter().all(|f| f.labels.is_some() && f.sample.is_some()));
+        let t = t.expect("the damage is reported");
+        assert_eq!(t.chunks_skipped, damaged.len() as u64);
+        assert_eq!(
+            t.messages_lost,
+            6 * damaged.len() as u64,
+            "counted from the message indexes"
+        );
+        assert_eq!(t.messages_recovered, 6 * want.len() as u64);
+        assert!(t.cause.contains("damaged chunk"), "{}", t.cause);
+    }
+    // damaged framing (the length of chunk 3): the summary index leads to chunk 4
+    let mut b = bytes.clone();
+    b[spans[3].0 + 8] ^= 0x40;
+    let (frames, t) = read(&b, "framing.mcap");
+    assert_eq!(frames.len(), 19, "{t:?}");
+    assert!(!frames.iter().any(|f| f.index == 3));
+    assert!(t.unwrap().cause.contains("next indexed chunk"));
+    // the same damage in a file without its summary (cut after chunk 10): the scan ends there
+    let mut b = bytes[..spans[10].0 + spans[10].1].to_vec();
+    b[spans[3].0 + 8] ^= 0x40;
+    let (frames, t) = read(&b, "framing-cut.mcap");
+    assert_eq!(frames.len(), 3);
+    assert!(t.is_some());
+}
+
 #[test]
 fn unfinished_file_keeps_what_was_flushed() {
     let dir = tempfile::tempdir().unwrap();
@@ -147,8 +209,16 @@ fn unfinished_file_keeps_what_was_flushed() {
     w.flush().unwrap();
     w.write_mono8(topics::US_IMAGE, Stamp::new(3, 3), g.width, g.height, &img)
         .unwrap();
+    let partial = w.partial_path().to_path_buf();
     std::mem::forget(w); // a crash: no finish, no drop
-    let mut r = DatasetReader::open(&p).unwrap().quiet();
+                         // the file never reached its name: a reader of `p` sees no half-written file
+    assert!(!p.exists());
+    assert!(partial
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .starts_with("crash.partial-"));
+    let mut r = DatasetReader::open(&partial).unwrap().quiet();
     let n = r.by_ref().count();
     assert_eq!(n, 3, "{:?}", r.truncation());
     // The last frame's chunk is partly on disk (or not at all): either way it is dropped.

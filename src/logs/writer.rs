@@ -69,6 +69,8 @@ pub struct WriteSummary {
 pub struct LogWriter {
     inner: Option<mcap::Writer<BufWriter<File>>>,
     path: PathBuf,
+    /// Where the bytes go until [`LogWriter::finish`] renames the file into `path`.
+    tmp: PathBuf,
     opts: WriterOptions,
     channels: HashMap<&'static str, u16>,
     schemas: HashMap<&'static str, u16>,
@@ -95,7 +97,12 @@ impl LogWriter {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
-        let file = File::create(&path).map_err(io)?;
+        let tmp = partial_path(&path);
+        let file = File::create(&tmp).map_err(|err| LogError::Io {
+            path: tmp.display().to_string(),
+            err,
+        })?;
+        crate::util::register_partial(&tmp);
         let mcap_err = |err| LogError::Mcap { path: ps.clone(), err };
         let mut inner = mcap::WriteOptions::new()
             .compression(opts.compress.then_some(mcap::Compression::Zstd))
@@ -109,6 +116,7 @@ impl LogWriter {
         Ok(Self {
             inner: Some(inner),
             path,
+            tmp,
             opts: WriterOptions {
                 flush_every_messages: opts.flush_every_messages.max(1),
                 ..opts
@@ -124,8 +132,14 @@ impl LogWriter {
         })
     }
 
+    /// The file's final path (it holds the file once [`LogWriter::finish`] succeeded).
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The temporary file the bytes go to until [`LogWriter::finish`] renames it into place.
+    pub fn partial_path(&self) -> &Path {
+        &self.tmp
     }
 
     /// Messages written so far.
@@ -134,7 +148,11 @@ impl LogWriter {
     }
 
     fn path_str(&self) -> String {
-        self.path.display().to_string()
+        if self.inner.is_some() {
+            format!("{} (in progress as {})", self.path.display(), self.tmp.display())
+        } else {
+            self.path.display().to_string()
+        }
     }
 
     fn mcap_err(&self, err: mcap::McapError) -> LogError {
@@ -312,19 +330,25 @@ impl LogWriter {
         let Some(mut w) = self.inner.take() else {
             return Ok(self.summary());
         };
-        let mcap_summary = w.finish().map_err(|e| self.mcap_err(e))?;
+        // errors name the temporary file, which keeps every whole frame written so far
+        let partial = self.tmp.display().to_string();
+        let kept = |msg: String| format!("{msg}; the frames written so far are in {partial}");
+        let mcap_summary = w.finish().map_err(|err| LogError::Io {
+            path: self.path.display().to_string(),
+            err: std::io::Error::other(kept(format!("finishing the MCAP: {err}"))),
+        })?;
         self.chunks = mcap_summary.chunk_indexes.len() as u64;
         let buf = w.into_inner();
+        let io = |err: std::io::Error| LogError::Io {
+            path: self.path.display().to_string(),
+            err: std::io::Error::new(err.kind(), kept(err.to_string())),
+        };
         buf.into_inner()
-            .map_err(|e| LogError::Io {
-                path: self.path_str(),
-                err: e.into_error(),
-            })?
+            .map_err(|e| io(e.into_error()))?
             .sync_all()
-            .map_err(|err| LogError::Io {
-                path: self.path_str(),
-                err,
-            })?;
+            .map_err(io)?;
+        std::fs::rename(&self.tmp, &self.path).map_err(io)?;
+        crate::util::unregister_partial(&self.tmp);
         Ok(self.summary())
     }
 
@@ -335,6 +359,19 @@ impl LogWriter {
             chunks: self.chunks,
         }
     }
+}
+
+/// The temporary name of an MCAP being written to `path`: `<stem>.partial-<pid>-<n>.mcap` beside
+/// it, unique per process and writer, so two runs writing the same path never share a file, and a
+/// run cut short leaves a readable file under a name that says so.
+fn partial_path(path: &Path) -> PathBuf {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "usview".into());
+    path.with_file_name(format!("{stem}.partial-{}-{n}.mcap", std::process::id()))
 }
 
 impl Drop for LogWriter {

@@ -184,6 +184,11 @@ pub fn parse_label_text(text: &str, w: usize, h: usize, what: &str) -> Result<Ve
             .map(|t| t.parse::<f64>().ok().filter(|v| v.is_finite()))
             .collect::<Option<Vec<f64>>>();
         let vals = vals.ok_or_else(|| bad("coordinate is not a number"))?;
+        if let Some(v) = vals.iter().find(|v| !(-1e-6..=1.0 + 1e-6).contains(*v)) {
+            return Err(bad(&format!(
+                "coordinate {v} is outside [0, 1]: YOLO labels are normalised by the image size"
+            )));
+        }
         let (wf, hf) = (w as f64, h as f64);
         let poly: Polygon = if vals.len() == 4 {
             let (cx, cy, bw, bh) = (vals[0] * wf, vals[1] * hf, vals[2] * wf / 2.0, vals[3] * hf / 2.0);
@@ -275,7 +280,7 @@ impl YoloDataset {
         };
         // A folder that moved: fall back to the yaml's own folder.
         let root = if root.is_dir() { root } else { base };
-        let names = match v.get("names") {
+        let names: Vec<String> = match v.get("names") {
             Some(serde_yaml_ng::Value::Sequence(s)) => s.iter().map(|n| n.as_str().unwrap_or("").to_string()).collect(),
             Some(serde_yaml_ng::Value::Mapping(m)) => {
                 let mut pairs: Vec<(usize, String)> = Vec::new();
@@ -289,6 +294,18 @@ impl YoloDataset {
             }
             _ => return Err(yerr(format!("{ys}: no `names`"))),
         };
+        if let Some(nc) = v.get("nc") {
+            match nc.as_u64() {
+                Some(n) if n as usize == names.len() => {}
+                _ => {
+                    return Err(yerr(format!(
+                        "{ys}: nc is {} but `names` lists {} classes",
+                        serde_yaml_ng::to_string(nc).unwrap_or_default().trim(),
+                        names.len()
+                    )))
+                }
+            }
+        }
         let mut items = Vec::new();
         for split in SPLITS {
             let entries: Vec<String> = match v.get(split) {

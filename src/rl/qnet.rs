@@ -106,6 +106,8 @@ impl QAgent {
     /// Load variables from safetensors written by [`QAgent::save`] for the same configuration;
     /// a missing, extra or mis-shaped tensor is an error naming it.
     pub fn load(&mut self, path: &Path) -> Result<()> {
+        // the header first: a damaged file gets a message naming the file and the cause
+        crate::seg::read_header(path).map_err(|e| anyhow::anyhow!("{e}"))?;
         let loaded = Tensor::read_safetensors(path).with_context(|| format!("reading {}", path.display()))?;
         let mine = self.vs.variables();
         for (name, _) in &loaded {
@@ -126,6 +128,18 @@ impl QAgent {
                     path.display(),
                     t.size(),
                     var.size()
+                );
+            }
+            let bad = t
+                .to_kind(Kind::Float)
+                .isfinite()
+                .logical_not()
+                .sum(Kind::Int64)
+                .int64_value(&[]);
+            if bad > 0 {
+                bail!(
+                    "{}: tensor {name:?} holds {bad} non-finite values (NaN or infinity): the weights are damaged",
+                    path.display()
                 );
             }
             let mut var = var.shallow_clone();

@@ -411,6 +411,31 @@ pub struct SegDataset {
 }
 
 impl SegDataset {
+    /// A digest of the images and instance maps, in order (64-bit FNV-1a): equal for the same data
+    /// read again, different when a frame, a label or the order changes. `train-seg --resume`
+    /// refuses data whose digest differs from the run's.
+    pub fn digest(&self) -> u64 {
+        const PRIME: u64 = 0x0000_0100_0000_01b3;
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                h = (h ^ u64::from(b)).wrapping_mul(PRIME);
+            }
+        };
+        for it in &self.items {
+            eat(&(it.width as u64).to_le_bytes());
+            eat(&(it.height as u64).to_le_bytes());
+            eat(&it.image);
+            for id in &it.ids {
+                eat(&id.to_le_bytes());
+            }
+            for inst in &it.instances {
+                eat(&(inst.class_id as u64).to_le_bytes());
+            }
+        }
+        h
+    }
+
     /// Reads every frame of a usview MCAP or of one split of a YOLO `data.yaml` (`split` ignored
     /// for MCAP files).
     pub fn load(path: &Path, split: Option<&str>, opts: &DataOptions) -> Result<Self, SegDataError> {

@@ -564,6 +564,14 @@ impl Letterbox {
                 })
             }
         }
+        let n = masks.size()[0];
+        if n == 0 {
+            // no detection: libtorch's resize refuses an empty batch, and there is nothing to resize
+            return Ok(Tensor::zeros(
+                [0, self.src_hw.0, self.src_hw.1],
+                (Kind::Bool, masks.device()),
+            ));
+        }
         let inner = masks
             .narrow(1, self.pad_top, self.resized_hw.0)
             .narrow(2, self.pad_left, self.resized_hw.1);
@@ -786,6 +794,17 @@ mod tests {
         assert_eq!(src.size(), vec![1, 100, 200]);
         // 50 x 100 px less the corner, where the bilinear weights multiply to 0.66² < 0.5
         assert_eq!(src.sum(Kind::Int64).int64_value(&[]), 50 * 100 - 1);
+        // no detection, at a source size other than the model's: an empty mask stack, no error
+        for (h, w) in [(100, 200), (128, 128), (300, 40)] {
+            let other = Letterbox::new((h, w), (64, 64), true).unwrap();
+            for kind in [Kind::Bool, Kind::Float] {
+                let none = other
+                    .masks_to_source(&Tensor::zeros([0, 64, 64], (kind, Device::Cpu)))
+                    .unwrap();
+                assert_eq!(none.size(), vec![0, h, w]);
+                assert_eq!(none.kind(), Kind::Bool);
+            }
+        }
         // odd padding: the extra pixel goes to the bottom
         let odd = Letterbox::new((33, 64), (64, 64), true).unwrap();
         assert_eq!((odd.resized_hw, odd.pad_top), ((33, 64), 15));

@@ -220,6 +220,13 @@ impl SegTrainConfig {
             bail!("train: ema_decay in [0, 1) and grad_clip > 0 required");
         }
         self.augment.validate().map_err(|e| anyhow::anyhow!(e))?;
+        let (nc, names) = (self.model.num_classes, self.data.class_names.len());
+        if names != nc {
+            bail!(
+                "data.class_names has {names} names but model.num_classes is {nc}: give one name per class \
+                 (a model of fewer classes would silently drop the others)"
+            );
+        }
         if !(0.0..=1.0).contains(&self.val.conf) || !(0.0..=1.0).contains(&self.val.iou) || self.val.batch == 0 {
             bail!("val: conf and iou in [0, 1], batch >= 1 required");
         }

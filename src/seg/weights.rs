@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
-use tch::Device;
+use tch::{Device, Tensor};
 
 /// Errors locating, checking or loading weights (one line each, naming the file and tensor).
 #[derive(Debug, thiserror::Error)]
@@ -51,6 +51,8 @@ pub enum WeightsError {
         tensor: String,
         dtype: String,
     },
+    #[error("{path}: tensor {tensor} holds {bad} non-finite values (NaN or infinity): the weights are damaged")]
+    NonFinite { path: String, tensor: String, bad: i64 },
     #[error("{path}: {err}")]
     Io { path: String, err: std::io::Error },
     #[error("{path}: {err}")]
@@ -217,7 +219,25 @@ pub fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), 
         err,
     })?;
     vs.float();
+    if let Some((tensor, bad)) = first_non_finite(&vs.variables()) {
+        return Err(WeightsError::NonFinite { path, tensor, bad });
+    }
     Ok(())
+}
+
+/// The first tensor (by name) with a NaN or infinite value, and how many it has: weights that
+/// would make every output NaN are refused at load time, not acted upon.
+pub fn first_non_finite(vars: &std::collections::HashMap<String, Tensor>) -> Option<(String, i64)> {
+    let mut names: Vec<&String> = vars.keys().collect();
+    names.sort();
+    names.into_iter().find_map(|name| {
+        let t = &vars[name];
+        if !t.is_floating_point() {
+            return None;
+        }
+        let bad = t.isfinite().logical_not().sum(tch::Kind::Int64).int64_value(&[]);
+        (bad > 0).then(|| (name.clone(), bad))
+    })
 }
 
 /// Saves `vs` as safetensors atomically (temporary file in the same folder, then rename).

@@ -96,6 +96,54 @@ pub fn refuse_output_onto_inputs<'a>(out: &Path, inputs: impl IntoIterator<Item 
     Ok(())
 }
 
+/// Refuse a command's outputs (`(flag, path)`) when one is an input or two are the same file
+/// (symbolic links resolved), before anything is written.
+pub fn check_outputs(outputs: &[(&str, Option<&Path>)], inputs: &[PathBuf]) -> Result<()> {
+    let outs: Vec<(&str, &Path)> = outputs.iter().filter_map(|(f, p)| p.map(|p| (*f, p))).collect();
+    for (k, (flag, out)) in outs.iter().enumerate() {
+        refuse_output_onto_inputs(out, inputs.iter().map(PathBuf::as_path), flag)?;
+        for (other_flag, other) in &outs[..k] {
+            if resolved_path(out) == resolved_path(other) {
+                anyhow::bail!(
+                    "{flag} {} is the same file as {other_flag} {}: give each output its own path",
+                    out.display(),
+                    other.display()
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A weights file and the config files that can sit beside it (same stem, `.toml` / `.json`):
+/// the inputs a command reads when it is given `path`.
+pub fn with_sidecars(path: &Path) -> Vec<PathBuf> {
+    let mut v = vec![path.to_path_buf()];
+    if path.is_dir() {
+        // a run folder: its weights and configs
+        if let Ok(rd) = std::fs::read_dir(path) {
+            v.extend(rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file()));
+        }
+    } else {
+        v.push(path.with_extension("toml"));
+        v.push(path.with_extension("json"));
+    }
+    v
+}
+
+/// The most libtorch intra-op threads a command accepts (beyond this, thread stacks alone exhaust
+/// memory, and no machine this runs on has the cores).
+pub const MAX_THREADS: usize = 512;
+
+/// Validate `--threads` (1..=[`MAX_THREADS`]) and give libtorch that many intra-op threads.
+pub fn set_threads(n: usize) -> Result<()> {
+    if !(1..=MAX_THREADS).contains(&n) {
+        bail!("--threads must be in 1..={MAX_THREADS}, got {n}");
+    }
+    tch::set_num_threads(n as i32);
+    Ok(())
+}
+
 /// Write a file atomically: temporary file in the same folder, then rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path
@@ -110,9 +158,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
             .unwrap_or_default(),
         std::process::id()
     ));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
+    let written = std::fs::write(&tmp, bytes)
+        .with_context(|| format!("writing {}", path.display()))
+        .and_then(|_| std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display())));
+    if written.is_err() {
+        // a full disk or a failed rename leaves no temporary file behind
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// The Python of the project's environment (scipy, nibabel, mcap readers): `$USVIEW_PYTHON`, else
@@ -157,21 +210,58 @@ pub fn utc_from_unix(secs: i64) -> [i64; 6] {
 
 static INTERRUPTED: AtomicBool = AtomicBool::new(false);
 
-/// Install the Ctrl-C handler once: long jobs poll [`interrupted`] and finish their logs.
+/// Files being written that are not in their place yet (the temporary files of MCAP writers):
+/// named when a second signal ends the process before they are finished.
+static PARTIAL_FILES: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+/// Register a temporary file in progress ([`unregister_partial`] when it is renamed or removed).
+pub fn register_partial(path: &Path) {
+    if let Ok(mut v) = PARTIAL_FILES.lock() {
+        v.push(path.to_path_buf());
+    }
+}
+
+/// The temporary file is finished (renamed into place) or gone.
+pub fn unregister_partial(path: &Path) {
+    if let Ok(mut v) = PARTIAL_FILES.lock() {
+        v.retain(|p| p != path);
+    }
+}
+
+/// Install the interrupt handler once: Ctrl-C (SIGINT), SIGTERM (what `docker stop` and systemd
+/// send) and SIGHUP set the flag that long jobs poll ([`interrupted`]): they stop at the next
+/// safe point, finish their logs and checkpoints and exit 130. A second signal ends the process
+/// at once, without running destructors on threads that are still working (that is what made a
+/// plain `exit` from the handler thread crash), and names the temporary files left unfinished.
 pub fn install_ctrlc() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         let _ = ctrlc::set_handler(|| {
             if INTERRUPTED.swap(true, Ordering::SeqCst) {
-                eprintln!("\nusview: second interrupt, exiting now");
-                std::process::exit(130);
+                let partial = PARTIAL_FILES.lock().map(|v| v.clone()).unwrap_or_default();
+                let mut msg = String::from("\nusview: second interrupt, exiting now");
+                for p in &partial {
+                    msg.push_str(&format!(
+                        "\nusview: {} is unfinished; its whole frames are readable (usview replay, fit-priors, train-seg)",
+                        p.display()
+                    ));
+                }
+                msg.push('\n');
+                use std::io::Write;
+                let mut err = std::io::stderr().lock();
+                let _ = err.write_all(msg.as_bytes());
+                let _ = err.flush();
+                // SAFETY: `_exit` ends the process without running atexit handlers or
+                // destructors, which other threads may still be using; nothing is freed or
+                // touched after it.
+                unsafe { libc::_exit(130) }
             }
-            eprintln!("\nusview: interrupted, finishing logs (Ctrl-C again to abort)");
+            eprintln!("\nusview: interrupted, finishing logs and checkpoints (interrupt again to abort)");
         });
     });
 }
 
-/// True once Ctrl-C was pressed.
+/// True once an interrupt (SIGINT, SIGTERM, SIGHUP) arrived.
 pub fn interrupted() -> bool {
     INTERRUPTED.load(Ordering::SeqCst)
 }

@@ -128,6 +128,15 @@ pub enum NiftiLoadError {
     Truncated { path: PathBuf, got: usize, expected: usize },
     #[error("{}: cannot read the NIfTI voxel data: {reason}", .path.display())]
     Read { path: PathBuf, reason: String },
+    #[error("{}: bitpix is {bitpix}, but datatype {datatype} has {expected} bits per voxel (damaged header)", .path.display())]
+    BadBitpix {
+        path: PathBuf,
+        bitpix: i16,
+        datatype: String,
+        expected: usize,
+    },
+    #[error("{}: scl_inter is {inter} with scl_slope {slope}: the voxel scaling is not finite", .path.display())]
+    BadScaling { path: PathBuf, slope: f32, inter: f32 },
     #[error("{}: invalid NIfTI dimensions dim = {dim:?}", .path.display())]
     BadDims { path: PathBuf, dim: [u16; 8] },
     #[error(
@@ -200,6 +209,23 @@ pub fn load_label_nifti_report(
     let (header, mut reader, gz) = open_header(path)?;
     let dims = check_dims(path, &header)?;
     let datatype = check_datatype(path, &header)?;
+    let bits = datatype.size_of() * 8;
+    if header.bitpix as i64 != bits as i64 {
+        return Err(NiftiLoadError::BadBitpix {
+            path: p(),
+            bitpix: header.bitpix,
+            datatype: format!("{datatype:?}").to_lowercase(),
+            expected: bits,
+        });
+    }
+    let scaling = scaling(&header);
+    if scaling.is_some() && header.scl_inter.is_infinite() {
+        return Err(NiftiLoadError::BadScaling {
+            path: p(),
+            slope: header.scl_slope,
+            inter: header.scl_inter,
+        });
+    }
     let (ras_from_voxel, affine_source, mm_per_unit) = header_affine(path, &header)?;
     let world_from_voxel = flip_ras_lps(&ras_from_voxel);
 
@@ -237,7 +263,6 @@ pub fn load_label_nifti_report(
         io::copy(&mut reader, &mut io::sink()).map_err(|e| stream_error(path, gz, &e))?;
     }
 
-    let scaling = scaling(&header);
     let mut mapper = LabelMapper::new(dims);
     let data = decode_labels(path, volume, datatype, scaling, &mut mapper)?;
     let cardiac = [code::LV, code::RV, code::LA, code::RA];
@@ -419,14 +444,10 @@ fn voxel_bytes(h: &NiftiHeader, t: NiftiType) -> usize {
 }
 
 /// `(slope, inter)` when the header asks for scaling (slope finite, non-zero and not the
-/// identity); a non-finite inter counts as 0, as in nibabel.
+/// identity); a NaN inter counts as 0, as in nibabel (an infinite one is refused by the loader).
 fn scaling(h: &NiftiHeader) -> Option<(f64, f64)> {
     let slope = h.scl_slope as f64;
-    let inter = if h.scl_inter.is_finite() {
-        h.scl_inter as f64
-    } else {
-        0.0
-    };
+    let inter = if h.scl_inter.is_nan() { 0.0 } else { h.scl_inter as f64 };
     (slope.is_finite() && slope != 0.0 && !(slope == 1.0 && inter == 0.0)).then_some((slope, inter))
 }
 
@@ -482,9 +503,11 @@ fn header_affine(path: &Path, h: &NiftiHeader) -> Result<(Matrix4<f64>, AffineSo
         }
         (m, source)
     } else {
+        // negative pixdim are taken by magnitude, as nibabel does: a sign here is no
+        // orientation (there is no transform to carry one), so it must not mirror the volume
         let mut m = Matrix4::identity();
         for a in 0..3 {
-            m[(a, a)] = pix(a + 1);
+            m[(a, a)] = pix(a + 1).abs();
         }
         (m, AffineSource::Pixdim)
     };
