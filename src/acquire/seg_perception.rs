@@ -52,8 +52,13 @@ impl Perception for SegPerception {
 
     fn describe(&self) -> String {
         let c = self.segmenter.config();
+        let srg = if c.srg.is_some() {
+            format!(", SRG pair loop {}", crate::seg::pair_loop_simd_path())
+        } else {
+            String::new()
+        };
         format!(
-            "seg ({}, {} classes, imgsz {}, {})",
+            "seg ({}, {} classes, imgsz {}, {}{srg})",
             self.weights.display(),
             c.num_classes,
             c.imgsz,

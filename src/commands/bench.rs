@@ -354,6 +354,12 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     let n = a.repeats.clamp(10, 100);
     let size = 256;
+    println!(
+        "seg: CPU {}; --precision auto runs {} here; SRG pair loop: {}",
+        crate::util::cpu_summary(),
+        crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
+        crate::seg::pair_loop_simd_path()
+    );
     let frames = seg_bench_frames(n)?;
     let dir = tempfile_dir()?;
     let frames_path = dir.join("frames.u8");
@@ -428,6 +434,8 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         }
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "threads": a.threads, "frames": n,
+                         "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
+                         "auto": crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
                          "ultralytics_predict_ms": baseline, "usview": per}),
         );
     }

@@ -45,7 +45,8 @@ pub enum Precision {
     Auto,
     /// The model exactly as trained: fp32, batch norms unfolded, NCHW.
     Exact,
-    /// fp32 with batch norms folded into the convolutions.
+    /// fp32 with batch norms folded into the convolutions, channels-last (oneDNN's faster
+    /// convolutions on x86; docs/benchmarks.md).
     Fp32,
     /// bf16 weights and activations, batch norms folded, channels-last; outputs decoded in fp32.
     Bf16,
@@ -58,12 +59,16 @@ impl Precision {
             kind: Kind::BFloat16,
             channels_last: true,
         };
+        let fp32 = InferLayout {
+            kind: Kind::Float,
+            channels_last: true,
+        };
         match self {
             Precision::Exact => None,
-            Precision::Fp32 => Some(InferLayout::FP32),
+            Precision::Fp32 => Some(fp32),
             Precision::Bf16 => Some(bf16),
             Precision::Auto if device != Device::Cpu || cpu_has_native_bf16() => Some(bf16),
-            Precision::Auto => Some(InferLayout::FP32),
+            Precision::Auto => Some(fp32),
         }
     }
 

@@ -63,9 +63,10 @@ pub use postprocess::{
     ImageDetections, Letterbox, MaskMode, NmsConfig, PostprocessError, LETTERBOX_FILL,
 };
 pub use srg::{
-    lattice_hw, node_polar, pair_offsets, relation_scores, scorer_width, srg_cost, srg_neck_modules, srg_params,
-    table_index, CostPart, GlobalEncoding, LocalRelation, OffsetBias, OffsetBiasModule, RelationScorer, Srg, SrgConfig,
-    SrgConfigError, SrgCost, FUSE_INIT_GAIN, INFER_CHUNK_ELEMS, LEAKY_SLOPE, MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
+    lattice_hw, node_polar, pair_loop_simd_path, pair_offsets, relation_scores, scorer_width, srg_cost,
+    srg_neck_modules, srg_params, table_index, CostPart, GlobalEncoding, LocalRelation, OffsetBias, OffsetBiasModule,
+    RelationScorer, Srg, SrgConfig, SrgConfigError, SrgCost, FUSE_INIT_GAIN, INFER_CHUNK_ELEMS, LEAKY_SLOPE,
+    MAX_BIAS_BINS, PAIR_CHUNK_ELEMS,
 };
 pub use targets::{masks_from_overlap, overlap_label_map, GtInstance, SegTargets};
 pub use train::{

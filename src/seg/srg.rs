@@ -33,6 +33,7 @@ mod config;
 mod cost;
 mod geometry;
 mod pairs;
+pub use pairs::simd_path as pair_loop_simd_path;
 
 pub use bias::OffsetBiasModule;
 pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError, MAX_BIAS_BINS};

@@ -131,6 +131,33 @@ pub fn with_sidecars(path: &Path) -> Vec<PathBuf> {
     v
 }
 
+/// This CPU for benchmark records: the `model name` of /proc/cpuinfo and which of the SIMD
+/// extensions that matter here it has (`avx2`, `fma`, `avx512f`, `avx512_bf16`, `amx_tile`).
+pub fn cpu_summary() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let flags = field("flags").unwrap_or_default();
+    let have: Vec<&str> = ["avx2", "fma", "avx512f", "avx512_bf16", "amx_tile"]
+        .into_iter()
+        .filter(|f| flags.split_whitespace().any(|x| x == *f))
+        .collect();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    format!(
+        "{model} ({cores} cores; {})",
+        if have.is_empty() {
+            "no AVX2".into()
+        } else {
+            have.join(" ")
+        }
+    )
+}
+
 /// The most libtorch intra-op threads a command accepts (beyond this, thread stacks alone exhaust
 /// memory, and no machine this runs on has the cores).
 pub const MAX_THREADS: usize = 512;

@@ -56,6 +56,21 @@ pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize
     }
 }
 
+/// The instruction set the fused loop runs on here: `avx512`, `avx2` or `portable` (printed by
+/// `bench seg` and in the segmenter's description).
+pub fn simd_path() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return "avx2";
+        }
+    }
+    "portable"
+}
+
 /// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the best ISA.
 fn rows_dispatch(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
@@ -65,8 +80,8 @@ fn rows_dispatch(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mu
             unsafe { rows_avx512(u, v_t, w, first, out) };
             return;
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
             unsafe { rows_avx2(u, v_t, w, first, out) };
             return;
         }
@@ -80,10 +95,87 @@ unsafe fn rows_avx512(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out
     rows::<true>(u, v_t, w, first, out)
 }
 
+/// The AVX2 path, written for 16 ymm registers (the 16-lane blocks of [`rows`] spill on AVX2).
+/// It uses `LeakyReLU_a(z) = a z + (1 - a) ReLU(z)`: the linear part of the sum over `k` is
+/// `a (w_b.u_p + w_b.v_q + (w_b.a_theta) dtheta_pq + (w_b.a_r) dr_pq)`, computed once per row,
+/// column and pair, so the inner loop is add, two multiply-adds, max and a multiply-add per
+/// element, with 3 x 8 columns per pass (accumulators, `dtheta` and `dr` in 9 registers, the four
+/// broadcasts and the temporary in the rest).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn rows_avx2(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
-    rows::<true>(u, v_t, w, first, out)
+    use std::arch::x86_64::*;
+    const L: usize = 8;
+    const BLOCKS: usize = 3;
+    let (n, d) = (w.n, w.d);
+    let a = LEAKY_SLOPE as f32;
+    let wr: Vec<f32> = w.w_b.iter().map(|&x| (1.0 - a) * x).collect();
+    let dot = |x: &[f32], y: &[f32]| x.iter().zip(y).fold(0f32, |s, (p, q)| p.mul_add(*q, s));
+    let c_theta = dot(&w.w_b, &w.w_theta);
+    let c_r = dot(&w.w_b, &w.w_r);
+    // w_b . v_q for every column of the current batch
+    let mut lin_v = vec![0f32; n];
+    let mut batch_of_lin_v = usize::MAX;
+    for (i, out_row) in out.chunks_exact_mut(n).enumerate() {
+        let row = first + i;
+        let (b, p) = (row / n, row % n);
+        let u_p = &u[row * d..(row + 1) * d];
+        let v_b = &v_t[b * d * n..(b + 1) * d * n];
+        if batch_of_lin_v != b {
+            lin_v.fill(0.0);
+            for (k, &wk) in w.w_b.iter().enumerate() {
+                for (l, &v) in lin_v.iter_mut().zip(&v_b[k * n..(k + 1) * n]) {
+                    *l = wk.mul_add(v, *l);
+                }
+            }
+            batch_of_lin_v = b;
+        }
+        let lin_u = dot(&w.w_b, u_p);
+        let theta_p = &w.dtheta[p * n..(p + 1) * n];
+        let r_p = &w.dr[p * n..(p + 1) * n];
+        let bias_p = &w.bias[p * n..(p + 1) * n];
+        let linear = |q: usize| a * (c_r.mul_add(r_p[q], c_theta.mul_add(theta_p[q], lin_u + lin_v[q]))) + bias_p[q];
+        let zero = _mm256_setzero_ps();
+        let mut q0 = 0;
+        while q0 + BLOCKS * L <= n {
+            // SAFETY (all loads and the store): q0 + BLOCKS * L <= n, and every row slice has n
+            // elements (v_b rows too: k * n + q0 + BLOCKS * L <= (k + 1) * n).
+            let ld = |s: &[f32], at: usize| _mm256_loadu_ps(s.as_ptr().add(at));
+            let dt = [ld(theta_p, q0), ld(theta_p, q0 + L), ld(theta_p, q0 + 2 * L)];
+            let dr = [ld(r_p, q0), ld(r_p, q0 + L), ld(r_p, q0 + 2 * L)];
+            let mut acc = [zero; BLOCKS];
+            for k in 0..d {
+                let uk = _mm256_set1_ps(*u_p.get_unchecked(k));
+                let tk = _mm256_set1_ps(*w.w_theta.get_unchecked(k));
+                let rk = _mm256_set1_ps(*w.w_r.get_unchecked(k));
+                let wk = _mm256_set1_ps(*wr.get_unchecked(k));
+                let vk = v_b.as_ptr().add(k * n + q0);
+                for j in 0..BLOCKS {
+                    let z = _mm256_add_ps(_mm256_loadu_ps(vk.add(j * L)), uk);
+                    let z = _mm256_fmadd_ps(rk, dr[j], _mm256_fmadd_ps(tk, dt[j], z));
+                    acc[j] = _mm256_fmadd_ps(wk, _mm256_max_ps(z, zero), acc[j]);
+                }
+            }
+            for (j, acc_j) in acc.iter().enumerate() {
+                let mut lanes = [0f32; L];
+                _mm256_storeu_ps(lanes.as_mut_ptr(), *acc_j);
+                for (l, v) in lanes.iter().enumerate() {
+                    let q = q0 + j * L + l;
+                    out_row[q] = v + linear(q);
+                }
+            }
+            q0 += BLOCKS * L;
+        }
+        // the last columns: the same sum, one column at a time
+        for q in q0..n {
+            let mut acc = 0f32;
+            for k in 0..d {
+                let z = w.w_r[k].mul_add(r_p[q], w.w_theta[k].mul_add(theta_p[q], u_p[k] + v_b[k * n + q]));
+                acc = wr[k].mul_add(z.max(0.0), acc);
+            }
+            out_row[q] = acc + linear(q);
+        }
+    }
 }
 
 /// The portable path: separate multiply and add (a software `fma` would be far slower).
@@ -254,6 +346,31 @@ mod tests {
             rows_generic(&u, &v, &w, 0, &mut generic);
             let err = rel_err(&generic);
             assert!(err < 1e-5, "portable path, B {batch} N {n} d {d}: relative error {err}");
+            // every SIMD path this CPU has, whatever the dispatch picks (an AVX-512 machine
+            // tests its AVX2 path too), and on a part of the rows (a later batch first)
+            #[cfg(target_arch = "x86_64")]
+            {
+                type RowsFn = unsafe fn(&[f32], &[f32], &PairWeights, usize, &mut [f32]);
+                let mut paths: Vec<(&str, RowsFn)> = Vec::new();
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    paths.push(("avx2", rows_avx2));
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    paths.push(("avx512", rows_avx512));
+                }
+                for (name, f) in paths {
+                    let mut got = vec![0f32; batch * n * n];
+                    // SAFETY: the CPU has the features (checked above)
+                    unsafe { f(&u, &v, &w, 0, &mut got) };
+                    let err = rel_err(&got);
+                    assert!(err < 1e-5, "{name} path, B {batch} N {n} d {d}: relative error {err}");
+                    let tail_rows = n.min(3);
+                    let first = batch * n - tail_rows;
+                    let mut part = vec![0f32; tail_rows * n];
+                    unsafe { f(&u, &v, &w, first, &mut part) };
+                    assert_eq!(&part[..], &got[first * n..], "{name}: rows from {first} alone");
+                }
+            }
         }
     }
 }
