@@ -57,6 +57,7 @@ fn write_synthetic(path: &Path, geom: SectorGeometry, flush_every: usize) {
             artifacts: serde_json::json!({}),
             visible: vec!["LV".into(), "RV".into()],
             source: None,
+            cardiac_phase: None,
         };
         w.write_sample(st, &rec).unwrap();
     }

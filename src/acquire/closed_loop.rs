@@ -84,6 +84,34 @@ impl Clock {
     }
 }
 
+/// The simulated clock of a beating-heart run: the time of each frame decides the cardiac phase
+/// the source renders. Frames come one frame period apart, a robot motion adds its settling time,
+/// and with ECG gating each frame waits for the next end-diastole (the R wave). Deterministic:
+/// nothing depends on the wall clock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimClock {
+    /// Time of the next frame (s).
+    pub t_s: f64,
+    pub frame_period_s: f64,
+    /// Settling time of one robot motion (s).
+    pub motion_s: f64,
+    /// ECG gating: the beat length (s); frames are taken at end-diastole only.
+    pub gate_beat_s: Option<f64>,
+}
+
+impl SimClock {
+    /// The time of the frame about to be grabbed; the clock moves on by a frame period.
+    fn next_frame(&mut self) -> f64 {
+        if let Some(beat) = self.gate_beat_s {
+            // the next R wave (a frame already at one is taken at once)
+            self.t_s = (self.t_s / beat - 1e-9).ceil().max(0.0) * beat;
+        }
+        let now = self.t_s;
+        self.t_s += self.frame_period_s;
+        now
+    }
+}
+
 /// One perceived frame.
 struct View {
     frame: Frame,
@@ -149,6 +177,8 @@ pub struct ClosedLoop<'a, R: Robot, S: ImageSource> {
     extractor: FeatureExtractor,
     logger: Option<RunLogger>,
     clock: Clock,
+    /// The simulated clock of a beating heart (none: the heart is still).
+    sim_clock: Option<SimClock>,
     next_frame: u32,
     totals: LoopTotals,
 }
@@ -176,9 +206,15 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             extractor,
             logger,
             clock: Clock::new(),
+            sim_clock: None,
             next_frame: 0,
             totals: LoopTotals::default(),
         })
+    }
+
+    /// Run the next episode on this simulated clock (a beating heart; `None`: still).
+    pub fn set_sim_clock(&mut self, clock: Option<SimClock>) {
+        self.sim_clock = clock;
     }
 
     pub fn settings(&self) -> &LoopSettings {
@@ -215,6 +251,10 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
     fn look(&mut self, pose: ProbePose) -> Result<View> {
         let mut times = StageTimes::default();
         let t = Instant::now();
+        if let Some(c) = &mut self.sim_clock {
+            let at = c.next_frame();
+            self.source.set_time(at);
+        }
         let frame = self.source.grab(&pose)?;
         times.image_ms = ms_since(t);
         let t = Instant::now();
@@ -272,7 +312,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             phi_all: g.phi_all_rad,
             success: reward_cfg.is_success(g),
         });
-        let features = FeaturesRecord::new(
+        let mut features = FeaturesRecord::new(
             spec.episode,
             step,
             self.perception.kind().name(),
@@ -280,6 +320,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             &view.terms,
             gt,
         );
+        features.cardiac_phase = view.frame.cardiac_phase;
         let pose = view.pose;
         let r = spec.reference.as_ref();
         let sample = SampleRecord {
@@ -307,6 +348,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                 perception: Some(self.perception.kind().name().into()),
                 ..Default::default()
             }),
+            cardiac_phase: view.frame.cardiac_phase,
         };
         let step_rec = StepRecord {
             episode: spec.episode,
@@ -358,6 +400,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let env = self.settings.env;
         let delta = env.delta_rad();
         let t_ep = Instant::now();
+        let sim_start_s = self.sim_clock.map(|c| c.t_s);
         let first_frame = self.next_frame;
         let workspace = Workspace::at(&spec.initial, spec.window_normal);
         let placed = self.robot.start(&spec.initial, &workspace)?;
@@ -405,6 +448,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     Command::Accepted => {
                         setpoint = target;
                         masked = [false; NUM_ACTIONS];
+                        if let Some(c) = &mut self.sim_clock {
+                            c.t_s += c.motion_s;
+                        }
                     }
                     Command::Refused(r) => {
                         refused_count += 1;
@@ -491,6 +537,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             initial_pose_mm_xyzw: placed.to_array(),
             final_pose_mm_xyzw: final_pose.to_array(),
             render_seed: spec.render_seed,
+            sim_time_s: sim_start_s.zip(self.sim_clock).map(|(t0, c)| c.t_s - t0),
         };
         let stamp = Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns());
         if let Some(l) = &mut self.logger {

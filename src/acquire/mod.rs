@@ -15,7 +15,7 @@ mod seg_perception;
 mod source;
 mod summary;
 
-pub use closed_loop::{choose_action, ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals};
+pub use closed_loop::{choose_action, ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals, SimClock};
 pub use logger::{FrameLog, LogItem, LogStats, RunLogger, CLASS_KEY};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
 pub use records::{visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};

@@ -119,6 +119,9 @@ pub struct FeaturesRecord {
     pub reward: RewardTerms,
     #[serde(default)]
     pub ground_truth: Option<GroundTruthSummary>,
+    /// Cardiac phase of the frame (resting cycle, 0 = end-diastole) on a beating heart.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cardiac_phase: Option<f64>,
 }
 
 impl FeaturesRecord {
@@ -145,6 +148,7 @@ impl FeaturesRecord {
             s_position: terms.s_position,
             reward: *terms,
             ground_truth,
+            cardiac_phase: None,
         };
         for e in Entity::ALL {
             let ef = f.entity(e);
@@ -213,4 +217,8 @@ pub struct EpisodeRecord {
     pub initial_pose_mm_xyzw: [f64; 7],
     pub final_pose_mm_xyzw: [f64; 7],
     pub render_seed: u64,
+    /// Acquisition time on the simulated clock of a beating-heart run (frame periods, robot
+    /// motions, gating waits), in s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim_time_s: Option<f64>,
 }

@@ -43,6 +43,7 @@ impl RunFrame {
             image: self.image.clone(),
             labels: self.labels.clone(),
             artifacts: None,
+            cardiac_phase: None,
         }
     }
 }

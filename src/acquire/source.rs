@@ -18,6 +18,8 @@ pub struct Frame {
     pub labels: Option<Vec<u8>>,
     /// The artifacts a simulated source rendered into the image (logged in `/dataset/sample`).
     pub artifacts: Option<crate::sim::Artifacts>,
+    /// The cardiac phase the frame shows (resting cycle, 0 = end-diastole), when the source knows it.
+    pub cardiac_phase: Option<f64>,
 }
 
 /// A source of B-mode frames.
@@ -27,6 +29,9 @@ pub trait ImageSource {
     /// The frame seen from `pose`, the robot's measured pose (a simulated source renders it; a
     /// real scanner would grab its latest frame and may ignore the pose).
     fn grab(&mut self, pose: &ProbePose) -> Result<Frame>;
+    /// The time of the next grab on the loop's simulated clock (s): a simulated beating heart
+    /// renders the phase of that time; a real scanner has its own clock and ignores it.
+    fn set_time(&mut self, _t_s: f64) {}
 }
 
 /// Class map of a label slice in place: entity codes (1 + class id) kept, everything else 0.
@@ -47,6 +52,9 @@ pub struct RenderSource {
     volumes: Arc<[EnvVolume]>,
     volume: usize,
     render_seed: u64,
+    /// The beating heart's rate (volumes with a cine), and the phase of the next grab.
+    heart: Option<crate::volume::cycle::HeartRate>,
+    phase: Option<f64>,
 }
 
 impl RenderSource {
@@ -61,7 +69,16 @@ impl RenderSource {
             volumes,
             volume: 0,
             render_seed: 0,
+            heart: None,
+            phase: None,
         })
+    }
+
+    /// Let the heart beat at `heart` (the volumes need their cines; without one a volume is still).
+    pub fn with_heart_rate(mut self, heart: Option<crate::volume::cycle::HeartRate>) -> Self {
+        self.heart = heart;
+        self.phase = heart.map(|h| h.phase_at(0.0));
+        self
     }
 
     /// Scan volume `index` with speckle/artifact seed `render_seed` from now on.
@@ -91,18 +108,27 @@ impl ImageSource for RenderSource {
     fn grab(&mut self, pose: &ProbePose) -> Result<Frame> {
         let g = *self.renderer.geometry();
         let v = &self.volumes[self.volume];
+        let phase = self.phase.filter(|_| v.cine.is_some());
+        let vol = v.at_phase(phase);
         let mut image = vec![0u8; g.height * g.width];
         let artifacts = self
             .renderer
-            .render_with_artifacts(&v.vol, pose, self.render_seed, &mut image);
+            .render_with_artifacts(vol, pose, self.render_seed, &mut image);
         let mut labels = vec![0u8; g.height * g.width];
-        self.slicer.slice_into(&v.vol, pose, &mut labels);
+        self.slicer.slice_into(vol, pose, &mut labels);
         to_class_map(&mut labels);
         Ok(Frame {
             geometry: g,
             image,
             labels: Some(labels),
             artifacts: Some(artifacts),
+            cardiac_phase: phase,
         })
+    }
+
+    fn set_time(&mut self, t_s: f64) {
+        if let Some(h) = self.heart {
+            self.phase = Some(h.phase_at(t_s));
+        }
     }
 }

@@ -190,6 +190,7 @@ mod tests {
             initial_pose_mm_xyzw: [0.0; 7],
             final_pose_mm_xyzw: [0.0; 7],
             render_seed: 0,
+            sim_time_s: None,
         }
     }
 

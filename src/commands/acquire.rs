@@ -20,6 +20,16 @@ use std::sync::Arc;
 
 /// The shipped agent.
 pub const DEFAULT_WEIGHTS: &str = "weights/dqn-a4c.safetensors";
+/// ECG gating of a beating-heart run (`--gate`).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Gate {
+    /// Frames at the scanner's frame rate, whatever the phase.
+    None,
+    /// Frames at end-diastole only (one per beat).
+    Ed,
+}
+
 /// The robot's tilt limit (deg) when the starts include severe ones.
 pub const SEVERE_MAX_TILT_DEG: f64 = 80.0;
 /// The test phantoms (1-12 train, 101-105 validation).
@@ -112,6 +122,20 @@ pub struct Args {
     /// libtorch device of the segmenter: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// A beating heart at this rate (bpm): every frame shows the cardiac phase of its time on the
+    /// simulated clock (docs/anatomy.md, "The beating heart"); phantoms only. Absent: the still
+    /// heart, exactly as without the flag.
+    #[arg(long)]
+    pub heart_rate: Option<f64>,
+    /// With --heart-rate: the scanner's frame rate (Hz) of the simulated clock; a robot motion
+    /// adds --latency-ms.
+    #[arg(long, default_value_t = 30.0, requires = "heart_rate")]
+    pub frame_rate: f64,
+    /// With --heart-rate: ECG gating. `ed` takes every frame at end-diastole (the next R wave), so
+    /// the agent sees the heart as the still phantoms and the priors show it; each step then
+    /// costs a beat.
+    #[arg(long, value_enum, default_value = "none", requires = "heart_rate")]
+    pub gate: Gate,
     /// Run MCAP (default runs/acquire-<UTC time>.mcap).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -135,6 +159,12 @@ fn default_out() -> PathBuf {
         })
         .find(|p| !p.exists())
         .expect("an unused name")
+}
+
+/// Mean acquisition time on the simulated clock of a beating-heart run.
+fn mean_sim_time_s(records: &[EpisodeRecord]) -> Option<f64> {
+    let t: Vec<f64> = records.iter().filter_map(|r| r.sim_time_s).collect();
+    (!t.is_empty()).then(|| t.iter().sum::<f64>() / t.len() as f64)
 }
 
 /// The message of a caught panic (its first line: libtorch appends a C++ backtrace).
@@ -162,6 +192,11 @@ fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
 /// The volumes of the run and a one-line description.
 fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     let rc = ReferenceConfig::default();
+    if a.heart_rate.is_some() && a.volume.is_some() {
+        bail!(
+            "--heart-rate needs generated phantoms (--phantom-seed(s)): a NIfTI label volume is one phase of the cycle"
+        );
+    }
     if let Some(path) = &a.volume {
         let vol = crate::volume::load_label_nifti(path)?;
         let name = path
@@ -187,6 +222,10 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
         .context("bad phantom settings")?;
     // Only the phantoms the episodes visit.
     let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
+    if let Some(bpm) = a.heart_rate {
+        let vols = crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES)?;
+        return Ok((vols, format!("{what}, beating at {bpm} bpm")));
+    }
     Ok((phantom_volumes(seeds, &pc, &rc)?, what))
 }
 
@@ -294,7 +333,15 @@ pub fn run(a: Args) -> Result<()> {
     let meta = UsviewMetadata::new("acquire", geom, config);
     let logger = RunLogger::spawn(LogWriter::create(&out, &meta)?)?;
     let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
-    let source = RenderSource::new(geom, render, volumes.clone())?;
+    let heart = a
+        .heart_rate
+        .map(crate::volume::cycle::HeartRate::new)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
+    if !(a.frame_rate.is_finite() && (1.0..=1000.0).contains(&a.frame_rate)) {
+        bail!("--frame-rate must be in [1, 1000] Hz, got {}", a.frame_rate);
+    }
+    let source = RenderSource::new(geom, render, volumes.clone())?.with_heart_rate(heart);
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
     println!(
@@ -332,6 +379,16 @@ pub fn run(a: Args) -> Result<()> {
         let render_seed: u64 = util::rng(a.seed, (2 << 40) + i as u64).random();
         lp.source.select(init.volume, render_seed)?;
         lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
+        // a beating heart: the probe is placed at a random moment of the beat (no draw otherwise)
+        lp.set_sim_clock(heart.map(|h| {
+            let beat = 60.0 / h.bpm;
+            crate::acquire::SimClock {
+                t_s: util::rng(a.seed, (4 << 40) + i as u64).random::<f64>() * beat,
+                frame_period_s: 1.0 / a.frame_rate,
+                motion_s: a.latency_ms / 1000.0,
+                gate_beat_s: (a.gate == Gate::Ed).then_some(beat),
+            }
+        }));
         let spec = EpisodeSpec {
             episode: i,
             volume: v.name.clone(),
@@ -411,6 +468,9 @@ pub fn run(a: Args) -> Result<()> {
                     "start_level": filter.level.map(|l| l.name()),
                     "start_mix": filter.level.is_none().then(|| filter.mix.name()),
                     "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
+                    "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
+                    "gate": a.heart_rate.map(|_| a.gate),
+                    "mean_sim_time_s": mean_sim_time_s(&records),
                     "out": out, "interrupted": interrupted,
                     "log_writer_ms_per_frame": write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64),
                 }),

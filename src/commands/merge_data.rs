@@ -93,6 +93,7 @@ fn merged_record(frame: &logs::DatasetFrame, command: &str, file: &str, index: u
         artifacts: frame.artifacts.clone(),
         visible: Vec::new(),
         source: None,
+        cardiac_phase: None,
     });
     let mut src = rec.source.take().unwrap_or_default();
     if src.command.is_none() {

@@ -6,7 +6,7 @@ use crate::logs::{self, topics, LogWriter, SampleRecord, Stamp, UsviewMetadata, 
 use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
 use crate::util;
 use crate::volume::phantom::{self, PhantomConfig};
-use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
+use crate::volume::reference::{reference_a4c, ReferenceConfig};
 use crate::volume::LabelVolume;
 use anyhow::{bail, Context, Result};
 use nalgebra::UnitQuaternion;
@@ -85,6 +85,11 @@ pub struct Args {
     #[arg(long, default_value_t = 0.0)]
     #[serde(skip_serializing_if = "is_zero")]
     pub shift_mm: f64,
+    /// A beating heart at this rate (bpm; phantoms only): sample k shows the cardiac phase of its
+    /// time stamp, k / 10 s, and records it. Absent: the still heart, byte for byte as before.
+    #[arg(long)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heart_rate: Option<f64>,
     /// Simulator config (its `[render]` table); the built-in defaults when the default path is absent.
     #[arg(long, default_value = "configs/sim.toml")]
     pub config: PathBuf,
@@ -102,17 +107,15 @@ pub struct Args {
     pub json: Option<PathBuf>,
 }
 
+/// Time between samples on the dataset's clock (their log times).
+const SAMPLE_PERIOD_NS: u64 = 100_000_000;
+
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }
 
-/// A volume with its reference A4C geometry.
-pub struct SimVolume {
-    pub name: String,
-    pub phantom_seed: Option<u64>,
-    pub vol: LabelVolume,
-    pub reference: ReferenceA4c,
-}
+/// A volume with its reference A4C geometry (and its cine when the heart beats).
+pub type SimVolume = crate::sim::env::EnvVolume;
 
 use crate::util::random_axis;
 
@@ -176,15 +179,27 @@ const MAX_RANDOM_TRIES: usize = 20_000;
 
 /// Draw the pose of one sample; for random views, redraw until at least 2 of `c_in` are visible.
 /// Returns the pose, the class map of its label slice and the number of draws.
-fn draw_view(
-    v: &SimVolume,
+/// How the poses of a dataset are drawn.
+#[derive(Debug, Clone, Copy)]
+struct ViewDraw {
     views: Views,
     max_angle_rad: f64,
     shift_mm: f64,
+}
+
+fn draw_view(
+    v: &SimVolume,
+    vol: &LabelVolume,
+    how: ViewDraw,
     slicer: &Slicer,
     threshold_px: f64,
     rng: &mut util::Rng,
 ) -> Result<(ProbePose, Vec<u8>, usize)> {
+    let ViewDraw {
+        views,
+        max_angle_rad,
+        shift_mm,
+    } = how;
     let g = slicer.geometry();
     let mut map = vec![0u8; g.height * g.width];
     for tries in 1..=MAX_RANDOM_TRIES {
@@ -203,7 +218,7 @@ fn draw_view(
         } else {
             pose
         };
-        slicer.slice_into(&v.vol, &pose, &mut map);
+        slicer.slice_into(vol, &pose, &mut map);
         to_class_map(&mut map);
         if views != Views::Random || visible_in(&map, threshold_px).len() >= 2 {
             return Ok((pose, map, tries));
@@ -247,12 +262,21 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
             let vol = phantom::generate(s, &pcfg);
             let name = format!("phantom-{s}");
             let reference = reference(&name, &vol)?;
-            out.push(SimVolume {
+            let mut v = SimVolume {
                 name,
                 phantom_seed: Some(s),
                 vol,
                 reference,
-            });
+                cine: None,
+            };
+            if a.heart_rate.is_some() {
+                v.cine = Some(std::sync::Arc::new(crate::volume::cycle::Cine::of_phantom(
+                    s,
+                    &pcfg,
+                    crate::volume::cycle::CINE_PHASES,
+                )));
+            }
+            out.push(v);
             pb.inc(1);
         }
         pb.finish_and_clear();
@@ -287,6 +311,7 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
                 phantom_seed: None,
                 vol,
                 reference,
+                cine: None,
             });
             pb.inc(1);
         }
@@ -332,6 +357,16 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.shift_mm.is_finite() && (0.0..=50.0).contains(&a.shift_mm)) {
         bail!("--shift-mm must be in [0, 50], got {}", a.shift_mm);
     }
+    let heart = a
+        .heart_rate
+        .map(crate::volume::cycle::HeartRate::new)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
+    if heart.is_some() && a.volumes.is_some() {
+        bail!(
+            "--heart-rate needs generated phantoms (--phantom-seeds): a NIfTI label volume is one phase of the cycle"
+        );
+    }
     let rcfg = load_render_config(&a.config, a.special_case)?;
     let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
     util::install_ctrlc();
@@ -361,14 +396,22 @@ pub fn run(a: Args) -> Result<()> {
     let max_angle_rad = max_angle_deg.to_radians();
     let make = |k: usize| -> Result<Sample> {
         let v = &volumes[k % volumes.len()];
+        // a beating heart: the phase of the sample's time stamp (10 per second)
+        let phase = heart.map(|h| h.phase_at(k as f64 * SAMPLE_PERIOD_NS as f64 * 1e-9));
+        let vol = v.at_phase(phase);
         let mut rng = util::rng(a.seed, k as u64);
-        let (pose, labels, tries) = draw_view(v, a.views, max_angle_rad, a.shift_mm, &slicer, threshold_px, &mut rng)?;
+        let how = ViewDraw {
+            views: a.views,
+            max_angle_rad,
+            shift_mm: a.shift_mm,
+        };
+        let (pose, labels, tries) = draw_view(v, vol, how, &slicer, threshold_px, &mut rng)?;
         let render_seed: u64 = rng.random();
         let mut image = vec![0u8; geom.height * geom.width];
         let slot = rayon::current_thread_index().unwrap_or(0) % pool.len();
         let artifacts = {
             let mut r = pool[slot].lock().unwrap_or_else(|p| p.into_inner());
-            r.render_with_artifacts(&v.vol, &pose, render_seed, &mut image)
+            r.render_with_artifacts(vol, &pose, render_seed, &mut image)
         };
         let outlines = polygon::class_polygons(
             &labels,
@@ -395,6 +438,7 @@ pub fn run(a: Args) -> Result<()> {
                 .map(String::from)
                 .collect(),
             source: None,
+            cardiac_phase: phase,
         };
         Ok(Sample {
             pose,
@@ -414,7 +458,7 @@ pub fn run(a: Args) -> Result<()> {
         let end = (start + batch).min(a.count);
         let samples: Vec<Sample> = (start..end).into_par_iter().map(make).collect::<Result<_>>()?;
         for s in samples {
-            let st = Stamp::periodic(s.record.index, 100_000_000);
+            let st = Stamp::periodic(s.record.index, SAMPLE_PERIOD_NS);
             w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
             w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
             w.write_proto(

@@ -71,6 +71,9 @@ pub struct SampleRecord {
     /// an `acquire` frame, the file and frame of a `merge-data` input. Absent in `simulate` files.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub source: Option<SampleSource>,
+    /// Cardiac phase of the frame (resting cycle, 0 = end-diastole) when the heart beats.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cardiac_phase: Option<f64>,
 }
 
 /// Provenance of a dataset frame ([`SampleRecord::source`]); every field is optional and absent

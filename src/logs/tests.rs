@@ -32,6 +32,7 @@ fn sample(i: u32) -> SampleRecord {
         artifacts: serde_json::json!({"gain_db": 1.0}),
         visible: vec!["LV".into()],
         source: None,
+        cardiac_phase: None,
     }
 }
 

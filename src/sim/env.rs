@@ -195,8 +195,12 @@ pub struct EnvVolume {
     /// `phantom-<seed>` or a file name.
     pub name: String,
     pub phantom_seed: Option<u64>,
+    /// The still volume (end-diastole of a beating heart).
     pub vol: LabelVolume,
+    /// The reference A4C pose, placed on the still volume (the probe's target does not beat).
     pub reference: ReferenceA4c,
+    /// The heart through its cycle, when it beats.
+    pub cine: Option<Arc<crate::volume::cycle::Cine>>,
 }
 
 impl EnvVolume {
@@ -216,7 +220,22 @@ impl EnvVolume {
             phantom_seed,
             vol,
             reference,
+            cine: None,
         })
+    }
+
+    /// With the cine of a beating heart (its phase 0 must be `vol`).
+    pub fn with_cine(mut self, cine: Arc<crate::volume::cycle::Cine>) -> Self {
+        self.cine = Some(cine);
+        self
+    }
+
+    /// The volume at resting-cycle phase `psi` (the still volume without a cine or a phase).
+    pub fn at_phase(&self, psi: Option<f64>) -> &LabelVolume {
+        match (&self.cine, psi) {
+            (Some(c), Some(p)) => c.at(p),
+            _ => &self.vol,
+        }
     }
 
     /// The generated phantom of `seed` and its reference pose.
@@ -228,6 +247,21 @@ impl EnvVolume {
 /// Generate the phantoms of `seeds` (in parallel; same order as `seeds`).
 pub fn phantom_volumes(seeds: &[u64], pc: &PhantomConfig, rc: &ReferenceConfig) -> Result<Vec<EnvVolume>, EnvError> {
     seeds.par_iter().map(|&s| EnvVolume::phantom(s, pc, rc)).collect()
+}
+
+/// As [`phantom_volumes`], each with its cine of `phases` phases (a beating heart).
+pub fn beating_phantom_volumes(
+    seeds: &[u64],
+    pc: &PhantomConfig,
+    rc: &ReferenceConfig,
+    phases: usize,
+) -> Result<Vec<EnvVolume>, EnvError> {
+    let still = phantom_volumes(seeds, pc, rc)?;
+    Ok(still
+        .into_iter()
+        .zip(seeds)
+        .map(|(v, &s)| v.with_cine(Arc::new(crate::volume::cycle::Cine::of_phantom(s, pc, phases))))
+        .collect())
 }
 
 /// What one step returned (burn-rl's `StepResult`).

@@ -193,6 +193,7 @@ impl Tube {
 }
 
 /// The heart model in frame H.
+#[derive(Clone)]
 struct Heart {
     lv_cavity: Blob,
     lv_outer: Blob,
@@ -206,6 +207,8 @@ struct Heart {
     pa: Tube,
     tv_z: f64,
     myo_base_z: f64,
+    /// The mitral annulus plane along `z_H` (0 at ED; it descends towards the apex in systole).
+    base_z: f64,
     lungs: [Blob; 2],
     /// LV and RV epicardium grown by the pericardium thickness.
     pericardium: [Blob; 2],
@@ -217,54 +220,65 @@ struct Heart {
 impl Heart {
     /// Label code at heart-frame point `p` (mm).
     fn label(&self, p: &Vector3<f64>) -> u8 {
-        let z = p.z;
-        if z > self.skin_z {
+        if p.z > self.skin_z {
             return code::BACKGROUND;
         }
+        self.cardiac(p).unwrap_or_else(|| self.surroundings(p))
+    }
+
+    /// What does not beat: lungs, chest wall, soft tissue (inside the body, outside the heart).
+    fn surroundings(&self, p: &Vector3<f64>) -> u8 {
+        if self.lungs.iter().any(|l| l.inside(p)) {
+            return code::LUNG;
+        }
+        if p.z > self.skin_z - self.chest_wall_mm {
+            return code::CHEST_WALL;
+        }
+        code::SOFT_TISSUE
+    }
+
+    /// The heart's own labels at `p` (chambers, vessels, walls, pericardium), inside the body.
+    fn cardiac(&self, p: &Vector3<f64>) -> Option<u8> {
+        let z = p.z;
         // Aorta and PA first: they sit on top of the outflow tracts.
-        if self.aorta.inside(p) && z < 6.0 {
-            return code::AO;
+        let base = self.base_z;
+        if self.aorta.inside(p) && z < 6.0 + base {
+            return Some(code::AO);
         }
         let in_lv_cavity = self.lv_cavity.inside(p);
-        if in_lv_cavity && z >= 0.0 {
-            return code::LV;
+        if in_lv_cavity && z >= base {
+            return Some(code::LV);
         }
         let in_lv_outer = self.lv_outer.inside(p);
         if in_lv_outer && !in_lv_cavity && z >= self.myo_base_z {
-            return code::MYO;
+            return Some(code::MYO);
         }
         if self.pa.inside(p) && z < self.tv_z + 12.0 && !in_lv_outer {
-            return code::PA;
+            return Some(code::PA);
         }
         if z >= self.tv_z && self.rv.inside(p) && !in_lv_outer {
-            return code::RV;
+            return Some(code::RV);
         }
-        if z < 0.0 && self.la.inside(p) {
-            return code::LA;
+        if z < base && self.la.inside(p) {
+            return Some(code::LA);
         }
         if z < self.tv_z && self.ra.inside(p) && !self.la.inside(p) {
-            return code::RA;
+            return Some(code::RA);
         }
         // Walls: aortic / pulmonary wall, RV free wall, atrial walls.
         let vessel_wall =
             self.aorta.distance(p) < self.aorta.radius + 2.0 || self.pa.distance(p) < self.pa.radius + 1.5;
         if vessel_wall
             || (z >= self.tv_z - 3.0 && self.rv_outer.inside(p) && !in_lv_outer)
-            || (z < 1.0 && self.la_outer.inside(p))
+            || (z < 1.0 + base && self.la_outer.inside(p))
             || (z < self.tv_z + 1.0 && self.ra_outer.inside(p))
         {
-            return code::CARDIAC_WALL;
+            return Some(code::CARDIAC_WALL);
         }
         if self.pericardium.iter().any(|b| b.inside(p)) {
-            return code::PERICARDIUM;
+            return Some(code::PERICARDIUM);
         }
-        if self.lungs.iter().any(|l| l.inside(p)) {
-            return code::LUNG;
-        }
-        if z > self.skin_z - self.chest_wall_mm {
-            return code::CHEST_WALL;
-        }
-        code::SOFT_TISSUE
+        None
     }
 }
 
@@ -397,6 +411,7 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         pa,
         tv_z,
         myo_base_z: -0.5 * wall,
+        base_z: 0.0,
         lungs,
         pericardium,
         skin_z,
@@ -429,52 +444,264 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
     (heart, params, world_from_heart)
 }
 
+impl Blob {
+    fn axes(&self) -> Vector3<f64> {
+        self.inv_axes.map(|i| 1.0 / i)
+    }
+    /// The blob with new axes and centre, its shape irregularity kept.
+    fn reshaped(&self, center: Vector3<f64>, axes: Vector3<f64>) -> Blob {
+        Blob::new(center, axes, self.wobble.clone())
+    }
+}
+
+/// Volume of an ellipsoid shell between the axes `inner` and `inner + (t, t, 0.8 t)` (up to the
+/// constant `4 pi / 3`): the myocardium of the LV, whose mass the cycle conserves.
+fn shell_volume(inner: &Vector3<f64>, t: f64) -> f64 {
+    (inner.x + t) * (inner.y + t) * (inner.z + 0.8 * t) - inner.x * inner.y * inner.z
+}
+
+impl Heart {
+    /// The heart at resting-cycle phase `psi` (docs/anatomy.md, "The beating heart"): the apex is
+    /// fixed (it sits under the window), the ventricles shorten along their long axes and narrow
+    /// (volumes from the seed's ejection fractions), the mitral and tricuspid annuli descend with
+    /// them and carry the atria, which fill in systole and empty in diastole; the LV wall thickens
+    /// as its cavity shrinks with the myocardial volume conserved. At ED (`psi = 0`) this is the
+    /// still heart exactly.
+    fn at_phase(&self, f: &super::cycle::CycleParams, psi: f64) -> Heart {
+        use super::cycle::{atrial_filling, atrium_scale, ventricle_scale, ventricular_contraction};
+        let (c, a) = (ventricular_contraction(psi), atrial_filling(psi));
+        let mut h = self.clone();
+        if c > 0.0 {
+            // LV: the apex tip stays, the cavity is scaled about it
+            let lv = ventricle_scale(c, f.lv_ejection_fraction, f.lv_long_shortening);
+            let ax = self.lv_cavity.axes();
+            let apex = self.lv_cavity.center.z + ax.z;
+            let cav_axes = Vector3::new(ax.x * lv.radial, ax.y * lv.radial, ax.z * lv.long);
+            let cav_center = Vector3::new(self.lv_cavity.center.x, self.lv_cavity.center.y, apex - cav_axes.z);
+            h.lv_cavity = self.lv_cavity.reshaped(cav_center, cav_axes);
+            // the myocardium keeps its volume: the wall thickens by bisection on the shell
+            let wall0 = self.lv_outer.axes().x - ax.x;
+            let mass = shell_volume(&ax, wall0);
+            let (mut lo, mut hi) = (wall0, 4.0 * wall0);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if shell_volume(&cav_axes, mid) < mass {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            let t = 0.5 * (lo + hi);
+            let out_axes = Vector3::new(cav_axes.x + t, cav_axes.y + t, cav_axes.z + 0.8 * t);
+            h.lv_outer = self.lv_outer.reshaped(cav_center, out_axes);
+            // the base plane keeps its relative place on the shortened cavity
+            let base_z = apex - (apex - self.base_z) * lv.long;
+            h.base_z = base_z;
+            h.myo_base_z = self.myo_base_z + base_z;
+            let shift = Vector3::new(0.0, 0.0, base_z - self.base_z);
+            h.aorta.a += shift;
+            h.aorta.b += shift;
+            // RV: its apex stays, the tricuspid annulus descends, the free wall moves in
+            let rv = ventricle_scale(c, f.rv_ejection_fraction, f.rv_long_shortening);
+            let rax = self.rv.axes();
+            let rv_apex = self.rv.center.z + rax.z;
+            let septal_x = self.rv.center.x + rax.x;
+            let new_rax = Vector3::new(rax.x * rv.radial, rax.y * rv.radial, rax.z * rv.long);
+            let rv_center = Vector3::new(septal_x - new_rax.x, self.rv.center.y, rv_apex - new_rax.z);
+            h.rv = self.rv.reshaped(rv_center, new_rax);
+            let rv_wall = self.rv_outer.axes().x - rax.x;
+            h.rv_outer = h.rv.grown(rv_wall);
+            h.tv_z = rv_apex - (rv_apex - self.tv_z) * rv.long;
+            let tv_shift = Vector3::new(0.0, 0.0, h.tv_z - self.tv_z);
+            h.pa.a += tv_shift;
+            h.pa.b += tv_shift;
+            h.pericardium = [h.lv_outer.grown(2.0), h.rv_outer.grown(2.0)];
+        }
+        // atria: attached to their annuli, scaled about them by their filling
+        let k_la = atrium_scale(a, f.la_emptying_fraction);
+        let k_ra = atrium_scale(a, f.ra_emptying_fraction);
+        if c > 0.0 || a > 0.0 {
+            let la = &self.la;
+            let la_center = Vector3::new(la.center.x, la.center.y, h.base_z + (la.center.z - self.base_z) * k_la);
+            h.la = la.reshaped(la_center, la.axes() * k_la);
+            h.la_outer = h.la.grown(2.5);
+            let ra = &self.ra;
+            let ra_center = Vector3::new(ra.center.x, ra.center.y, h.tv_z + (ra.center.z - self.tv_z) * k_ra);
+            h.ra = ra.reshaped(ra_center, ra.axes() * k_ra);
+            h.ra_outer = h.ra.grown(2.5);
+        }
+        h
+    }
+}
+
 /// Generate the phantom of `seed`: label volume (LPS world, heart-frame origin = mitral annulus
 /// centre at world origin) with valves derived, plus the drawn parameters.
 pub fn generate_with_params(seed: u64, cfg: &PhantomConfig) -> (LabelVolume, PhantomParams) {
-    let (heart, params, world_from_heart) = build(seed, cfg);
-    let heart_from_world = world_from_heart.inverse();
-    // Heart-frame box that holds the heart, the atria and the apical window.
-    let lo_h = Vector3::new(heart.ra.center.x - 1.0 / heart.ra.inv_axes.x - 8.0, -45.0, -62.0);
-    let hi_h = Vector3::new(
-        heart.lv_outer.center.x + 1.0 / heart.lv_outer.inv_axes.x + 12.0,
-        55.0,
-        heart.skin_z + 4.0,
-    );
-    let mut lo = Vector3::repeat(f64::MAX);
-    let mut hi = Vector3::repeat(f64::MIN);
-    for cx in [lo_h.x, hi_h.x] {
-        for cy in [lo_h.y, hi_h.y] {
-            for cz in [lo_h.z, hi_h.z] {
-                let w = world_from_heart * Vector3::new(cx, cy, cz);
-                lo = lo.inf(&w);
-                hi = hi.sup(&w);
-            }
-        }
+    generate_at_phase_with_params(seed, cfg, 0.0)
+}
+
+/// The phantom of `seed` at resting-cycle phase `psi` in `[0, 1)` (0 = end-diastole, the still
+/// phantom byte for byte; [`super::cycle::ES_PHASE`] = end-systole), in the same voxel grid for
+/// every phase (the still heart's box holds the whole cycle), valves open or closed as the phase
+/// has them.
+pub fn generate_at_phase(seed: u64, cfg: &PhantomConfig, psi: f64) -> LabelVolume {
+    generate_at_phase_with_params(seed, cfg, psi).0
+}
+
+/// Volumes (ml) of the LV, RV, LA and RA cavities of `seed` at phase `psi`, counted on the label
+/// volume before the valves are painted over them (the valves are bands, not volume).
+pub fn chamber_volumes_ml(seed: u64, cfg: &PhantomConfig, psi: f64) -> [f64; 4] {
+    let (vol, _) = generate_inner(seed, cfg, psi, false);
+    let ml = cfg.spacing_mm.powi(3) / 1000.0;
+    [code::LV, code::RV, code::LA, code::RA].map(|c| vol.data.iter().filter(|&&v| v == c).count() as f64 * ml)
+}
+
+/// Voxels of the myocardium (`code::MYO`) of `seed` at phase `psi` (its volume is conserved).
+pub fn myocardium_voxels(seed: u64, cfg: &PhantomConfig, psi: f64) -> usize {
+    let (vol, _) = generate_inner(seed, cfg, psi, false);
+    vol.data.iter().filter(|&&v| v == code::MYO).count()
+}
+
+fn generate_at_phase_with_params(seed: u64, cfg: &PhantomConfig, psi: f64) -> (LabelVolume, PhantomParams) {
+    generate_inner(seed, cfg, psi, true)
+}
+
+fn generate_inner(seed: u64, cfg: &PhantomConfig, psi: f64, paint_valves: bool) -> (LabelVolume, PhantomParams) {
+    let (still, params, world_from_heart) = build(seed, cfg);
+    let psi = psi.rem_euclid(1.0);
+    let heart = if psi == 0.0 {
+        still.clone()
+    } else {
+        still.at_phase(&super::cycle::CycleParams::of_seed(seed), psi)
+    };
+    let grid = Grid::of(&still, &world_from_heart, cfg);
+    let data = grid.fill(|p| heart.label(p));
+    let mut vol = grid.volume(data);
+    if paint_valves {
+        paint_valves_at(&mut vol, cfg, psi);
     }
-    let s = cfg.spacing_mm;
-    let lo = (lo - Vector3::repeat(cfg.margin_mm)).map(|v| (v / s).floor() * s);
-    let hi = hi + Vector3::repeat(cfg.margin_mm);
-    let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / s).ceil() as usize + 1);
-    let mut data = vec![0u8; dims[0] * dims[1] * dims[2]];
-    let slab = dims[0] * dims[1];
-    data.par_chunks_mut(slab).enumerate().for_each(|(k, plane)| {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let w = Vector3::new(lo.x + i as f64 * s, lo.y + j as f64 * s, lo.z + k as f64 * s);
-                plane[i + dims[0] * j] = heart.label(&(heart_from_world * w));
-            }
-        }
-    });
-    let mut aff = Matrix4::identity();
-    for a in 0..3 {
-        aff[(a, a)] = s;
-        aff[(a, 3)] = lo[a];
-    }
-    let mut vol = LabelVolume::new(dims, data, aff).expect("phantom dims and affine are valid by construction");
-    valves::derive_valves(&mut vol, cfg.valve_half_width_mm);
     (vol, params)
 }
+
+fn paint_valves_at(vol: &mut LabelVolume, cfg: &PhantomConfig, psi: f64) {
+    if super::cycle::av_valves_open(psi) {
+        valves::derive_open_valves(vol, cfg.valve_half_width_mm, OPEN_LEAFLET_MM);
+    } else {
+        valves::derive_valves(vol, cfg.valve_half_width_mm);
+    }
+}
+
+/// The voxel grid of a phantom: the box of the still heart, its atria and the apical window
+/// (it holds every phase of the cycle: the beating heart stays inside the still one's box).
+struct Grid {
+    lo: Vector3<f64>,
+    dims: [usize; 3],
+    spacing: f64,
+    heart_from_world: Rotation3<f64>,
+}
+
+impl Grid {
+    fn of(still: &Heart, world_from_heart: &Rotation3<f64>, cfg: &PhantomConfig) -> Grid {
+        // Heart-frame box that holds the heart, the atria and the apical window.
+        let lo_h = Vector3::new(still.ra.center.x - 1.0 / still.ra.inv_axes.x - 8.0, -45.0, -62.0);
+        let hi_h = Vector3::new(
+            still.lv_outer.center.x + 1.0 / still.lv_outer.inv_axes.x + 12.0,
+            55.0,
+            still.skin_z + 4.0,
+        );
+        let mut lo = Vector3::repeat(f64::MAX);
+        let mut hi = Vector3::repeat(f64::MIN);
+        for cx in [lo_h.x, hi_h.x] {
+            for cy in [lo_h.y, hi_h.y] {
+                for cz in [lo_h.z, hi_h.z] {
+                    let w = world_from_heart * Vector3::new(cx, cy, cz);
+                    lo = lo.inf(&w);
+                    hi = hi.sup(&w);
+                }
+            }
+        }
+        let s = cfg.spacing_mm;
+        let lo = (lo - Vector3::repeat(cfg.margin_mm)).map(|v| (v / s).floor() * s);
+        let hi = hi + Vector3::repeat(cfg.margin_mm);
+        let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a]) / s).ceil() as usize + 1);
+        Grid {
+            lo,
+            dims,
+            spacing: s,
+            heart_from_world: world_from_heart.inverse(),
+        }
+    }
+
+    /// `label(heart-frame point)` at every voxel centre, in parallel over slabs.
+    fn fill(&self, label: impl Fn(&Vector3<f64>) -> u8 + Sync) -> Vec<u8> {
+        self.fill_indexed(|_, p| label(p))
+    }
+
+    /// As [`Grid::fill`], with the voxel's flat index too.
+    fn fill_indexed(&self, label: impl Fn(usize, &Vector3<f64>) -> u8 + Sync) -> Vec<u8> {
+        let (dims, lo, s) = (self.dims, self.lo, self.spacing);
+        let mut data = vec![0u8; dims[0] * dims[1] * dims[2]];
+        let slab = dims[0] * dims[1];
+        data.par_chunks_mut(slab).enumerate().for_each(|(k, plane)| {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let w = Vector3::new(lo.x + i as f64 * s, lo.y + j as f64 * s, lo.z + k as f64 * s);
+                    plane[i + dims[0] * j] = label(k * slab + i + dims[0] * j, &(self.heart_from_world * w));
+                }
+            }
+        });
+        data
+    }
+
+    fn volume(&self, data: Vec<u8>) -> LabelVolume {
+        let mut aff = Matrix4::identity();
+        for a in 0..3 {
+            aff[(a, a)] = self.spacing;
+            aff[(a, 3)] = self.lo[a];
+        }
+        LabelVolume::new(self.dims, data, aff).expect("phantom dims and affine are valid by construction")
+    }
+}
+
+/// The phantom of `seed` at the phases `k / n`, `k = 0..n` (what [`generate_at_phase`] gives for
+/// each, byte for byte), faster: what does not beat (lungs, chest wall, soft tissue) is
+/// evaluated once for the whole cycle.
+pub fn generate_cine(seed: u64, cfg: &PhantomConfig, n: usize) -> Vec<LabelVolume> {
+    let (still, _, world_from_heart) = build(seed, cfg);
+    let grid = Grid::of(&still, &world_from_heart, cfg);
+    let body = grid.fill(|p| {
+        if p.z > still.skin_z {
+            code::BACKGROUND
+        } else {
+            still.surroundings(p)
+        }
+    });
+    let params = super::cycle::CycleParams::of_seed(seed);
+    (0..n.max(1))
+        .map(|k| {
+            let psi = k as f64 / n.max(1) as f64;
+            let heart = if psi == 0.0 {
+                still.clone()
+            } else {
+                still.at_phase(&params, psi)
+            };
+            let data = grid.fill_indexed(|i, p| {
+                if p.z > heart.skin_z {
+                    code::BACKGROUND
+                } else {
+                    heart.cardiac(p).unwrap_or(body[i])
+                }
+            });
+            let mut vol = grid.volume(data);
+            paint_valves_at(&mut vol, cfg, psi);
+            vol
+        })
+        .collect()
+}
+
+/// Length of an open AV valve leaflet drawn into its ventricle (mm): the mitral posterior
+/// leaflet's 10-15 mm; the anterior one is longer, the tricuspid ones similar.
+pub const OPEN_LEAFLET_MM: f64 = 12.0;
 
 /// Generate the phantom of `seed` (see [`generate_with_params`]).
 pub fn generate(seed: u64, cfg: &PhantomConfig) -> LabelVolume {
@@ -508,6 +735,80 @@ mod tests {
         let c = generate(4, &cfg);
         assert_eq!(a, b);
         assert_ne!(a.data, c.data);
+    }
+    #[test]
+    fn phase_zero_is_the_still_phantom_and_the_grid_is_shared() {
+        let cfg = PhantomConfig {
+            spacing_mm: 3.0,
+            ..Default::default()
+        };
+        let still = generate(5, &cfg);
+        assert_eq!(
+            generate_at_phase(5, &cfg, 0.0),
+            still,
+            "ED is the still heart, byte for byte"
+        );
+        for psi in [0.2, super::super::cycle::ES_PHASE, 0.5, 0.9] {
+            let v = generate_at_phase(5, &cfg, psi);
+            assert_eq!(v.dims, still.dims, "one grid for the whole cycle");
+            assert_eq!(v.world_from_voxel, still.world_from_voxel);
+            assert_ne!(v.data, still.data, "the heart moves at {psi}");
+        }
+        // open AV valves in diastole, a closed band in systole: different valve voxels
+        let count = |v: &LabelVolume, c: u8| v.data.iter().filter(|&&x| x == c).count();
+        let fine = PhantomConfig {
+            spacing_mm: 1.5,
+            ..Default::default()
+        };
+        let (sys, dia) = (generate_at_phase(5, &fine, 0.2), generate_at_phase(5, &fine, 0.7));
+        assert!(count(&sys, code::MV) > 0 && count(&dia, code::MV) > 0);
+        assert_ne!(count(&sys, code::MV), count(&dia, code::MV));
+    }
+
+    #[test]
+    fn the_cine_is_every_phase_byte_for_byte() {
+        let cfg = PhantomConfig {
+            spacing_mm: 3.0,
+            ..Default::default()
+        };
+        let cine = generate_cine(9, &cfg, 5);
+        assert_eq!(cine.len(), 5);
+        for (k, v) in cine.iter().enumerate() {
+            assert_eq!(*v, generate_at_phase(9, &cfg, k as f64 / 5.0), "phase {k} / 5");
+        }
+    }
+
+    /// The targets of the beating heart: every seed's LV ejection fraction in 0.45-0.75 and its LA
+    /// at least 15 % larger at end-systole than at end-diastole, measured on the voxels; the
+    /// myocardium keeps its volume within 10 %.
+    #[test]
+    fn every_seed_beats_within_normal_adult_ranges() {
+        use super::super::cycle::ES_PHASE;
+        let cfg = PhantomConfig {
+            spacing_mm: 2.0,
+            ..Default::default()
+        };
+        for seed in (1..=12).chain(101..=120) {
+            let ed = chamber_volumes_ml(seed, &cfg, 0.0);
+            let es = chamber_volumes_ml(seed, &cfg, ES_PHASE);
+            let ef = 1.0 - es[0] / ed[0];
+            assert!(
+                (0.45..=0.75).contains(&ef),
+                "seed {seed}: LV EF {ef:.3} ({ed:?} -> {es:?})"
+            );
+            let rv_ef = 1.0 - es[1] / ed[1];
+            assert!((0.35..=0.75).contains(&rv_ef), "seed {seed}: RV EF {rv_ef:.3}");
+            assert!(es[2] >= 1.15 * ed[2], "seed {seed}: LA {:.1} -> {:.1} ml", ed[2], es[2]);
+            assert!(es[3] > ed[3], "seed {seed}: RA {:.1} -> {:.1} ml", ed[3], es[3]);
+            if seed % 4 == 1 {
+                let (m0, m1) = (
+                    myocardium_voxels(seed, &cfg, 0.0),
+                    myocardium_voxels(seed, &cfg, ES_PHASE),
+                );
+                let change = m1 as f64 / m0 as f64 - 1.0;
+                assert!(change.abs() < 0.10, "seed {seed}: myocardium {m0} -> {m1} voxels");
+            }
+        }
     }
     #[test]
     fn config_validation() {

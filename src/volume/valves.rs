@@ -15,6 +15,91 @@ pub fn derive_valves(vol: &mut LabelVolume, half_width_mm: f64) -> (usize, usize
     (mv, tv)
 }
 
+/// The AV valves open (ventricular filling): instead of the band across the orifice, each valve is
+/// its annulus ring and two leaflets hanging into the ventricle along its walls: voxels of the
+/// atrium within `half_width_mm` of the ventricle, and voxels of the ventricle within `leaflet_mm`
+/// of the atrium, both only within `half_width_mm` of the chambers' outside (the walls). Returns
+/// (MV voxels, TV voxels).
+pub fn derive_open_valves(vol: &mut LabelVolume, half_width_mm: f64, leaflet_mm: f64) -> (usize, usize) {
+    let mv = derive_leaflets(vol, code::LA, code::LV, code::MV, half_width_mm, leaflet_mm);
+    let tv = derive_leaflets(vol, code::RA, code::RV, code::TV, half_width_mm, leaflet_mm);
+    (mv, tv)
+}
+
+/// Masks of the two chambers in the cropped box around them (grown by `grow_mm`).
+struct Crop {
+    origin: [usize; 3],
+    dims: [usize; 3],
+    mask_a: Vec<bool>,
+    mask_b: Vec<bool>,
+}
+
+impl Crop {
+    fn of(vol: &LabelVolume, a: u8, b: u8, grow_mm: f64) -> Option<Crop> {
+        let spacing = vol.spacing_mm();
+        let [x0, y0, z0, x1, y1, z1] = bounding_box(vol, &[a, b], spacing, grow_mm)?;
+        let dims = [x1 - x0, y1 - y0, z1 - z0];
+        let n = dims[0] * dims[1] * dims[2];
+        let (mut mask_a, mut mask_b) = (vec![false; n], vec![false; n]);
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    let c = vol.get(x0 + i, y0 + j, z0 + k);
+                    let at = i + dims[0] * (j + dims[1] * k);
+                    mask_a[at] = c == a;
+                    mask_b[at] = c == b;
+                }
+            }
+        }
+        if !mask_a.iter().any(|&m| m) || !mask_b.iter().any(|&m| m) {
+            return None;
+        }
+        Some(Crop {
+            origin: [x0, y0, z0],
+            dims,
+            mask_a,
+            mask_b,
+        })
+    }
+
+    /// Paint `valve` where `keep(crop index)` holds; returns the count.
+    fn paint(&self, vol: &mut LabelVolume, valve: u8, keep: impl Fn(usize) -> bool) -> usize {
+        let [x0, y0, z0] = self.origin;
+        let d = self.dims;
+        let mut painted = 0;
+        for k in 0..d[2] {
+            for j in 0..d[1] {
+                for i in 0..d[0] {
+                    if keep(i + d[0] * (j + d[1] * k)) {
+                        let idx = vol.index(x0 + i, y0 + j, z0 + k);
+                        vol.data[idx] = valve;
+                        painted += 1;
+                    }
+                }
+            }
+        }
+        painted
+    }
+}
+
+fn derive_leaflets(vol: &mut LabelVolume, a: u8, b: u8, valve: u8, h: f64, leaflet: f64) -> usize {
+    let spacing = vol.spacing_mm();
+    let Some(crop) = Crop::of(vol, a, b, h.max(leaflet)) else {
+        return 0;
+    };
+    let da = squared_edt(&crop.mask_a, crop.dims, spacing);
+    let db = squared_edt(&crop.mask_b, crop.dims, spacing);
+    let outside: Vec<bool> = crop.mask_a.iter().zip(&crop.mask_b).map(|(x, y)| !x && !y).collect();
+    let d_out = squared_edt(&outside, crop.dims, spacing);
+    let (h2, l2) = ((h * h) as f32, (leaflet * leaflet) as f32);
+    // the leaflets lie on the wall: within the half width of it, or the first voxel inside it
+    let wall = h.max(spacing.iter().copied().fold(0.0, f64::max));
+    let w2 = (wall * wall) as f32;
+    crop.paint(vol, valve, |c| {
+        d_out[c] <= w2 && ((crop.mask_a[c] && db[c] <= h2) || (crop.mask_b[c] && da[c] <= l2))
+    })
+}
+
 /// Paint `valve` over voxels of `a` within `h` mm of `b` and voxels of `b` within `h` mm of `a`.
 fn derive_band(vol: &mut LabelVolume, a: u8, b: u8, valve: u8, h: f64) -> usize {
     let spacing = vol.spacing_mm();
