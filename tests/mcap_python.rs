@@ -123,7 +123,10 @@ fn python_mcap_reader_decodes_our_file() {
     );
     let pos = &v["first"]["/probe/pose"]["position"];
     assert!((pos[0].as_f64().unwrap() - 0.010).abs() < 1e-12, "metres: {pos}");
-    assert_eq!(v["first"]["/dataset/sample"]["phantom_seed"], 100);
+    assert_eq!(
+        v["first"]["/dataset/sample"]["phantom_seed"], "100",
+        "seeds are decimal strings"
+    );
     assert_eq!(v["first"]["/dataset/sample"]["view"], "a4c");
 
     let md = &v["metadata"]["usview"];
@@ -138,6 +141,13 @@ fn python_mcap_reader_decodes_our_file() {
     assert_eq!(cfg["frames"], FRAMES);
 }
 
+/// Where the summary section of a whole MCAP file starts (its footer's `summary_start`): the
+/// messages lie before it (the summary repeats the schemas, which are not small).
+fn summary_start(bytes: &[u8]) -> usize {
+    let footer = bytes.len() - mcap::MAGIC.len() - 20;
+    u64::from_le_bytes(bytes[footer..footer + 8].try_into().unwrap()) as usize
+}
+
 #[test]
 fn file_cut_in_half_is_recovered_up_to_the_cut() {
     let dir = tempfile::tempdir().unwrap();
@@ -146,7 +156,7 @@ fn file_cut_in_half_is_recovered_up_to_the_cut() {
     write_synthetic(&path, geom, 6);
     let bytes = std::fs::read(&path).unwrap();
     let cut = dir.path().join("cut.mcap");
-    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::write(&cut, &bytes[..summary_start(&bytes) / 2]).unwrap();
 
     let mut r = DatasetReader::open(&cut).expect("a cut file still opens").quiet();
     assert_eq!(r.geometry(), &geom);
@@ -193,7 +203,7 @@ fn garbage_is_an_error_not_a_panic() {
     let path = dir.path().join("full.mcap");
     write_synthetic(&path, SectorGeometry::with_size(48, 64), 6);
     let mut bytes = std::fs::read(&path).unwrap();
-    let mid = bytes.len() / 2;
+    let mid = summary_start(&bytes) / 2;
     bytes[mid..mid + 200].copy_from_slice(&noise[..200]);
     std::fs::write(&garbage, &bytes).unwrap();
     let mut r = DatasetReader::open(&garbage).unwrap().quiet();

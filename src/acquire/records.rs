@@ -53,7 +53,8 @@ pub enum StopReason {
 }
 
 /// `/rl/step`: one frame of the loop: the Q-values computed on it and the action chosen from it
-/// (`None` on the last frame of an episode, which only shows the view at the stop).
+/// (`None` on the last frame of an episode, which only shows the view at the stop). `None` fields
+/// are absent from the JSON (the Foxglove viewer accepts no `null` in a schema).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepRecord {
     pub episode: usize,
@@ -61,7 +62,9 @@ pub struct StepRecord {
     pub step: usize,
     /// Global frame index (= the MCAP sequence of the frame's messages).
     pub frame: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action: Option<u8>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_label: Option<String>,
     pub q_values: Vec<f32>,
     /// Reward of this frame's view (SPEC Sec. 5), i.e. of the action that led here.
@@ -73,10 +76,10 @@ pub struct StepRecord {
     /// Consecutive holds before this frame.
     pub holds: usize,
     /// The robot refused the command of this frame's action (workspace), with its reason.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refused: Option<String>,
     /// Set on the last frame of an episode.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop: Option<StopReason>,
     /// Seconds since the episode started.
     pub t_s: f64,
@@ -111,14 +114,22 @@ pub struct FeaturesRecord {
     pub theta: BTreeMap<String, f64>,
     /// Mean normalised radius per visible entity.
     pub r: BTreeMap<String, f64>,
-    /// Pair offsets of `P_tar` (rad), `null` when undefined.
+    /// Pair offsets of `P_tar` (rad), `None` when undefined (absent from the JSON; files written
+    /// before had `null`).
+    #[serde(serialize_with = "defined_entries")]
     pub dtheta: BTreeMap<String, Option<f64>>,
+    #[serde(serialize_with = "defined_entries")]
     pub dr: BTreeMap<String, Option<f64>>,
     pub phi_all: f64,
     pub s_position: f64,
     pub reward: RewardTerms,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_truth: Option<GroundTruthSummary>,
+}
+
+/// A map of optional values written with its defined entries only.
+fn defined_entries<S: serde::Serializer>(m: &BTreeMap<String, Option<f64>>, s: S) -> Result<S::Ok, S::Error> {
+    s.collect_map(m.iter().filter_map(|(k, v)| v.map(|v| (k, v))))
 }
 
 impl FeaturesRecord {
@@ -179,7 +190,12 @@ pub struct EpisodeRecord {
     pub episode: usize,
     /// `phantom-<seed>` or the volume's file name.
     pub volume: String,
-    #[serde(default)]
+    /// A decimal string in JSON, absent for a loaded volume ([`crate::logs::u64_string`]).
+    #[serde(
+        default,
+        with = "crate::logs::opt_u64_string",
+        skip_serializing_if = "Option::is_none"
+    )]
     pub phantom_seed: Option<u64>,
     /// Deviation level of the initial view (ground truth when known, else perceived).
     pub deviation_level: crate::anatomy::DeviationLevel,
@@ -198,12 +214,13 @@ pub struct EpisodeRecord {
     pub time_s: f64,
     /// Frames per second of this episode's loop.
     pub loop_hz: f64,
-    /// Angle between the final and the reference image planes (deg; simulation).
-    #[serde(default)]
+    /// Angle between the final and the reference image planes (deg; simulation; absent without
+    /// a reference pose).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub plane_error_deg: Option<f64>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub in_plane_error_deg: Option<f64>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initial_plane_error_deg: Option<f64>,
     /// Commands the robot refused (workspace).
     pub refused: usize,
@@ -212,5 +229,7 @@ pub struct EpisodeRecord {
     pub first_frame: u32,
     pub initial_pose_mm_xyzw: [f64; 7],
     pub final_pose_mm_xyzw: [f64; 7],
+    /// Any u64: a decimal string in JSON ([`crate::logs::u64_string`]), numbers of older files read too.
+    #[serde(with = "crate::logs::u64_string")]
     pub render_seed: u64,
 }

@@ -20,7 +20,7 @@ pub use error::LogError;
 pub use fox::*;
 pub use metadata::{apex_pixel, UsviewMetadata, FORMAT};
 pub use reader::{read_frames, DatasetFrame, DatasetReader, McapScan, RawMessage, ScanItem, Truncation};
-pub use records::{SampleRecord, SampleSource, ViewKind};
+pub use records::{opt_u64_string, u64_string, SampleRecord, SampleSource, ViewKind};
 pub use source::DatasetSource;
 pub use writer::{LogWriter, Stamp, WriteSummary, WriterOptions};
 

@@ -325,3 +325,31 @@ fn dataset_source_reads_mcap_and_yolo_alike() {
     assert!(a.labels.unwrap().iter().any(|&c| c > 0));
     assert_eq!(src.count(), 1);
 }
+
+#[test]
+fn seeds_are_strings_in_json_and_old_numbers_still_read() {
+    let mut s = sample(3);
+    s.render_seed = 4_193_085_485_352_532_715; // above 2^53: a JavaScript number would round it
+    s.phantom_seed = Some(u64::MAX);
+    let v = serde_json::to_value(&s).unwrap();
+    assert_eq!(v["render_seed"], "4193085485352532715");
+    assert_eq!(v["phantom_seed"], "18446744073709551615");
+    assert_eq!(serde_json::from_value::<SampleRecord>(v).unwrap(), s);
+    // files written before: numbers (exact in serde_json), null phantom seed, null artifacts
+    let mut old = serde_json::to_value(sample(3)).unwrap();
+    old["render_seed"] = serde_json::json!(4_193_085_485_352_532_715u64);
+    old["phantom_seed"] = serde_json::Value::Null;
+    old["artifacts"] = serde_json::Value::Null;
+    let text = old.to_string();
+    let r: SampleRecord = serde_json::from_str(&text).unwrap();
+    assert_eq!((r.render_seed, r.phantom_seed), (4_193_085_485_352_532_715, None));
+    // absent optional fields are not written
+    let v = serde_json::to_value(&r).unwrap();
+    assert!(v.get("phantom_seed").is_none() && v.get("artifacts").is_none() && v.get("source").is_none());
+    for bad in [r#""-1""#, r#""12a""#, "-1", "1.5"] {
+        let mut o = serde_json::to_value(sample(0)).unwrap();
+        o["render_seed"] = serde_json::from_str(bad).unwrap();
+        let e = serde_json::from_value::<SampleRecord>(o).unwrap_err().to_string();
+        assert!(!e.contains('\n'), "{e}");
+    }
+}

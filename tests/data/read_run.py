@@ -56,7 +56,7 @@ def main(path: str) -> None:
                 image_sizes.add((decoded.width, decoded.height, decoded.encoding))
             elif topic == "/rl/step":
                 steps_per_episode[decoded["episode"]] += 1
-                actions[str(decoded["action"])] += 1
+                actions[str(decoded.get("action"))] += 1  # absent on the stop frame
                 assert decoded["frame"] == message.sequence, (decoded["frame"], message.sequence)
                 assert len(decoded["q_values"]) in (0, 7)
                 if first_step is None:
