@@ -4,6 +4,7 @@
 //! rule (SPEC Sec. 6). Every frame goes to a run MCAP ([`RunLogger`]) that opens in Foxglove and
 //! that `usview replay` summarises, draws and re-checks.
 mod closed_loop;
+pub mod live;
 mod logger;
 mod perception;
 mod records;
@@ -16,6 +17,7 @@ mod source;
 mod summary;
 
 pub use closed_loop::{choose_action, ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals};
+pub use live::{LiveServer, DEFAULT_LIVE_ADDR};
 pub use logger::{FrameLog, LogItem, LogStats, RunLogger, CLASS_KEY};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
 pub use records::{visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
