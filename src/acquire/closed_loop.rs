@@ -330,7 +330,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let scene = if step == 0 {
             spec.scene.clone()
         } else {
-            Some(super::scene::frame_scene(&geometry, stamp.log_time_ns))
+            Some(super::scene::frame_scene(stamp.log_time_ns))
         };
         let item = FrameLog {
             stamp,

@@ -2,8 +2,8 @@
 //! agent and segmenter, the paper's results table, the run MCAP and `--json`.
 use crate::acquire::{
     find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, LabelsPerception,
-    LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot, SimRobotConfig,
-    DEFAULT_SEG_WEIGHTS,
+    LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot,
+    SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::logs::{LogWriter, UsviewMetadata};
 use crate::rl::{self, EvalSet};
@@ -118,6 +118,10 @@ pub struct Args {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Also serve the run's topics live over the Foxglove WebSocket protocol on ADDR (HOST:PORT,
+    /// default 127.0.0.1:8765; port 0 picks a free one): open ws://ADDR in a Foxglove app.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR)]
+    pub live: Option<String>,
 }
 
 /// `runs/acquire-YYYYmmdd-HHMMSS.mcap` (UTC).
@@ -207,6 +211,18 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
     }
+    // the live server first: a port in use fails before any work
+    let live = match &a.live {
+        Some(addr) => {
+            let l = LiveServer::start(addr)?;
+            println!(
+                "acquire: live on {} (Foxglove: Open connection -> Foxglove WebSocket)",
+                l.url()
+            );
+            Some(l)
+        }
+        None => None,
+    };
     tch::set_num_threads(a.threads as i32);
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
@@ -266,7 +282,7 @@ pub fn run(a: Args) -> Result<()> {
         "anatomy": anatomy,
     });
     let meta = UsviewMetadata::new("acquire", geom, config);
-    let logger = RunLogger::spawn(LogWriter::create(&out, &meta)?)?;
+    let logger = RunLogger::spawn_live(LogWriter::create(&out, &meta)?, live)?;
     let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
     let source = RenderSource::new(geom, render, volumes.clone())?;
     let detail = perception.describe();

@@ -48,7 +48,8 @@ impl Views {
 /// Render a dataset of B-mode views with ground truth into an MCAP file.
 ///
 /// Per sample (k = 0, 1, ...): volume k mod (number of volumes), a pose drawn for `--views`, the
-/// label slice (-> /us/labels, 0 background / 1 + class id), the rendered image (-> /us/image),
+/// label slice (-> /us/labels, 0 background / 1 + class id, and /us/labels_rgb in the class
+/// colours), the rendered image (-> /us/image),
 /// the outlines (/us/annotations), /tf + /probe/pose, and the /dataset/sample record. Everything
 /// random comes from `--seed` and k: the same command gives a byte-identical file.
 #[derive(clap::Args, Debug, serde::Serialize)]
@@ -405,6 +406,11 @@ pub fn run(a: Args) -> Result<()> {
             let st = Stamp::periodic(s.record.index, 100_000_000);
             w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
             w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
+            w.write_proto(
+                topics::US_LABELS_RGB,
+                st,
+                &logs::label_rgb_image(st.log_time_ns, geom.width as u32, geom.height as u32, &s.labels),
+            )?;
             w.write_proto(
                 topics::US_ANNOTATIONS,
                 st,

@@ -33,6 +33,37 @@ pub fn mono8_image(log_time_ns: u64, width: u32, height: u32, data: Vec<u8>) -> 
     }
 }
 
+/// `rgb8` colour of a class-map code (0 background, 1 + class id): the class's annotation colour
+/// ([`class_color`]), background (and any other code) black.
+pub fn class_rgb8(code: u8) -> [u8; 3] {
+    if code == 0 || code as usize > CLASS_RGB.len() {
+        return [0, 0, 0];
+    }
+    CLASS_RGB[code as usize - 1].map(|v| (v * 255.0).round() as u8)
+}
+
+/// `/us/labels_rgb`: a packed class map (`width * height` codes, 0 background, 1 + class id)
+/// in the class colours, `rgb8`, frame `us_image`.
+pub fn label_rgb_image(log_time_ns: u64, width: u32, height: u32, labels: &[u8]) -> RawImage {
+    let mut lut = [[0u8; 3]; 256];
+    for (c, v) in lut.iter_mut().enumerate() {
+        *v = class_rgb8(c as u8);
+    }
+    let mut data = Vec::with_capacity(3 * labels.len());
+    for &c in labels {
+        data.extend_from_slice(&lut[c as usize]);
+    }
+    RawImage {
+        timestamp: Some(timestamp(log_time_ns)),
+        frame_id: frame::US_IMAGE.to_string(),
+        width,
+        height,
+        encoding: "rgb8".to_string(),
+        step: 3 * width,
+        data: data.into(),
+    }
+}
+
 fn quat(q: &nalgebra::UnitQuaternion<f64>) -> Quaternion {
     Quaternion {
         x: q.i,
@@ -107,18 +138,20 @@ pub fn log_line(log_time_ns: u64, level: foxglove::messages::log::Level, name: &
     }
 }
 
+/// Display colours of the segmentation classes (RV, LV, RA, LA, MV, TV, AO), RGB in [0, 1].
+const CLASS_RGB: [[f64; 3]; 7] = [
+    [0.20, 0.45, 0.95],
+    [0.90, 0.20, 0.20],
+    [0.30, 0.80, 0.95],
+    [0.95, 0.60, 0.20],
+    [0.95, 0.95, 0.30],
+    [0.60, 0.95, 0.40],
+    [0.80, 0.40, 0.95],
+];
+
 /// Display colour of a segmentation class (RV, LV, RA, LA, MV, TV, AO).
 pub fn class_color(class_id: usize, alpha: f64) -> Color {
-    const RGB: [(f64, f64, f64); 7] = [
-        (0.20, 0.45, 0.95),
-        (0.90, 0.20, 0.20),
-        (0.30, 0.80, 0.95),
-        (0.95, 0.60, 0.20),
-        (0.95, 0.95, 0.30),
-        (0.60, 0.95, 0.40),
-        (0.80, 0.40, 0.95),
-    ];
-    let (r, g, b) = RGB.get(class_id).copied().unwrap_or((1.0, 1.0, 1.0));
+    let [r, g, b] = CLASS_RGB.get(class_id).copied().unwrap_or([1.0, 1.0, 1.0]);
     Color { r, g, b, a: alpha }
 }
 
