@@ -187,7 +187,7 @@ pub fn run(a: Args) -> Result<()> {
             }
             prev = Some(rec.clone());
             position += 1;
-            if (position - 1) % *k as u64 != 0 {
+            if !(position - 1).is_multiple_of(*k as u64) {
                 continue;
             }
             let st = Stamp::periodic(next, 100_000_000);
