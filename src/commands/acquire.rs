@@ -211,7 +211,10 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
     }
-    // the live server first: a port in use fails before any work
+    tch::set_num_threads(a.threads as i32);
+    let geom = SectorGeometry::with_size(a.image_size, a.image_size);
+    geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
+    // the live server before the work: a port in use fails at once
     let live = match &a.live {
         Some(addr) => {
             let l = LiveServer::start(addr)?;
@@ -223,9 +226,6 @@ pub fn run(a: Args) -> Result<()> {
         }
         None => None,
     };
-    tch::set_num_threads(a.threads as i32);
-    let geom = SectorGeometry::with_size(a.image_size, a.image_size);
-    geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
     let filter = a.start.filter(rl::StartMix::Paper)?;
     let severe_starts = match filter.level {
         Some(l) => l == crate::anatomy::DeviationLevel::Severe,
