@@ -2,8 +2,8 @@
 //! agent and segmenter, the paper's results table, the run MCAP and `--json`.
 use crate::acquire::{
     find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, LabelsPerception,
-    LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot, SimRobotConfig,
-    DEFAULT_SEG_WEIGHTS,
+    LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot,
+    SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::logs::{LogWriter, UsviewMetadata};
 use crate::rl::{self, EvalSet};
@@ -142,6 +142,10 @@ pub struct Args {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Also serve the run's topics live over the Foxglove WebSocket protocol on ADDR (HOST:PORT,
+    /// default 127.0.0.1:8765; port 0 picks a free one): open ws://ADDR in a Foxglove app.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = DEFAULT_LIVE_ADDR)]
+    pub live: Option<String>,
 }
 
 /// `runs/acquire-YYYYmmdd-HHMMSS-<pid>.mcap` (UTC), with `-2`, `-3`, ... if that exists: runs
@@ -275,6 +279,18 @@ pub fn run(a: Args) -> Result<()> {
     util::set_threads(a.threads)?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
+    // the live server before the work: a port in use fails at once
+    let live = match &a.live {
+        Some(addr) => {
+            let l = LiveServer::start(addr)?;
+            println!(
+                "acquire: live on {} (Foxglove: Open connection -> Foxglove WebSocket)",
+                l.url()
+            );
+            Some(l)
+        }
+        None => None,
+    };
     let filter = a.start.filter(rl::StartMix::Paper)?;
     let severe_starts = match filter.level {
         Some(l) => l == crate::anatomy::DeviationLevel::Severe,
@@ -331,7 +347,7 @@ pub fn run(a: Args) -> Result<()> {
         "anatomy": anatomy,
     });
     let meta = UsviewMetadata::new("acquire", geom, config);
-    let logger = RunLogger::spawn(LogWriter::create(&out, &meta)?)?;
+    let logger = RunLogger::spawn_live(LogWriter::create(&out, &meta)?, live)?;
     let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
     let heart = a
         .heart_rate
