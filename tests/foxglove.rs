@@ -468,6 +468,55 @@ fn episode_render_seed(i: usize) -> u64 {
     usview::util::rng(0, (2 << 40) + i as u64).random()
 }
 
+/// A beating-heart run and dataset (`--heart-rate`) pass the same rules; their frames carry the
+/// cardiac phase and their episodes the simulated time.
+#[test]
+fn beating_heart_logs_pass_the_viewer_rules() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = tiny_agent(dir.path());
+    let run = dir.path().join("beating.mcap");
+    let mut args = acquire_args(&weights, &run, 1);
+    args.extend(["--heart-rate".into(), "90".into(), "--start-mix".into(), "spec".into()]);
+    run_ok(usview().args(args), "acquire --heart-rate");
+    let seen = check_file(&run);
+    let phases: Vec<f64> = json_of(&seen, topics::ANATOMY_FEATURES)
+        .iter()
+        .map(|f| f["cardiac_phase"].as_f64().expect("a phase on every frame"))
+        .collect();
+    assert!(phases.len() >= 2 && phases.iter().all(|p| (0.0..1.0).contains(p)));
+    assert!(phases.windows(2).any(|w| w[0] != w[1]), "the heart beats: {phases:?}");
+    for s in json_of(&seen, topics::DATASET_SAMPLE) {
+        assert!(s["cardiac_phase"].is_number());
+    }
+    for e in json_of(&seen, topics::EPISODE) {
+        assert!(e["sim_time_s"].as_f64().unwrap() > 0.0);
+    }
+    let dataset = dir.path().join("beating-dataset.mcap");
+    run_ok(
+        usview()
+            .args([
+                "simulate",
+                "--phantom-seeds",
+                "3",
+                "--views",
+                "near-a4c",
+                "--count",
+                "4",
+                "--size",
+                "64",
+                "--spacing-mm",
+                "2",
+                "--heart-rate",
+                "72",
+                "--out",
+            ])
+            .arg(&dataset),
+        "simulate --heart-rate",
+    );
+    let seen = check_file(&dataset);
+    assert_eq!(json_of(&seen, topics::DATASET_SAMPLE).len(), 4);
+}
+
 #[test]
 fn every_message_of_a_run_and_a_dataset_passes_the_viewer_rules() {
     let f = fixtures();

@@ -102,6 +102,8 @@ pub fn aortic_valve_open(psi: f64) -> bool {
 /// `[0, ES_PHASE]` and the diastolic part onto `[ES_PHASE, 1)`.
 pub fn resting_phase(frac: f64, bpm: f64) -> f64 {
     let frac = frac.rem_euclid(1.0);
+    // a time on a beat boundary up to rounding is that beat's end-diastole
+    let frac = if !(1e-9..1.0 - 1e-9).contains(&frac) { 0.0 } else { frac };
     let es = es_fraction(bpm);
     if frac < es {
         frac / es * ES_PHASE
