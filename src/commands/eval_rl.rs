@@ -34,6 +34,10 @@ pub struct Args {
     pub seed: u64,
     #[command(flatten)]
     pub start: super::StartArgs,
+    /// Evaluate on a beating heart at this rate (bpm), whatever the agent was trained on (one step
+    /// per frame of the agent's `env.frame_rate_hz`, 30 Hz by default).
+    #[arg(long)]
+    pub heart_rate: Option<f64>,
     /// Skip the random and greedy baselines.
     #[arg(long)]
     pub no_baselines: bool,
@@ -78,9 +82,17 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--episodes must be >= 1");
     }
     util::set_threads(a.threads)?;
-    let (agent, cfg) = rl::load_agent(&a.weights)?;
+    let (agent, mut cfg) = rl::load_agent(&a.weights)?;
+    if let Some(b) = a.heart_rate {
+        cfg.env.heart_rate_bpm = Some(b);
+    }
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
-    let vols: Arc<[_]> = phantom_volumes(&seeds, &PhantomConfig::default(), &ReferenceConfig::default())?.into();
+    let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
+    let vols: Arc<[_]> = match cfg.env.heart_rate_bpm {
+        Some(_) => crate::sim::env::beating_phantom_volumes(&seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES)?,
+        None => phantom_volumes(&seeds, &pc, &rc)?,
+    }
+    .into();
     let priors = Arc::new(cfg.priors.clone());
     let filter = a.start.filter(rl::StartMix::Spec)?;
     let mut set = EvalSet::with_starts(vols, priors, &cfg.env, a.init, a.episodes, a.seed, &filter)?;
@@ -106,6 +118,7 @@ pub fn run(a: Args) -> Result<()> {
                 "init_max_deg": filter.max_deg.unwrap_or(cfg.env.init_max_deg),
                 "start_level": filter.level.map(|l| l.name()),
                 "start_mix": filter.level.is_none().then(|| filter.mix.name()),
+                "heart_rate_bpm": cfg.env.heart_rate_bpm,
                 "stop_holds": cfg.env.stop_holds,
                 "horizon": cfg.env.horizon,
             }),

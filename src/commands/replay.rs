@@ -51,6 +51,100 @@ pub struct Args {
     /// Write the summary (and the check) as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Plot the chamber areas over the frames of the `--episode`s (default: the first two):
+    /// perceived and ground truth of LV, RV, LA and RA, and the cardiac phase of a beating heart.
+    #[arg(long)]
+    pub areas: Option<PathBuf>,
+}
+
+/// One frame of `--areas`: step, perceived and ground-truth areas of LV, RV, LA, RA, and phase.
+type AreaRow = (f64, [f64; 4], Option<[f64; 4]>, Option<f64>);
+
+/// `--areas`: the chambers' areas through the episodes, one panel per episode.
+fn run_areas(a: &Args, out: &Path) -> Result<()> {
+    use crate::util::plot::{save_panels, Panel, Series, PALETTE};
+    const CHAMBERS: [&str; 4] = ["LV", "RV", "LA", "RA"];
+    let wanted: Vec<usize> = if a.episodes.is_empty() {
+        vec![0, 1]
+    } else {
+        a.episodes.clone()
+    };
+    let code = |c: &str| {
+        crate::anatomy::Entity::ALL
+            .iter()
+            .find(|x| x.name() == c)
+            .map(|x| x.code())
+            .unwrap_or(0)
+    };
+    let mut rows: std::collections::BTreeMap<usize, Vec<AreaRow>> = Default::default();
+    let log = crate::acquire::replay::scan_run(&a.run, |f| {
+        let e = f.step.episode;
+        if !wanted.contains(&e) {
+            return Ok(());
+        }
+        let Some(feat) = &f.features else { return Ok(()) };
+        let perceived = CHAMBERS.map(|c| feat.areas.get(c).copied().unwrap_or(0) as f64);
+        let gt = f
+            .labels
+            .as_ref()
+            .map(|l| CHAMBERS.map(|c| l.iter().filter(|&&v| v == code(c)).count() as f64));
+        rows.entry(e)
+            .or_default()
+            .push((f.step.step as f64, perceived, gt, feat.cardiac_phase));
+        Ok(())
+    })?;
+    if rows.is_empty() {
+        bail!("{}: none of the episodes {wanted:?} has frames with features", log.path);
+    }
+    let mut panels = Vec::new();
+    for (e, r) in &rows {
+        let mut series = Vec::new();
+        for (k, c) in CHAMBERS.iter().enumerate() {
+            series.push(Series {
+                name: format!("{c} perceived"),
+                points: r.iter().map(|row| (row.0, row.1[k])).collect(),
+                color: PALETTE[k],
+            });
+            if r.iter().all(|row| row.2.is_some()) {
+                series.push(Series {
+                    name: format!("{c} truth"),
+                    points: r
+                        .iter()
+                        .map(|row| (row.0, row.2.map(|g| g[k]).unwrap_or(0.0)))
+                        .collect(),
+                    color: PALETTE[4 + k],
+                });
+            }
+        }
+        panels.push(Panel {
+            title: format!("episode {e}: chamber areas"),
+            x_label: "step".into(),
+            y_label: "pixels".into(),
+            series,
+            x_marker: None,
+        });
+        if r.iter().all(|row| row.3.is_some()) {
+            panels.push(Panel {
+                title: format!("episode {e}: cardiac phase (0 = end-diastole, 0.35 = end-systole)"),
+                x_label: "step".into(),
+                y_label: "phase".into(),
+                series: vec![Series {
+                    name: "phase".into(),
+                    points: r.iter().map(|row| (row.0, row.3.unwrap_or(0.0))).collect(),
+                    color: PALETTE[7],
+                }],
+                x_marker: None,
+            });
+        }
+    }
+    let cols = if panels.len() > rows.len() { 2 } else { 1 };
+    save_panels(out, &panels, cols, 720, 360)?;
+    println!(
+        "replay: chamber areas of episodes {:?} -> {}",
+        rows.keys().collect::<Vec<_>>(),
+        out.display()
+    );
+    Ok(())
 }
 
 fn warn_truncation(log: &RunLog) {
@@ -222,7 +316,11 @@ pub fn run(a: Args) -> Result<()> {
             inputs.extend(crate::util::with_sidecars(w));
         }
         crate::util::check_outputs(
-            &[("--report", a.report.as_deref()), ("--json", a.json.as_deref())],
+            &[
+                ("--report", a.report.as_deref()),
+                ("--json", a.json.as_deref()),
+                ("--areas", a.areas.as_deref()),
+            ],
             &inputs,
         )?;
     }
@@ -250,6 +348,9 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(p) = &a.report {
         run_report(&a, &probe, p)?;
+    }
+    if let Some(p) = &a.areas {
+        run_areas(&a, p)?;
     }
     if let Some(j) = &a.json {
         if let serde_json::Value::Object(m) = &mut out {

@@ -36,6 +36,10 @@ pub struct Args {
     /// Override `train.total_steps`.
     #[arg(long)]
     pub steps: Option<usize>,
+    /// Train on a beating heart at this rate (bpm; `env.heart_rate_bpm`): one step per frame of
+    /// `env.frame_rate_hz` (30 Hz), every view at the phase of its time.
+    #[arg(long)]
+    pub heart_rate: Option<f64>,
     /// Threads for libtorch and for stepping the environments.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -98,6 +102,9 @@ pub fn run(a: Args) -> Result<()> {
     };
     if let Some(s) = a.seed {
         cfg.seed = s;
+    }
+    if let Some(b) = a.heart_rate {
+        cfg.env.heart_rate_bpm = Some(b);
     }
     if let Some(n) = a.steps {
         if n == 0 {

@@ -143,6 +143,9 @@ struct EnvSnapshot {
     episode_return: f64,
     env_episode: usize,
     pending: Vec<Pending>,
+    /// The beating heart's clock (absent for a still heart).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_s: Option<f64>,
 }
 
 /// Everything of a run that is not in a tensor file.
@@ -262,8 +265,13 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     util::write_atomic(&opts.out.join("priors.toml"), priors_text.as_bytes())?;
 
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
-    let train_vols: Arc<[EnvVolume]> = phantom_volumes(&cfg.train_seed_list()?, &pc, &rc)?.into();
-    let val_vols: Arc<[EnvVolume]> = phantom_volumes(&cfg.val_seed_list()?, &pc, &rc)?.into();
+    // a beating heart trains and validates on the phantoms' cines
+    let volumes = |seeds: &[u64]| match cfg.env.heart_rate_bpm {
+        Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES),
+        None => phantom_volumes(seeds, &pc, &rc),
+    };
+    let train_vols: Arc<[EnvVolume]> = volumes(&cfg.train_seed_list()?)?.into();
+    let val_vols: Arc<[EnvVolume]> = volumes(&cfg.val_seed_list()?)?.into();
     let priors = Arc::new(priors.clone());
 
     let n = cfg.train.num_envs;
@@ -324,6 +332,9 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
                 snap.holds,
                 snap.initial_level,
             );
+            if let Some(t) = snap.time_s {
+                e.restore_time(t);
+            }
             set_word_pos(e.rng_mut(), &snap.rng_word_pos)?;
             obs[i] = snap.obs.clone();
             ep_return[i] = snap.episode_return;
@@ -689,6 +700,7 @@ impl Run<'_> {
                 episode_return: self.ep_return[i],
                 env_episode: self.env_episode[i],
                 pending: self.pending[i].iter().cloned().collect(),
+                time_s: e.cardiac_phase().map(|_| e.time_s()),
             })
             .collect();
         let st = CheckpointState {

@@ -108,7 +108,18 @@ pub struct EnvConfig {
     /// **Deviation** when > 0: the view reward's maxima are flat (see docs/rl.md), so without a
     /// cost of moving a learned policy has no reason to settle and hold.
     pub move_cost: f64,
+    /// A beating heart at this rate (bpm): one step lasts one frame of `frame_rate_hz`, and every
+    /// view shows the cardiac phase of its time (the volumes need their cines). Absent: the still
+    /// heart, and the config serialises exactly as before.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub heart_rate_bpm: Option<f64>,
+    /// The frame rate of the beating heart's clock (Hz; default [`DEFAULT_FRAME_RATE_HZ`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frame_rate_hz: Option<f64>,
 }
+
+/// The frame rate of a beating environment when the config gives none (Hz).
+pub const DEFAULT_FRAME_RATE_HZ: f64 = 30.0;
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -124,6 +135,8 @@ impl Default for EnvConfig {
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             move_cost: 0.0,
+            heart_rate_bpm: None,
+            frame_rate_hz: None,
         }
     }
 }
@@ -158,6 +171,17 @@ impl EnvConfig {
                 "init_shift_mm",
                 format!("must be finite and >= 0, got {}", self.init_shift_mm),
             );
+        }
+        if let Some(b) = self.heart_rate_bpm {
+            crate::volume::cycle::HeartRate::new(b).map_err(|message| EnvError::Invalid {
+                field: "heart_rate_bpm",
+                message,
+            })?;
+        }
+        if let Some(f) = self.frame_rate_hz {
+            if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
+                return bad("frame_rate_hz", format!("must be in [1, 1000] Hz, got {f}"));
+            }
         }
         if !(self.move_cost.is_finite() && self.move_cost >= 0.0) {
             return bad("move_cost", format!("must be finite and >= 0, got {}", self.move_cost));
@@ -331,9 +355,44 @@ pub struct ProbeEnv {
     terms: anatomy::RewardTerms,
     state: State,
     initial_level: DeviationLevel,
+    /// Time on the beating heart's clock (s; 0 for a still heart).
+    time_s: f64,
+}
+
+/// A fraction in `[0, 1)` from a pose's bits (SplitMix64): the moment of the beat an episode
+/// starts at, the same whichever policy runs it.
+fn pose_fraction(volume: usize, pose: &ProbePose) -> f64 {
+    let mut h: u64 = 0x9e37_79b9_7f4a_7c15 ^ volume as u64;
+    for x in pose.to_array() {
+        h = (h ^ x.to_bits()).wrapping_add(0x9e37_79b9_7f4a_7c15);
+        h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        h ^= h >> 31;
+    }
+    (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
 impl ProbeEnv {
+    /// The beat length and frame period of a beating heart (`None`: still).
+    fn beat(&self) -> Option<(f64, f64)> {
+        let bpm = self.cfg.heart_rate_bpm?;
+        Some((
+            60.0 / bpm,
+            1.0 / self.cfg.frame_rate_hz.unwrap_or(DEFAULT_FRAME_RATE_HZ),
+        ))
+    }
+
+    /// The cardiac phase of the current view (resting cycle; `None`: still heart).
+    pub fn cardiac_phase(&self) -> Option<f64> {
+        let bpm = self.cfg.heart_rate_bpm?;
+        Some(crate::volume::cycle::phase_at(self.time_s, bpm))
+    }
+
+    /// Time on the beating heart's clock (s).
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+
     /// An environment over `volumes`; `rng` drives its resets (volume choice and initial pose).
     pub fn new(
         volumes: Arc<[EnvVolume]>,
@@ -376,6 +435,7 @@ impl ProbeEnv {
             },
             state: [0.0; STATE_DIM],
             initial_level: DeviationLevel::Moderate,
+            time_s: 0.0,
             volumes,
         };
         env.observe();
@@ -467,6 +527,10 @@ impl ProbeEnv {
         self.pose = initial.pose;
         self.t = 0;
         self.holds = 0;
+        self.time_s = match self.beat() {
+            Some((beat, _)) => pose_fraction(self.volume, &self.pose) * beat,
+            None => 0.0,
+        };
         self.observe();
         self.initial_level = self.deviation_level();
         self.state
@@ -477,7 +541,15 @@ impl ProbeEnv {
         self.pose = self.pose.apply(action, self.cfg.delta_rad());
         self.t += 1;
         self.holds = if action.is_hold() { self.holds + 1 } else { 0 };
-        if !action.is_hold() {
+        let beating = match self.beat() {
+            Some((_, frame)) => {
+                self.time_s += frame;
+                true
+            }
+            None => false,
+        };
+        // a still view does not change on hold; a beating one does
+        if !action.is_hold() || beating {
             self.observe();
         }
         let terminated = self.mode == EpisodeMode::Acquire && self.holds >= self.cfg.stop_holds;
@@ -510,8 +582,9 @@ impl ProbeEnv {
     }
 
     fn observe(&mut self) {
+        let phase = self.cardiac_phase();
         let v = &self.volumes[self.volume];
-        self.slicer.slice_into(&v.vol, &self.pose, &mut self.buf);
+        self.slicer.slice_into(v.at_phase(phase), &self.pose, &mut self.buf);
         self.features = self.features_of_buf();
         self.terms = anatomy::reward(&self.features, &self.priors, &self.cfg.reward);
         self.state = anatomy::state_with_s_position(&self.features, self.terms.s_position);
@@ -574,6 +647,14 @@ impl ProbeEnv {
         self.t = t;
         self.holds = holds;
         self.initial_level = initial_level;
+    }
+
+    /// Restore the beating heart's clock of an episode in progress (checkpoints).
+    pub fn restore_time(&mut self, time_s: f64) {
+        if self.beat().is_some() {
+            self.time_s = time_s;
+            self.observe();
+        }
     }
 }
 
