@@ -1,4 +1,4 @@
-//! The closed loop of one acquisition (DESIGN.md pipeline, SPEC Sec. 6): the robot places the
+//! The closed loop of one acquisition (docs/design.md pipeline, spec §6): the robot places the
 //! probe, then per frame: grab the image → perceive → features → state (with the agent's
 //! priors) → the DQN's greedy action → command the robot, until `K` consecutive holds or `T`
 //! actions. The observation is built by the agent's own [`DqnPolicy`] (its history included),

@@ -1,7 +1,7 @@
-//! The closed loop (DESIGN.md `acquire/`): a [`Robot`] holds the probe, an [`ImageSource`] gives
+//! The closed loop (docs/design.md `acquire/`): a [`Robot`] holds the probe, an [`ImageSource`] gives
 //! the B-mode frame at its pose, a [`Perception`] segments it, the features and the state
-//! (SPEC Sec. 3, 5) feed the trained agent, whose greedy action moves the robot, until the stop
-//! rule (SPEC Sec. 6). Every frame goes to a run MCAP ([`RunLogger`]) that opens in Foxglove and
+//! (spec §3, 5) feed the trained agent, whose greedy action moves the robot, until the stop
+//! rule (spec §6). Every frame goes to a run MCAP ([`RunLogger`]) that opens in Foxglove and
 //! that `usview replay` summarises, draws and re-checks.
 mod closed_loop;
 pub mod live;

@@ -43,7 +43,7 @@ pub struct Percept {
     /// Row-major class map (0 background, 1 + class id) for display and logs.
     pub class_map: Vec<u8>,
     /// Instances with masks (segmenters); empty for a class-map perception. When present, the
-    /// features use the per-class union of the masks (SPEC Sec. 3), not the class map.
+    /// features use the per-class union of the masks (spec §3), not the class map.
     pub instances: Vec<PerceivedInstance>,
 }
 

@@ -67,11 +67,11 @@ pub struct StepRecord {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_label: Option<String>,
     pub q_values: Vec<f32>,
-    /// Reward of this frame's view (SPEC Sec. 5), i.e. of the action that led here.
+    /// Reward of this frame's view (spec §5), i.e. of the action that led here.
     pub reward: f64,
     /// Always 0: the policy acts greedily.
     pub epsilon: f64,
-    /// The 7-value state of this frame (SPEC Sec. 5).
+    /// The 7-value state of this frame (spec §5).
     pub state: Vec<f32>,
     /// Consecutive holds before this frame.
     pub holds: usize,
@@ -94,11 +94,11 @@ pub struct GroundTruthSummary {
     /// Visible entities of `c_in` in the label slice.
     pub visible: Vec<String>,
     pub phi_all: f64,
-    /// SPEC Sec. 6 success test on the label slice.
+    /// spec §6 success test on the label slice.
     pub success: bool,
 }
 
-/// `/anatomy/features`: the features of the perceived view (SPEC Sec. 3) and its reward terms.
+/// `/anatomy/features`: the features of the perceived view (spec §3) and its reward terms.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeaturesRecord {
     pub episode: usize,
@@ -203,7 +203,7 @@ pub struct EpisodeRecord {
     pub phantom_seed: Option<u64>,
     /// Deviation level of the initial view (ground truth when known, else perceived).
     pub deviation_level: crate::anatomy::DeviationLevel,
-    /// SPEC Sec. 6 success at the stop, on the ground truth when known, else as perceived.
+    /// spec §6 success at the stop, on the ground truth when known, else as perceived.
     pub success: bool,
     /// The same test on the perceived view.
     pub perceived_success: bool,

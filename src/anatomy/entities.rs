@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// A segmented entity; the discriminant is the segmentation class id (SPEC Sec. 1).
+/// A segmented entity; the discriminant is the segmentation class id (spec §1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub enum Entity {
     RV = 0,

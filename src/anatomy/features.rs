@@ -1,4 +1,4 @@
-//! Anatomical features of one view (SPEC Sec. 3, paper Sec. II-B): per-entity area, visibility,
+//! Anatomical features of one view (spec §3, paper Sec. II-B): per-entity area, visibility,
 //! mean polar angle and radius, LV-relative area ratio, the pairwise offsets of `P_tar` and the
 //! global polar angle `phi_all`, from a class map or from per-class instance masks.
 //!
@@ -11,7 +11,7 @@
 //! Only the pairwise differences are wrapped ([`wrap_to_pi`]), which matters for synthetic inputs.
 //!
 //! **Pixels counted.** By default only pixels inside the sector are counted
-//! ([`FeatureConfig::sector_only`]); SPEC Sec. 2 makes everything outside background, so for label
+//! ([`FeatureConfig::sector_only`]); spec §2 makes everything outside background, so for label
 //! slices this changes nothing, and it discards segmentation spill outside the imaged region.
 
 use super::entities::{a4c, Entity, NUM_CLASSES};
@@ -51,7 +51,7 @@ pub enum FeatureError {
 #[serde(deny_unknown_fields, default)]
 pub struct FeatureConfig {
     /// Minimum area for an entity to count as visible, in pixels of a 256x256 image; scaled by
-    /// [`SectorGeometry::area_scale`] for other image sizes (SPEC Sec. 3, default 40).
+    /// [`SectorGeometry::area_scale`] for other image sizes (spec §3, default 40).
     pub min_visible_px: f64,
     /// Count only pixels inside the imaging sector (default true).
     pub sector_only: bool,

@@ -1,4 +1,4 @@
-//! Gaussian anatomical priors of the standard view (SPEC Sec. 4, paper Sec. II-B): fitting from
+//! Gaussian anatomical priors of the standard view (spec §4, paper Sec. II-B): fitting from
 //! the features of standard views, and the TOML file with provenance.
 //!
 //! File layout (angles in radians, radii as fractions of the depth, unknown keys rejected except
@@ -148,7 +148,7 @@ pub type PairPriors = PairTable<Gaussian>;
 pub type AlphaPriors = RatioTable<Gaussian>;
 
 /// Where the priors come from. The named fields are optional; any other key is kept verbatim
-/// (SPEC Sec. 4: the table is free-form).
+/// (spec §4: the table is free-form).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Provenance {
     /// Data sources (datasets, phantom seeds, view generation settings).
@@ -181,7 +181,7 @@ impl Provenance {
     }
 }
 
-/// The anatomical priors of one standard view (A4C), exactly the TOML layout of SPEC Sec. 4.
+/// The anatomical priors of one standard view (A4C), exactly the TOML layout of spec §4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Priors {
@@ -199,7 +199,7 @@ pub struct Priors {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FitOptions {
-    /// Floor of every sigma (SPEC Sec. 4, default 1e-3), in the feature's own unit.
+    /// Floor of every sigma (spec §4, default 1e-3), in the feature's own unit.
     pub sigma_min: f64,
 }
 
@@ -273,7 +273,7 @@ fn mean_and_population_std(xs: &[f64]) -> (f64, f64) {
 }
 
 impl Priors {
-    /// Fit every prior on the features of `views` (SPEC Sec. 4): `mu` = mean, `sigma` =
+    /// Fit every prior on the features of `views` (spec §4): `mu` = mean, `sigma` =
     /// population standard deviation, floored at `sigma_min`.
     ///
     /// Samples: `dtheta_ij`/`dr_ij` from the views where both entities are visible; `alpha_c`
@@ -395,7 +395,7 @@ impl Priors {
         Ok(priors)
     }
 
-    /// TOML text in the layout of SPEC Sec. 4 (f64 values are written in their shortest exact
+    /// TOML text in the layout of spec §4 (f64 values are written in their shortest exact
     /// form, so [`Priors::from_toml_str`] gives back the same bits).
     pub fn to_toml_string(&self) -> Result<String, PriorsError> {
         toml::to_string(self).map_err(|e| PriorsError::Serialize(e.to_string()))

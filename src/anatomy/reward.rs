@@ -1,9 +1,9 @@
-//! RL state and reward of a view (SPEC Sec. 5, paper Sec. II-C), the success test and the
-//! deviation level of a view (SPEC Sec. 6). One implementation for the simulator, the training
+//! RL state and reward of a view (spec §5, paper Sec. II-C), the success test and the
+//! deviation level of a view (spec §6). One implementation for the simulator, the training
 //! and the closed loop.
 //!
 //! `g(x; mu, sigma) = exp(-(x - mu)^2 / (2 sigma^2))` is the Gaussian density divided by its peak,
-//! so `r_in` and `s_position` lie in [0, 1]. **Deviations** from the paper (SPEC Sec. 5): `s_position`
+//! so `r_in` and `s_position` lie in [0, 1]. **Deviations** from the paper (spec §5): `s_position`
 //! uses `g` rather than the raw density, and `|phi_all|` is subtracted:
 //! `r = w1 r_in + w2 r_ex - w3 |phi_all| + w4 s_position`.
 //!
@@ -66,9 +66,9 @@ pub struct RewardConfig {
     pub w_in: RatioTable<f64>,
     /// `w_c` for `c_ex`.
     pub w_ex: ExWeights,
-    /// Success: all of `c_in` visible and `|phi_all| <=` this (rad, SPEC Sec. 6: 0.2).
+    /// Success: all of `c_in` visible and `|phi_all| <=` this (rad, spec §6: 0.2).
     pub success_phi_max_rad: f64,
-    /// Deviation levels split at this `|phi_all|` (rad, SPEC Sec. 6: 0.5).
+    /// Deviation levels split at this `|phi_all|` (rad, spec §6: 0.5).
     pub deviation_phi_rad: f64,
 }
 
@@ -185,7 +185,7 @@ impl RewardConfig {
     }
 }
 
-/// The reward of one view and its terms (unweighted, as in SPEC Sec. 5).
+/// The reward of one view and its terms (unweighted, as in spec §5).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardTerms {
@@ -262,7 +262,7 @@ pub fn r_ex(f: &ViewFeatures, config: &RewardConfig) -> f64 {
     0.0 - weighted / w.into_iter().sum::<f64>()
 }
 
-/// Reward of a view: `w1 r_in + w2 r_ex - w3 |phi_all| + w4 s_position` (SPEC Sec. 5).
+/// Reward of a view: `w1 r_in + w2 r_ex - w3 |phi_all| + w4 s_position` (spec §5).
 pub fn reward(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> RewardTerms {
     let r_in = r_in(f, priors, config);
     let r_ex = r_ex(f, config);
@@ -278,7 +278,7 @@ pub fn reward(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> Rewar
     }
 }
 
-/// RL state `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]` (SPEC Sec. 5).
+/// RL state `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]` (spec §5).
 pub fn state(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> [f32; STATE_DIM] {
     state_with_s_position(f, s_position(f, priors, config))
 }
@@ -296,12 +296,12 @@ pub fn state_with_s_position(f: &ViewFeatures, s_position: f64) -> [f32; STATE_D
     ]
 }
 
-/// Success (SPEC Sec. 6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`.
+/// Success (spec §6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`.
 pub fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
     f.n_visible_in() == a4c::C_IN.len() && f.phi_all_rad.abs() <= phi_max_rad
 }
 
-/// Deviation level of an initial view (SPEC Sec. 6, paper Sec. III-B).
+/// Deviation level of an initial view (spec §6, paper Sec. III-B).
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviationLevel {
@@ -329,7 +329,7 @@ impl std::fmt::Display for DeviationLevel {
     }
 }
 
-/// Deviation level of a view, split at `|phi_all| = phi_rad` (SPEC Sec. 6: 0.5 rad).
+/// Deviation level of a view, split at `|phi_all| = phi_rad` (spec §6: 0.5 rad).
 pub fn deviation_level(f: &ViewFeatures, phi_rad: f64) -> DeviationLevel {
     let n = f.n_visible_in();
     let phi = f.phi_all_rad.abs();

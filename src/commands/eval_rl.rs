@@ -11,7 +11,7 @@ use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-/// Evaluate an agent (SPEC Sec. 6): episodes start on the phantoms in turn, from initial poses
+/// Evaluate an agent (spec §6): episodes start on the phantoms in turn, from initial poses
 /// drawn with `--seed`; each ends after K consecutive holds or at T steps. Steps count every
 /// action, the final holds included. The `random` (uniform actions) and `greedy` (one-step
 /// look-ahead on the reward) baselines run on the same initial poses.

@@ -1,4 +1,4 @@
-//! `usview fit-priors`: Gaussian anatomical priors (SPEC Sec. 4) from the standard views of datasets.
+//! `usview fit-priors`: Gaussian anatomical priors (spec §4) from the standard views of datasets.
 use crate::anatomy::{FeatureConfig, FeatureExtractor, FitOptions, Priors, ViewFeatures};
 use crate::logs::{DatasetReader, ViewKind};
 use crate::sim::SectorGeometry;

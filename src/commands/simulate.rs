@@ -24,7 +24,7 @@ pub enum Views {
     /// Reference pose composed with a random rotation of at most 30 deg.
     NearA4c,
     /// Uniformly random orientation about the apical window, redrawn until at least 2 of
-    /// LV/RV/LA/RA are visible (SPEC Sec. 6).
+    /// LV/RV/LA/RA are visible (spec §6).
     Random,
 }
 
@@ -152,7 +152,7 @@ fn to_class_map(labels: &mut [u8]) {
     }
 }
 
-/// Entities of `c_in` visible in a class map (pixel count >= the SPEC Sec. 3 threshold).
+/// Entities of `c_in` visible in a class map (pixel count >= the spec §3 threshold).
 fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
     let mut counts = [0usize; 256];
     for &c in map {

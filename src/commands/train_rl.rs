@@ -8,7 +8,7 @@ use crate::volume::reference::ReferenceConfig;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
-/// Train the probe-adjustment agent (Double DQN, SPEC Sec. 5-6).
+/// Train the probe-adjustment agent (Double DQN, spec §5-6).
 ///
 /// The run folder gets: config.toml, priors.toml, best.safetensors/.toml (best validation success,
 /// then fewest steps), last.safetensors/.toml, checkpoint/ (every `train.checkpoint_every`
@@ -20,7 +20,7 @@ pub struct Args {
     /// RL config (TOML; unknown keys rejected).
     #[arg(long, default_value = "configs/rl.toml")]
     pub config: PathBuf,
-    /// Anatomical priors (TOML, SPEC Sec. 4). Without it, priors are fitted on the standard views
+    /// Anatomical priors (TOML, spec §4). Without it, priors are fitted on the standard views
     /// of the training phantoms (reference A4C + 19 perturbations within 3 deg each).
     #[arg(long)]
     pub priors: Option<PathBuf>,

@@ -1,5 +1,5 @@
 //! The `usview` metadata record: sector geometry, apex pixel, tool version and the generating
-//! config, so that any reader can turn pixels into the polar coordinates of SPEC Sec. 2.
+//! config, so that any reader can turn pixels into the polar coordinates of spec §2.
 
 use super::{topics, LogError};
 use crate::sim::SectorGeometry;
@@ -14,7 +14,7 @@ pub const FORMAT: &str = "usview-mcap/1";
 /// `apex_row`, `apex_col`, `sx_mm`, `sz_mm`, `classes`, `labels`, `frame_grouping`, `config`.
 ///
 /// The apex pixel is the fractional (row, col) of the sector apex (probe origin) in the pixel
-/// grid whose pixel centres sit at integer coordinates: for the SPEC Sec. 2 geometry this is
+/// grid whose pixel centres sit at integer coordinates: for the spec §2 geometry this is
 /// `(-0.5, W/2 - 0.5)`, i.e. the top edge of the image, horizontally centred.
 #[derive(Debug, Clone, PartialEq)]
 pub struct UsviewMetadata {
@@ -136,7 +136,7 @@ impl UsviewMetadata {
     }
 }
 
-/// Fractional `(row, col)` of the sector apex for the SPEC Sec. 2 geometry: `(-0.5, W/2 - 0.5)`.
+/// Fractional `(row, col)` of the sector apex for the spec §2 geometry: `(-0.5, W/2 - 0.5)`.
 pub fn apex_pixel(g: &SectorGeometry) -> (f64, f64) {
     g.probe_to_pixel(0.0, 0.0)
 }

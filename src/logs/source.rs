@@ -41,7 +41,7 @@ impl DatasetSource {
         })
     }
 
-    /// Sector geometry: from the MCAP metadata, or for YOLO images the SPEC Sec. 2 defaults
+    /// Sector geometry: from the MCAP metadata, or for YOLO images the spec §2 defaults
     /// (depth, opening angle, top-centre apex) at the size of the first image (`None` before
     /// the first frame was read).
     pub fn geometry(&self) -> Option<SectorGeometry> {

@@ -1,5 +1,5 @@
 //! Topic names, frame ids and message schemas of every usview MCAP file, in one place
-//! (DESIGN.md "MCAP topics"). Foxglove topics carry Foxglove's protobuf schemas; our own records
+//! (docs/design.md "MCAP topics"). Foxglove topics carry Foxglove's protobuf schemas; our own records
 //! are JSON with a `jsonschema` schema registered beside them.
 
 use std::sync::LazyLock;
@@ -41,7 +41,7 @@ pub const METADATA_NAME: &str = "usview";
 
 /// Coordinate frame ids used in `/tf`, `/probe/pose` and the images.
 pub mod frame {
-    /// The volume's physical frame (SPEC Sec. 2).
+    /// The volume's physical frame (spec §2).
     pub const WORLD: &str = "world";
     /// The probe frame P (origin at the sector apex, +z beam, +x lateral, +y elevation).
     pub const PROBE: &str = "probe";
@@ -327,7 +327,7 @@ static FEATURES_SCHEMA: LazyLock<String> = LazyLock::new(|| {
             ("total", num("the reward")),
         ],
         &["r_in", "r_ex", "phi_term", "s_position", "total"],
-        "reward terms (SPEC Sec. 5)",
+        "reward terms (spec §5)",
     );
     let ground_truth = object(
         vec![
@@ -336,7 +336,7 @@ static FEATURES_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                 array(json_string(), "visible c_in entities of the label slice"),
             ),
             ("phi_all", num("phi_all of the label slice (rad)")),
-            ("success", boolean("SPEC Sec. 6 success test on the label slice")),
+            ("success", boolean("spec §6 success test on the label slice")),
         ],
         &["visible", "phi_all", "success"],
         "ground truth of the frame (simulation only)",
@@ -415,7 +415,7 @@ static FEATURES_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                 "s_position",
                 "reward",
             ],
-            "features of one view (SPEC Sec. 3) and the reward terms (SPEC Sec. 5)",
+            "features of one view (spec §3) and the reward terms (spec §5)",
         ),
     )
 });
@@ -448,7 +448,7 @@ static RL_STEP_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                 ("q_values", array(json_number(), "Q-value per action")),
                 ("reward", num("reward of this frame's view")),
                 ("epsilon", num("always 0: greedy policy")),
-                ("state", array(json_number(), "the 7-value state (SPEC Sec. 5)")),
+                ("state", array(json_number(), "the 7-value state (spec §5)")),
                 ("holds", int("consecutive holds before this frame")),
                 (
                     "refused",
@@ -499,7 +499,7 @@ static EPISODE_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                     "deviation_level",
                     one_of(&["mild", "moderate", "severe"], "of the initial view"),
                 ),
-                ("success", boolean("SPEC Sec. 6 success at the stop")),
+                ("success", boolean("spec §6 success at the stop")),
                 ("perceived_success", boolean("the same test on the perceived view")),
                 ("ground_truth", boolean("success and level come from the ground truth")),
                 ("steps", int("actions taken, the final holds included")),

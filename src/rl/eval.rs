@@ -1,4 +1,4 @@
-//! Evaluation of probe-adjustment policies with the stop rule (SPEC Sec. 6): the trained agent
+//! Evaluation of probe-adjustment policies with the stop rule (spec §6): the trained agent
 //! (greedy in its Q-values), the `random` baseline (uniform actions) and the `greedy` baseline
 //! (one-step look-ahead on the reward in the simulator), all on the same initial poses.
 //!
@@ -249,7 +249,7 @@ pub const MAX_LEVEL_TRIES: usize = 5000;
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StartMix {
-    /// As the agent's initial-pose distribution draws them (SPEC Sec. 6): about half mild and half
+    /// As the agent's initial-pose distribution draws them (spec §6): about half mild and half
     /// moderate, severe rare.
     #[default]
     Spec,

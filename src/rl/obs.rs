@@ -1,4 +1,4 @@
-//! The Q-network's observation: the 7-value state (SPEC Sec. 5), optionally followed by a short
+//! The Q-network's observation: the 7-value state (spec §5), optionally followed by a short
 //! history of the previous states and the actions taken from them.
 //!
 //! Layout for `history = H`: `[s_t, s_{t-1}, onehot(a_{t-1}), ..., s_{t-H}, onehot(a_{t-H})]`,

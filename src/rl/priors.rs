@@ -1,4 +1,4 @@
-//! Anatomical priors fitted in code from generated phantoms (SPEC Sec. 4): the reference A4C view of
+//! Anatomical priors fitted in code from generated phantoms (spec §4): the reference A4C view of
 //! each training volume plus small random perturbations, fed to [`Priors::fit`]. Used by
 //! `train-rl` when no priors file is given, and reusable by `fit-priors`.
 
@@ -17,9 +17,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StandardViews {
-    /// Views per volume: the reference view and `views_per_volume - 1` perturbed ones (SPEC: 20).
+    /// Views per volume: the reference view and `views_per_volume - 1` perturbed ones (spec: 20).
     pub views_per_volume: usize,
-    /// Largest perturbation (deg, SPEC: 3): rotation about a uniform axis by an angle uniform in
+    /// Largest perturbation (deg, spec: 3): rotation about a uniform axis by an angle uniform in
     /// `[0, max_angle_deg]`, pivoting about the probe origin.
     pub max_angle_deg: f64,
     /// Label slice size H = W (pixels).
@@ -95,7 +95,7 @@ pub fn priors_from_volumes(volumes: &[EnvVolume], opts: &StandardViews) -> Resul
     Ok((priors, report))
 }
 
-/// Generate the phantoms of `seeds` and fit priors on their standard views (SPEC Sec. 4).
+/// Generate the phantoms of `seeds` and fit priors on their standard views (spec §4).
 pub fn priors_from_phantoms(
     seeds: &[u64],
     phantom: &PhantomConfig,

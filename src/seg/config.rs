@@ -88,7 +88,7 @@ pub struct SegModelConfig {
     /// or 1 to feed mono8 B-mode frames directly.
     #[serde(default = "default_in_channels")]
     pub in_channels: usize,
-    /// The SRG module between neck and head (SPEC.md Sec. 8); absent: plain YOLO11-seg.
+    /// The SRG module between neck and head (docs/spec.md Sec. 8); absent: plain YOLO11-seg.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub srg: Option<SrgConfig>,
 }
@@ -97,7 +97,7 @@ fn default_in_channels() -> usize {
     3
 }
 
-/// Default network input: the simulator's 256 x 256 sector image (SPEC.md Sec. 2).
+/// Default network input: the simulator's 256 x 256 sector image (docs/spec.md Sec. 2).
 pub const DEFAULT_IMGSZ: usize = 256;
 
 impl SegModelConfig {

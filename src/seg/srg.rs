@@ -1,4 +1,4 @@
-//! The spatial-relation graph (SRG) module of the paper's Sec. II-A (SPEC.md Sec. 8): one per neck
+//! The spatial-relation graph (SRG) module of the paper's Sec. II-A (docs/spec.md Sec. 8): one per neck
 //! level between the neck and the Segment head. Pooled nodes with polar coordinates, a global
 //! encoder, a factorised local relation scorer with an offset bias, shared-attention heads, fusion.
 //!

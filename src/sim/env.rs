@@ -1,11 +1,11 @@
-//! The probe-adjustment MDP over label slices (SPEC Sec. 5-6): state = the 7 anatomical values,
-//! reward = SPEC Sec. 5, episodes from the apical window (`apex`) or a shifted window
+//! The probe-adjustment MDP over label slices (spec §5-6): state = the 7 anatomical values,
+//! reward = spec §5, episodes from the apical window (`apex`) or a shifted window
 //! (`phantom-like`), truncation at `T` (bootstrapped), the `K`-holds stop rule when acquiring,
 //! the success test and the deviation level of the initial view.
 //!
 //! The interface is burn-rl's: [`ProbeEnv::reset`] and [`ProbeEnv::step`] returning a
 //! [`StepResult`] `{ next_state, reward, terminated, truncated }`. Truncation bootstraps,
-//! termination does not. In [`EpisodeMode::Train`] nothing terminates (SPEC: hold does not end a
+//! termination does not. In [`EpisodeMode::Train`] nothing terminates (spec: hold does not end a
 //! training episode); in [`EpisodeMode::Acquire`] `K` consecutive holds terminate.
 //! [`VecEnv`] steps many environments at once, on a rayon pool or in a plain loop, with the same
 //! results either way (every environment owns its RNG).
@@ -22,13 +22,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// Length of the environment state (SPEC Sec. 5).
+/// Length of the environment state (spec §5).
 pub const STATE_DIM: usize = anatomy::STATE_DIM;
 
 /// The 7 anatomical values `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]`.
 pub type State = [f32; STATE_DIM];
 
-/// How an episode starts (SPEC Sec. 6).
+/// How an episode starts (spec §6).
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum InitMode {
@@ -80,11 +80,11 @@ pub enum EnvError {
     NoVolumes,
 }
 
-/// Settings of the MDP (SPEC Sec. 5-6). Defaults: SPEC / the paper's table; 128x128 label slices.
+/// Settings of the MDP (spec §5-6). Defaults: spec / the paper's table; 128x128 label slices.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvConfig {
-    /// Label slice size H = W (pixels); depth and opening angle are SPEC Sec. 2's defaults.
+    /// Label slice size H = W (pixels); depth and opening angle are spec §2's defaults.
     pub image_size: usize,
     /// Rotation per action (deg, paper: 1).
     pub delta_deg: f64,
@@ -104,7 +104,7 @@ pub struct EnvConfig {
     pub features: FeatureConfig,
     /// Reward weights and success / deviation thresholds.
     pub reward: RewardConfig,
-    /// Cost subtracted from the reward of every non-hold action (0 = SPEC Sec. 5's reward).
+    /// Cost subtracted from the reward of every non-hold action (0 = spec §5's reward).
     /// **Deviation** when > 0: the view reward's maxima are flat (see docs/rl.md), so without a
     /// cost of moving a learned policy has no reason to settle and hold.
     pub move_cost: f64,
@@ -293,7 +293,7 @@ pub fn beating_phantom_volumes(
 pub struct StepResult {
     /// State after the action.
     pub next_state: State,
-    /// Reward of the view after the action (SPEC Sec. 5).
+    /// Reward of the view after the action (spec §5).
     pub reward: f64,
     /// The episode ended in a terminal state (stop rule): do not bootstrap.
     pub terminated: bool,
@@ -312,7 +312,7 @@ impl StepResult {
 pub struct EpisodeEnd {
     pub volume: usize,
     pub steps: usize,
-    /// SPEC Sec. 6 success test on the last view.
+    /// spec §6 success test on the last view.
     pub success: bool,
     /// Deviation level of the episode's initial view.
     pub initial_level: DeviationLevel,
@@ -474,7 +474,7 @@ impl ProbeEnv {
         Ok(self.reset_to(drawn?))
     }
 
-    /// Draw an initial pose on `volume` (SPEC Sec. 6): origin at the apical window (shifted in
+    /// Draw an initial pose on `volume` (spec §6): origin at the apical window (shifted in
     /// the skin tangent plane for `phantom-like`), orientation = reference composed with a
     /// rotation about a uniform axis by an angle uniform in `[init_min_deg, init_max_deg]`;
     /// redrawn while fewer than `init_min_visible` of `c_in` are visible.
@@ -563,7 +563,7 @@ impl ProbeEnv {
         }
     }
 
-    /// Reward the view after `action` would get (SPEC Sec. 5, without `move_cost`), without
+    /// Reward the view after `action` would get (spec §5, without `move_cost`), without
     /// taking it: the greedy baseline's one-step look-ahead in the simulator.
     pub fn peek_reward(&mut self, action: Action) -> f64 {
         if action.is_hold() {
@@ -620,7 +620,7 @@ impl ProbeEnv {
     pub fn holds(&self) -> usize {
         self.holds
     }
-    /// SPEC Sec. 6 success test on the current view.
+    /// spec §6 success test on the current view.
     pub fn is_success(&self) -> bool {
         self.cfg.reward.is_success(&self.features)
     }

@@ -1,4 +1,4 @@
-//! Sector geometry of the phased-array image (SPEC Sec. 2): pixels <-> probe-frame points <-> polar.
+//! Sector geometry of the phased-array image (spec §2): pixels <-> probe-frame points <-> polar.
 
 use serde::{Deserialize, Serialize};
 
@@ -111,7 +111,7 @@ impl SectorGeometry {
         }
         m
     }
-    /// Scale of the minimum visible area for this image size (SPEC Sec. 3: 40 px at 256x256).
+    /// Scale of the minimum visible area for this image size (spec §3: 40 px at 256x256).
     pub fn area_scale(&self) -> f64 {
         (self.height * self.width) as f64 / (256.0 * 256.0)
     }

@@ -1,4 +1,4 @@
-//! Probe pose and the 7 discrete actions (SPEC Sec. 6): rotations of +/-delta about the probe's own
+//! Probe pose and the 7 discrete actions (spec §6): rotations of +/-delta about the probe's own
 //! axes, pivoting about the probe origin (the skin contact point).
 
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};

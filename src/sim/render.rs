@@ -1,4 +1,4 @@
-//! B-mode renderer (SPEC Sec. 7): label volume + probe pose + seed -> mono8 sector image.
+//! B-mode renderer (spec §7): label volume + probe pose + seed -> mono8 sector image.
 //!
 //! A convolutional label-map simulator on a polar grid of `beams x samples` (sample-major: row =
 //! depth sample, column = beam), scan-converted bilinearly to the Cartesian sector:

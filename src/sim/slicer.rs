@@ -1,4 +1,4 @@
-//! Sector slicer (SPEC Sec. 2): the nearest-neighbour label slice of a volume under a probe pose.
+//! Sector slicer (spec §2): the nearest-neighbour label slice of a volume under a probe pose.
 //!
 //! The voxel coordinate of a pixel is affine in (row, col), so a row is sliced by stepping a
 //! fixed-point voxel coordinate along the row: three integer adds, three shifts and one bounds test

@@ -2,7 +2,7 @@
 //! `.nii.gz` file into a [`LabelVolume`] and save one back.
 //!
 //! **World frame.** A NIfTI sform/qform maps voxels to the scanner's RAS+ world (+x right,
-//! +y anterior, +z superior). Everything inside usview is LPS (SPEC Sec. 2: +x patient left,
+//! +y anterior, +z superior). Everything inside usview is LPS (spec §2: +x patient left,
 //! +y posterior, +z superior), so the loader negates the x and y rows of the file's affine,
 //! `world_from_voxel = diag(-1, -1, 1, 1) * ras_from_voxel`, and [`save_label_nifti`] undoes it.
 //! A saved phantom loads back in the frame it was generated in, and a real MM-WHS volume lands
@@ -19,7 +19,7 @@
 //! are rounded. File values map to compact codes with [`code::from_file_label`] (MM-WHS codes,
 //! the valve codes 421/551, phantom tissue codes 1020-1025); unknown values become background
 //! and are counted in the [`NiftiLoadReport`]. A volume with none of LV, RV, LA, RA is an error.
-//! After loading, the valves are derived ([`valves::derive_valves`], SPEC Sec. 1) unless
+//! After loading, the valves are derived ([`valves::derive_valves`], spec §1) unless
 //! [`LoadOptions::derive_valves`] is off.
 //!
 //! **Saving** writes int16 labels in MM-WHS codes ([`code::to_mmwhs`]) with the affine as sform
@@ -54,7 +54,7 @@ const SINGULAR_REL_DET: f64 = 1e-6;
 /// How [`load_label_nifti_with`] post-processes the labels.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoadOptions {
-    /// Half width of the valve bands in mm (SPEC Sec. 1, default 2.5).
+    /// Half width of the valve bands in mm (spec §1, default 2.5).
     pub valve_half_width_mm: f64,
     /// Derive MV / TV after loading (default true). Off: the labels exactly as in the file.
     pub derive_valves: bool,

@@ -39,7 +39,7 @@ pub struct PhantomConfig {
     pub margin_mm: f64,
     /// Distance of the skin (apical window) beyond the LV apex (mm); matches `ReferenceConfig`.
     pub window_offset_mm: f64,
-    /// Valve band half width (SPEC Sec. 1).
+    /// Valve band half width (spec §1).
     pub valve_half_width_mm: f64,
     /// Amplitude scale of the smooth shape irregularity (1 = default).
     pub irregularity: f64,

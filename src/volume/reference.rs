@@ -1,4 +1,4 @@
-//! The reference A4C plane, the apical window and the reference probe pose (SPEC Sec. 6).
+//! The reference A4C plane, the apical window and the reference probe pose (spec §6).
 //!
 //! Plane through the LV apex (the LV voxel farthest from the mitral annulus centre), the MV centre
 //! and the TV centre. Apical window: on the LV long axis (MV centre → apex, extended),
@@ -17,7 +17,7 @@ pub struct ReferenceConfig {
     /// Distance of the apical window beyond the LV apex along the long axis (mm).
     pub window_offset_mm: f64,
     /// Rotate the probe within the A4C plane (about y_P) until the four chambers are centred in
-    /// the sector (`phi_all = 0`). **Deviation** from SPEC Sec. 6 (z_P towards the MV centre): that
+    /// the sector (`phi_all = 0`). **Deviation** from spec §6 (z_P towards the MV centre): that
     /// pose puts the LV on the beam axis and the right heart off-centre (|phi_all| ~ 0.1-0.2 rad),
     /// so the reward, which penalises |phi_all|, would peak away from the reference pose.
     pub center_in_plane: bool,

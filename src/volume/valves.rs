@@ -1,4 +1,4 @@
-//! Valve derivation (SPEC Sec. 1): MM-WHS has no valve labels, so MV and TV are derived in 3D as the
+//! Valve derivation (spec §1): MM-WHS has no valve labels, so MV and TV are derived in 3D as the
 //! annulus bands where an atrium touches its ventricle: MV = voxels of LA or LV whose distance to the
 //! other chamber is at most `half_width_mm`; TV likewise for RA / RV. Valves take precedence over the
 //! chamber they overlap. Distances are exact Euclidean distances between voxel centres in mm

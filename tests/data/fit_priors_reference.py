@@ -2,8 +2,8 @@
 """Independent reference for `usview fit-priors` (used by tests/fit_priors.rs).
 
 Reads the `/us/labels` class maps and the `usview` geometry record of a dataset MCAP with the PyPI
-`mcap` + `mcap-protobuf-support` readers, computes the A4C features of SPEC Sec. 3 with numpy (no
-usview code) and fits the Gaussians of SPEC Sec. 4 (mean, population std). Only `a4c` frames are used.
+`mcap` + `mcap-protobuf-support` readers, computes the A4C features of spec §3 with numpy (no
+usview code) and fits the Gaussians of spec §4 (mean, population std). Only `a4c` frames are used.
 Prints one JSON object {"dtheta": {pair: [mu, sigma, n]}, "dr": {...}, "alpha": {...}, "n_views": N}.
 
 Usage: fit_priors_reference.py FILE.mcap

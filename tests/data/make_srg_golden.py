@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Golden fixtures for tests/srg_golden.rs: the SRG module of the paper's Sec. II-A (SPEC.md Sec. 8)
+"""Golden fixtures for tests/srg_golden.rs: the SRG module of the paper's Sec. II-A (docs/spec.md Sec. 8)
 written DIRECTLY from the equations in plain PyTorch, unfactorised, in float64.
 
-Independent of src/seg/srg: the node polar coordinates come from SPEC.md Sec. 2 (letterbox of the
+Independent of src/seg/srg: the node polar coordinates come from docs/spec.md Sec. 2 (letterbox of the
 source image into the network input, pixel -> probe-frame point -> r, theta), and the local relation
 scorer builds the full (B, N, N, 2C + 2) pairwise descriptor xi_pq and applies W_a to it:
 
@@ -44,7 +44,7 @@ ALPHA = 0.2
 SECTOR = {"height": 120, "width": 160, "depth_mm": 140.0, "half_angle_deg": 35.0}
 
 
-# ------------------------------------------------------------------------------ geometry (SPEC 2)
+# ------------------------------------------------------------------------------ geometry (spec 2)
 def round_half_even(v):
     return float(np.round(v))
 

@@ -1,4 +1,4 @@
-//! Configuration of the SRG module (SPEC.md Sec. 8): the paper's two ablation switches, heads,
+//! Configuration of the SRG module (docs/spec.md Sec. 8): the paper's two ablation switches, heads,
 //! node lattice, the offset-bias form and the sector geometry that gives the nodes their polar
 //! coordinates. Nested in [`SegModelConfig`](crate::seg::SegModelConfig) as `srg`.
 use crate::sim::SectorGeometry;
@@ -97,7 +97,7 @@ pub struct SrgConfig {
     #[serde(default)]
     pub bias: OffsetBias,
     /// Geometry of the *source* image (before letterboxing into the network input) that gives the
-    /// node centres their polar coordinates (SPEC.md Sec. 2; default: the simulator's 256 x 256,
+    /// node centres their polar coordinates (docs/spec.md Sec. 2; default: the simulator's 256 x 256,
     /// 160 mm, 40 deg sector).
     #[serde(default)]
     pub sector: SectorGeometry,

@@ -1,5 +1,5 @@
 //! Where the SRG nodes sit: the pooled node lattice of a feature map, each node centre mapped
-//! back through the letterbox to the source image and on to polar coordinates (SPEC.md Sec. 2),
+//! back through the letterbox to the source image and on to polar coordinates (docs/spec.md Sec. 2),
 //! and the pairwise node offsets `(dtheta_pq, dr_pq)` of the local relation scorer.
 use crate::seg::Letterbox;
 use crate::sim::SectorGeometry;
