@@ -17,6 +17,15 @@
 
 use super::entities::{a4c, Entity};
 use super::features::ViewFeatures;
+
+/// Peak-normalised Gaussian `exp(-(x - mu)^2 / (2 sigma^2))`, in (0, 1], 1 at `x = mu`: the prior
+/// density over its peak (spec §5). Requires `sigma > 0` (validated priors guarantee it).
+#[inline]
+pub fn g(x: f64, mu: f64, sigma: f64) -> f64 {
+    debug_assert!(sigma > 0.0, "g: sigma must be > 0, got {sigma}");
+    let z = (x - mu) / sigma;
+    (-0.5 * z * z).exp()
+}
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -59,9 +68,9 @@ pub struct Gaussian {
 }
 
 impl Gaussian {
-    /// Peak-normalised density `g(x) = exp(-(x - mu)^2 / (2 sigma^2))` (see [`super::reward::g`]).
+    /// Peak-normalised density `g(x) = exp(-(x - mu)^2 / (2 sigma^2))` (see [`g`]).
     pub fn g(&self, x: f64) -> f64 {
-        super::reward::g(x, self.mu, self.sigma)
+        g(x, self.mu, self.sigma)
     }
     fn validate(&self, feature: &str) -> Result<(), PriorsError> {
         if !self.mu.is_finite() {

@@ -215,15 +215,6 @@ pub const STATE_NAMES: [&str; STATE_DIM] = [
     "s_position",
 ];
 
-/// Peak-normalised Gaussian `exp(-(x - mu)^2 / (2 sigma^2))`, in (0, 1], 1 at `x = mu`.
-/// Requires `sigma > 0` (validated priors guarantee it).
-#[inline]
-pub fn g(x: f64, mu: f64, sigma: f64) -> f64 {
-    debug_assert!(sigma > 0.0, "g: sigma must be > 0, got {sigma}");
-    let z = (x - mu) / sigma;
-    (-0.5 * z * z).exp()
-}
-
 /// `s_position = sum_ij w_ij [g(dtheta_ij) + g(dr_ij)] / (2 sum_ij w_ij)`, in [0, 1]; an undefined
 /// pair (an entity not visible) contributes 0.
 pub fn s_position(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
@@ -345,7 +336,7 @@ pub fn deviation_level(f: &ViewFeatures, phi_rad: f64) -> DeviationLevel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::anatomy::{FeatureConfig, Gaussian, PairTable, RatioTable, ViewFeatures};
+    use crate::anatomy::{g, FeatureConfig, Gaussian, PairTable, RatioTable, ViewFeatures};
     use crate::sim::SectorGeometry;
 
     fn gauss(mu: f64, sigma: f64) -> Gaussian {

@@ -227,7 +227,7 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     // Only the phantoms the episodes visit.
     let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
     if let Some(bpm) = a.heart_rate {
-        let vols = crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES)?;
+        let vols = crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?;
         return Ok((vols, format!("{what}, beating at {bpm} bpm")));
     }
     Ok((phantom_volumes(seeds, &pc, &rc)?, what))

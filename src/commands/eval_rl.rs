@@ -89,7 +89,7 @@ pub fn run(a: Args) -> Result<()> {
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
     let vols: Arc<[_]> = match cfg.env.heart_rate_bpm {
-        Some(_) => crate::sim::env::beating_phantom_volumes(&seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES)?,
+        Some(_) => crate::sim::env::beating_phantom_volumes(&seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?,
         None => phantom_volumes(&seeds, &pc, &rc)?,
     }
     .into();

@@ -271,10 +271,10 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
                 cine: None,
             };
             if a.heart_rate.is_some() {
-                v.cine = Some(std::sync::Arc::new(crate::volume::cycle::Cine::of_phantom(
+                v.cine = Some(std::sync::Arc::new(crate::volume::cine::Cine::of_phantom(
                     s,
                     &pcfg,
-                    crate::volume::cycle::CINE_PHASES,
+                    crate::volume::cine::CINE_PHASES,
                 )));
             }
             out.push(v);

@@ -7,6 +7,7 @@
 //! from phantoms.
 mod agent;
 mod config;
+mod curve;
 mod dqn;
 mod eval;
 mod explore;
@@ -19,6 +20,7 @@ mod trainer;
 
 pub use agent::{config_path_of, load_agent, resolve_weights, save_agent, AgentConfig, TrainedInfo, AGENT_FORMAT};
 pub use config::{DqnConfig, QNetConfig, RlConfig, TrainConfig};
+pub use curve::{Curve, EpisodePoint, ValPoint};
 pub use dqn::{
     clip_grad_norm, double_dqn_target, n_step_return, polyak_update, td_loss, Adam, DqnLearner, UpdateStats,
 };
@@ -32,4 +34,4 @@ pub use plot::learning_curves;
 pub use priors::{priors_from_phantoms, priors_from_volumes, StandardViews};
 pub use qnet::{argmax, save_tensors, QAgent, QNet};
 pub use replay::{Batch, ReplayBuffer};
-pub use trainer::{train, Curve, EpisodePoint, TrainOptions, TrainSummary, ValPoint, VAL_SALT};
+pub use trainer::{train, TrainOptions, TrainSummary, VAL_SALT};

@@ -1,7 +1,7 @@
 //! Learning curves of a training run as one PNG: training return and success (rolling means over
 //! episodes), validation success and steps, TD loss — against transitions collected.
 
-use super::trainer::Curve;
+use super::curve::Curve;
 use crate::util::plot::{save_panels, Panel, Series, PALETTE};
 use anyhow::Result;
 use std::path::Path;

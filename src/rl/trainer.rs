@@ -12,6 +12,7 @@
 
 use super::agent::{save_agent, AgentConfig, TrainedInfo};
 use super::config::RlConfig;
+use super::curve::{Curve, EpisodePoint, ValPoint};
 use super::dqn::{n_step_return, DqnLearner};
 use super::eval::{DqnPolicy, EvalSet, EvalSummary};
 use super::explore::EpsilonSchedule;
@@ -57,50 +58,6 @@ pub struct TrainOptions {
     /// Stop after this many transitions in this invocation (tests of `--resume`); `None` = run
     /// to `train.total_steps`.
     pub stop_after: Option<usize>,
-}
-
-/// One finished training episode (a point of the learning curve).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodePoint {
-    /// Completion index.
-    pub episode: usize,
-    /// Transitions collected when it ended.
-    pub step: usize,
-    pub env: usize,
-    pub volume: usize,
-    #[serde(rename = "return")]
-    pub episode_return: f64,
-    pub success: bool,
-    pub steps: usize,
-    pub epsilon: f64,
-    /// Mean TD loss of the updates since the previous episode ends (`None` before learning).
-    pub loss: Option<f64>,
-    pub initial_level: DeviationLevel,
-    pub plane_error_deg: f64,
-}
-
-/// One validation (greedy policy, stop rule, validation seeds).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ValPoint {
-    pub step: usize,
-    pub success_rate: f64,
-    pub mean_steps: f64,
-    pub plane_error_deg: f64,
-    pub mean_return: f64,
-}
-
-impl ValPoint {
-    /// Selection score `success_rate - steps_weight * mean_steps`.
-    pub fn score(&self, steps_weight: f64) -> f64 {
-        self.success_rate - steps_weight * self.mean_steps
-    }
-}
-
-/// The learning curves.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Curve {
-    pub episodes: Vec<EpisodePoint>,
-    pub evals: Vec<ValPoint>,
 }
 
 /// What a training run did.
@@ -267,7 +224,7 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
     // a beating heart trains and validates on the phantoms' cines
     let volumes = |seeds: &[u64]| match cfg.env.heart_rate_bpm {
-        Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cycle::CINE_PHASES),
+        Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES),
         None => phantom_volumes(seeds, &pc, &rc),
     };
     let train_vols: Arc<[EnvVolume]> = volumes(&cfg.train_seed_list()?)?.into();

@@ -18,6 +18,7 @@ mod loss;
 mod metrics;
 mod mixed;
 mod model;
+mod neck;
 mod optim;
 mod postprocess;
 mod srg;

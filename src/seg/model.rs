@@ -5,27 +5,9 @@ use super::blocks::{C3k2, Sppf};
 use super::config::SegModelConfig;
 use super::conv::{Conv, FoldBn, InferLayout};
 use super::head::{SegOutput, Segment, NUM_MASKS, STRIDES};
-use tch::nn::{self, ModuleT};
+pub use super::neck::{NeckLevel, NeckModule, NeckOp};
+use tch::nn;
 use tch::Tensor;
-
-/// One neck output as seen by a per-level module: index 0..3 (P3, P4, P5), its channels and
-/// its stride in input pixels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct NeckLevel {
-    pub index: usize,
-    pub channels: i64,
-    pub stride: i64,
-}
-
-/// A module applied to one neck output before the head; it must keep `(B, C, H, W)`.
-pub type NeckModule = Box<dyn NeckOp>;
-
-/// What a neck module must be: a module, told when the model becomes an inference model (after
-/// which its weights no longer change, so weight-only products may be cached).
-pub trait NeckOp: ModuleT {
-    /// Called by [`YoloSeg::prepare_inference`] after the weights were converted to `layout`.
-    fn prepare_inference(&mut self, _layout: &InferLayout) {}
-}
 
 /// YOLO11-seg: backbone (layers 0-10), PAN neck (11-22) and Segment head (23).
 #[derive(Debug)]
@@ -388,7 +370,7 @@ mod tests {
     fn neck_modules_see_each_level() {
         #[derive(Debug)]
         struct Scale2;
-        impl ModuleT for Scale2 {
+        impl tch::nn::ModuleT for Scale2 {
             fn forward_t(&self, xs: &Tensor, _train: bool) -> Tensor {
                 xs * 2.0
             }

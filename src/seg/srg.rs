@@ -15,7 +15,7 @@
 //! X_out  = Up_bilinear(Conv1x1([X_down || Y_down])) + Conv1x1(X_input)           (B, C, H, W)
 //! ```
 //!
-//! Variable paths under the module (`srg.{level}` in [`YoloSeg::from_config`]), PyTorch layouts:
+//! Variable paths under the module (`srg.{level}` in `YoloSeg::new`), PyTorch layouts:
 //! `w_g.weight (C, C+2 | C)` (columns `[G, r, theta]`), `w_a.weight (d, 2C+2)` (columns
 //! `[x_p, x_q, dtheta, dr]`, the paper's `W_a`), `w_b.weight (1, d)`, `w_v.weight (H C, C)` (rows
 //! `h C..(h+1) C` are `W_h^T`), `w_o.weight (C, C)`, `bias.*` ([`OffsetBiasModule`]),
@@ -42,8 +42,7 @@ pub use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
 use super::conv::TORCH_CONV_WEIGHT_INIT;
 use super::conv::{host_f32, InferLayout};
-use super::model::{NeckLevel, NeckModule, NeckOp, YoloSeg};
-use super::SegModelConfig;
+use super::neck::{NeckLevel, NeckModule, NeckOp};
 use pairs::PairWeights;
 use std::sync::Mutex;
 use tch::nn::{self, Init, ModuleT};
@@ -318,7 +317,7 @@ impl Srg {
         }
     }
 
-    /// The module of one neck level, as [`YoloSeg::with_neck_modules`] wants it, under `srg.{index}`.
+    /// The module of one neck level, as `YoloSeg::with_neck_modules` wants it, under `srg.{index}`.
     pub fn for_level(root: &nn::Path, cfg: &SrgConfig, level: &NeckLevel) -> Self {
         Self::new(&(root / "srg" / level.index), cfg, level.channels, level.stride)
     }
@@ -513,20 +512,9 @@ impl NeckOp for Srg {
     }
 }
 
-/// Builder of the per-level SRG modules for [`YoloSeg::with_neck_modules`] (all three levels).
+/// Builder of the per-level SRG modules for `YoloSeg::with_neck_modules` (all three levels).
 pub fn srg_neck_modules(cfg: &SrgConfig) -> impl FnMut(&nn::Path, &NeckLevel) -> Option<NeckModule> + '_ {
     move |root, level| Some(Box::new(Srg::for_level(root, cfg, level)) as NeckModule)
-}
-
-impl YoloSeg {
-    /// Builds the model `cfg` describes: SRG-YOLO when `cfg.srg` is set (SRG under `srg.{0,1,2}`),
-    /// plain YOLO11-seg otherwise (same paths, so plain weights load unchanged).
-    ///
-    /// # Panics
-    /// If `cfg` does not [`validate`](SegModelConfig::validate).
-    pub fn from_config(p: &nn::Path, cfg: &SegModelConfig) -> Self {
-        Self::new(p, cfg)
-    }
 }
 
 #[cfg(test)]

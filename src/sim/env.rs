@@ -224,7 +224,7 @@ pub struct EnvVolume {
     /// The reference A4C pose, placed on the still volume (the probe's target does not beat).
     pub reference: ReferenceA4c,
     /// The heart through its cycle, when it beats.
-    pub cine: Option<Arc<crate::volume::cycle::Cine>>,
+    pub cine: Option<Arc<crate::volume::cine::Cine>>,
 }
 
 impl EnvVolume {
@@ -249,7 +249,7 @@ impl EnvVolume {
     }
 
     /// With the cine of a beating heart (its phase 0 must be `vol`).
-    pub fn with_cine(mut self, cine: Arc<crate::volume::cycle::Cine>) -> Self {
+    pub fn with_cine(mut self, cine: Arc<crate::volume::cine::Cine>) -> Self {
         self.cine = Some(cine);
         self
     }
@@ -284,7 +284,7 @@ pub fn beating_phantom_volumes(
     Ok(still
         .into_iter()
         .zip(seeds)
-        .map(|(v, &s)| v.with_cine(Arc::new(crate::volume::cycle::Cine::of_phantom(s, pc, phases))))
+        .map(|(v, &s)| v.with_cine(Arc::new(crate::volume::cine::Cine::of_phantom(s, pc, phases))))
         .collect())
 }
 

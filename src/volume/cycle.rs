@@ -178,29 +178,6 @@ pub fn atrium_scale(a: f64, emptying: f64) -> f64 {
     (1.0 + a * (vmax - 1.0)).cbrt()
 }
 
-/// A beating phantom: its label volume at `N` phases of the resting cycle (`k / N`), all in one
-/// grid; [`Cine::at`] gives the nearest phase.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Cine {
-    pub phases: Vec<super::LabelVolume>,
-}
-
-impl Cine {
-    /// The `n` phases of phantom `seed` (generated in parallel; phase 0 is the still phantom).
-    pub fn of_phantom(seed: u64, cfg: &super::phantom::PhantomConfig, n: usize) -> Cine {
-        Cine {
-            phases: super::phantom::generate_cine(seed, cfg, n),
-        }
-    }
-
-    /// The volume of the phase nearest to `psi` (resting cycle).
-    pub fn at(&self, psi: f64) -> &super::LabelVolume {
-        let n = self.phases.len();
-        let k = (psi.rem_euclid(1.0) * n as f64).round() as usize % n;
-        &self.phases[k]
-    }
-}
-
 /// A heart beating at `bpm` on a simulated clock: the phase of a frame from its time.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct HeartRate {
@@ -220,10 +197,6 @@ impl HeartRate {
         phase_at(t_s, self.bpm)
     }
 }
-
-/// Phases of the cine a beating simulation precomputes per phantom (one every 1/12 of a beat, 69 ms
-/// at 72 bpm; about 1 s of generation per phase and phantom at 1 mm on one core).
-pub const CINE_PHASES: usize = 12;
 
 #[cfg(test)]
 mod tests {

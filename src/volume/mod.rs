@@ -1,5 +1,6 @@
 //! Label volumes: the volume type, NIfTI loading (MM-WHS), procedural phantoms, valve derivation and
 //! the reference A4C pose.
+pub mod cine;
 pub mod cycle;
 mod label_volume;
 pub mod nifti;

@@ -2,7 +2,7 @@
 //! any batch and size in fp32 and bf16, the ablation switches, the initial state, the parameter
 //! formula, and an SRG-YOLO11n-seg end to end.
 use super::*;
-use crate::seg::count_parameters;
+use crate::seg::{count_parameters, SegModelConfig, YoloSeg};
 use crate::sim::SectorGeometry;
 use tch::nn::VarStore;
 
@@ -207,11 +207,11 @@ fn geometry_is_cached_per_size_and_follows_the_sector() {
 #[test]
 fn srg_yolo11n_seg_builds_runs_and_backpropagates_into_srg() {
     let plain = store();
-    let _ = YoloSeg::from_config(&plain.root(), &SegModelConfig::n(7));
+    let _ = YoloSeg::new(&plain.root(), &SegModelConfig::n(7));
     let srg_cfg = SrgConfig::default();
     let cfg = SegModelConfig::n(7).with_srg(Some(srg_cfg.clone()));
     let vs = store();
-    let model = YoloSeg::from_config(&vs.root(), &cfg);
+    let model = YoloSeg::new(&vs.root(), &cfg);
 
     let levels = model.neck_levels();
     let delta: i64 = levels.iter().map(|l| srg_params(&srg_cfg, l.channels)).sum();
@@ -324,8 +324,8 @@ fn time_srg() {
         let srg_cfg = plain_cfg.clone().with_srg(Some(cfg.clone()));
         for kind in [Kind::Float, Kind::BFloat16] {
             let (mut vp, mut vsrg) = (store(), store());
-            let plain = YoloSeg::from_config(&vp.root(), &plain_cfg);
-            let srg = YoloSeg::from_config(&vsrg.root(), &srg_cfg);
+            let plain = YoloSeg::new(&vp.root(), &plain_cfg);
+            let srg = YoloSeg::new(&vsrg.root(), &srg_cfg);
             if kind == Kind::BFloat16 {
                 vp.bfloat16();
                 vsrg.bfloat16();
