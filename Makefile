@@ -4,7 +4,7 @@ SHELL := /bin/bash
 ENV := source scripts/env.sh
 BIN := target/release/usview
 
-.PHONY: setup build test lint fmt phantom-previews clean-env acquire seg-data
+.PHONY: setup build test lint doc ci fmt phantom-previews clean-env acquire seg-data
 
 ## setup: create the PyTorch 2.13.0 environment (~/.cache/usview/torch-2.13.0) if missing
 setup:
@@ -21,6 +21,13 @@ test:
 ## lint: formatting and clippy
 lint:
 	@$(ENV) && cargo fmt --check && cargo clippy --release --all-targets -- -D warnings
+
+## doc: the API documentation, warnings denied (broken links fail)
+doc:
+	@$(ENV) && RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --release
+
+## ci: what .ci/run runs on a clean clone: lint, documentation, the whole suite
+ci: lint doc test
 
 fmt:
 	@$(ENV) && cargo fmt

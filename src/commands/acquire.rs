@@ -89,7 +89,7 @@ pub struct Args {
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
-    /// Simulator config (its [render] table); built-in defaults when the default path is absent.
+    /// Simulator config (its `[render]` table); built-in defaults when the default path is absent.
     #[arg(long, default_value = "configs/sim.toml")]
     pub config: PathBuf,
     /// Render the special-case difficulties (lung shadow, low contrast, dropout, ...).
@@ -136,7 +136,7 @@ pub struct Args {
     /// costs a beat.
     #[arg(long, value_enum, default_value = "none", requires = "heart_rate")]
     pub gate: Gate,
-    /// Run MCAP (default runs/acquire-<UTC time>.mcap).
+    /// Run MCAP (default `runs/acquire-<UTC time>-<pid>.mcap`).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Write the results as JSON.

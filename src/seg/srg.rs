@@ -266,7 +266,7 @@ impl Srg {
     ///
     /// # Panics
     /// If `cfg` does not [`validate`](SrgConfig::validate) or `channels < 1`: validate user
-    /// configs first ([`SegModelConfig::validate`] does).
+    /// configs first ([`crate::seg::SegModelConfig::validate`] does).
     pub fn new(p: &nn::Path, cfg: &SrgConfig, channels: i64, stride: i64) -> Self {
         if let Err(e) = cfg.validate() {
             panic!("invalid SrgConfig: {e}");

@@ -87,7 +87,7 @@ pub struct TrainHyper {
     /// Gradient L2-norm clip (10).
     pub grad_clip: f64,
     /// Arithmetic of the forward and backward passes: `fp32`, or `bf16` (channels-last, fp32
-    /// batch norm and master weights; [`super::mixed`]).
+    /// batch norm and master weights; docs/seg.md).
     pub precision: TrainPrecision,
 }
 

@@ -65,7 +65,7 @@ impl SectorGeometry {
     pub fn probe_to_pixel(&self, x: f64, z: f64) -> (f64, f64) {
         (z / self.sz_mm() - 0.5, x / self.sx_mm() + self.width as f64 / 2.0 - 0.5)
     }
-    /// Polar coordinates (r in [0,1] of depth, theta in rad, positive to the image right).
+    /// Polar coordinates (r in `[0, 1]` of depth, theta in rad, positive to the image right).
     #[inline]
     pub fn polar_of_probe(&self, x: f64, z: f64) -> (f64, f64) {
         ((x * x + z * z).sqrt() / self.depth_mm, x.atan2(z))

@@ -1,5 +1,5 @@
 //! Simulation: sector geometry, probe pose and actions, the sector slicer, the B-mode renderer,
-//! the probe-adjustment MDP ([`env`]).
+//! the probe-adjustment MDP ([`mod@env`]).
 pub mod env;
 mod geometry;
 mod pose;
