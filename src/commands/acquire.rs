@@ -10,6 +10,7 @@ use crate::rl::{self, EvalSet};
 use crate::sim::env::{phantom_volumes, EnvVolume};
 use crate::sim::{InitMode, RenderConfig, SectorGeometry};
 use crate::util;
+use crate::volume::cycle::HeartRate;
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
 use anyhow::{bail, Context, Result};
@@ -258,15 +259,14 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
     }
 }
 
-pub fn run(a: Args) -> Result<()> {
-    {
-        let mut inputs = crate::util::with_sidecars(&a.weights);
-        if let Some(w) = &a.seg_weights {
-            inputs.extend(crate::util::with_sidecars(w));
-        }
-        inputs.extend(a.volume.iter().cloned().chain([a.config.clone()]));
-        crate::util::check_outputs(&[("--out", a.out.as_deref()), ("--json", a.json.as_deref())], &inputs)?;
+/// Refuse bad flags and outputs onto inputs before anything is loaded or written.
+fn check_args(a: &Args) -> Result<()> {
+    let mut inputs = crate::util::with_sidecars(&a.weights);
+    if let Some(w) = &a.seg_weights {
+        inputs.extend(crate::util::with_sidecars(w));
     }
+    inputs.extend(a.volume.iter().cloned().chain([a.config.clone()]));
+    crate::util::check_outputs(&[("--out", a.out.as_deref()), ("--json", a.json.as_deref())], &inputs)?;
     if !a.robot_sim {
         bail!("only the simulated robot is available: pass --robot-sim (a real arm plugs in behind acquire::Robot)");
     }
@@ -276,6 +276,178 @@ pub fn run(a: Args) -> Result<()> {
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
     }
+    if !(a.frame_rate.is_finite() && (1.0..=1000.0).contains(&a.frame_rate)) {
+        bail!("--frame-rate must be in [1, 1000] Hz, got {}", a.frame_rate);
+    }
+    Ok(())
+}
+
+/// The simulated robot: the flags, with the wide workspace severe starts need by default.
+fn robot_config(a: &Args, filter: &rl::StartFilter) -> Result<SimRobotConfig> {
+    let severe_starts = match filter.level {
+        Some(l) => l == crate::anatomy::DeviationLevel::Severe,
+        None => filter.mix == rl::StartMix::Paper,
+    };
+    let cfg = SimRobotConfig {
+        latency_ms: a.latency_ms,
+        rot_noise_deg: a.rot_noise_deg,
+        pos_noise_mm: a.pos_noise_mm,
+        max_tilt_deg: a.max_tilt_deg.unwrap_or(if severe_starts {
+            SEVERE_MAX_TILT_DEG
+        } else {
+            SimRobotConfig::default().max_tilt_deg
+        }),
+        ..Default::default()
+    };
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// One line saying how the starts' deviation levels are chosen.
+fn describe_levels(filter: &rl::StartFilter) -> String {
+    match (filter.level, filter.mix) {
+        (Some(l), _) => format!("{l} only"),
+        (None, rl::StartMix::Paper) => "paper's level mix 2:7:6".to_string(),
+        (None, rl::StartMix::Spec) => "levels as drawn".to_string(),
+    }
+}
+
+/// Episode `i` on its volume: the initial pose, the reference, the render seed and the scene.
+fn episode_spec(
+    a: &Args,
+    i: usize,
+    init: &crate::sim::env::Initial,
+    v: &EnvVolume,
+    geom: &SectorGeometry,
+) -> EpisodeSpec {
+    EpisodeSpec {
+        episode: i,
+        volume: v.name.clone(),
+        phantom_seed: v.phantom_seed,
+        initial: init.pose,
+        window_normal: v.reference.pose.axis(2),
+        reference: Some(v.reference.pose),
+        render_seed: util::rng(a.seed, (2 << 40) + i as u64).random(),
+        scene: Some(scene::episode_scene(
+            &v.vol,
+            Some(&v.reference.pose),
+            geom,
+            a.scene_cell_mm,
+            0,
+        )),
+    }
+}
+
+/// The simulated clock of episode `i` on a beating heart: the probe is placed at a random moment
+/// of the beat (no random draw without a heart rate).
+fn episode_clock(a: &Args, i: usize, heart: Option<HeartRate>) -> Option<crate::acquire::SimClock> {
+    heart.map(|h| {
+        let beat = 60.0 / h.bpm;
+        crate::acquire::SimClock {
+            t_s: util::rng(a.seed, (4 << 40) + i as u64).random::<f64>() * beat,
+            frame_period_s: 1.0 / a.frame_rate,
+            motion_s: a.latency_ms / 1000.0,
+            gate_beat_s: (a.gate == Gate::Ed).then_some(beat),
+        }
+    })
+}
+
+/// Run the episodes of `initials`: their records, and whether an interrupt ended the run early.
+/// A failure in any stage (robot, image, perception, policy, log), or a panic, ends the run with
+/// the MCAP finished and a `/log` line saying what failed, and is returned.
+fn run_episodes(
+    a: &Args,
+    lp: &mut ClosedLoop<'_, SimRobot, RenderSource>,
+    initials: &[crate::sim::env::Initial],
+    geom: &SectorGeometry,
+    heart: Option<HeartRate>,
+    out: &Path,
+) -> Result<(Vec<EpisodeRecord>, bool)> {
+    let volumes = lp.source.volumes().clone();
+    let pb = util::progress(a.episodes as u64, "acquire");
+    let mut records: Vec<EpisodeRecord> = Vec::new();
+    for (i, init) in initials.iter().enumerate() {
+        let spec = episode_spec(a, i, init, &volumes[init.volume], geom);
+        lp.source.select(init.volume, spec.render_seed)?;
+        lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
+        lp.set_sim_clock(episode_clock(a, i, heart));
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| lp.run_episode(&spec)))
+            .unwrap_or_else(|p| Err(anyhow::anyhow!("internal error: {}", panic_message(&*p))));
+        match outcome {
+            Ok(Some(r)) => records.push(r),
+            Ok(None) => {
+                pb.finish_and_clear();
+                return Ok((records, true));
+            }
+            Err(e) => {
+                pb.finish_and_clear();
+                let logged = lp
+                    .log_line(Level::Error, format!("episode {i} failed: {e:#}"))
+                    .and_then(|_| lp.finish_log());
+                if !records.is_empty() {
+                    println!("{}", AcquireSummary::of(&records, None).table());
+                }
+                return Err(match logged {
+                    Ok(_) => e.context(format!(
+                        "episode {i} of {}: the run log {} is finished, its last /log line says what failed",
+                        a.episodes,
+                        out.display()
+                    )),
+                    // the log itself failed (a full disk): its error names the partial file
+                    Err(_) => e.context(format!("episode {i} of {}", a.episodes)),
+                });
+            }
+        }
+        let ok = records.iter().filter(|r| r.success).count();
+        pb.set_prefix(format!("success {ok}/{}", records.len()));
+        pb.inc(1);
+        if util::interrupted() {
+            pb.finish_and_clear();
+            lp.log_line(Level::Warning, format!("interrupted after {} episodes", records.len()))?;
+            return Ok((records, true));
+        }
+    }
+    pb.finish_and_clear();
+    Ok((records, false))
+}
+
+/// What `--json` adds to the summary: how the run was set up.
+struct RunSetup<'s> {
+    detail: &'s str,
+    anatomy: &'s str,
+    agent_init_max_deg: f64,
+    filter: &'s rl::StartFilter,
+    robot: SimRobotConfig,
+    out: &'s Path,
+    interrupted: bool,
+    writer_ms_per_frame: Option<f64>,
+}
+
+fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[EpisodeRecord], s: &RunSetup) -> Result<()> {
+    let mut v = serde_json::to_value(summary)?;
+    if let serde_json::Value::Object(m) = &mut v {
+        m.insert(
+            "setup".into(),
+            serde_json::json!({
+                "weights": a.weights, "perception": s.detail, "anatomy": s.anatomy, "init": a.init.name(),
+                "init_max_deg": a.start.init_max_deg.unwrap_or(s.agent_init_max_deg),
+                "start_level": s.filter.level.map(|l| l.name()),
+                "start_mix": s.filter.level.is_none().then(|| s.filter.mix.name()),
+                "seed": a.seed, "image_size": a.image_size, "robot": s.robot, "threads": a.threads,
+                "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
+                "gate": a.heart_rate.map(|_| a.gate),
+                "mean_sim_time_s": mean_sim_time_s(records),
+                "out": s.out, "interrupted": s.interrupted,
+                "log_writer_ms_per_frame": s.writer_ms_per_frame,
+            }),
+        );
+        m.insert("episode_results".into(), serde_json::to_value(records)?);
+    }
+    util::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())
+}
+
+pub fn run(a: Args) -> Result<()> {
+    check_args(&a)?;
     util::set_threads(a.threads)?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
@@ -292,22 +464,12 @@ pub fn run(a: Args) -> Result<()> {
         None => None,
     };
     let filter = a.start.filter(rl::StartMix::Paper)?;
-    let severe_starts = match filter.level {
-        Some(l) => l == crate::anatomy::DeviationLevel::Severe,
-        None => filter.mix == rl::StartMix::Paper,
-    };
-    let robot_cfg = SimRobotConfig {
-        latency_ms: a.latency_ms,
-        rot_noise_deg: a.rot_noise_deg,
-        pos_noise_mm: a.pos_noise_mm,
-        max_tilt_deg: a.max_tilt_deg.unwrap_or(if severe_starts {
-            SEVERE_MAX_TILT_DEG
-        } else {
-            SimRobotConfig::default().max_tilt_deg
-        }),
-        ..Default::default()
-    };
-    robot_cfg.validate()?;
+    let robot_cfg = robot_config(&a, &filter)?;
+    let heart = a
+        .heart_rate
+        .map(HeartRate::new)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     let render = load_render_config(&a.config, a.special_case)?;
     let (agent, agent_cfg) = rl::load_agent(&a.weights).with_context(|| {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
@@ -349,14 +511,6 @@ pub fn run(a: Args) -> Result<()> {
     let meta = UsviewMetadata::new("acquire", geom, config);
     let logger = RunLogger::spawn_live(LogWriter::create(&out, &meta)?, live)?;
     let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
-    let heart = a
-        .heart_rate
-        .map(crate::volume::cycle::HeartRate::new)
-        .transpose()
-        .map_err(anyhow::Error::msg)?;
-    if !(a.frame_rate.is_finite() && (1.0..=1000.0).contains(&a.frame_rate)) {
-        bail!("--frame-rate must be in [1, 1000] Hz, got {}", a.frame_rate);
-    }
     let source = RenderSource::new(geom, render, volumes.clone())?.with_heart_rate(heart);
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
@@ -365,11 +519,7 @@ pub fn run(a: Args) -> Result<()> {
          max tilt {} deg)",
         a.episodes,
         a.init.name(),
-        match (filter.level, filter.mix) {
-            (Some(l), _) => format!("{l} only"),
-            (None, rl::StartMix::Paper) => "paper's level mix 2:7:6".to_string(),
-            (None, rl::StartMix::Spec) => "levels as drawn".to_string(),
-        },
+        describe_levels(&filter),
         a.seed,
         robot_cfg.latency_ms,
         robot_cfg.rot_noise_deg,
@@ -386,114 +536,34 @@ pub fn run(a: Args) -> Result<()> {
         geom.height,
         t_setup.elapsed().as_secs_f64()
     );
-
-    let pb = util::progress(a.episodes as u64, "acquire");
-    let mut records: Vec<EpisodeRecord> = Vec::new();
-    let mut interrupted = false;
-    for (i, init) in initials.iter().enumerate() {
-        let v = &volumes[init.volume];
-        let render_seed: u64 = util::rng(a.seed, (2 << 40) + i as u64).random();
-        lp.source.select(init.volume, render_seed)?;
-        lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
-        // a beating heart: the probe is placed at a random moment of the beat (no draw otherwise)
-        lp.set_sim_clock(heart.map(|h| {
-            let beat = 60.0 / h.bpm;
-            crate::acquire::SimClock {
-                t_s: util::rng(a.seed, (4 << 40) + i as u64).random::<f64>() * beat,
-                frame_period_s: 1.0 / a.frame_rate,
-                motion_s: a.latency_ms / 1000.0,
-                gate_beat_s: (a.gate == Gate::Ed).then_some(beat),
-            }
-        }));
-        let spec = EpisodeSpec {
-            episode: i,
-            volume: v.name.clone(),
-            phantom_seed: v.phantom_seed,
-            initial: init.pose,
-            window_normal: v.reference.pose.axis(2),
-            reference: Some(v.reference.pose),
-            render_seed,
-            scene: Some(scene::episode_scene(
-                &v.vol,
-                Some(&v.reference.pose),
-                &geom,
-                a.scene_cell_mm,
-                0,
-            )),
-        };
-        // A failure in any stage (robot, image, perception, policy, log) ends the run with the
-        // MCAP finished and a /log line saying what failed; a panic is caught the same way.
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| lp.run_episode(&spec)))
-            .unwrap_or_else(|p| Err(anyhow::anyhow!("internal error: {}", panic_message(&*p))));
-        match outcome {
-            Ok(Some(r)) => records.push(r),
-            Ok(None) => {
-                interrupted = true;
-                break;
-            }
-            Err(e) => {
-                pb.finish_and_clear();
-                let msg = format!("episode {i} failed: {e:#}");
-                let logged = lp.log_line(Level::Error, msg.clone()).and_then(|_| lp.finish_log());
-                if !records.is_empty() {
-                    println!("{}", AcquireSummary::of(&records, None).table());
-                }
-                return Err(match logged {
-                    Ok(_) => e.context(format!(
-                        "episode {i} of {}: the run log {} is finished, its last /log line says what failed",
-                        a.episodes,
-                        out.display()
-                    )),
-                    // the log itself failed (a full disk): its error names the partial file
-                    Err(_) => e.context(format!("episode {i} of {}", a.episodes)),
-                });
-            }
-        }
-        let ok = records.iter().filter(|r| r.success).count();
-        pb.set_prefix(format!("success {ok}/{}", records.len()));
-        pb.inc(1);
-        if util::interrupted() {
-            interrupted = true;
-            lp.log_line(Level::Warning, format!("interrupted after {} episodes", records.len()))?;
-            break;
-        }
-    }
-    pb.finish_and_clear();
+    let (records, interrupted) = run_episodes(&a, &mut lp, &initials, &geom, heart, &out)?;
     let totals = lp.totals();
     let write = lp.finish_log()?;
     let frame_ms = (totals.frames > 0).then(|| totals.stages.scaled(1.0 / totals.frames as f64));
     let summary = AcquireSummary::of(&records, frame_ms);
     println!("{}", summary.table());
+    let writer_ms_per_frame = write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64);
     if let Some(w) = &write {
         println!(
             "acquire: run log {} ({} messages, {} frames; the writer thread took {:.2} ms per frame beside the loop)",
             out.display(),
             w.write.messages,
             totals.frames,
-            1e3 * w.frame_secs / w.frames.max(1) as f64
+            writer_ms_per_frame.unwrap_or(0.0)
         );
     }
     if let Some(j) = &a.json {
-        let mut v = serde_json::to_value(&summary)?;
-        if let serde_json::Value::Object(m) = &mut v {
-            m.insert(
-                "setup".into(),
-                serde_json::json!({
-                    "weights": a.weights, "perception": detail, "anatomy": anatomy, "init": a.init.name(),
-                    "init_max_deg": a.start.init_max_deg.unwrap_or(agent_cfg.env.init_max_deg),
-                    "start_level": filter.level.map(|l| l.name()),
-                    "start_mix": filter.level.is_none().then(|| filter.mix.name()),
-                    "seed": a.seed, "image_size": a.image_size, "robot": robot_cfg, "threads": a.threads,
-                    "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
-                    "gate": a.heart_rate.map(|_| a.gate),
-                    "mean_sim_time_s": mean_sim_time_s(&records),
-                    "out": out, "interrupted": interrupted,
-                    "log_writer_ms_per_frame": write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64),
-                }),
-            );
-            m.insert("episode_results".into(), serde_json::to_value(&records)?);
-        }
-        util::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+        let setup = RunSetup {
+            detail: &detail,
+            anatomy: &anatomy,
+            agent_init_max_deg: agent_cfg.env.init_max_deg,
+            filter: &filter,
+            robot: robot_cfg,
+            out: &out,
+            interrupted,
+            writer_ms_per_frame,
+        };
+        write_json(&a, j, &summary, &records, &setup)?;
     }
     if interrupted {
         bail!(

@@ -333,24 +333,21 @@ fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
     Ok(if special { cfg.with_special_case(true) } else { cfg })
 }
 
-pub fn run(a: Args) -> Result<()> {
-    {
-        let mut inputs = vec![a.config.clone()];
-        if let Some(dir) = &a.volumes {
-            if let Ok(rd) = std::fs::read_dir(dir) {
-                inputs.extend(rd.filter_map(|e| e.ok().map(|e| e.path())));
-            }
+/// Refuse bad flags and outputs onto inputs; the largest rotation (deg) and the heart rate.
+fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>)> {
+    let mut inputs = vec![a.config.clone()];
+    if let Some(dir) = &a.volumes {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            inputs.extend(rd.filter_map(|e| e.ok().map(|e| e.path())));
         }
-        crate::util::check_outputs(
-            &[("--out", Some(a.out.as_path())), ("--json", a.json.as_deref())],
-            &inputs,
-        )?;
     }
+    crate::util::check_outputs(
+        &[("--out", Some(a.out.as_path())), ("--json", a.json.as_deref())],
+        &inputs,
+    )?;
     if a.count == 0 {
         bail!("--count must be at least 1");
     }
-    let geom = SectorGeometry::with_size(a.size, a.size);
-    geom.validate().map_err(anyhow::Error::msg).context("--size")?;
     let max_angle_deg = a.max_angle_deg.unwrap_or(a.views.default_max_angle_deg());
     if !(max_angle_deg.is_finite() && (0.0..=180.0).contains(&max_angle_deg)) {
         bail!("--max-angle-deg must be in [0, 180], got {max_angle_deg}");
@@ -368,50 +365,38 @@ pub fn run(a: Args) -> Result<()> {
             "--heart-rate needs generated phantoms (--phantom-seeds): a NIfTI label volume is one phase of the cycle"
         );
     }
-    let rcfg = load_render_config(&a.config, a.special_case)?;
-    let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
-    util::install_ctrlc();
-    let t0 = std::time::Instant::now();
-    let volumes = load_volumes(&a, a.count)?;
-    let slicer = Slicer::new(geom);
-    let threshold_px = FeatureConfig::default().min_visible_px * geom.area_scale();
+    Ok((max_angle_deg, heart))
+}
 
-    let config = serde_json::json!({
-        "args": &a,
-        "max_angle_deg": max_angle_deg,
-        "render": &rcfg,
-        "phantom": PhantomConfig { spacing_mm: a.spacing_mm, ..Default::default() },
-        "reference": ReferenceConfig::default(),
-        "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
-        "min_visible_px": threshold_px,
-    });
-    let meta = UsviewMetadata::new("simulate", geom, config);
-    let opts = WriterOptions {
-        flush_every_messages: a.flush_every.max(1),
-        ..Default::default()
-    };
-    let mut w = LogWriter::with_options(&a.out, &meta, opts)?;
+/// Renders sample `k` of a dataset (in parallel: one renderer per worker thread).
+struct SampleMaker<'a> {
+    a: &'a Args,
+    volumes: &'a [SimVolume],
+    geom: SectorGeometry,
+    slicer: Slicer,
+    pool: Vec<Mutex<Renderer>>,
+    how: ViewDraw,
+    threshold_px: f64,
+    special_case: bool,
+    heart: Option<crate::volume::cycle::HeartRate>,
+}
 
-    let threads = rayon::current_num_threads().max(1);
-    let pool: Vec<Mutex<Renderer>> = (0..threads).map(|_| Mutex::new(renderer.clone())).collect();
-    let max_angle_rad = max_angle_deg.to_radians();
-    let make = |k: usize| -> Result<Sample> {
-        let v = &volumes[k % volumes.len()];
+impl SampleMaker<'_> {
+    fn make(&self, k: usize) -> Result<Sample> {
+        let (a, geom) = (self.a, self.geom);
+        let v = &self.volumes[k % self.volumes.len()];
         // a beating heart: the phase of the sample's time stamp (10 per second)
-        let phase = heart.map(|h| h.phase_at(k as f64 * SAMPLE_PERIOD_NS as f64 * 1e-9));
+        let phase = self
+            .heart
+            .map(|h| h.phase_at(k as f64 * SAMPLE_PERIOD_NS as f64 * 1e-9));
         let vol = v.at_phase(phase);
         let mut rng = util::rng(a.seed, k as u64);
-        let how = ViewDraw {
-            views: a.views,
-            max_angle_rad,
-            shift_mm: a.shift_mm,
-        };
-        let (pose, labels, tries) = draw_view(v, vol, how, &slicer, threshold_px, &mut rng)?;
+        let (pose, labels, tries) = draw_view(v, vol, self.how, &self.slicer, self.threshold_px, &mut rng)?;
         let render_seed: u64 = rng.random();
         let mut image = vec![0u8; geom.height * geom.width];
-        let slot = rayon::current_thread_index().unwrap_or(0) % pool.len();
+        let slot = rayon::current_thread_index().unwrap_or(0) % self.pool.len();
         let artifacts = {
-            let mut r = pool[slot].lock().unwrap_or_else(|p| p.into_inner());
+            let mut r = self.pool[slot].lock().unwrap_or_else(|p| p.into_inner());
             r.render_with_artifacts(vol, &pose, render_seed, &mut image)
         };
         let outlines = polygon::class_polygons(
@@ -432,9 +417,9 @@ pub fn run(a: Args) -> Result<()> {
             plane_angle_from_reference_deg: pose.plane_angle_to(r).to_degrees(),
             in_plane_angle_from_reference_deg: pose.in_plane_angle_to(r).to_degrees(),
             render_seed,
-            special_case: rcfg.special_case,
+            special_case: self.special_case,
             artifacts: serde_json::to_value(artifacts)?,
-            visible: visible_in(&labels, threshold_px)
+            visible: visible_in(&labels, self.threshold_px)
                 .into_iter()
                 .map(String::from)
                 .collect(),
@@ -449,51 +434,128 @@ pub fn run(a: Args) -> Result<()> {
             record,
             tries,
         })
-    };
+    }
+}
 
+/// Write one sample as a frame: image, labels (ids and colours), outlines, pose, record.
+fn write_sample(w: &mut LogWriter, geom: &SectorGeometry, s: &Sample) -> Result<()> {
+    let st = Stamp::periodic(s.record.index, SAMPLE_PERIOD_NS);
+    w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
+    w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
+    w.write_proto(
+        topics::US_LABELS_RGB,
+        st,
+        &logs::label_rgb_image(st.log_time_ns, geom.width as u32, geom.height as u32, &s.labels),
+    )?;
+    w.write_proto(
+        topics::US_ANNOTATIONS,
+        st,
+        &logs::mask_outlines(st.log_time_ns, &s.outlines),
+    )?;
+    w.write_pose(st, &s.pose)?;
+    w.write_sample(st, &s.record)?;
+    Ok(())
+}
+
+/// What the written samples were like.
+#[derive(Debug, Default)]
+struct Tally {
+    written: usize,
+    tries: usize,
+    visible_all: usize,
+    with_artifacts: usize,
+    interrupted: bool,
+}
+
+impl Tally {
+    fn add(&mut self, s: &Sample) {
+        self.written += 1;
+        self.tries += s.tries;
+        self.visible_all += usize::from(s.record.visible.len() == a4c::C_IN.len());
+        self.with_artifacts += usize::from(s.record.artifacts.as_object().is_some_and(|o| {
+            o.iter()
+                .any(|(k, v)| k != "dropout_side" && v.as_f64().is_some_and(|x| x != 0.0))
+        }));
+    }
+}
+
+pub fn run(a: Args) -> Result<()> {
+    let (max_angle_deg, heart) = check_args(&a)?;
+    let geom = SectorGeometry::with_size(a.size, a.size);
+    geom.validate().map_err(anyhow::Error::msg).context("--size")?;
+    let rcfg = load_render_config(&a.config, a.special_case)?;
+    let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
+    util::install_ctrlc();
+    let t0 = std::time::Instant::now();
+    let volumes = load_volumes(&a, a.count)?;
+    let threshold_px = FeatureConfig::default().min_visible_px * geom.area_scale();
+    let config = serde_json::json!({
+        "args": &a,
+        "max_angle_deg": max_angle_deg,
+        "render": &rcfg,
+        "phantom": PhantomConfig { spacing_mm: a.spacing_mm, ..Default::default() },
+        "reference": ReferenceConfig::default(),
+        "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
+        "min_visible_px": threshold_px,
+    });
+    let meta = UsviewMetadata::new("simulate", geom, config);
+    let opts = WriterOptions {
+        flush_every_messages: a.flush_every.max(1),
+        ..Default::default()
+    };
+    let mut w = LogWriter::with_options(&a.out, &meta, opts)?;
+    let threads = rayon::current_num_threads().max(1);
+    let maker = SampleMaker {
+        a: &a,
+        volumes: &volumes,
+        geom,
+        slicer: Slicer::new(geom),
+        pool: (0..threads).map(|_| Mutex::new(renderer.clone())).collect(),
+        how: ViewDraw {
+            views: a.views,
+            max_angle_rad: max_angle_deg.to_radians(),
+            shift_mm: a.shift_mm,
+        },
+        threshold_px,
+        special_case: rcfg.special_case,
+        heart,
+    };
     let pb = util::progress(a.count as u64, "simulate");
-    let batch = 4 * threads;
-    let (mut written, mut tries, mut visible_all, mut with_artifacts) = (0usize, 0usize, 0usize, 0usize);
-    let mut interrupted = false;
-    for start in (0..a.count).step_by(batch) {
-        let end = (start + batch).min(a.count);
-        let samples: Vec<Sample> = (start..end).into_par_iter().map(make).collect::<Result<_>>()?;
+    let mut tally = Tally::default();
+    for start in (0..a.count).step_by(4 * threads) {
+        let end = (start + 4 * threads).min(a.count);
+        let samples: Vec<Sample> = (start..end)
+            .into_par_iter()
+            .map(|k| maker.make(k))
+            .collect::<Result<_>>()?;
         for s in samples {
-            let st = Stamp::periodic(s.record.index, SAMPLE_PERIOD_NS);
-            w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &s.image)?;
-            w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, &s.labels)?;
-            w.write_proto(
-                topics::US_LABELS_RGB,
-                st,
-                &logs::label_rgb_image(st.log_time_ns, geom.width as u32, geom.height as u32, &s.labels),
-            )?;
-            w.write_proto(
-                topics::US_ANNOTATIONS,
-                st,
-                &logs::mask_outlines(st.log_time_ns, &s.outlines),
-            )?;
-            w.write_pose(st, &s.pose)?;
-            w.write_sample(st, &s.record)?;
-            written += 1;
-            tries += s.tries;
-            visible_all += usize::from(s.record.visible.len() == a4c::C_IN.len());
-            with_artifacts += usize::from(s.record.artifacts.as_object().is_some_and(|o| {
-                o.iter()
-                    .any(|(k, v)| k != "dropout_side" && v.as_f64().is_some_and(|x| x != 0.0))
-            }));
+            write_sample(&mut w, &geom, &s)?;
+            tally.add(&s);
         }
-        pb.set_position(written as u64);
+        pb.set_position(tally.written as u64);
         if util::interrupted() {
-            interrupted = true;
+            tally.interrupted = true;
             break;
         }
     }
     pb.finish_and_clear();
     let summary = w.finish()?;
-    let secs = t0.elapsed().as_secs_f64();
+    report(&a, &volumes, &geom, &tally, &summary, t0.elapsed().as_secs_f64())
+}
+
+/// Print what was written and write `--json`; an interrupt is reported as an error.
+fn report(
+    a: &Args,
+    volumes: &[SimVolume],
+    geom: &SectorGeometry,
+    t: &Tally,
+    summary: &logs::WriteSummary,
+    secs: f64,
+) -> Result<()> {
     let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "simulate: {written} {} views of {} volumes at {}x{} -> {} ({:.1} MB, {} messages, {} chunks) in {secs:.1} s",
+        "simulate: {} {} views of {} volumes at {}x{} -> {} ({:.1} MB, {} messages, {} chunks) in {secs:.1} s",
+        t.written,
         a.views.kind(),
         volumes.len(),
         geom.width,
@@ -504,25 +566,31 @@ pub fn run(a: Args) -> Result<()> {
         summary.chunks
     );
     println!(
-        "simulate: all of LV/RV/LA/RA visible in {visible_all}, artifacts in {with_artifacts}{}",
+        "simulate: all of LV/RV/LA/RA visible in {}, artifacts in {}{}",
+        t.visible_all,
+        t.with_artifacts,
         if a.views == Views::Random {
-            format!(", {:.1} draws per random view", tries as f64 / written.max(1) as f64)
+            format!(
+                ", {:.1} draws per random view",
+                t.tries as f64 / t.written.max(1) as f64
+            )
         } else {
             String::new()
         }
     );
     if let Some(j) = &a.json {
         let s = serde_json::json!({
-            "out": a.out, "samples": written, "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
-            "views": a.views, "all_c_in_visible": visible_all, "with_artifacts": with_artifacts,
-            "draws_per_view": tries as f64 / written.max(1) as f64, "messages": summary.messages,
-            "chunks": summary.chunks, "bytes": size, "seconds": secs, "interrupted": interrupted,
+            "out": a.out, "samples": t.written, "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
+            "views": a.views, "all_c_in_visible": t.visible_all, "with_artifacts": t.with_artifacts,
+            "draws_per_view": t.tries as f64 / t.written.max(1) as f64, "messages": summary.messages,
+            "chunks": summary.chunks, "bytes": size, "seconds": secs, "interrupted": t.interrupted,
         });
         util::write_atomic(j, serde_json::to_string_pretty(&s)?.as_bytes())?;
     }
-    if interrupted {
+    if t.interrupted {
         bail!(
-            "interrupted after {written} of {} samples ({} is finished and readable)",
+            "interrupted after {} of {} samples ({} is finished and readable)",
+            t.written,
             a.count,
             a.out.display()
         );
