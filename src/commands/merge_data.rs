@@ -119,6 +119,90 @@ fn is_repeat(prev: Option<&SampleRecord>, rec: &SampleRecord) -> bool {
         && p.pose_mm_xyzw == rec.pose_mm_xyzw
 }
 
+/// One input merged: what it contributed, and whether an interrupt stopped it.
+struct Merged {
+    summary: InputSummary,
+    interrupted: bool,
+}
+
+/// Append the frames of `reader` (one in `every`, hold repeats dropped unless `keep_repeats`) to
+/// `w`, numbering them from `*next` on.
+fn merge_input(
+    w: &mut LogWriter,
+    reader: &mut DatasetReader,
+    every: usize,
+    keep_repeats: bool,
+    next: &mut u32,
+) -> Result<Merged> {
+    let geom = *reader.geometry();
+    let command = reader.metadata().command.clone();
+    let file = file_label(Path::new(reader.path()));
+    let mut s = InputSummary {
+        file: reader.path().to_string(),
+        command: command.clone(),
+        every,
+        frames_read: 0,
+        repeats_dropped: 0,
+        frames_kept: 0,
+        truncated: None,
+    };
+    let mut prev: Option<SampleRecord> = None;
+    let mut position = 0u64;
+    for frame in reader.by_ref() {
+        let frame = frame?;
+        s.frames_read += 1;
+        let Some(labels) = &frame.labels else {
+            bail!(
+                "{}: frame {} has no /us/labels (ground truth); merge-data needs labelled frames",
+                s.file,
+                frame.index
+            );
+        };
+        let rec = merged_record(&frame, &command, &file, *next);
+        if !keep_repeats && is_repeat(prev.as_ref(), &rec) {
+            s.repeats_dropped += 1;
+            continue;
+        }
+        prev = Some(rec.clone());
+        position += 1;
+        if !(position - 1).is_multiple_of(every as u64) {
+            continue;
+        }
+        let st = Stamp::periodic(*next, 100_000_000);
+        w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &frame.image)?;
+        w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, labels)?;
+        w.write_proto(
+            topics::US_LABELS_RGB,
+            st,
+            &logs::label_rgb_image(st.log_time_ns, geom.width as u32, geom.height as u32, labels),
+        )?;
+        let outlines =
+            polygon::class_polygons(labels, geom.width, geom.height, NUM_CLASSES, &PolygonOptions::default());
+        w.write_proto(
+            topics::US_ANNOTATIONS,
+            st,
+            &logs::mask_outlines(st.log_time_ns, &outlines),
+        )?;
+        if let Some(p) = frame.pose {
+            w.write_pose(st, &ProbePose::from_array(p))?;
+        }
+        w.write_sample(st, &rec)?;
+        *next = next.checked_add(1).context("more than 2^32 frames")?;
+        s.frames_kept += 1;
+        if util::interrupted() {
+            return Ok(Merged {
+                summary: s,
+                interrupted: true,
+            });
+        }
+    }
+    s.truncated = reader.truncation().map(|t| t.cause);
+    Ok(Merged {
+        summary: s,
+        interrupted: false,
+    })
+}
+
 pub fn run(a: Args) -> Result<()> {
     let every = strides(&a.every, a.data.len())?;
     util::check_outputs(
@@ -157,65 +241,14 @@ pub fn run(a: Args) -> Result<()> {
     let (mut next, mut interrupted) = (0u32, false);
     let mut summaries = Vec::new();
     let pb = util::progress(readers.len() as u64, "merge-data");
-    'inputs: for (reader, k) in readers.iter_mut().zip(&every) {
-        let command = reader.metadata().command.clone();
-        let file = file_label(Path::new(reader.path()));
-        let mut s = InputSummary {
-            file: reader.path().to_string(),
-            command: command.clone(),
-            every: *k,
-            frames_read: 0,
-            repeats_dropped: 0,
-            frames_kept: 0,
-            truncated: None,
-        };
-        let mut prev: Option<SampleRecord> = None;
-        let mut position = 0u64;
-        for frame in reader.by_ref() {
-            let frame = frame?;
-            s.frames_read += 1;
-            let Some(labels) = &frame.labels else {
-                bail!(
-                    "{}: frame {} has no /us/labels (ground truth); merge-data needs labelled frames",
-                    s.file,
-                    frame.index
-                );
-            };
-            let rec = merged_record(&frame, &command, &file, next);
-            if !a.keep_repeats && is_repeat(prev.as_ref(), &rec) {
-                s.repeats_dropped += 1;
-                continue;
-            }
-            prev = Some(rec.clone());
-            position += 1;
-            if !(position - 1).is_multiple_of(*k as u64) {
-                continue;
-            }
-            let st = Stamp::periodic(next, 100_000_000);
-            w.write_mono8(topics::US_IMAGE, st, geom.width, geom.height, &frame.image)?;
-            w.write_mono8(topics::US_LABELS, st, geom.width, geom.height, labels)?;
-            let outlines =
-                polygon::class_polygons(labels, geom.width, geom.height, NUM_CLASSES, &PolygonOptions::default());
-            w.write_proto(
-                topics::US_ANNOTATIONS,
-                st,
-                &logs::mask_outlines(st.log_time_ns, &outlines),
-            )?;
-            if let Some(p) = frame.pose {
-                w.write_pose(st, &ProbePose::from_array(p))?;
-            }
-            w.write_sample(st, &rec)?;
-            next = next.checked_add(1).context("more than 2^32 frames")?;
-            s.frames_kept += 1;
-            if util::interrupted() {
-                interrupted = true;
-                summaries.push(s);
-                break 'inputs;
-            }
-        }
-        s.truncated = reader.truncation().map(|t| t.cause);
-        summaries.push(s);
+    for (reader, k) in readers.iter_mut().zip(&every) {
+        let s = merge_input(&mut w, reader, *k, a.keep_repeats, &mut next)?;
+        interrupted = s.interrupted;
+        summaries.push(s.summary);
         pb.inc(1);
+        if interrupted {
+            break;
+        }
     }
     pb.finish_and_clear();
     let written = w.finish()?;
