@@ -20,7 +20,7 @@ use super::records::{
 };
 use super::robot::{Command, Robot, Workspace};
 use super::source::{Frame, ImageSource};
-use crate::anatomy::{self, FeatureExtractor, Priors, RewardTerms, ViewFeatures};
+use crate::anatomy::{self, DeviationLevel, FeatureExtractor, Priors, RewardConfig, RewardTerms, ViewFeatures};
 use crate::logs::{SampleRecord, SampleSource, Stamp, ViewKind};
 use crate::rl::{argmax, DqnPolicy, Policy, QAgent};
 use crate::sim::env::State;
@@ -398,7 +398,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
     /// frames so far are logged but the episode has no record).
     pub fn run_episode(&mut self, spec: &EpisodeSpec) -> Result<Option<EpisodeRecord>> {
         let env = self.settings.env;
-        let delta = env.delta_rad();
         let t_ep = Instant::now();
         let sim_start_s = self.sim_clock.map(|c| c.t_s);
         let first_frame = self.next_frame;
@@ -441,33 +440,11 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             }
             let action = choose_action(&q, &masked);
             view.times.policy_ms += ms_since(t_policy);
-            let mut refused = None;
-            if !action.is_hold() {
-                let target = setpoint.apply(action, delta);
-                match self.robot.set_pose(&target)? {
-                    Command::Accepted => {
-                        setpoint = target;
-                        masked = [false; NUM_ACTIONS];
-                        if let Some(c) = &mut self.sim_clock {
-                            c.t_s += c.motion_s;
-                        }
-                    }
-                    Command::Refused(r) => {
-                        refused_count += 1;
-                        masked[action.0 as usize] = true;
-                        self.log_line(
-                            Level::Warning,
-                            format!(
-                                "episode {} step {t}: {} refused: {}",
-                                spec.episode,
-                                action.label(),
-                                r.reason
-                            ),
-                        )?;
-                        refused = Some(r.reason);
-                    }
-                }
-            }
+            let refused = match action.is_hold() {
+                true => None,
+                false => self.command(action, &mut setpoint, &mut masked, spec, t)?,
+            };
+            refused_count += refused.is_some() as usize;
             // The robot moves while the frame goes to the log.
             let d = Decision {
                 step: t,
@@ -510,40 +487,119 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         self.log_view(&mut view, spec, d, t_ep)?;
         let time_s = t_ep.elapsed().as_secs_f64();
         self.totals.episode_secs += time_s;
-        let frames = t + 1;
-        let perceived_success = env.reward.is_success(&final_features);
-        let rec = EpisodeRecord {
-            episode: spec.episode,
-            volume: spec.volume.clone(),
-            phantom_seed: spec.phantom_seed,
-            deviation_level,
-            success: final_gt
-                .as_ref()
-                .map(|g| env.reward.is_success(g))
-                .unwrap_or(perceived_success),
-            perceived_success,
-            ground_truth: final_gt.is_some(),
+        let end = EpisodeEnd {
             steps: t,
-            frames,
             stop,
             time_s,
-            loop_hz: frames as f64 / time_s.max(1e-9),
-            plane_error_deg: spec.reference.map(|r| final_pose.plane_angle_to(&r).to_degrees()),
-            in_plane_error_deg: spec.reference.map(|r| final_pose.in_plane_angle_to(&r).to_degrees()),
-            initial_plane_error_deg,
             refused: refused_count,
             episode_return: ret,
             first_frame,
-            initial_pose_mm_xyzw: placed.to_array(),
-            final_pose_mm_xyzw: final_pose.to_array(),
-            render_seed: spec.render_seed,
+            deviation_level,
+            initial_plane_error_deg,
+            placed,
+            final_pose,
+            final_gt,
+            final_features,
             sim_time_s: sim_start_s.zip(self.sim_clock).map(|(t0, c)| c.t_s - t0),
         };
+        let rec = end.record(spec, &env.reward);
         let stamp = Stamp::new(self.next_frame.saturating_sub(1), self.clock.now_ns());
         if let Some(l) = &mut self.logger {
             l.send(LogItem::Episode(stamp, Box::new(rec.clone())))?;
         }
         Ok(Some(rec))
+    }
+
+    /// Send `action` to the robot from `setpoint`: on acceptance the setpoint moves (and the
+    /// simulated clock by the motion time) and the mask of refused actions clears; on refusal
+    /// the action is masked until the probe moves, a warning goes to the log, and the reason is
+    /// returned.
+    fn command(
+        &mut self,
+        action: Action,
+        setpoint: &mut ProbePose,
+        masked: &mut [bool; NUM_ACTIONS],
+        spec: &EpisodeSpec,
+        t: usize,
+    ) -> Result<Option<String>> {
+        let target = setpoint.apply(action, self.settings.env.delta_rad());
+        match self.robot.set_pose(&target)? {
+            Command::Accepted => {
+                *setpoint = target;
+                *masked = [false; NUM_ACTIONS];
+                if let Some(c) = &mut self.sim_clock {
+                    c.t_s += c.motion_s;
+                }
+                Ok(None)
+            }
+            Command::Refused(r) => {
+                masked[action.0 as usize] = true;
+                self.log_line(
+                    Level::Warning,
+                    format!(
+                        "episode {} step {t}: {} refused: {}",
+                        spec.episode,
+                        action.label(),
+                        r.reason
+                    ),
+                )?;
+                Ok(Some(r.reason))
+            }
+        }
+    }
+}
+
+/// How an episode ended, gathered by `run_episode` for its [`EpisodeRecord`].
+struct EpisodeEnd {
+    steps: usize,
+    stop: StopReason,
+    time_s: f64,
+    refused: usize,
+    episode_return: f64,
+    first_frame: u32,
+    deviation_level: DeviationLevel,
+    initial_plane_error_deg: Option<f64>,
+    placed: ProbePose,
+    final_pose: ProbePose,
+    final_gt: Option<ViewFeatures>,
+    final_features: ViewFeatures,
+    sim_time_s: Option<f64>,
+}
+
+impl EpisodeEnd {
+    /// The episode's record: success by the ground-truth features where the source has them,
+    /// else by the perceived ones; plane errors against the reference where there is one.
+    fn record(&self, spec: &EpisodeSpec, reward: &RewardConfig) -> EpisodeRecord {
+        let perceived_success = reward.is_success(&self.final_features);
+        let frames = self.steps + 1;
+        EpisodeRecord {
+            episode: spec.episode,
+            volume: spec.volume.clone(),
+            phantom_seed: spec.phantom_seed,
+            deviation_level: self.deviation_level,
+            success: self
+                .final_gt
+                .as_ref()
+                .map(|g| reward.is_success(g))
+                .unwrap_or(perceived_success),
+            perceived_success,
+            ground_truth: self.final_gt.is_some(),
+            steps: self.steps,
+            frames,
+            stop: self.stop,
+            time_s: self.time_s,
+            loop_hz: frames as f64 / self.time_s.max(1e-9),
+            plane_error_deg: spec.reference.map(|r| self.final_pose.plane_angle_to(&r).to_degrees()),
+            in_plane_error_deg: spec.reference.map(|r| self.final_pose.in_plane_angle_to(&r).to_degrees()),
+            initial_plane_error_deg: self.initial_plane_error_deg,
+            refused: self.refused,
+            episode_return: self.episode_return,
+            first_frame: self.first_frame,
+            initial_pose_mm_xyzw: self.placed.to_array(),
+            final_pose_mm_xyzw: self.final_pose.to_array(),
+            render_seed: spec.render_seed,
+            sim_time_s: self.sim_time_s,
+        }
     }
 }
 

@@ -452,17 +452,7 @@ pub fn run(a: Args) -> Result<()> {
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
     // the live server before the work: a port in use fails at once
-    let live = match &a.live {
-        Some(addr) => {
-            let l = LiveServer::start(addr)?;
-            println!(
-                "acquire: live on {} (Foxglove: Open connection -> Foxglove WebSocket)",
-                l.url()
-            );
-            Some(l)
-        }
-        None => None,
-    };
+    let live = a.live.as_deref().map(start_live).transpose()?;
     let filter = a.start.filter(rl::StartMix::Paper)?;
     let robot_cfg = robot_config(&a, &filter)?;
     let heart = a
@@ -514,28 +504,7 @@ pub fn run(a: Args) -> Result<()> {
     let source = RenderSource::new(geom, render, volumes.clone())?.with_heart_rate(heart);
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
-    println!(
-        "acquire: {} episodes on {anatomy} ({} starts, {}, seed {}), simulated robot (latency {} ms, noise {} deg / {} mm, \
-         max tilt {} deg)",
-        a.episodes,
-        a.init.name(),
-        describe_levels(&filter),
-        a.seed,
-        robot_cfg.latency_ms,
-        robot_cfg.rot_noise_deg,
-        robot_cfg.pos_noise_mm,
-        robot_cfg.max_tilt_deg
-    );
-    println!(
-        "acquire: agent {} (T = {}, K = {}, delta {} deg), perception {detail}, {}x{} frames; setup {:.1} s",
-        a.weights.display(),
-        agent_cfg.env.horizon,
-        agent_cfg.env.stop_holds,
-        agent_cfg.env.delta_deg,
-        geom.width,
-        geom.height,
-        t_setup.elapsed().as_secs_f64()
-    );
+    print_plan(&a, &anatomy, &filter, &robot_cfg, &agent_cfg, &detail, &geom, t_setup.elapsed().as_secs_f64());
     let (records, interrupted) = run_episodes(&a, &mut lp, &initials, &geom, heart, &out)?;
     let totals = lp.totals();
     let write = lp.finish_log()?;
@@ -574,4 +543,51 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The live WebSocket server on `addr`, started before any work so that a port in use fails at
+/// once.
+fn start_live(addr: &str) -> Result<LiveServer> {
+    let l = LiveServer::start(addr)?;
+    println!(
+        "acquire: live on {} (Foxglove: Open connection -> Foxglove WebSocket)",
+        l.url()
+    );
+    Ok(l)
+}
+
+/// The two lines that say what the run is about to do.
+#[allow(clippy::too_many_arguments)]
+fn print_plan(
+    a: &Args,
+    anatomy: &str,
+    filter: &rl::StartFilter,
+    robot_cfg: &SimRobotConfig,
+    agent_cfg: &rl::AgentConfig,
+    detail: &str,
+    geom: &SectorGeometry,
+    setup_s: f64,
+) {
+    println!(
+        "acquire: {} episodes on {anatomy} ({} starts, {}, seed {}), simulated robot (latency {} ms, noise {} deg / {} mm, \
+         max tilt {} deg)",
+        a.episodes,
+        a.init.name(),
+        describe_levels(&filter),
+        a.seed,
+        robot_cfg.latency_ms,
+        robot_cfg.rot_noise_deg,
+        robot_cfg.pos_noise_mm,
+        robot_cfg.max_tilt_deg
+    );
+    println!(
+        "acquire: agent {} (T = {}, K = {}, delta {} deg), perception {detail}, {}x{} frames; setup {:.1} s",
+        a.weights.display(),
+        agent_cfg.env.horizon,
+        agent_cfg.env.stop_holds,
+        agent_cfg.env.delta_deg,
+        geom.width,
+        geom.height,
+        setup_s
+    );
 }

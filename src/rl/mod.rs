@@ -6,6 +6,7 @@
 //! [`DqnPolicy`], [`RandomPolicy`], [`GreedyPolicy`]), the shipped agent files and priors fitted
 //! from phantoms.
 mod agent;
+mod checkpoint;
 mod config;
 mod curve;
 mod dqn;

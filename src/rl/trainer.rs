@@ -11,6 +11,7 @@
 //! a resumed run continues exactly as the uninterrupted one would have.
 
 use super::agent::{save_agent, AgentConfig, TrainedInfo};
+use super::checkpoint::{pose_from_raw, pose_raw, set_word_pos, word_pos, CheckpointState, EnvSnapshot, Pending};
 use super::config::RlConfig;
 use super::curve::{Curve, EpisodePoint, ValPoint};
 use super::dqn::{n_step_return, DqnLearner};
@@ -20,15 +21,14 @@ use super::obs::{obs_dim, ObsBuilder};
 use super::plot;
 use super::qnet::{argmax, QAgent};
 use super::replay::{Batch, ReplayBuffer};
-use crate::anatomy::{DeviationLevel, Priors};
+use crate::anatomy::Priors;
 use crate::logs::{topics, LogWriter, Stamp, UsviewMetadata};
 use crate::sim::env::{phantom_volumes, EnvVolume};
-use crate::sim::{Action, EpisodeMode, InitMode, ProbeEnv, ProbePose, VecEnv, NUM_ACTIONS};
+use crate::sim::{Action, EpisodeMode, InitMode, ProbeEnv, VecEnv, NUM_ACTIONS};
 use crate::util::{self, Rng};
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
 use anyhow::{bail, Context, Result};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -38,12 +38,6 @@ use std::time::Instant;
 
 /// Salt of the validation episodes' seed.
 pub const VAL_SALT: u64 = 0x5641_4c49_4441_5445;
-/// The non-tensor state of a checkpoint. TOML, not JSON: its floats read back bit-exact, which
-/// an exact resume needs.
-const STATE_FILE: &str = "state.toml";
-/// Format tag of checkpoint states.
-const CHECKPOINT_FORMAT: &str = "usview-rl-checkpoint/1";
-
 /// How to run a training (not part of the config: it does not change the result).
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
@@ -76,72 +70,6 @@ pub struct TrainSummary {
     /// Training success rate of the last 100 episodes.
     pub train_success_last100: f64,
     pub resumed_from: Option<usize>,
-}
-
-/// A transition waiting for its n-step return.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Pending {
-    obs: Vec<f32>,
-    action: u8,
-    reward: f64,
-}
-
-/// One environment's episode in progress, as saved in a checkpoint.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct EnvSnapshot {
-    volume: usize,
-    /// `[x, y, z, qi, qj, qk, qw]` exactly as held (no renormalisation on restore).
-    pose: [f64; 7],
-    t: usize,
-    holds: usize,
-    initial_level: DeviationLevel,
-    rng_word_pos: String,
-    obs: ObsBuilder,
-    episode_return: f64,
-    env_episode: usize,
-    pending: Vec<Pending>,
-    /// The beating heart's clock (absent for a still heart).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    time_s: Option<f64>,
-}
-
-/// Everything of a run that is not in a tensor file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct CheckpointState {
-    format: String,
-    config: RlConfig,
-    step: usize,
-    updates: usize,
-    episodes: usize,
-    rng_word_pos: String,
-    envs: Vec<EnvSnapshot>,
-    loss_sum: f64,
-    loss_n: usize,
-    best: Option<ValPoint>,
-    curve: Curve,
-}
-
-fn pose_raw(p: &ProbePose) -> [f64; 7] {
-    let t = p.world_from_probe.translation.vector;
-    let q = p.world_from_probe.rotation.quaternion();
-    [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
-}
-
-fn pose_from_raw(a: [f64; 7]) -> ProbePose {
-    let q = UnitQuaternion::new_unchecked(Quaternion::new(a[6], a[3], a[4], a[5]));
-    ProbePose::new(Isometry3::from_parts(Translation3::new(a[0], a[1], a[2]), q))
-}
-
-fn word_pos(rng: &Rng) -> String {
-    rng.get_word_pos().to_string()
-}
-
-fn set_word_pos(rng: &mut Rng, s: &str) -> Result<()> {
-    rng.set_word_pos(
-        s.parse::<u128>()
-            .with_context(|| format!("bad RNG position {s:?} in checkpoint"))?,
-    );
-    Ok(())
 }
 
 /// The `/rl/step` record.
@@ -196,92 +124,100 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     cfg.validate()?;
     let t0 = Instant::now();
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    let ckpt_dir = checkpoint_dir(&opts.out);
-    let resume_state = if opts.resume {
-        let dir = ckpt_dir
-            .as_ref()
-            .with_context(|| format!("--resume: no checkpoint in {}", opts.out.display()))?;
-        let path = dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let st: CheckpointState = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        if st.format != CHECKPOINT_FORMAT {
-            bail!("checkpoint format {:?} is not {CHECKPOINT_FORMAT}", st.format);
-        }
-        if &st.config != cfg {
-            bail!(
-                "--resume: the config differs from the checkpoint's (see {}/config.toml)",
-                opts.out.display()
-            );
-        }
-        Some((dir.clone(), st))
-    } else {
-        None
+    let resume = match opts.resume {
+        true => Some(CheckpointState::read(&opts.out, cfg)?),
+        false => None,
     };
     util::write_atomic(&opts.out.join("config.toml"), cfg.to_toml_string()?.as_bytes())?;
     let priors_text = priors.to_toml_string()?;
     util::write_atomic(&opts.out.join("priors.toml"), priors_text.as_bytes())?;
+    let resumed_from = resume.as_ref().map(|(_, st)| st.step);
+    let mut run = Run::new(cfg, priors, opts, resume)?;
+    let start_step = run.step;
+    let interrupted = run.loop_until_done(t0)?;
+    run.finish(t0, start_step, interrupted, resumed_from)
+}
 
+/// The training and validation volumes of `cfg` (a beating heart trains and validates on the
+/// phantoms' cines).
+fn env_volumes(cfg: &RlConfig) -> Result<(Arc<[EnvVolume]>, Arc<[EnvVolume]>)> {
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
-    // a beating heart trains and validates on the phantoms' cines
     let volumes = |seeds: &[u64]| match cfg.env.heart_rate_bpm {
         Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES),
         None => phantom_volumes(seeds, &pc, &rc),
     };
-    let train_vols: Arc<[EnvVolume]> = volumes(&cfg.train_seed_list()?)?.into();
-    let val_vols: Arc<[EnvVolume]> = volumes(&cfg.val_seed_list()?)?.into();
-    let priors = Arc::new(priors.clone());
+    Ok((
+        volumes(&cfg.train_seed_list()?)?.into(),
+        volumes(&cfg.val_seed_list()?)?.into(),
+    ))
+}
 
-    let n = cfg.train.num_envs;
-    let envs = (0..n)
-        .map(|i| {
-            let init = if i < cfg.train.phantom_like_envs {
-                InitMode::PhantomLike
-            } else {
-                InitMode::Apex
-            };
-            ProbeEnv::new(
-                train_vols.clone(),
-                priors.clone(),
-                &cfg.env,
-                EpisodeMode::Train,
-                init,
-                util::rng(cfg.seed, 1000 + i as u64),
-            )
+/// The per-environment progress of a run and its counters: fresh, or restored from a checkpoint.
+struct Progress {
+    obs: Vec<ObsBuilder>,
+    ep_return: Vec<f64>,
+    env_episode: Vec<usize>,
+    pending: Vec<VecDeque<Pending>>,
+    step: usize,
+    episodes: usize,
+    loss_sum: f64,
+    loss_n: usize,
+    best: Option<ValPoint>,
+    curve: Curve,
+}
+
+impl Progress {
+    /// Every environment reset, nothing done yet.
+    fn fresh(cfg: &RlConfig, venv: &mut VecEnv) -> Result<Self> {
+        let n = cfg.train.num_envs;
+        let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
+        for (b, s) in obs.iter_mut().zip(venv.reset()?) {
+            b.reset(s);
+        }
+        Ok(Self {
+            obs,
+            ep_return: vec![0.0; n],
+            env_episode: vec![0; n],
+            pending: vec![VecDeque::new(); n],
+            step: 0,
+            episodes: 0,
+            loss_sum: 0.0,
+            loss_n: 0,
+            best: None,
+            curve: Curve::default(),
         })
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut venv = VecEnv::new(envs, opts.threads)?;
-    let dim = obs_dim(cfg.network.history);
-    let (online, target) = util::with_torch_seed(cfg.seed, || {
-        let online = QAgent::new(dim, &cfg.network);
-        (online, QAgent::new(dim, &cfg.network))
-    });
-    let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
-    let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
-    let mut rng = util::rng(cfg.seed, 1);
-    let val = EvalSet::new(
-        val_vols,
-        priors.clone(),
-        &cfg.env,
-        InitMode::Apex,
-        cfg.train.eval_episodes,
-        cfg.seed ^ VAL_SALT,
-    )?;
+    }
 
-    let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
-    let (mut ep_return, mut env_episode) = (vec![0.0; n], vec![0usize; n]);
-    let mut pending: Vec<VecDeque<Pending>> = vec![VecDeque::new(); n];
-    let (mut step, mut episodes, mut loss_sum, mut loss_n) = (0, 0, 0.0, 0);
-    let (mut best, mut curve) = (None, Curve::default());
-    let resumed_from = resume_state.as_ref().map(|(_, st)| st.step);
-    if let Some((dir, st)) = resume_state {
-        learner.load(&dir, st.updates)?;
+    /// The environments, learner, replay and exploration RNG put back where checkpoint `st`
+    /// (in `dir`) left them.
+    fn restore(
+        st: CheckpointState,
+        dir: &Path,
+        venv: &mut VecEnv,
+        learner: &mut DqnLearner,
+        replay: &mut ReplayBuffer,
+        rng: &mut Rng,
+    ) -> Result<Self> {
+        learner.load(dir, st.updates)?;
         replay.load(&dir.join("replay.safetensors"))?;
-        set_word_pos(&mut rng, &st.rng_word_pos)?;
+        set_word_pos(rng, &st.rng_word_pos)?;
+        let n = venv.envs().len();
         if st.envs.len() != n {
             bail!("checkpoint has {} environments, the config {n}", st.envs.len());
         }
-        for (i, snap) in st.envs.iter().enumerate() {
-            let e = &mut venv.envs_mut()[i];
+        let mut p = Self {
+            obs: Vec::with_capacity(n),
+            ep_return: Vec::with_capacity(n),
+            env_episode: Vec::with_capacity(n),
+            pending: Vec::with_capacity(n),
+            step: st.step,
+            episodes: st.episodes,
+            loss_sum: st.loss_sum,
+            loss_n: st.loss_n,
+            best: st.best,
+            curve: st.curve,
+        };
+        for (e, snap) in venv.envs_mut().iter_mut().zip(st.envs) {
             e.restore(
                 snap.volume,
                 pose_from_raw(snap.pose),
@@ -293,90 +229,150 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
                 e.restore_time(t);
             }
             set_word_pos(e.rng_mut(), &snap.rng_word_pos)?;
-            obs[i] = snap.obs.clone();
-            ep_return[i] = snap.episode_return;
-            env_episode[i] = snap.env_episode;
-            pending[i] = snap.pending.iter().cloned().collect();
+            p.obs.push(snap.obs);
+            p.ep_return.push(snap.episode_return);
+            p.env_episode.push(snap.env_episode);
+            p.pending.push(snap.pending.into_iter().collect());
         }
-        (step, episodes, loss_sum, loss_n, best, curve) =
-            (st.step, st.episodes, st.loss_sum, st.loss_n, st.best, st.curve);
-    } else {
-        for (b, s) in obs.iter_mut().zip(venv.reset()?) {
-            b.reset(s);
-        }
+        Ok(p)
     }
-    let log_name = match resumed_from {
-        Some(s) => format!("train-resume-{s}.mcap"),
-        None => "train.mcap".to_string(),
-    };
-    let meta = UsviewMetadata::new("train-rl", cfg.env.geometry(), serde_json::to_value(cfg)?);
-    let log = LogWriter::create(opts.out.join(&log_name), &meta)?;
-    let mut run = Run {
-        cfg,
-        opts,
-        priors,
-        venv,
-        obs,
-        ep_return,
-        env_episode,
-        pending,
-        learner,
-        replay,
-        rng,
-        val,
-        step,
-        episodes,
-        loss_sum,
-        loss_n,
-        best,
-        curve,
-        log,
-    };
-    let start_step = run.step;
-    let interrupted = run.loop_until_done(t0)?;
-    // At the end of training, a final validation unless the last vector step just did one (not
-    // when stopped early: a resumed run then continues exactly as an uninterrupted one).
-    let finished = run.step >= cfg.train.total_steps;
-    if finished && run.curve.evals.last().map(|e| e.step) != Some(run.step) {
-        run.validate()?;
-    }
-    run.checkpoint()?;
-    run.save_weights("last.safetensors", run.curve.evals.last().cloned())?;
-    if run.best.is_none() {
-        let last = run.curve.evals.last().cloned();
-        run.save_weights("best.safetensors", last.clone())?;
-        run.best = last;
-    }
-    run.write_curves()?;
-    run.log.finish()?;
-    let wall_secs = t0.elapsed().as_secs_f64();
-    let last100 = &run.curve.episodes[run.curve.episodes.len().saturating_sub(100)..];
-    let summary = TrainSummary {
-        out: opts.out.clone(),
-        steps: run.step,
-        updates: run.learner.updates,
-        episodes: run.episodes,
-        wall_secs,
-        steps_per_sec: (run.step - start_step) as f64 / wall_secs.max(1e-9),
-        interrupted,
-        best: run.best.clone(),
-        last: run.curve.evals.last().cloned(),
-        train_success_last100: last100.iter().filter(|e| e.success).count() as f64 / last100.len().max(1) as f64,
-        resumed_from,
-    };
-    util::write_atomic(
-        &opts.out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
-    )?;
-    Ok(summary)
 }
 
-/// The checkpoint folder of a run (`checkpoint`, or `checkpoint.old` if a write was cut short).
-fn checkpoint_dir(out: &Path) -> Option<PathBuf> {
-    ["checkpoint", "checkpoint.old"]
-        .iter()
-        .map(|d| out.join(d))
-        .find(|d| d.join(STATE_FILE).is_file())
+impl<'a> Run<'a> {
+    /// The environments, networks (from the seed), replay and validation set of a run, fresh or
+    /// restored from `resume`, and its training log.
+    fn new(
+        cfg: &'a RlConfig,
+        priors: &Priors,
+        opts: &'a TrainOptions,
+        resume: Option<(PathBuf, CheckpointState)>,
+    ) -> Result<Self> {
+        let (train_vols, val_vols) = env_volumes(cfg)?;
+        let priors = Arc::new(priors.clone());
+        let envs = (0..cfg.train.num_envs)
+            .map(|i| {
+                let init = if i < cfg.train.phantom_like_envs {
+                    InitMode::PhantomLike
+                } else {
+                    InitMode::Apex
+                };
+                ProbeEnv::new(
+                    train_vols.clone(),
+                    priors.clone(),
+                    &cfg.env,
+                    EpisodeMode::Train,
+                    init,
+                    util::rng(cfg.seed, 1000 + i as u64),
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut venv = VecEnv::new(envs, opts.threads)?;
+        let dim = obs_dim(cfg.network.history);
+        let (online, target) = util::with_torch_seed(cfg.seed, || {
+            let online = QAgent::new(dim, &cfg.network);
+            (online, QAgent::new(dim, &cfg.network))
+        });
+        let mut learner = DqnLearner::new(online, target, &cfg.dqn)?;
+        let mut replay = ReplayBuffer::new(cfg.dqn.replay_capacity, dim);
+        let mut rng = util::rng(cfg.seed, 1);
+        let val = EvalSet::new(
+            val_vols,
+            priors.clone(),
+            &cfg.env,
+            InitMode::Apex,
+            cfg.train.eval_episodes,
+            cfg.seed ^ VAL_SALT,
+        )?;
+        let resumed_from = resume.as_ref().map(|(_, st)| st.step);
+        let p = match resume {
+            Some((dir, st)) => Progress::restore(st, &dir, &mut venv, &mut learner, &mut replay, &mut rng)?,
+            None => Progress::fresh(cfg, &mut venv)?,
+        };
+        let log_name = match resumed_from {
+            Some(s) => format!("train-resume-{s}.mcap"),
+            None => "train.mcap".to_string(),
+        };
+        let meta = UsviewMetadata::new("train-rl", cfg.env.geometry(), serde_json::to_value(cfg)?);
+        let log = LogWriter::create(opts.out.join(&log_name), &meta)?;
+        Ok(Run {
+            cfg,
+            opts,
+            priors,
+            venv,
+            obs: p.obs,
+            ep_return: p.ep_return,
+            env_episode: p.env_episode,
+            pending: p.pending,
+            learner,
+            replay,
+            rng,
+            val,
+            step: p.step,
+            episodes: p.episodes,
+            loss_sum: p.loss_sum,
+            loss_n: p.loss_n,
+            best: p.best,
+            curve: p.curve,
+            log,
+        })
+    }
+
+    /// The end of a run (finished or interrupted): a final validation when it finished, the
+    /// checkpoint, `last` (and `best` if no validation chose one) weights, the curves, the log
+    /// and `summary.json`.
+    fn finish(
+        mut self,
+        t0: Instant,
+        start_step: usize,
+        interrupted: bool,
+        resumed_from: Option<usize>,
+    ) -> Result<TrainSummary> {
+        let (cfg, opts) = (self.cfg, self.opts);
+        // At the end of training, a final validation unless the last vector step just did one
+        // (not when stopped early: a resumed run then continues exactly as an uninterrupted one).
+        let finished = self.step >= cfg.train.total_steps;
+        if finished && self.curve.evals.last().map(|e| e.step) != Some(self.step) {
+            self.validate()?;
+        }
+        self.checkpoint()?;
+        self.save_weights("last.safetensors", self.curve.evals.last().cloned())?;
+        if self.best.is_none() {
+            let last = self.curve.evals.last().cloned();
+            self.save_weights("best.safetensors", last.clone())?;
+            self.best = last;
+        }
+        self.write_curves()?;
+        self.log.finish()?;
+        let wall_secs = t0.elapsed().as_secs_f64();
+        let last100 = &self.curve.episodes[self.curve.episodes.len().saturating_sub(100)..];
+        let summary = TrainSummary {
+            out: opts.out.clone(),
+            steps: self.step,
+            updates: self.learner.updates,
+            episodes: self.episodes,
+            wall_secs,
+            steps_per_sec: (self.step - start_step) as f64 / wall_secs.max(1e-9),
+            interrupted,
+            best: self.best.clone(),
+            last: self.curve.evals.last().cloned(),
+            train_success_last100: last100.iter().filter(|e| e.success).count() as f64 / last100.len().max(1) as f64,
+            resumed_from,
+        };
+        util::write_atomic(
+            &opts.out.join("summary.json"),
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )?;
+        Ok(summary)
+    }
+}
+
+/// Scratch buffers of the collection loop (one allocation per run).
+struct StepBuffers {
+    obs: Vec<f32>,
+    next: Vec<f32>,
+    batch: Batch,
+    actions: Vec<Action>,
+    explored: Vec<bool>,
 }
 
 impl Run<'_> {
@@ -400,160 +396,194 @@ impl Run<'_> {
             indicatif::ProgressBar::hidden()
         };
         pb.set_position(self.step as u64);
-        let mut obs_buf = vec![0f32; n * dim];
-        let mut next_buf = vec![0f32; dim];
-        let mut batch = Batch::default();
-        let mut actions = vec![Action(0); n];
-        let mut explored = vec![false; n];
+        let mut bufs = StepBuffers {
+            obs: vec![0f32; n * dim],
+            next: vec![0f32; dim],
+            batch: Batch::default(),
+            actions: vec![Action(0); n],
+            explored: vec![false; n],
+        };
         while self.step < end {
             if util::interrupted() {
                 pb.abandon_with_message("interrupted");
                 return Ok(true);
             }
             let eps = sched.value(self.step);
-            for (i, b) in self.obs.iter().enumerate() {
-                b.write(&mut obs_buf[i * dim..(i + 1) * dim]);
-            }
-            let q = self.learner.online.q_values(&obs_buf)?;
-            for i in 0..n {
-                explored[i] = self.rng.random::<f64>() < eps;
-                actions[i] = if explored[i] {
-                    Action(self.rng.random_range(0..NUM_ACTIONS as u8))
-                } else {
-                    Action(argmax(&q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]) as u8)
-                };
-            }
-            let results = self.venv.step(&actions)?;
-            let mut ended_any = false;
-            for (i, (r, end_info)) in results.into_iter().enumerate() {
-                let global = self.step + i;
-                let o = &obs_buf[i * dim..(i + 1) * dim];
-                self.obs[i].push(actions[i], r.next_state);
-                self.obs[i].write(&mut next_buf);
-                self.pending[i].push_back(Pending {
-                    obs: o.to_vec(),
-                    action: actions[i].0,
-                    reward: r.reward,
-                });
-                self.flush_pending(i, &next_buf, r.terminated, r.done());
-                self.ep_return[i] += r.reward;
-                if global.is_multiple_of(cfg.train.log_step_every) {
-                    let rec = StepRecord {
-                        global_step: global,
-                        env: i,
-                        env_episode: self.env_episode[i],
-                        step: end_info.map(|e| e.steps).unwrap_or_else(|| self.venv.envs()[i].steps()),
-                        action: actions[i].0,
-                        explored: explored[i],
-                        q_values: &q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS],
-                        reward: r.reward,
-                        epsilon: eps,
-                        state: r.next_state,
-                    };
-                    self.log.write_json(
-                        topics::RL_STEP,
-                        Stamp::new(global as u32, global as u64 * 1_000_000),
-                        &rec,
-                    )?;
-                }
-                if let Some(e) = end_info {
-                    ended_any = true;
-                    let point = EpisodePoint {
-                        episode: self.episodes,
-                        step: self.step + n,
-                        env: i,
-                        volume: e.volume,
-                        episode_return: self.ep_return[i],
-                        success: e.success,
-                        steps: e.steps,
-                        epsilon: eps,
-                        loss: (self.loss_n > 0).then(|| self.loss_sum / self.loss_n as f64),
-                        initial_level: e.initial_level,
-                        plane_error_deg: e.plane_error_deg,
-                    };
-                    let rec = EpisodeRecord {
-                        point: &point,
-                        env_episode: self.env_episode[i],
-                        phase: "train",
-                    };
-                    self.log.write_json(
-                        topics::EPISODE,
-                        Stamp::new(global as u32, global as u64 * 1_000_000),
-                        &rec,
-                    )?;
-                    self.curve.episodes.push(point);
-                    self.episodes += 1;
-                    self.env_episode[i] += 1;
-                    self.ep_return[i] = 0.0;
-                    self.obs[i].reset(e.next_initial);
-                }
-            }
-            if ended_any {
-                self.loss_sum = 0.0;
-                self.loss_n = 0;
-            }
             let before = self.step;
+            self.collect(eps, &mut bufs)?;
             self.step += n;
-            if let Some(lr_end) = cfg.dqn.lr_end {
-                let f = (self.step as f64 / cfg.train.total_steps.max(1) as f64).min(1.0);
-                self.learner.adam.lr = cfg.dqn.lr + (lr_end - cfg.dqn.lr) * f;
-            }
-            if self.replay.len() >= cfg.dqn.learning_starts.max(cfg.dqn.batch_size) {
-                for _ in 0..cfg.dqn.updates_per_step {
-                    self.replay.sample_into(cfg.dqn.batch_size, &mut self.rng, &mut batch);
-                    let s = self.learner.update(&batch)?;
-                    self.loss_sum += s.loss;
-                    self.loss_n += 1;
-                }
-            }
-            let now = self.step;
-            let crossed = |every: usize| before / every != now / every;
-            if crossed(cfg.train.eval_every) {
-                let v = self.validate()?;
-                let line = format!(
-                    "step {:>8}  val success {:.3}  mean steps {:5.1}  plane err {:5.1} deg  eps {:.3}  {:.0}s",
-                    v.step,
-                    v.success_rate,
-                    v.mean_steps,
-                    v.plane_error_deg,
-                    eps,
-                    t0.elapsed().as_secs_f64()
-                );
-                if pb.is_hidden() {
-                    eprintln!("{line}");
-                } else {
-                    pb.println(line);
-                }
-                self.write_curves()?;
-            }
-            if crossed(cfg.train.checkpoint_every) {
-                self.checkpoint()?;
-            }
-            if crossed(cfg.train.num_envs * 10) || self.step >= end {
-                pb.set_position(self.step as u64);
-                let last = &self.curve.episodes[self.curve.episodes.len().saturating_sub(100)..];
-                let (succ, ret) = if last.is_empty() {
-                    (0.0, 0.0)
-                } else {
-                    let k = last.len() as f64;
-                    (
-                        last.iter().filter(|e| e.success).count() as f64 / k,
-                        last.iter().map(|e| e.episode_return).sum::<f64>() / k,
-                    )
-                };
-                let val = self
-                    .curve
-                    .evals
-                    .last()
-                    .map(|v| format!(" val {:.2}/{:.1}", v.success_rate, v.mean_steps));
-                pb.set_prefix(format!(
-                    "succ {succ:.2} ret {ret:+.1} eps {eps:.2}{}",
-                    val.unwrap_or_default()
-                ));
-            }
+            self.learn(&mut bufs.batch)?;
+            self.report(before, end, eps, t0, &pb)?;
         }
         pb.finish_and_clear();
         Ok(false)
+    }
+
+    /// One vector step: epsilon-greedy actions for every environment, the transitions into the
+    /// replay (through the n-step queues), `/rl/step` and `/episode` records, episode ends.
+    fn collect(&mut self, eps: f64, bufs: &mut StepBuffers) -> Result<()> {
+        let dim = obs_dim(self.cfg.network.history);
+        for (i, b) in self.obs.iter().enumerate() {
+            b.write(&mut bufs.obs[i * dim..(i + 1) * dim]);
+        }
+        let q = self.learner.online.q_values(&bufs.obs)?;
+        for (i, q_i) in q.chunks_exact(NUM_ACTIONS).enumerate() {
+            bufs.explored[i] = self.rng.random::<f64>() < eps;
+            bufs.actions[i] = if bufs.explored[i] {
+                Action(self.rng.random_range(0..NUM_ACTIONS as u8))
+            } else {
+                Action(argmax(q_i) as u8)
+            };
+        }
+        let results = self.venv.step(&bufs.actions)?;
+        let mut ended_any = false;
+        for (i, (r, end_info)) in results.into_iter().enumerate() {
+            let global = self.step + i;
+            let action = bufs.actions[i];
+            self.obs[i].push(action, r.next_state);
+            self.obs[i].write(&mut bufs.next);
+            self.pending[i].push_back(Pending {
+                obs: bufs.obs[i * dim..(i + 1) * dim].to_vec(),
+                action: action.0,
+                reward: r.reward,
+            });
+            self.flush_pending(i, &bufs.next, r.terminated, r.done());
+            self.ep_return[i] += r.reward;
+            if global.is_multiple_of(self.cfg.train.log_step_every) {
+                let rec = StepRecord {
+                    global_step: global,
+                    env: i,
+                    env_episode: self.env_episode[i],
+                    step: end_info.map(|e| e.steps).unwrap_or_else(|| self.venv.envs()[i].steps()),
+                    action: action.0,
+                    explored: bufs.explored[i],
+                    q_values: &q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS],
+                    reward: r.reward,
+                    epsilon: eps,
+                    state: r.next_state,
+                };
+                self.log.write_json(
+                    topics::RL_STEP,
+                    Stamp::new(global as u32, global as u64 * 1_000_000),
+                    &rec,
+                )?;
+            }
+            if let Some(e) = end_info {
+                ended_any = true;
+                self.end_episode(i, &e, eps)?;
+            }
+        }
+        if ended_any {
+            self.loss_sum = 0.0;
+            self.loss_n = 0;
+        }
+        Ok(())
+    }
+
+    /// Environment `i` finished an episode during the vector step at `self.step`: record it and
+    /// start the next from its new initial state.
+    fn end_episode(&mut self, i: usize, e: &crate::sim::env::EpisodeEnd, eps: f64) -> Result<()> {
+        let n = self.cfg.train.num_envs;
+        let global = self.step + i;
+        let point = EpisodePoint {
+            episode: self.episodes,
+            step: self.step + n,
+            env: i,
+            volume: e.volume,
+            episode_return: self.ep_return[i],
+            success: e.success,
+            steps: e.steps,
+            epsilon: eps,
+            loss: (self.loss_n > 0).then(|| self.loss_sum / self.loss_n as f64),
+            initial_level: e.initial_level,
+            plane_error_deg: e.plane_error_deg,
+        };
+        let rec = EpisodeRecord {
+            point: &point,
+            env_episode: self.env_episode[i],
+            phase: "train",
+        };
+        self.log.write_json(
+            topics::EPISODE,
+            Stamp::new(global as u32, global as u64 * 1_000_000),
+            &rec,
+        )?;
+        self.curve.episodes.push(point);
+        self.episodes += 1;
+        self.env_episode[i] += 1;
+        self.ep_return[i] = 0.0;
+        self.obs[i].reset(e.next_initial);
+        Ok(())
+    }
+
+    /// The learning-rate schedule at `self.step`, then `updates_per_step` Double-DQN updates
+    /// once the replay holds `learning_starts` transitions.
+    fn learn(&mut self, batch: &mut Batch) -> Result<()> {
+        let cfg = self.cfg;
+        if let Some(lr_end) = cfg.dqn.lr_end {
+            let f = (self.step as f64 / cfg.train.total_steps.max(1) as f64).min(1.0);
+            self.learner.adam.lr = cfg.dqn.lr + (lr_end - cfg.dqn.lr) * f;
+        }
+        if self.replay.len() >= cfg.dqn.learning_starts.max(cfg.dqn.batch_size) {
+            for _ in 0..cfg.dqn.updates_per_step {
+                self.replay.sample_into(cfg.dqn.batch_size, &mut self.rng, batch);
+                let s = self.learner.update(batch)?;
+                self.loss_sum += s.loss;
+                self.loss_n += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// What the step from `before` to `self.step` crossed: validation, checkpoint, progress bar.
+    fn report(&mut self, before: usize, end: usize, eps: f64, t0: Instant, pb: &indicatif::ProgressBar) -> Result<()> {
+        let cfg = self.cfg;
+        let now = self.step;
+        let crossed = |every: usize| before / every != now / every;
+        if crossed(cfg.train.eval_every) {
+            let v = self.validate()?;
+            let line = format!(
+                "step {:>8}  val success {:.3}  mean steps {:5.1}  plane err {:5.1} deg  eps {:.3}  {:.0}s",
+                v.step,
+                v.success_rate,
+                v.mean_steps,
+                v.plane_error_deg,
+                eps,
+                t0.elapsed().as_secs_f64()
+            );
+            if pb.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                pb.println(line);
+            }
+            self.write_curves()?;
+        }
+        if crossed(cfg.train.checkpoint_every) {
+            self.checkpoint()?;
+        }
+        if crossed(cfg.train.num_envs * 10) || self.step >= end {
+            pb.set_position(self.step as u64);
+            let last = &self.curve.episodes[self.curve.episodes.len().saturating_sub(100)..];
+            let (succ, ret) = if last.is_empty() {
+                (0.0, 0.0)
+            } else {
+                let k = last.len() as f64;
+                (
+                    last.iter().filter(|e| e.success).count() as f64 / k,
+                    last.iter().map(|e| e.episode_return).sum::<f64>() / k,
+                )
+            };
+            let val = self
+                .curve
+                .evals
+                .last()
+                .map(|v| format!(" val {:.2}/{:.1}", v.success_rate, v.mean_steps));
+            pb.set_prefix(format!(
+                "succ {succ:.2} ret {ret:+.1} eps {eps:.2}{}",
+                val.unwrap_or_default()
+            ));
+        }
+        Ok(())
     }
 
     /// Move finished n-step transitions of environment `i` into the replay: the oldest one when
@@ -626,21 +656,9 @@ impl Run<'_> {
         plot::learning_curves(&self.curve, &self.opts.out.join("curves.png"))
     }
 
-    /// Write `checkpoint/` (via `checkpoint.new/`, keeping the previous one as `checkpoint.old/`
-    /// until the new one is complete).
+    /// Write a new `checkpoint/` (`util::checkpoint::write`: the previous one stays whole until
+    /// the new one is).
     fn checkpoint(&mut self) -> Result<()> {
-        let out = &self.opts.out;
-        let (new, cur, old) = (
-            out.join("checkpoint.new"),
-            out.join("checkpoint"),
-            out.join("checkpoint.old"),
-        );
-        if new.exists() {
-            std::fs::remove_dir_all(&new).with_context(|| format!("removing {}", new.display()))?;
-        }
-        std::fs::create_dir_all(&new).with_context(|| format!("creating {}", new.display()))?;
-        self.learner.save(&new)?;
-        self.replay.save(&new.join("replay.safetensors"))?;
         let envs = self
             .venv
             .envs()
@@ -661,8 +679,6 @@ impl Run<'_> {
             })
             .collect();
         let st = CheckpointState {
-            format: CHECKPOINT_FORMAT.into(),
-            config: self.cfg.clone(),
             step: self.step,
             updates: self.learner.updates,
             episodes: self.episodes,
@@ -672,19 +688,13 @@ impl Run<'_> {
             loss_n: self.loss_n,
             best: self.best.clone(),
             curve: self.curve.clone(),
+            ..CheckpointState::new(self.cfg.clone())
         };
-        let text = toml::to_string(&st).context("serialising the checkpoint state")?;
-        util::write_atomic(&new.join(STATE_FILE), text.as_bytes())?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
-        }
-        if cur.exists() {
-            std::fs::rename(&cur, &old).with_context(|| format!("renaming {}", cur.display()))?;
-        }
-        std::fs::rename(&new, &cur).with_context(|| format!("renaming {}", new.display()))?;
-        if old.exists() {
-            std::fs::remove_dir_all(&old).with_context(|| format!("removing {}", old.display()))?;
-        }
+        util::checkpoint::write(&self.opts.out, |dir| {
+            self.learner.save(dir)?;
+            self.replay.save(&dir.join("replay.safetensors"))?;
+            st.write(dir)
+        })?;
         self.log.flush()?;
         Ok(())
     }
