@@ -59,26 +59,24 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --init phantom-like --json runs/rl-dqn-a4c/eval-test-phantom-like.json
 
 ## weights/srg-yolo11n-seg.safetensors: train the shipped SRG-YOLO11n-seg (configs/srg-n.toml = the
-## baseline's settings plus the paper's SRG module) on the same data, seed 0 (the best of seeds 0-2
-## on validation: docs/seg-benchmark.md), copy its best weights + config, evaluate on the test and
-## special-case sets
+## baseline's settings plus the paper's SRG module) with the converged protocol (docs/seg-benchmark.md):
+## 8 epochs, batch 8, on the seg-data training set (3215 frames of phantoms 1-12, the loop's views
+## included), model selection on phantoms 101-105, seed 0, 2 threads (~1.5 h on 2 cores); copy its
+## best weights + config and evaluate them on the test sets of phantoms 106-120
 weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
-	@$(ENV) && cargo build --release
-	@mkdir -p $(SEG_DATA)
-	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
-	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 50 --seed 2 --out $(SEG_DATA)/seg-val.mcap
-	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 100 --seed 3 --out $(SEG_DATA)/seg-test.mcap
-	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 145 --special-case --seed 4 --out $(SEG_DATA)/seg-special.mcap
-	@rm -rf runs/srg-n-256
-	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
-	  --out runs/srg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
-	@mkdir -p weights && cp runs/srg-n-256/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-256/best.toml weights/srg-yolo11n-seg.toml
-	@$(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/srg-n-256/eval-test.json --threads 1
-	@$(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/seg-special.mcap --json runs/srg-n-256/eval-special.json --threads 1
+	@$(MAKE) --no-print-directory seg-data
+	@rm -rf runs/srg-n-conv
+	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
+	  --out runs/srg-n-conv --seed 0 --threads 2
+	@mkdir -p weights && cp runs/srg-n-conv/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-conv/best.toml weights/srg-yolo11n-seg.toml
+	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
+	  $(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-conv/eval-$$d.json --threads 1; done
 
 ## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch (configs/seg-n.toml,
 ## 415 near-A4C views of phantoms 1-12, validation 50 views, 15 epochs, batch 8, seed 0, 1 thread),
-## copy its best weights + config, and evaluate them on 100 views of the test phantoms 101-120
+## copy its best weights + config, and evaluate them on 100 views of the test phantoms 101-120.
+## (The converged-protocol run of configs/seg-n.toml, as for the SRG above, was not finished in
+## session 19: docs/seg-benchmark.md; these weights are still the 15-epoch protocol's.)
 SEG_DATA := data/generated
 weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(ENV) && cargo build --release
@@ -87,7 +85,7 @@ weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 50 --seed 2 --out $(SEG_DATA)/seg-val.mcap
 	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 100 --seed 3 --out $(SEG_DATA)/seg-test.mcap
 	@rm -rf runs/seg-n-256
-	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
+	@$(BIN) train-seg --config configs/protocol-15ep/seg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
 	  --out runs/seg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
 	@mkdir -p weights && cp runs/seg-n-256/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-256/best.toml weights/yolo11n-seg.toml
 	@$(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/seg-n-256/eval-test.json --threads 1
@@ -99,7 +97,9 @@ weights/yolo11n-seg.safetensors: configs/seg-n.toml
 ## perception and with the shipped segmenter: a run log is a dataset). Validation (model selection):
 ## phantoms 101-105; test: phantoms 106-120 (near-A4C, special case, random views, loop-visited frames).
 SEG_LOOP := $(SEG_DATA)/loop
-SEG_SHIPPED := $(firstword $(wildcard weights/srg-yolo11n-seg.safetensors) $(wildcard weights/yolo11n-seg.safetensors))
+# the segmenter whose loop runs went into the training set: the 15-epoch SRG-YOLO of commit 581d660
+# (taken from git history; where the clone has no history, the shipped one, which changes the data)
+SEG_VISIT_COMMIT := 581d660
 seg-data: build
 	@mkdir -p $(SEG_LOOP)
 	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
@@ -108,7 +108,10 @@ seg-data: build
 	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 250 --shift-mm 10 --special-case --seed 13 --out $(SEG_LOOP)/train-special.mcap
 	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --perception labels --seed 101 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-labels.mcap
 	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 24 --perception labels --init-max-deg 60 --seed 102 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-wide.mcap
-	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --perception seg --seg-weights $(SEG_SHIPPED) --seed 103 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-seg.mcap
+	@git show $(SEG_VISIT_COMMIT):weights/srg-yolo11n-seg.safetensors > $(SEG_LOOP)/srg-15ep.safetensors 2>/dev/null && \
+	  git show $(SEG_VISIT_COMMIT):weights/srg-yolo11n-seg.toml > $(SEG_LOOP)/srg-15ep.toml 2>/dev/null || \
+	  { cp weights/srg-yolo11n-seg.safetensors $(SEG_LOOP)/srg-15ep.safetensors; cp weights/srg-yolo11n-seg.toml $(SEG_LOOP)/srg-15ep.toml; }
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --perception seg --seg-weights $(SEG_LOOP)/srg-15ep.safetensors --seed 103 --max-tilt-deg 80 --out $(SEG_LOOP)/train-visit-seg.mcap
 	@$(BIN) merge-data --data $(SEG_DATA)/seg-train.mcap --data $(SEG_LOOP)/train-near-shift.mcap --data $(SEG_LOOP)/train-wide.mcap \
 	  --data $(SEG_LOOP)/train-special.mcap --data $(SEG_LOOP)/train-visit-labels.mcap --data $(SEG_LOOP)/train-visit-wide.mcap \
 	  --data $(SEG_LOOP)/train-visit-seg.mcap --every 1,1,1,1,3,3,3 --out $(SEG_DATA)/seg-loop-train.mcap --json $(SEG_LOOP)/train.json

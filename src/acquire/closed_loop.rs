@@ -590,7 +590,9 @@ impl EpisodeEnd {
             time_s: self.time_s,
             loop_hz: frames as f64 / self.time_s.max(1e-9),
             plane_error_deg: spec.reference.map(|r| self.final_pose.plane_angle_to(&r).to_degrees()),
-            in_plane_error_deg: spec.reference.map(|r| self.final_pose.in_plane_angle_to(&r).to_degrees()),
+            in_plane_error_deg: spec
+                .reference
+                .map(|r| self.final_pose.in_plane_angle_to(&r).to_degrees()),
             initial_plane_error_deg: self.initial_plane_error_deg,
             refused: self.refused,
             episode_return: self.episode_return,

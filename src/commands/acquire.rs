@@ -504,7 +504,16 @@ pub fn run(a: Args) -> Result<()> {
     let source = RenderSource::new(geom, render, volumes.clone())?.with_heart_rate(heart);
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
-    print_plan(&a, &anatomy, &filter, &robot_cfg, &agent_cfg, &detail, &geom, t_setup.elapsed().as_secs_f64());
+    print_plan(
+        &a,
+        &anatomy,
+        &filter,
+        &robot_cfg,
+        &agent_cfg,
+        &detail,
+        &geom,
+        t_setup.elapsed().as_secs_f64(),
+    );
     let (records, interrupted) = run_episodes(&a, &mut lp, &initials, &geom, heart, &out)?;
     let totals = lp.totals();
     let write = lp.finish_log()?;

@@ -57,32 +57,7 @@ pub fn run(a: Args) -> Result<()> {
     if frames.is_empty() {
         bail!("{}: no frames", a.data.display());
     }
-    let tags = crate::logs::DatasetFrame::artifact_tags;
-    let chosen: Vec<usize> = if a.frames.is_empty() {
-        let mut out = Vec::new();
-        for tag in crate::sim::render::ARTIFACT_TAGS.iter().cycle().take(5 * a.rows) {
-            if out.len() == a.rows {
-                break;
-            }
-            if let Some(i) = (0..frames.len()).find(|&i| !out.contains(&i) && tags(&frames[i]).contains(tag)) {
-                out.push(i);
-            }
-        }
-        for i in 0..frames.len() {
-            if out.len() == a.rows {
-                break;
-            }
-            if !out.contains(&i) {
-                out.push(i);
-            }
-        }
-        out
-    } else {
-        if let Some(&i) = a.frames.iter().find(|&&i| i >= frames.len()) {
-            bail!("--frames {i}: {} has {} frames", a.data.display(), frames.len());
-        }
-        a.frames.clone()
-    };
+    let chosen = choose_frames(&a, &frames)?;
     let models: Vec<Segmenter> = a
         .weights
         .iter()
@@ -118,6 +93,57 @@ pub fn run(a: Args) -> Result<()> {
         }
         rows.push(row);
     }
+    let img = compose(&rows, names, &chosen, &frames)?;
+    save_png(&img, &a.out)?;
+    println!(
+        "seg-figure: {} frames x {} models -> {}",
+        chosen.len(),
+        models.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// The frames to show: `--frames`, or one frame per artifact kind in turn, then the first
+/// others, up to `--rows`.
+fn choose_frames(a: &Args, frames: &[crate::logs::DatasetFrame]) -> Result<Vec<usize>> {
+    let tags = crate::logs::DatasetFrame::artifact_tags;
+    Ok(if a.frames.is_empty() {
+        let mut out = Vec::new();
+        for tag in crate::sim::render::ARTIFACT_TAGS.iter().cycle().take(5 * a.rows) {
+            if out.len() == a.rows {
+                break;
+            }
+            if let Some(i) = (0..frames.len()).find(|&i| !out.contains(&i) && tags(&frames[i]).contains(tag)) {
+                out.push(i);
+            }
+        }
+        for i in 0..frames.len() {
+            if out.len() == a.rows {
+                break;
+            }
+            if !out.contains(&i) {
+                out.push(i);
+            }
+        }
+        out
+    } else {
+        if let Some(&i) = a.frames.iter().find(|&&i| i >= frames.len()) {
+            bail!("--frames {i}: {} has {} frames", a.data.display(), frames.len());
+        }
+        a.frames.clone()
+    })
+}
+
+/// The figure: a title row (B-mode, ground truth, one column per model), then one row per
+/// chosen frame labelled with its index and artifacts.
+fn compose(
+    rows: &[Vec<RgbImage>],
+    names: Vec<String>,
+    chosen: &[usize],
+    frames: &[crate::logs::DatasetFrame],
+) -> Result<RgbImage> {
+    let tags = crate::logs::DatasetFrame::artifact_tags;
     let (cw, ch) = (rows[0][0].width(), rows[0][0].height());
     let mut titles = vec!["B-mode".to_string(), "ground truth".to_string()];
     titles.extend(names);
@@ -131,7 +157,7 @@ pub fn run(a: Args) -> Result<()> {
         let strip = crate::acquire::report::text_strip(t, cw, TITLE_H, 15)?;
         image::imageops::replace(&mut img, &strip, (label_w + c as u32 * (cw + gap)) as i64, 0);
     }
-    for (r, (row, &i)) in rows.iter().zip(&chosen).enumerate() {
+    for (r, (row, &i)) in rows.iter().zip(chosen).enumerate() {
         let y = TITLE_H + r as u32 * (ch + gap);
         let t = tags(&frames[i]);
         let short: Vec<&str> = t
@@ -156,12 +182,5 @@ pub fn run(a: Args) -> Result<()> {
             image::imageops::replace(&mut img, panel, (label_w + c as u32 * (cw + gap)) as i64, y as i64);
         }
     }
-    save_png(&img, &a.out)?;
-    println!(
-        "seg-figure: {} frames x {} models -> {}",
-        chosen.len(),
-        models.len(),
-        a.out.display()
-    );
-    Ok(())
+    Ok(img)
 }

@@ -23,7 +23,7 @@
 
 use super::{valves, LabelVolume};
 use crate::anatomy::code;
-use crate::util::rng;
+use crate::util::{rng, Rng};
 use nalgebra::{Matrix3, Matrix4, Point3, Rotation3, Unit, Vector3};
 use rand::RngExt;
 use rayon::prelude::*;
@@ -379,22 +379,7 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         b: pa_start + pa_dir * 45.0,
         radius: r.random_range(10.0..12.5),
     };
-    // Lungs lateral to both ventricles.
-    let gap_l = r.random_range(14.0..22.0);
-    let gap_r = r.random_range(14.0..22.0);
-    let lung_axes = Vector3::new(35.0, 70.0, 90.0);
-    let lungs = [
-        Blob::new(
-            Vector3::new(outer + gap_l + lung_axes.x, -10.0, 0.2 * lv_len),
-            lung_axes,
-            Wobble::new(&mut r, 0.05),
-        ),
-        Blob::new(
-            Vector3::new(rv_xc - rv_ax - gap_r - lung_axes.x, -10.0, 0.0),
-            lung_axes,
-            Wobble::new(&mut r, 0.05),
-        ),
-    ];
+    let lungs = lungs(&mut r, outer, rv_xc - rv_ax, lv_len);
     let apex_z = lv_len + 0.8 * wall;
     let skin_z = lv_len + cfg.window_offset_mm;
     let pericardium = [lv_outer.grown(2.0), rv_outer.grown(2.0)];
@@ -417,16 +402,7 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         skin_z,
         chest_wall_mm: r.random_range(10.0..(skin_z - apex_z - 4.0).max(11.0)),
     };
-    // Placement: long axis left-anterior-inferior in LPS (+x left, +y posterior, +z superior).
-    let az = r.random_range(35f64..55.0).to_radians();
-    let el = r.random_range(22f64..38.0).to_radians();
-    let roll = r.random_range(-15f64..15.0).to_radians();
-    let z_h = Vector3::new(el.cos() * az.cos(), -el.cos() * az.sin(), -el.sin());
-    let anterior = Vector3::new(0.0, -1.0, 0.0);
-    let y0 = (anterior - z_h * anterior.dot(&z_h)).normalize();
-    let y_h = Rotation3::from_axis_angle(&Unit::new_normalize(z_h), roll) * y0;
-    let x_h = y_h.cross(&z_h);
-    let world_from_heart = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_h, y_h, z_h]));
+    let (az, el, roll, world_from_heart) = placement(&mut r);
     let params = PhantomParams {
         seed,
         lv_length_mm: lv_len,
@@ -442,6 +418,41 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         roll_deg: roll.to_degrees(),
     };
     (heart, params, world_from_heart)
+}
+
+/// The lungs lateral to both ventricles: beyond the LV epicardium (at `outer` on +x_H) and the
+/// RV's right edge (`right_edge` on x_H).
+fn lungs(r: &mut Rng, outer: f64, right_edge: f64, lv_len: f64) -> [Blob; 2] {
+    let gap_l = r.random_range(14.0..22.0);
+    let gap_r = r.random_range(14.0..22.0);
+    let lung_axes = Vector3::new(35.0, 70.0, 90.0);
+    [
+        Blob::new(
+            Vector3::new(outer + gap_l + lung_axes.x, -10.0, 0.2 * lv_len),
+            lung_axes,
+            Wobble::new(r, 0.05),
+        ),
+        Blob::new(
+            Vector3::new(right_edge - gap_r - lung_axes.x, -10.0, 0.0),
+            lung_axes,
+            Wobble::new(r, 0.05),
+        ),
+    ]
+}
+
+/// The heart's placement: long axis left-anterior-inferior in LPS (+x left, +y posterior, +z
+/// superior); azimuth, elevation and roll (radians) and `world_from_heart`.
+fn placement(r: &mut Rng) -> (f64, f64, f64, Rotation3<f64>) {
+    let az = r.random_range(35f64..55.0).to_radians();
+    let el = r.random_range(22f64..38.0).to_radians();
+    let roll = r.random_range(-15f64..15.0).to_radians();
+    let z_h = Vector3::new(el.cos() * az.cos(), -el.cos() * az.sin(), -el.sin());
+    let anterior = Vector3::new(0.0, -1.0, 0.0);
+    let y0 = (anterior - z_h * anterior.dot(&z_h)).normalize();
+    let y_h = Rotation3::from_axis_angle(&Unit::new_normalize(z_h), roll) * y0;
+    let x_h = y_h.cross(&z_h);
+    let world_from_heart = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_h, y_h, z_h]));
+    (az, el, roll, world_from_heart)
 }
 
 impl Blob {
