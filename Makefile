@@ -72,23 +72,19 @@ weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
 	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
 	  $(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-conv/eval-$$d.json --threads 1; done
 
-## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch (configs/seg-n.toml,
-## 415 near-A4C views of phantoms 1-12, validation 50 views, 15 epochs, batch 8, seed 0, 1 thread),
-## copy its best weights + config, and evaluate them on 100 views of the test phantoms 101-120.
-## (The converged-protocol run of configs/seg-n.toml, as for the SRG above, was not finished in
-## session 19: docs/seg-benchmark.md; these weights are still the 15-epoch protocol's.)
+## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch with the same
+## converged protocol and data as the SRG above (configs/seg-n.toml, seed 0), copy its best weights +
+## config and evaluate them on the test sets of phantoms 106-120. (The paper's 15-epoch protocol:
+## configs/protocol-15ep/, docs/seg-benchmark.md.)
 SEG_DATA := data/generated
 weights/yolo11n-seg.safetensors: configs/seg-n.toml
-	@$(ENV) && cargo build --release
-	@mkdir -p $(SEG_DATA)
-	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 415 --seed 1 --out $(SEG_DATA)/seg-train.mcap
-	@$(BIN) simulate --phantom-seeds 1..12 --views near-a4c --count 50 --seed 2 --out $(SEG_DATA)/seg-val.mcap
-	@$(BIN) simulate --phantom-seeds 101..120 --views near-a4c --count 100 --seed 3 --out $(SEG_DATA)/seg-test.mcap
-	@rm -rf runs/seg-n-256
-	@$(BIN) train-seg --config configs/protocol-15ep/seg-n.toml --data $(SEG_DATA)/seg-train.mcap --val $(SEG_DATA)/seg-val.mcap \
-	  --out runs/seg-n-256 --epochs 15 --batch 8 --seed 0 --threads 1
-	@mkdir -p weights && cp runs/seg-n-256/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-256/best.toml weights/yolo11n-seg.toml
-	@$(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/seg-test.mcap --json runs/seg-n-256/eval-test.json --threads 1
+	@$(MAKE) --no-print-directory seg-data
+	@rm -rf runs/seg-n-conv
+	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
+	  --out runs/seg-n-conv --seed 0 --threads 2
+	@mkdir -p weights && cp runs/seg-n-conv/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-conv/best.toml weights/yolo11n-seg.toml
+	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
+	  $(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-conv/eval-$$d.json --threads 1; done
 
 ## seg-data: the segmenter's converged training set and its validation and test sets (docs/seg-benchmark.md,
 ## "Converged protocol"). Training frames come from the training phantoms 1-12 only: the protocol's 415

@@ -582,7 +582,7 @@ fn print_plan(
          max tilt {} deg)",
         a.episodes,
         a.init.name(),
-        describe_levels(&filter),
+        describe_levels(filter),
         a.seed,
         robot_cfg.latency_ms,
         robot_cfg.rot_noise_deg,

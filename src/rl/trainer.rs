@@ -138,9 +138,12 @@ pub fn train(cfg: &RlConfig, priors: &Priors, opts: &TrainOptions) -> Result<Tra
     run.finish(t0, start_step, interrupted, resumed_from)
 }
 
+/// Volumes shared by the environments.
+type Volumes = Arc<[EnvVolume]>;
+
 /// The training and validation volumes of `cfg` (a beating heart trains and validates on the
 /// phantoms' cines).
-fn env_volumes(cfg: &RlConfig) -> Result<(Arc<[EnvVolume]>, Arc<[EnvVolume]>)> {
+fn env_volumes(cfg: &RlConfig) -> Result<(Volumes, Volumes)> {
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
     let volumes = |seeds: &[u64]| match cfg.env.heart_rate_bpm {
         Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES),
