@@ -180,6 +180,24 @@ pub mod a4c {
     }
 }
 
+/// Display colours of the segmentation classes (RV, LV, RA, LA, MV, TV, AO), RGB in [0, 1].
+const CLASS_RGB: [[f64; 3]; 7] = [
+    [0.20, 0.45, 0.95],
+    [0.90, 0.20, 0.20],
+    [0.30, 0.80, 0.95],
+    [0.95, 0.60, 0.20],
+    [0.95, 0.95, 0.30],
+    [0.60, 0.95, 0.40],
+    [0.80, 0.40, 0.95],
+];
+
+/// Display colour of segmentation class `class_id` (RV, LV, RA, LA, MV, TV, AO), RGB in [0, 1];
+/// white for any other id. One palette for the Foxglove annotations, the colour label images and
+/// the figures.
+pub fn class_rgb(class_id: usize) -> [f64; 3] {
+    CLASS_RGB.get(class_id).copied().unwrap_or([1.0, 1.0, 1.0])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -36,10 +36,10 @@ pub fn mono8_image(log_time_ns: u64, width: u32, height: u32, data: Vec<u8>) -> 
 /// `rgb8` colour of a class-map code (0 background, 1 + class id): the class's annotation colour
 /// ([`class_color`]), background (and any other code) black.
 pub fn class_rgb8(code: u8) -> [u8; 3] {
-    if code == 0 || code as usize > CLASS_RGB.len() {
+    if code == 0 || code as usize > crate::anatomy::NUM_CLASSES {
         return [0, 0, 0];
     }
-    CLASS_RGB[code as usize - 1].map(|v| (v * 255.0).round() as u8)
+    crate::anatomy::class_rgb(code as usize - 1).map(|v| (v * 255.0).round() as u8)
 }
 
 /// `/us/labels_rgb`: a packed class map (`width * height` codes, 0 background, 1 + class id)
@@ -138,20 +138,9 @@ pub fn log_line(log_time_ns: u64, level: foxglove::messages::log::Level, name: &
     }
 }
 
-/// Display colours of the segmentation classes (RV, LV, RA, LA, MV, TV, AO), RGB in [0, 1].
-const CLASS_RGB: [[f64; 3]; 7] = [
-    [0.20, 0.45, 0.95],
-    [0.90, 0.20, 0.20],
-    [0.30, 0.80, 0.95],
-    [0.95, 0.60, 0.20],
-    [0.95, 0.95, 0.30],
-    [0.60, 0.95, 0.40],
-    [0.80, 0.40, 0.95],
-];
-
 /// Display colour of a segmentation class (RV, LV, RA, LA, MV, TV, AO).
 pub fn class_color(class_id: usize, alpha: f64) -> Color {
-    let [r, g, b] = CLASS_RGB.get(class_id).copied().unwrap_or([1.0, 1.0, 1.0]);
+    let [r, g, b] = crate::anatomy::class_rgb(class_id);
     Color { r, g, b, a: alpha }
 }
 

@@ -52,11 +52,11 @@ pub fn hstack(panels: &[RgbImage]) -> RgbImage {
 }
 
 /// A mono8 frame with a class map (0 background, `1 + class id`) blended in: 40 % fill in the
-/// class colour ([`crate::logs::class_color`], as the Foxglove annotations), opaque boundaries.
+/// class colour ([`crate::anatomy::class_rgb`], as the Foxglove annotations), opaque boundaries.
 pub fn overlay_class_map(gray: &[u8], map: &[u8], width: usize, height: usize) -> RgbImage {
     let rgb = |c: u8| {
-        let k = crate::logs::class_color(c as usize - 1, 1.0);
-        [(k.r * 255.0) as f32, (k.g * 255.0) as f32, (k.b * 255.0) as f32]
+        let [r, g, b] = crate::anatomy::class_rgb(c as usize - 1);
+        [(r * 255.0) as f32, (g * 255.0) as f32, (b * 255.0) as f32]
     };
     RgbImage::from_fn(width as u32, height as u32, |x, y| {
         let (x, y) = (x as usize, y as usize);
