@@ -61,7 +61,8 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 ## weights/srg-yolo11n-seg.safetensors: train the shipped SRG-YOLO11n-seg (configs/srg-n.toml = the
 ## baseline's settings plus the paper's SRG module) with the converged protocol (docs/seg-benchmark.md):
 ## 8 epochs, batch 8, on the seg-data training set (3215 frames of phantoms 1-12, the loop's views
-## included), model selection on phantoms 101-105, seed 0, 2 threads (~1.5 h on 2 cores); copy its
+## included), model selection on phantoms 101-105, seed 0, 2 threads (~1.5 h on 2 cores; the shipped
+## run did its first 3 epochs on 1 thread, so its bytes differ slightly from a 2-thread run); copy its
 ## best weights + config and evaluate them on the test sets of phantoms 106-120
 weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
 	@$(MAKE) --no-print-directory seg-data
@@ -81,7 +82,7 @@ weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(MAKE) --no-print-directory seg-data
 	@rm -rf runs/seg-n-conv
 	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
-	  --out runs/seg-n-conv --seed 0 --threads 2
+	  --out runs/seg-n-conv --seed 0 --threads 1
 	@mkdir -p weights && cp runs/seg-n-conv/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-conv/best.toml weights/yolo11n-seg.toml
 	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
 	  $(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-conv/eval-$$d.json --threads 1; done
