@@ -5,10 +5,7 @@ use tch::nn::{ModuleT, VarStore};
 use tch::{Device, Kind, Tensor};
 use usview::seg::{to_channels_last, InferLayout, NeckOp, Srg, SrgConfig};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+use usview::util::median;
 
 fn main() {
     tch::set_num_threads(1);

@@ -3,28 +3,11 @@
 //! median of 30 after 5 warm-up calls.
 //! `cargo run --release --example layouts -- weights/srg-yolo11n-seg.safetensors`
 use std::path::PathBuf;
-use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 use usview::seg::{InferLayout, LoadedModel};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 fn time(f: &dyn Fn()) -> f64 {
-    for _ in 0..5 {
-        f();
-    }
-    median(
-        (0..30)
-            .map(|_| {
-                let t = Instant::now();
-                f();
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .collect(),
-    )
+    usview::util::time_median_ms(5, 30, f)
 }
 
 fn main() -> anyhow::Result<()> {

@@ -1,17 +1,6 @@
 //! The `usview` binary: parse, dispatch, print errors on one line, map to an exit code.
 use clap::Parser;
 
-/// The first line of a panic's message (libtorch appends a C++ backtrace to its exceptions).
-fn first_line(info: &std::panic::PanicHookInfo<'_>) -> String {
-    let p = info.payload();
-    let s = p
-        .downcast_ref::<String>()
-        .map(String::as_str)
-        .or_else(|| p.downcast_ref::<&str>().copied())
-        .unwrap_or("unknown panic");
-    s.lines().next().unwrap_or(s).to_string()
-}
-
 fn main() {
     // A bug must still end in one readable line, not a backtrace dump (RUST_BACKTRACE=1 keeps
     // the full report for developers).
@@ -23,7 +12,7 @@ fn main() {
                 .unwrap_or_default();
             eprintln!(
                 "usview: internal error{at}: {} (please report it with the command line)",
-                first_line(info)
+                usview::util::panic_message(info.payload())
             );
         }));
     }

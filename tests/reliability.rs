@@ -309,26 +309,31 @@ fn non_finite_weights_are_refused() {
 fn two_writers_of_one_path_leave_one_whole_file() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("same.mcap");
+    // the same small dataset of a seed, written to `out`
+    let simulate = |seed: u64, out: &Path| {
+        let mut c = usview();
+        c.args([
+            "simulate",
+            "--phantom-seeds",
+            "1,2",
+            "--views",
+            "near-a4c",
+            "--count",
+            "40",
+            "--size",
+            "64",
+            "--spacing-mm",
+            "2",
+            "--seed",
+        ])
+        .arg(seed.to_string())
+        .arg("--out")
+        .arg(out);
+        c
+    };
     let children: Vec<_> = (0..2)
         .map(|seed| {
-            usview()
-                .args([
-                    "simulate",
-                    "--phantom-seeds",
-                    "1,2",
-                    "--views",
-                    "near-a4c",
-                    "--count",
-                    "40",
-                    "--size",
-                    "64",
-                    "--spacing-mm",
-                    "2",
-                    "--seed",
-                ])
-                .arg(seed.to_string())
-                .arg("--out")
-                .arg(&out)
+            simulate(seed, &out)
                 .stdout(Stdio::null())
                 .stderr(Stdio::piped())
                 .spawn()
@@ -347,26 +352,7 @@ fn two_writers_of_one_path_leave_one_whole_file() {
     // the winner is one of the two runs, byte for byte
     let single = |seed: u64| {
         let p = dir.path().join(format!("single-{seed}.mcap"));
-        ok(&usview()
-            .args([
-                "simulate",
-                "--phantom-seeds",
-                "1,2",
-                "--views",
-                "near-a4c",
-                "--count",
-                "40",
-                "--size",
-                "64",
-                "--spacing-mm",
-                "2",
-                "--seed",
-            ])
-            .arg(seed.to_string())
-            .arg("--out")
-            .arg(&p)
-            .output()
-            .unwrap());
+        ok(&simulate(seed, &p).output().unwrap());
         std::fs::read(&p).unwrap()
     };
     // (the metadata names the output path, so the frames are compared)

@@ -172,16 +172,6 @@ fn mean_sim_time_s(records: &[EpisodeRecord]) -> Option<f64> {
     (!t.is_empty()).then(|| t.iter().sum::<f64>() / t.len() as f64)
 }
 
-/// The message of a caught panic (its first line: libtorch appends a C++ backtrace).
-fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
-    let s = p
-        .downcast_ref::<String>()
-        .map(String::as_str)
-        .or_else(|| p.downcast_ref::<&str>().copied())
-        .unwrap_or("unknown panic");
-    s.lines().next().unwrap_or(s).to_string()
-}
-
 fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
     let cfg = if path.exists() {
         RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
@@ -372,7 +362,7 @@ fn run_episodes(
         lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
         lp.set_sim_clock(episode_clock(a, i, heart));
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| lp.run_episode(&spec)))
-            .unwrap_or_else(|p| Err(anyhow::anyhow!("internal error: {}", panic_message(&*p))));
+            .unwrap_or_else(|p| Err(anyhow::anyhow!("internal error: {}", util::panic_message(&*p))));
         match outcome {
             Ok(Some(r)) => records.push(r),
             Ok(None) => {

@@ -71,11 +71,6 @@ pub fn run(a: Args) -> Result<()> {
     Ok(())
 }
 
-fn median_ms(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
-
 /// A 160³ u8 volume: phantom seed 1 resampled at 1.4 mm around the heart, and its reference pose
 /// (oblique to the voxel axes).
 pub fn bench_volume() -> Result<(LabelVolume, ProbePose)> {
@@ -127,7 +122,7 @@ fn bench_slice(repeats: usize) -> Result<serde_json::Value> {
                 t.elapsed().as_secs_f64() * 1e3
             })
             .collect();
-        let ours = median_ms(ts);
+        let ours = crate::util::median(ts);
         let checksum: u64 = buf.iter().map(|&v| v as u64).sum();
         // Same plane, voxel coordinates per pixel for the Python baselines.
         let m = vol.voxel_from_world * pose.world_from_probe.to_homogeneous();
@@ -233,7 +228,7 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
             t.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    let ms = median_ms(ts);
+    let ms = crate::util::median(ts);
     // Baseline in the same run: the label slice alone at the same size.
     let ts: Vec<f64> = poses
         .iter()
@@ -243,7 +238,7 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
             t.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    let slice_ms = median_ms(ts);
+    let slice_ms = crate::util::median(ts);
     println!(
         "render 256x256 B-mode (1 thread): {ms:.3} ms median over {frames} frames (target <= 10 ms); label slice alone {slice_ms:.4} ms"
     );
@@ -404,7 +399,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                     Ok(ms)
                 })
                 .collect::<Result<_>>()?;
-            let ms = median_ms(ts);
+            let ms = crate::util::median(ts);
             // stage split, in a separate pass so the timer calls do not touch the median above
             let mut stages = crate::seg::StageTimes::default();
             for k in 0..n {

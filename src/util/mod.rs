@@ -163,6 +163,39 @@ pub fn cpu_summary() -> String {
 /// memory, and no machine this runs on has the cores).
 pub const MAX_THREADS: usize = 512;
 
+/// The median of `v` (the upper one of an even count); NaN-safe ordering.
+pub fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Median wall time of `f` in milliseconds over `reps` calls, after `warmup` calls.
+pub fn time_median_ms(warmup: usize, reps: usize, f: &dyn Fn()) -> f64 {
+    for _ in 0..warmup {
+        f();
+    }
+    median(
+        (0..reps)
+            .map(|_| {
+                let t = std::time::Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+/// The message of a panic payload, first line only (libtorch appends a C++ backtrace to its
+/// exceptions): for the one-line error of the panic hook and of a caught episode panic.
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    let s = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("unknown panic");
+    s.lines().next().unwrap_or(s).to_string()
+}
+
 /// Validate `--threads` (1..=[`MAX_THREADS`]) and give libtorch that many intra-op threads.
 pub fn set_threads(n: usize) -> Result<()> {
     if !(1..=MAX_THREADS).contains(&n) {
