@@ -281,3 +281,37 @@ fn train_and_eval_commands_on_a_tiny_yolo_folder() {
         "{err}"
     );
 }
+
+#[test]
+fn fine_tuning_starts_from_the_given_weights() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    tch::set_num_threads(1);
+    let train_ds = dataset(8, 7);
+    let first = tempfile::tempdir().unwrap();
+    train(&tiny_config(3), &train_ds, None, &opts(first.path(), false, None)).unwrap();
+    let mask_loss = |dir: &Path, epoch: usize| {
+        let text = std::fs::read_to_string(dir.join("metrics.json")).unwrap();
+        let hist: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+        hist[epoch]["loss"][1].as_f64().unwrap()
+    };
+    let mut cfg = tiny_config(1);
+    cfg.train.init_weights = Some(first.path().join("last.safetensors"));
+    let tuned = tempfile::tempdir().unwrap();
+    train(&cfg, &train_ds, None, &opts(tuned.path(), false, None)).unwrap();
+    let (scratch, tuned_loss) = (mask_loss(first.path(), 0), mask_loss(tuned.path(), 0));
+    assert!(
+        tuned_loss < 0.9 * scratch,
+        "a fine-tune's first epoch (mask loss {tuned_loss:.3}) should start where the given weights left off, not from scratch ({scratch:.3})"
+    );
+    let saved = std::fs::read_to_string(tuned.path().join("config.toml")).unwrap();
+    assert!(saved.contains("init_weights"), "the run records what it started from");
+    // weights of another model are refused with the tensor named
+    let mut other = tiny_config(1);
+    other.model = SegModelConfig::n(3).with_imgsz(64);
+    other.data.class_names.truncate(3);
+    other.train.init_weights = cfg.train.init_weights.clone();
+    let dir = tempfile::tempdir().unwrap();
+    let err = train(&other, &train_ds, None, &opts(dir.path(), false, None)).unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("train.init_weights") && msg.contains("tensor"), "{msg}");
+}

@@ -45,6 +45,11 @@ pub struct Args {
     /// docs/benchmarks.md).
     #[arg(long, value_enum)]
     pub precision: Option<crate::seg::TrainPrecision>,
+    /// Fine-tune: start from these weights (same model config as --config, e.g.
+    /// weights/srg-yolo11n-seg.safetensors) with a fresh optimizer, schedule and EMA. Sets
+    /// `train.init_weights`.
+    #[arg(long)]
+    pub init_weights: Option<PathBuf>,
     /// Device: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -150,9 +155,12 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(p) = a.precision {
         cfg.train.precision = p;
     }
+    if let Some(w) = &a.init_weights {
+        cfg.train.init_weights = Some(w.clone());
+    }
     if a.resume && cfg != before {
         bail!(
-            "--resume continues the saved config: --epochs / --batch / --seed / --precision must match it or be left out"
+            "--resume continues the saved config: --epochs / --batch / --seed / --precision / --init-weights must match it or be left out"
         );
     }
     cfg.validate()?;

@@ -65,6 +65,11 @@ pub struct TrainHyper {
     /// Arithmetic of the forward and backward passes: `fp32`, or `bf16` (channels-last, fp32
     /// batch norm and master weights; docs/seg.md).
     pub precision: TrainPrecision,
+    /// Fine-tuning: start from these weights (a `.safetensors` of the same model config, e.g. a
+    /// shipped model) instead of the seeded initialisation; optimizer, schedule and EMA start
+    /// fresh, as Ultralytics' `model=best.pt`. None: train from scratch.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_weights: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainHyper {
@@ -86,6 +91,7 @@ impl Default for TrainHyper {
             ema_tau: 2000.0,
             grad_clip: 10.0,
             precision: TrainPrecision::Fp32,
+            init_weights: None,
         }
     }
 }

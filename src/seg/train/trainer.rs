@@ -116,11 +116,16 @@ impl<'a> Trainer<'a> {
             );
         }
         let device = opts.device;
-        let (vs, model) = util::with_torch_seed(cfg.seed, || {
+        let (mut vs, model) = util::with_torch_seed(cfg.seed, || {
             let vs = VarStore::new(device);
             let model = YoloSeg::new(&vs.root(), &cfg.model);
             (vs, model)
         });
+        if let (false, Some(w)) = (opts.resume, &cfg.train.init_weights) {
+            load_into(&mut vs, w, "train.init_weights")
+                .with_context(|| format!("train.init_weights {}", w.display()))?;
+            eprintln!("train-seg: fine-tuning from {}", w.display());
+        }
         let parameters = count_parameters(&vs);
         let ropt = ResolvedOptimizer::new(cfg, train_ds.len());
         let opt = SegOptimizer::new(&vs.variables(), ropt.kind, ropt.lr0, ropt.momentum, ropt.weight_decay);
