@@ -11,13 +11,13 @@ use std::sync::Arc;
 use usview::acquire::replay::{check_run, json_close, scan_run};
 use usview::acquire::{
     ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger,
-    SegPerception, SimRobot, SimRobotConfig,
+    SegPerception, SimRobot, SimRobotConfig, StopCheck, StopReason,
 };
 use usview::anatomy::Priors;
 use usview::logs::{LogWriter, UsviewMetadata};
 use usview::rl::{self, AgentConfig, DqnPolicy, EvalSet, QAgent, QNetConfig, TrainedInfo};
 use usview::sim::env::{phantom_volumes, EnvVolume};
-use usview::sim::{EnvConfig, InitMode, RenderConfig};
+use usview::sim::{EnvConfig, InitMode, RenderConfig, HOLD};
 use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;
 
@@ -111,6 +111,7 @@ fn ideal_closed_loop_reproduces_eval_rl() {
         env: cfg.env,
         priors: cfg.priors.clone(),
         special_case: false,
+        stop_check: Default::default(),
     };
     let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
     for (spec, want) in specs(&set, &vols).iter().zip(&expected) {
@@ -164,6 +165,7 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
         env: cfg.env,
         priors: cfg.priors.clone(),
         special_case: false,
+        stop_check: Default::default(),
     };
     let path = dir.path().join("run.mcap");
     let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
@@ -252,6 +254,7 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         env: cfg.env,
         priors: cfg.priors.clone(),
         special_case: false,
+        stop_check: Default::default(),
     };
     let perception = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
@@ -524,4 +527,80 @@ fn seg_forward_fp32_vs_bf16() {
         "seg forward {s}x{s}, 1 thread: fp32 {fp32:.1} ms (channels-last input {fp32_cl_in:.1}), bf16 {bf16:.1} ms \
          (channels-last input {bf16_cl_in:.1}, input and weights {bf16_cl:.1})"
     );
+}
+
+#[test]
+fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = env_cfg(64, 8);
+    let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
+    // An agent that always wants to hold: only the stop check can make it move.
+    tch::no_grad(|| {
+        let mut vars = agent.vs.variables();
+        let bias = vars.get_mut("head.bias").expect("head.bias");
+        let _ = bias.narrow(0, HOLD.0 as i64, 1).fill_(100.0);
+    });
+    let vols = volumes();
+    let set = EvalSet::new(
+        vols.clone(),
+        Arc::new(cfg.priors.clone()),
+        &cfg.env,
+        InitMode::Apex,
+        3,
+        0,
+    )
+    .unwrap();
+    let run = |check: StopCheck, path: &Path| {
+        let robot = SimRobot::new(SimRobotConfig::ideal(), usview::util::rng(0, 0)).unwrap();
+        let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
+        let settings = LoopSettings {
+            env: cfg.env,
+            priors: cfg.priors.clone(),
+            special_case: false,
+            stop_check: check,
+        };
+        let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
+        let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
+        let logger = RunLogger::spawn(LogWriter::create(path, &meta).unwrap()).unwrap();
+        let mut lp = ClosedLoop::new(
+            robot,
+            source,
+            Box::new(LabelsPerception),
+            &agent,
+            settings.clone(),
+            Some(logger),
+        )
+        .unwrap();
+        let mut records = Vec::new();
+        for spec in specs(&set, &vols) {
+            lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
+            records.push(lp.run_episode(&spec).unwrap().unwrap());
+        }
+        lp.finish_log().unwrap();
+        (settings, records)
+    };
+    let (plain, checked) = (dir.path().join("plain.mcap"), dir.path().join("checked.mcap"));
+    let (_, records) = run(StopCheck::None, &plain);
+    // the paper's rule: K holds from the first frame
+    assert!(records
+        .iter()
+        .all(|r| r.stop == StopReason::Holds && r.steps == cfg.env.stop_holds));
+    let (settings, records) = run(StopCheck::Perceived, &checked);
+    let log = scan_run(&checked, |_| Ok(())).unwrap();
+    let vetoed: Vec<_> = log.steps.iter().filter(|s| s.hold_vetoed).collect();
+    assert!(!vetoed.is_empty(), "no hold was refused off view");
+    assert!(vetoed.iter().all(|s| s.action.is_some_and(|a| a != HOLD.0)));
+    for r in &records {
+        // an episode only stops by holds on a view it perceives as acquired
+        assert!(r.stop == StopReason::Horizon || r.perceived_success, "{r:?}");
+    }
+    let (_, report) = check_run(&checked, &agent, &settings, &mut LabelsPerception).unwrap();
+    assert!(report.ok(), "{:?}", report.mismatches);
+    // replay applies the rule the run logged: without it, the vetoed holds disagree
+    let plain_settings = LoopSettings {
+        stop_check: StopCheck::None,
+        ..settings
+    };
+    let (_, report) = check_run(&checked, &agent, &plain_settings, &mut LabelsPerception).unwrap();
+    assert_eq!(report.mismatches.len(), vetoed.len());
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 use usview::anatomy::Priors;
 use usview::rl::{self, double_dqn_target, EvalSet, EvalSummary, RandomPolicy, RlConfig, StandardViews, TrainOptions};
-use usview::sim::env::{phantom_volumes, EnvVolume};
+use usview::sim::env::{phantom_volumes, BlindSpot, EnvVolume};
 use usview::sim::{Action, EnvConfig, EpisodeMode, InitMode, ProbeEnv, VecEnv, HOLD};
 use usview::util;
 use usview::volume::phantom::PhantomConfig;
@@ -108,6 +108,57 @@ fn episodes_truncate_at_t_and_stop_after_k_holds_only_when_acquiring() {
 }
 
 #[test]
+fn the_blind_spot_hides_small_chambers_from_the_state_but_not_from_the_reward() {
+    let vols = volumes(&[1]);
+    let cfg = EnvConfig {
+        image_size: 64,
+        ..Default::default()
+    };
+    let priors = Arc::new(priors_for(&[1], 64));
+    let make = |blind: Option<BlindSpot>| {
+        ProbeEnv::new(
+            vols.clone(),
+            priors.clone(),
+            &cfg,
+            EpisodeMode::Train,
+            InitMode::Apex,
+            util::rng(3, 0),
+        )
+        .unwrap()
+        .with_blind_spot(blind)
+    };
+    let (mut plain, mut none, mut all) = (
+        make(None),
+        make(Some(BlindSpot {
+            min_px: 0.0,
+            max_px: 0.0,
+        })),
+        // larger than any chamber of a 256 x 256 view: nothing is perceived
+        make(Some(BlindSpot {
+            min_px: 1e9,
+            max_px: 1e9,
+        })),
+    );
+    let (mut hidden, mut differ) = (0, 0);
+    for _ in 0..20 {
+        let s0 = plain.reset().unwrap();
+        assert_eq!(none.reset().unwrap(), s0, "a zero blind spot changes nothing");
+        let s_all = all.reset().unwrap();
+        assert_eq!(all.features(), plain.features(), "the true view is the same");
+        assert_eq!(all.pose(), plain.pose());
+        hidden += s_all.iter().take(6).all(|&v| v == 0.0) as usize;
+        for a in [Action(0), Action(2), Action(4), HOLD] {
+            let (p, n, b) = (plain.step(a), none.step(a), all.step(a));
+            assert_eq!(p, n);
+            assert_eq!(p.reward, b.reward, "the reward is that of the true view");
+            differ += (p.next_state != b.next_state) as usize;
+        }
+    }
+    assert_eq!(hidden, 20, "every state without chambers");
+    assert!(differ > 0);
+}
+
+#[test]
 fn parallel_and_sequential_stepping_agree() {
     let vols = volumes(&[2]);
     let cfg = EnvConfig {
@@ -200,6 +251,12 @@ fn short_training_beats_random() {
 fn same_seed_gives_identical_curve_weights_and_eval_and_resume_is_exact() {
     let mut cfg = tiny_config(4_000);
     cfg.network.history = 1; // the observation history travels in the checkpoint too
+                             // so do the blind spot's per-episode thresholds and the training-only starts
+    cfg.train.blind_spot = Some(BlindSpot {
+        min_px: 100.0,
+        max_px: 2000.0,
+    });
+    cfg.train.start_min_visible = Some(1);
     let priors = priors_for(&[1], 64);
     let (a, b, c) = (
         tempfile::tempdir().unwrap(),

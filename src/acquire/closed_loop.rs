@@ -41,6 +41,35 @@ pub struct LoopSettings {
     pub priors: Priors,
     /// Whether the renderer draws the special-case difficulties (recorded in the samples).
     pub special_case: bool,
+    /// When a hold counts towards the stop rule.
+    pub stop_check: StopCheck,
+}
+
+/// When the agent's holds may end an acquisition.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopCheck {
+    /// The paper's rule: `K` consecutive holds of the agent end the episode, whatever it sees.
+    #[default]
+    None,
+    /// A hold is taken only on a view the loop perceives as acquired (spec §6 success test on
+    /// the perceived features); on any other view the loop takes the agent's best move instead,
+    /// so the episode can only stop where the segmentation shows an A4C view (or at `T`).
+    Perceived,
+}
+
+impl StopCheck {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Perceived => "perceived",
+        }
+    }
+
+    /// Whether the agent's hold is refused on a view with these perceived features.
+    pub fn vetoes_hold(self, reward: &RewardConfig, perceived: &ViewFeatures) -> bool {
+        self == Self::Perceived && !reward.is_success(perceived)
+    }
 }
 
 /// One episode to run.
@@ -125,8 +154,8 @@ struct View {
     times: StageTimes,
 }
 
-/// The greedy action among those not `masked` (first on ties, as [`argmax`]); hold is never
-/// masked, since the robot cannot refuse it.
+/// The greedy action among those not `masked` (first on ties, as [`argmax`]); hold when every
+/// action is masked. The robot never refuses a hold; only [`StopCheck::Perceived`] masks it.
 pub fn choose_action(q: &[f32], masked: &[bool; NUM_ACTIONS]) -> Action {
     if !masked.iter().any(|&m| m) {
         return Action(argmax(q) as u8);
@@ -150,6 +179,8 @@ struct Decision {
     action: Option<Action>,
     q_values: Vec<f32>,
     refused: Option<String>,
+    /// The agent's greedy action was a hold that [`StopCheck`] refused.
+    hold_vetoed: bool,
     stop: Option<StopReason>,
 }
 
@@ -295,6 +326,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             action,
             q_values,
             refused,
+            hold_vetoed,
             stop,
         } = d;
         let index = self.next_frame;
@@ -362,6 +394,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             state: view.state.to_vec(),
             holds,
             refused,
+            hold_vetoed,
             stop,
             t_s: t_ep.elapsed().as_secs_f64(),
             pose_mm_xyzw: pose.to_array(),
@@ -422,6 +455,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     action: None,
                     q_values: Vec::new(),
                     refused: None,
+                    hold_vetoed: false,
                     stop: None,
                 };
                 self.log_view(&mut view, spec, d, t_ep)?;
@@ -438,7 +472,11 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     view.state
                 );
             }
-            let action = choose_action(&q, &masked);
+            let mut allowed = masked;
+            let hold_vetoed = self.settings.stop_check.vetoes_hold(&env.reward, &view.features)
+                && choose_action(&q, &masked).is_hold();
+            allowed[HOLD.0 as usize] |= hold_vetoed;
+            let action = choose_action(&q, &allowed);
             view.times.policy_ms += ms_since(t_policy);
             let refused = match action.is_hold() {
                 true => None,
@@ -452,6 +490,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                 action: Some(action),
                 q_values: q,
                 refused,
+                hold_vetoed,
                 stop: None,
             };
             self.log_view(&mut view, spec, d, t_ep)?;
@@ -482,6 +521,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             action: None,
             q_values: q,
             refused: None,
+            hold_vetoed: false,
             stop: Some(stop),
         };
         self.log_view(&mut view, spec, d, t_ep)?;

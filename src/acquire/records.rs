@@ -78,6 +78,10 @@ pub struct StepRecord {
     /// The robot refused the command of this frame's action (workspace), with its reason.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refused: Option<String>,
+    /// The agent's greedy action was a hold on a view perceived as not acquired, refused by
+    /// `--stop-check perceived`: `action` is its best move instead.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub hold_vetoed: bool,
     /// Set on the last frame of an episode.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop: Option<StopReason>,

@@ -4,7 +4,7 @@
 //! whole chunks (see [`crate::logs::McapScan`]); [`RunLog::truncation`] says how much came back.
 
 use super::closed_loop::choose_action;
-use super::closed_loop::LoopSettings;
+use super::closed_loop::{LoopSettings, StopCheck};
 use super::logger::CLASS_KEY;
 use super::perception::{Perception, PerceptionKind};
 use super::records::{EpisodeRecord, FeaturesRecord, StageTimes, StepRecord};
@@ -14,7 +14,7 @@ use crate::anatomy::{self, FeatureExtractor};
 use crate::logs::polygon::Polygon;
 use crate::logs::{topics, McapScan, RawMessage, ScanItem, Truncation, UsviewMetadata};
 use crate::rl::{AgentConfig, DqnPolicy, Policy, QAgent};
-use crate::sim::{Action, SectorGeometry, NUM_ACTIONS};
+use crate::sim::{Action, SectorGeometry, HOLD, NUM_ACTIONS};
 use anyhow::{anyhow, bail, Context, Result};
 use foxglove::Decode;
 use std::collections::{BTreeMap, VecDeque};
@@ -93,6 +93,21 @@ impl RunLog {
         use clap::ValueEnum;
         let s = self.config("args")?.get("precision")?.as_str()?;
         crate::seg::Precision::from_str(s, true).ok()
+    }
+
+    /// The segmenter confidence threshold the run used (`args.seg_conf`; 0.25 before it existed).
+    pub fn seg_conf(&self) -> f64 {
+        self.config("args")
+            .and_then(|a| a.get("seg_conf")?.as_f64())
+            .unwrap_or(crate::seg::NmsConfig::predict().conf_threshold)
+    }
+
+    /// The stop check the run used (`args.stop_check`; `none` in runs before it existed).
+    pub fn stop_check(&self) -> StopCheck {
+        self.config("args")
+            .and_then(|a| a.get("stop_check").cloned())
+            .and_then(|v| serde_json::from_value(v).ok())
+            .unwrap_or_default()
     }
 
     /// The agent's config as logged (MDP settings and priors).
@@ -354,7 +369,10 @@ pub fn check_run(
         }
         if let Some(logged) = f.step.action {
             report.actions += 1;
-            let mine = choose_action(&q, &masked).0;
+            let mut allowed = masked;
+            allowed[HOLD.0 as usize] |= settings.stop_check.vetoes_hold(&settings.env.reward, &features)
+                && choose_action(&q, &masked).is_hold();
+            let mine = choose_action(&q, &allowed).0;
             if mine != logged {
                 report.mismatches.push((f.step.episode, f.step.step, logged, mine));
             }
@@ -380,6 +398,7 @@ pub fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
         env: cfg.env,
         priors: cfg.priors,
         special_case: false,
+        stop_check: log.stop_check(),
     })
 }
 
@@ -417,6 +436,7 @@ pub fn check_settings(log: &RunLog, agent: &AgentConfig) -> Result<(LoopSettings
                 env: agent.env,
                 priors: agent.priors.clone(),
                 special_case: false,
+                stop_check: log.stop_check(),
             },
             true,
         ));

@@ -40,6 +40,13 @@ impl SegPerception {
         &self.segmenter
     }
 
+    /// Keep instances scoring at least `conf` (default 0.25, Ultralytics' predict): lower finds
+    /// more of the small partial chambers of off-axis views, and more false ones.
+    pub fn with_conf(mut self, conf: f64) -> Self {
+        self.segmenter.nms.conf_threshold = conf;
+        self
+    }
+
     pub fn weights(&self) -> &Path {
         &self.weights
     }
@@ -57,8 +64,14 @@ impl Perception for SegPerception {
         } else {
             String::new()
         };
+        let conf = self.segmenter.nms.conf_threshold;
+        let conf = if conf == crate::seg::NmsConfig::predict().conf_threshold {
+            String::new()
+        } else {
+            format!(", conf {conf}")
+        };
         format!(
-            "seg ({}, {} classes, imgsz {}, {}{srg})",
+            "seg ({}, {} classes, imgsz {}, {}{srg}{conf})",
             self.weights.display(),
             c.num_classes,
             c.imgsz,

@@ -65,6 +65,10 @@ pub struct Args {
     /// bf16 (AVX-512 BF16 / AMX) or on CUDA, fp32 (folded) elsewhere; exact = as trained.
     #[arg(long, value_enum, default_value = "auto")]
     pub precision: crate::seg::Precision,
+    /// Segmenter: smallest confidence of an instance the features count (Ultralytics' predict
+    /// default 0.25).
+    #[arg(long, default_value_t = 0.25)]
+    pub seg_conf: f64,
     /// One generated phantom for every episode.
     #[arg(long)]
     pub phantom_seed: Option<u64>,
@@ -87,6 +91,12 @@ pub struct Args {
     pub seed: u64,
     #[command(flatten)]
     pub start: super::StartArgs,
+    /// When the agent's holds may end an episode. none: the paper's rule, K consecutive holds;
+    /// perceived: a hold counts only on a view the perception shows as acquired (every c_in
+    /// entity visible, |phi_all| <= 0.2), elsewhere the loop takes the agent's best move, so a
+    /// mis-segmented partial view cannot end the episode (docs/acquire.md, "Checked stop").
+    #[arg(long, value_enum, default_value = "none")]
+    pub stop_check: crate::acquire::StopCheck,
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
@@ -231,7 +241,9 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
         (Some(PerceptionKind::Labels), _) => Ok(Box::new(LabelsPerception)),
         (Some(PerceptionKind::Seg) | None, Some(w)) => {
             let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
-            Ok(Box::new(SegPerception::load(&w, device, a.precision)?))
+            Ok(Box::new(
+                SegPerception::load(&w, device, a.precision)?.with_conf(a.seg_conf),
+            ))
         }
         (Some(PerceptionKind::Seg), None) => bail!(
             "--perception seg: no segmenter weights ({} nor {}); train them with `usview train-seg`, pass \
@@ -265,6 +277,9 @@ fn check_args(a: &Args) -> Result<()> {
     }
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
+    }
+    if !(a.seg_conf.is_finite() && a.seg_conf > 0.0 && a.seg_conf < 1.0) {
+        bail!("--seg-conf must be in (0, 1), got {}", a.seg_conf);
     }
     if !(a.frame_rate.is_finite() && (1.0..=1000.0).contains(&a.frame_rate)) {
         bail!("--frame-rate must be in [1, 1000] Hz, got {}", a.frame_rate);
@@ -475,6 +490,7 @@ pub fn run(a: Args) -> Result<()> {
         env: agent_cfg.env,
         priors: agent_cfg.priors.clone(),
         special_case: render.special_case,
+        stop_check: a.stop_check,
     };
     let config = serde_json::json!({
         "args": &a,

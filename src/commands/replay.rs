@@ -208,7 +208,7 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
                 .precision
                 .or_else(|| probe.seg_precision())
                 .unwrap_or(crate::seg::Precision::Exact);
-            Box::new(SegPerception::load(&w, device, precision)?)
+            Box::new(SegPerception::load(&w, device, precision)?.with_conf(probe.seg_conf()))
         }
         None => bail!("{}: the run did not log its perception", probe.path),
     };

@@ -455,6 +455,10 @@ static RL_STEP_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                     string("why the robot refused this frame's command; absent when accepted"),
                 ),
                 (
+                    "hold_vetoed",
+                    boolean("the agent chose hold on a view perceived as not acquired and --stop-check perceived took its best move instead; absent otherwise"),
+                ),
+                (
                     "stop",
                     one_of(&["holds", "horizon"], "set on the last frame of an episode"),
                 ),

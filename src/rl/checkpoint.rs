@@ -43,6 +43,9 @@ pub(super) struct EnvSnapshot {
     /// The beating heart's clock (absent for a still heart).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub time_s: Option<f64>,
+    /// The simulated segmenter blind spot's thresholds of the episode (absent without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub blind_px: Option<[f64; crate::anatomy::NUM_CLASSES]>,
 }
 
 /// Everything of a run that is not in a tensor file.

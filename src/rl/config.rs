@@ -115,6 +115,18 @@ pub struct TrainConfig {
     /// Best-weights selection: the validation with the highest
     /// `success_rate - select_steps_weight * mean_steps` (0.001: one step is worth 0.1 % success).
     pub select_steps_weight: f64,
+    /// Training starts only: the largest initial rotation (deg) instead of `env.init_max_deg`
+    /// (validation and the agent's own starts keep `env`'s).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start_max_deg: Option<f64>,
+    /// Training starts only: the fewest `c_in` entities an initial view shows, instead of
+    /// `env.init_min_visible` (1 lets starts show a single chamber, as severe test starts do).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start_min_visible: Option<usize>,
+    /// Training states only: a simulated segmenter blind spot (`{ min_px, max_px }`,
+    /// [`crate::sim::env::BlindSpot`]); validation sees the true views.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blind_spot: Option<crate::sim::env::BlindSpot>,
 }
 
 impl Default for TrainConfig {
@@ -128,6 +140,9 @@ impl Default for TrainConfig {
             checkpoint_every: 50_000,
             log_step_every: 50,
             select_steps_weight: 0.001,
+            start_max_deg: None,
+            start_min_visible: None,
+            blind_spot: None,
         }
     }
 }
@@ -163,6 +178,18 @@ impl Default for RlConfig {
 }
 
 impl RlConfig {
+    /// The MDP of the training environments: `env`, with `train.start_*` overriding its starts.
+    pub fn train_env(&self) -> EnvConfig {
+        let mut env = self.env;
+        if let Some(d) = self.train.start_max_deg {
+            env.init_max_deg = d;
+        }
+        if let Some(n) = self.train.start_min_visible {
+            env.init_min_visible = n;
+        }
+        env
+    }
+
     /// Parse and validate TOML text; `path` names the source in errors.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self> {
         let cfg: RlConfig = toml::from_str(text).map_err(|e| {
@@ -249,6 +276,12 @@ impl RlConfig {
         if t.num_envs == 0 || t.num_envs > 1024 {
             bail!("train.num_envs must be in 1..=1024, got {}", t.num_envs);
         }
+        if let Some(b) = &t.blind_spot {
+            b.validate().map_err(|e| anyhow::anyhow!("train.blind_spot: {e}"))?;
+        }
+        self.train_env()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("train.start_max_deg / start_min_visible: {e}"))?;
         if t.phantom_like_envs > t.num_envs {
             bail!(
                 "train.phantom_like_envs ({}) exceeds num_envs ({})",

@@ -231,6 +231,9 @@ impl Progress {
             if let Some(t) = snap.time_s {
                 e.restore_time(t);
             }
+            if let Some(px) = snap.blind_px {
+                e.restore_blind_px(px);
+            }
             set_word_pos(e.rng_mut(), &snap.rng_word_pos)?;
             p.obs.push(snap.obs);
             p.ep_return.push(snap.episode_return);
@@ -262,11 +265,12 @@ impl<'a> Run<'a> {
                 ProbeEnv::new(
                     train_vols.clone(),
                     priors.clone(),
-                    &cfg.env,
+                    &cfg.train_env(),
                     EpisodeMode::Train,
                     init,
                     util::rng(cfg.seed, 1000 + i as u64),
                 )
+                .map(|e| e.with_blind_spot(cfg.train.blind_spot))
             })
             .collect::<Result<Vec<_>, _>>()?;
         let mut venv = VecEnv::new(envs, opts.threads)?;
@@ -679,6 +683,7 @@ impl Run<'_> {
                 env_episode: self.env_episode[i],
                 pending: self.pending[i].iter().cloned().collect(),
                 time_s: e.cardiac_phase().map(|_| e.time_s()),
+                blind_px: e.blind_px(),
             })
             .collect();
         let st = CheckpointState {

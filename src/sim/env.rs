@@ -322,6 +322,32 @@ pub struct EpisodeEnd {
     pub next_initial: State,
 }
 
+/// A segmenter's blind spot, simulated on the label slice for training (docs/acquire.md,
+/// "Segmenter blind spot"): each chamber of `c_in` is perceived only when its area is at least a
+/// threshold drawn per episode and chamber, uniformly in `[min_px, max_px]` (pixels of a 256 x 256
+/// image, scaled to the slice). The measured segmenters miss the small slivers of a chamber at
+/// the edge of an off-axis view that ideal perception (40 px) counts; an agent trained without
+/// this learns to rely on cues the segmenter never gives it. Only the state sees it: the reward
+/// stays that of the true view.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BlindSpot {
+    pub min_px: f64,
+    pub max_px: f64,
+}
+
+impl BlindSpot {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.min_px.is_finite() && self.min_px >= 0.0 && self.max_px.is_finite() && self.max_px >= self.min_px) {
+            return Err(format!(
+                "the blind spot needs 0 <= min_px <= max_px, got [{}, {}]",
+                self.min_px, self.max_px
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Initial condition of one episode: which volume, which pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Initial {
@@ -346,7 +372,12 @@ pub struct ProbeEnv {
     extractor: FeatureExtractor,
     buf: Vec<u8>,
     rng: Rng,
+    /// The simulated segmenter blind spot of the state (training only), with its scratch map.
+    blind_spot: Option<BlindSpot>,
+    perceived_buf: Vec<u8>,
     // episode
+    /// This episode's blind-spot thresholds per class (pixels of this slice; 0 = none).
+    blind_px: [f64; anatomy::NUM_CLASSES],
     volume: usize,
     pose: ProbePose,
     t: usize,
@@ -416,6 +447,9 @@ impl ProbeEnv {
             slicer: Slicer::new(geom),
             extractor,
             buf: vec![0; geom.height * geom.width],
+            blind_spot: None,
+            perceived_buf: Vec::new(),
+            blind_px: [0.0; anatomy::NUM_CLASSES],
             priors,
             cfg: *cfg,
             mode,
@@ -445,6 +479,12 @@ impl ProbeEnv {
     pub fn config(&self) -> &EnvConfig {
         &self.cfg
     }
+
+    /// Simulate a segmenter's blind spot in the state from the next episode on (training).
+    pub fn with_blind_spot(mut self, blind_spot: Option<BlindSpot>) -> Self {
+        self.blind_spot = blind_spot;
+        self
+    }
     pub fn volumes(&self) -> &Arc<[EnvVolume]> {
         &self.volumes
     }
@@ -471,7 +511,20 @@ impl ProbeEnv {
         let mut rng = std::mem::replace(&mut self.rng, util::rng(0, 0));
         let drawn = self.draw_initial(volume, self.init, &mut rng);
         self.rng = rng;
-        Ok(self.reset_to(drawn?))
+        let drawn = drawn?;
+        if let Some(b) = self.blind_spot {
+            let g = self.cfg.geometry();
+            let scale = (g.width * g.height) as f64 / (256.0 * 256.0);
+            for e in anatomy::a4c::C_IN {
+                let px = if b.max_px > b.min_px {
+                    self.rng.random_range(b.min_px..=b.max_px)
+                } else {
+                    b.min_px
+                };
+                self.blind_px[e.class_id()] = px * scale;
+            }
+        }
+        Ok(self.reset_to(drawn))
     }
 
     /// Draw an initial pose on `volume` (spec §6): origin at the apical window (shifted in
@@ -587,7 +640,34 @@ impl ProbeEnv {
         self.slicer.slice_into(v.at_phase(phase), &self.pose, &mut self.buf);
         self.features = self.features_of_buf();
         self.terms = anatomy::reward(&self.features, &self.priors, &self.cfg.reward);
-        self.state = anatomy::state_with_s_position(&self.features, self.terms.s_position);
+        self.state = match self.perceived_features() {
+            None => anatomy::state_with_s_position(&self.features, self.terms.s_position),
+            Some(f) => {
+                let s_position = anatomy::reward(&f, &self.priors, &self.cfg.reward).s_position;
+                anatomy::state_with_s_position(&f, s_position)
+            }
+        };
+    }
+
+    /// The features of the view as the simulated blind spot perceives it: `None` when it
+    /// misses nothing (or there is none).
+    fn perceived_features(&mut self) -> Option<ViewFeatures> {
+        self.blind_spot?;
+        let missed: Vec<u8> = anatomy::a4c::C_IN
+            .iter()
+            .filter(|e| {
+                let f = &self.features.entities[e.class_id()];
+                f.area_px > 0 && (f.area_px as f64) < self.blind_px[e.class_id()]
+            })
+            .map(|e| e.code())
+            .collect();
+        if missed.is_empty() {
+            return None;
+        }
+        self.perceived_buf.clear();
+        self.perceived_buf
+            .extend(self.buf.iter().map(|&c| if missed.contains(&c) { 0 } else { c }));
+        Some(self.extractor.from_class_map(&self.perceived_buf).unwrap_or_default())
     }
 
     /// Current state.
@@ -647,6 +727,19 @@ impl ProbeEnv {
         self.t = t;
         self.holds = holds;
         self.initial_level = initial_level;
+    }
+
+    /// This episode's blind-spot thresholds (pixels of this slice per class; checkpoints).
+    pub fn blind_px(&self) -> Option<[f64; anatomy::NUM_CLASSES]> {
+        self.blind_spot.map(|_| self.blind_px)
+    }
+
+    /// Restore the blind-spot thresholds of an episode in progress (checkpoints).
+    pub fn restore_blind_px(&mut self, px: [f64; anatomy::NUM_CLASSES]) {
+        if self.blind_spot.is_some() {
+            self.blind_px = px;
+            self.observe();
+        }
     }
 
     /// Restore the beating heart's clock of an episode in progress (checkpoints).
