@@ -62,28 +62,34 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 ## baseline's settings plus the paper's SRG module) with the converged protocol (docs/seg-benchmark.md):
 ## 8 epochs, batch 8, on the seg-data training set (3215 frames of phantoms 1-12, the loop's views
 ## included), model selection on phantoms 101-105, seed 0, 2 threads (~1.5 h on 2 cores; the shipped
-## run did its first 3 epochs on 1 thread, so its bytes differ slightly from a 2-thread run); copy its
-## best weights + config and evaluate them on the test sets of phantoms 106-120
+## run did its first 3 epochs on 1 thread, so its bytes differ slightly from a 2-thread run); then
+## fine-tune it 2 epochs (1 thread, ~30 min) on half of that set plus 600 views of any orientation
+## (seg-ft-train: `simulate --views random` covers up to 180 deg, the converged set 60); copy the
+## fine-tune's best weights + config and evaluate them on the test sets of phantoms 106-120
 weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
 	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/srg-n-conv
+	@rm -rf runs/srg-n-conv runs/srg-n-ft
 	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/srg-n-conv --seed 0 --threads 2
-	@mkdir -p weights && cp runs/srg-n-conv/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-conv/best.toml weights/srg-yolo11n-seg.toml
+	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-ft-train.mcap --val $(SEG_DATA)/seg-ft-val.mcap \
+	  --out runs/srg-n-ft --epochs 2 --init-weights runs/srg-n-conv/best.safetensors --seed 0 --threads 1
+	@mkdir -p weights && cp runs/srg-n-ft/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-ft/best.toml weights/srg-yolo11n-seg.toml
 	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
 	  $(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-conv/eval-$$d.json --threads 1; done
 
 ## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch with the same
-## converged protocol and data as the SRG above (configs/seg-n.toml, seed 0), copy its best weights +
-## config and evaluate them on the test sets of phantoms 106-120. (The paper's 15-epoch protocol:
-## configs/protocol-15ep/, docs/seg-benchmark.md.)
+## converged protocol, fine-tune and data as the SRG above (configs/seg-n.toml, seed 0), copy its best
+## weights + config and evaluate them on the test sets of phantoms 106-120. (The paper's 15-epoch
+## protocol: configs/protocol-15ep/, docs/seg-benchmark.md.)
 SEG_DATA := data/generated
 weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/seg-n-conv
+	@rm -rf runs/seg-n-conv runs/seg-n-ft
 	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/seg-n-conv --seed 0 --threads 1
-	@mkdir -p weights && cp runs/seg-n-conv/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-conv/best.toml weights/yolo11n-seg.toml
+	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-ft-train.mcap --val $(SEG_DATA)/seg-ft-val.mcap \
+	  --out runs/seg-n-ft --epochs 2 --init-weights runs/seg-n-conv/best.safetensors --seed 0 --threads 1
+	@mkdir -p weights && cp runs/seg-n-ft/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-ft/best.toml weights/yolo11n-seg.toml
 	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
 	  $(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-conv/eval-$$d.json --threads 1; done
 
@@ -117,6 +123,10 @@ seg-data: build
 	@$(BIN) acquire --robot-sim --phantom-seeds 101..105 --episodes 15 --perception labels --seed 23 --max-tilt-deg 80 --out $(SEG_LOOP)/val-visit.mcap
 	@$(BIN) merge-data --data $(SEG_LOOP)/val-near.mcap --data $(SEG_LOOP)/val-wide.mcap --data $(SEG_LOOP)/val-visit.mcap \
 	  --every 1,1,4 --out $(SEG_DATA)/seg-loop-val.mcap --json $(SEG_LOOP)/val.json
+	@$(BIN) simulate --phantom-seeds 1..12 --views random --count 600 --seed 13 --out $(SEG_LOOP)/train-random.mcap
+	@$(BIN) simulate --phantom-seeds 101..105 --views random --count 40 --seed 23 --out $(SEG_LOOP)/val-random.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-loop-train.mcap --data $(SEG_LOOP)/train-random.mcap --every 2,1 --out $(SEG_DATA)/seg-ft-train.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-loop-val.mcap --data $(SEG_LOOP)/val-random.mcap --out $(SEG_DATA)/seg-ft-val.mcap
 	@$(BIN) simulate --phantom-seeds 106..120 --views near-a4c --count 100 --seed 31 --out $(SEG_DATA)/seg-test106.mcap
 	@$(BIN) simulate --phantom-seeds 106..120 --views near-a4c --count 145 --special-case --seed 32 --out $(SEG_DATA)/seg-special106.mcap
 	@$(BIN) simulate --phantom-seeds 106..120 --views random --count 100 --seed 33 --out $(SEG_DATA)/seg-random106.mcap
