@@ -81,6 +81,48 @@ fn specs(set: &EvalSet, vols: &[EnvVolume]) -> Vec<EpisodeSpec> {
         .collect()
 }
 
+/// Episodes of `set` through the closed loop with labels perception and a simulated robot,
+/// logged to `path`; the loop's settings and the episode records.
+#[allow(clippy::too_many_arguments)]
+fn labels_run(
+    agent: &QAgent,
+    cfg: &AgentConfig,
+    weights: &Path,
+    set: &EvalSet,
+    vols: &Arc<[EnvVolume]>,
+    robot: SimRobotConfig,
+    stop_check: StopCheck,
+    path: &Path,
+) -> (LoopSettings, Vec<usview::acquire::EpisodeRecord>) {
+    let robot = SimRobot::new(robot, usview::util::rng(0, 0)).unwrap();
+    let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
+    let settings = LoopSettings {
+        env: cfg.env,
+        priors: cfg.priors.clone(),
+        special_case: false,
+        stop_check,
+    };
+    let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": cfg});
+    let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
+    let logger = RunLogger::spawn(LogWriter::create(path, &meta).unwrap()).unwrap();
+    let mut lp = ClosedLoop::new(
+        robot,
+        source,
+        Box::new(LabelsPerception),
+        agent,
+        settings.clone(),
+        Some(logger),
+    )
+    .unwrap();
+    let mut records = Vec::new();
+    for spec in specs(set, vols) {
+        lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
+        records.push(lp.run_episode(&spec).unwrap().unwrap());
+    }
+    lp.finish_log().unwrap();
+    (settings, records)
+}
+
 #[test]
 fn ideal_closed_loop_reproduces_eval_rl() {
     let dir = tempfile::tempdir().unwrap();
@@ -159,33 +201,8 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
         max_tilt_deg: 0.5,
         ..SimRobotConfig::ideal()
     };
-    let robot = SimRobot::new(robot_cfg, usview::util::rng(0, 0)).unwrap();
-    let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
-    let settings = LoopSettings {
-        env: cfg.env,
-        priors: cfg.priors.clone(),
-        special_case: false,
-        stop_check: Default::default(),
-    };
     let path = dir.path().join("run.mcap");
-    let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
-    let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
-    let logger = RunLogger::spawn(LogWriter::create(&path, &meta).unwrap()).unwrap();
-    let mut lp = ClosedLoop::new(
-        robot,
-        source,
-        Box::new(LabelsPerception),
-        &agent,
-        settings.clone(),
-        Some(logger),
-    )
-    .unwrap();
-    let mut records = Vec::new();
-    for spec in specs(&set, &vols) {
-        lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
-        records.push(lp.run_episode(&spec).unwrap().unwrap());
-    }
-    lp.finish_log().unwrap();
+    let (settings, records) = labels_run(&agent, &cfg, &weights, &set, &vols, robot_cfg, StopCheck::None, &path);
     let refused: usize = records.iter().map(|r| r.refused).sum();
     assert!(refused > 0, "no command refused with a 0.5 deg cone");
 
@@ -551,33 +568,16 @@ fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
     )
     .unwrap();
     let run = |check: StopCheck, path: &Path| {
-        let robot = SimRobot::new(SimRobotConfig::ideal(), usview::util::rng(0, 0)).unwrap();
-        let source = RenderSource::new(cfg.env.geometry(), RenderConfig::default(), vols.clone()).unwrap();
-        let settings = LoopSettings {
-            env: cfg.env,
-            priors: cfg.priors.clone(),
-            special_case: false,
-            stop_check: check,
-        };
-        let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": &cfg});
-        let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
-        let logger = RunLogger::spawn(LogWriter::create(path, &meta).unwrap()).unwrap();
-        let mut lp = ClosedLoop::new(
-            robot,
-            source,
-            Box::new(LabelsPerception),
+        labels_run(
             &agent,
-            settings.clone(),
-            Some(logger),
+            &cfg,
+            &weights,
+            &set,
+            &vols,
+            SimRobotConfig::ideal(),
+            check,
+            path,
         )
-        .unwrap();
-        let mut records = Vec::new();
-        for spec in specs(&set, &vols) {
-            lp.source.select(set.initials[spec.episode].volume, 1).unwrap();
-            records.push(lp.run_episode(&spec).unwrap().unwrap());
-        }
-        lp.finish_log().unwrap();
-        (settings, records)
     };
     let (plain, checked) = (dir.path().join("plain.mcap"), dir.path().join("checked.mcap"));
     let (_, records) = run(StopCheck::None, &plain);

@@ -66,9 +66,23 @@ impl StopCheck {
         }
     }
 
-    /// Whether the agent's hold is refused on a view with these perceived features.
-    pub fn vetoes_hold(self, reward: &RewardConfig, perceived: &ViewFeatures) -> bool {
-        self == Self::Perceived && !reward.is_success(perceived)
+    /// The action the loop takes: the greedy one among those not `masked` ([`choose_action`]),
+    /// unless it is a hold this check refuses on a view with these perceived features; then the
+    /// best move instead, and `true`. The loop and `replay --check` both decide through here.
+    pub fn choose(
+        self,
+        q: &[f32],
+        masked: &[bool; NUM_ACTIONS],
+        reward: &RewardConfig,
+        perceived: &ViewFeatures,
+    ) -> (Action, bool) {
+        let greedy = choose_action(q, masked);
+        if !(greedy.is_hold() && self == Self::Perceived && !reward.is_success(perceived)) {
+            return (greedy, false);
+        }
+        let mut no_hold = *masked;
+        no_hold[HOLD.0 as usize] = true;
+        (choose_action(q, &no_hold), true)
     }
 }
 
@@ -472,11 +486,10 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     view.state
                 );
             }
-            let mut allowed = masked;
-            let hold_vetoed = self.settings.stop_check.vetoes_hold(&env.reward, &view.features)
-                && choose_action(&q, &masked).is_hold();
-            allowed[HOLD.0 as usize] |= hold_vetoed;
-            let action = choose_action(&q, &allowed);
+            let (action, hold_vetoed) = self
+                .settings
+                .stop_check
+                .choose(&q, &masked, &env.reward, &view.features);
             view.times.policy_ms += ms_since(t_policy);
             let refused = match action.is_hold() {
                 true => None,

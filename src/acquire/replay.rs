@@ -3,7 +3,6 @@
 //! the policy again on the logged frames and compares the actions. A file cut short yields its
 //! whole chunks (see [`crate::logs::McapScan`]); [`RunLog::truncation`] says how much came back.
 
-use super::closed_loop::choose_action;
 use super::closed_loop::{LoopSettings, StopCheck};
 use super::logger::CLASS_KEY;
 use super::perception::{Perception, PerceptionKind};
@@ -14,7 +13,7 @@ use crate::anatomy::{self, FeatureExtractor};
 use crate::logs::polygon::Polygon;
 use crate::logs::{topics, McapScan, RawMessage, ScanItem, Truncation, UsviewMetadata};
 use crate::rl::{AgentConfig, DqnPolicy, Policy, QAgent};
-use crate::sim::{Action, SectorGeometry, HOLD, NUM_ACTIONS};
+use crate::sim::{Action, SectorGeometry, NUM_ACTIONS};
 use anyhow::{anyhow, bail, Context, Result};
 use foxglove::Decode;
 use std::collections::{BTreeMap, VecDeque};
@@ -369,10 +368,8 @@ pub fn check_run(
         }
         if let Some(logged) = f.step.action {
             report.actions += 1;
-            let mut allowed = masked;
-            allowed[HOLD.0 as usize] |= settings.stop_check.vetoes_hold(&settings.env.reward, &features)
-                && choose_action(&q, &masked).is_hold();
-            let mine = choose_action(&q, &allowed).0;
+            let (mine, _) = settings.stop_check.choose(&q, &masked, &settings.env.reward, &features);
+            let mine = mine.0;
             if mine != logged {
                 report.mismatches.push((f.step.episode, f.step.step, logged, mine));
             }

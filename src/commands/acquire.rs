@@ -94,7 +94,7 @@ pub struct Args {
     /// When the agent's holds may end an episode. none: the paper's rule, K consecutive holds;
     /// perceived: a hold counts only on a view the perception shows as acquired (every c_in
     /// entity visible, |phi_all| <= 0.2), elsewhere the loop takes the agent's best move, so a
-    /// mis-segmented partial view cannot end the episode (docs/acquire.md, "Checked stop").
+    /// mis-segmented partial view cannot end the episode (docs/acquire.md, "Session 20").
     #[arg(long, value_enum, default_value = "none")]
     pub stop_check: crate::acquire::StopCheck,
     /// Image size H = W (pixels).

@@ -323,7 +323,7 @@ pub struct EpisodeEnd {
 }
 
 /// A segmenter's blind spot, simulated on the label slice for training (docs/acquire.md,
-/// "Segmenter blind spot"): each chamber of `c_in` is perceived only when its area is at least a
+/// "Session 20"): each chamber of `c_in` is perceived only when its area is at least a
 /// threshold drawn per episode and chamber, uniformly in `[min_px, max_px]` (pixels of a 256 x 256
 /// image, scaled to the slice). The measured segmenters miss the small slivers of a chamber at
 /// the edge of an off-axis view that ideal perception (40 px) counts; an agent trained without
@@ -513,8 +513,7 @@ impl ProbeEnv {
         self.rng = rng;
         let drawn = drawn?;
         if let Some(b) = self.blind_spot {
-            let g = self.cfg.geometry();
-            let scale = (g.width * g.height) as f64 / (256.0 * 256.0);
+            let scale = self.cfg.geometry().area_scale();
             for e in anatomy::a4c::C_IN {
                 let px = if b.max_px > b.min_px {
                     self.rng.random_range(b.min_px..=b.max_px)
