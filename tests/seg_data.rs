@@ -183,3 +183,74 @@ fn merged_dataset_keeps_ground_truth_and_provenance() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("one per --data"));
 }
+
+/// `simulate --small-chamber-px`: every view holds a chamber of LV/RV/LA/RA inside the window
+/// (scaled to the frame size) beside the two visible ones; the flag is recorded; a bad window is a
+/// one-line error that writes nothing.
+#[test]
+fn small_chamber_views_hold_a_sliver() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("small.mcap");
+    let common = [
+        "simulate",
+        "--phantom-seeds",
+        "1,2",
+        "--views",
+        "random",
+        "--max-angle-deg",
+        "90",
+        "--shift-mm",
+        "10",
+        "--count",
+        "6",
+        "--size",
+        "64",
+        "--spacing-mm",
+        "2",
+        "--seed",
+        "9",
+    ];
+    // 40..190 px of a 256 x 256 frame = 2.5..11.9 px of this 64 x 64 one
+    let mut args = common.to_vec();
+    args.extend(["--small-chamber-px", "40..190", "--out", s(&out)]);
+    run(&args);
+    let (meta, frames) = read_frames(&out).unwrap();
+    assert_eq!(frames.len(), 6);
+    assert_eq!(meta.config["args"]["small_chamber_px"], "40..190", "recorded");
+    let (lo, hi) = (40.0 / 16.0, 190.0 / 16.0);
+    for (i, f) in frames.iter().enumerate() {
+        let map = f.labels.as_ref().unwrap();
+        let counts: Vec<f64> = (1u8..=4)
+            .map(|c| map.iter().filter(|&&m| m == c).count() as f64)
+            .collect();
+        assert!(
+            counts.iter().any(|&n| n >= lo && n < hi),
+            "frame {i}: chamber pixel counts {counts:?} miss [{lo}, {hi})"
+        );
+        assert!(
+            counts.iter().filter(|&&n| n >= 40.0 / 16.0).count() >= 2,
+            "frame {i}: two chambers visible"
+        );
+    }
+    // without the flag the same seed draws other views
+    let plain = dir.path().join("plain.mcap");
+    let mut args = common.to_vec();
+    args.extend(["--out", s(&plain)]);
+    run(&args);
+    assert_ne!(read_frames(&plain).unwrap().1[0].labels, frames[0].labels);
+
+    for (bad, msg) in [
+        ("190..40", "empty window"),
+        ("x..4", "not a pixel count"),
+        ("40", "MIN..MAX"),
+    ] {
+        let o = dir.path().join("bad.mcap");
+        let mut args = common.to_vec();
+        args.extend(["--small-chamber-px", bad, "--out", s(&o)]);
+        let r = usview().args(&args).output().unwrap();
+        assert!(!r.status.success());
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(err.contains(msg), "{bad}: {err}");
+        assert!(!o.exists(), "{bad}: nothing written");
+    }
+}

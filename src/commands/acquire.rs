@@ -8,7 +8,7 @@ use crate::acquire::{
 use crate::logs::{LogWriter, UsviewMetadata};
 use crate::rl::{self, EvalSet};
 use crate::sim::env::{phantom_volumes, EnvVolume};
-use crate::sim::{InitMode, RenderConfig, SectorGeometry};
+use crate::sim::{InitMode, SectorGeometry};
 use crate::util;
 use crate::volume::cycle::HeartRate;
 use crate::volume::phantom::PhantomConfig;
@@ -126,13 +126,12 @@ pub struct Args {
     /// Cell of the coarse heart surface in /scene (mm).
     #[arg(long, default_value_t = 4.0)]
     pub scene_cell_mm: f64,
-    /// Threads for libtorch (segmentation, Q-network). 1 by default: on a shared 2-core machine a
-    /// second intra-op thread waits for a core and makes each frame many times slower.
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
-    /// libtorch device of the segmenter: cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub threads: super::args::Threads,
+    #[command(flatten)]
+    #[serde(flatten)]
+    pub device: super::args::DeviceArg,
     /// A beating heart at this rate (bpm): every frame shows the cardiac phase of its time on the
     /// simulated clock (docs/anatomy.md, "The beating heart"); phantoms only. Absent: the still
     /// heart, exactly as without the flag.
@@ -182,18 +181,6 @@ fn mean_sim_time_s(records: &[EpisodeRecord]) -> Option<f64> {
     (!t.is_empty()).then(|| t.iter().sum::<f64>() / t.len() as f64)
 }
 
-fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
-    let cfg = if path.exists() {
-        RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
-    } else if path == Path::new("configs/sim.toml") {
-        eprintln!("acquire: note: configs/sim.toml not found here, using the built-in renderer defaults");
-        RenderConfig::default()
-    } else {
-        bail!("{}: no such config file", path.display());
-    };
-    Ok(if special { cfg.with_special_case(true) } else { cfg })
-}
-
 /// The volumes of the run and a one-line description.
 fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     let rc = ReferenceConfig::default();
@@ -240,7 +227,7 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
     match (a.perception, seg_weights) {
         (Some(PerceptionKind::Labels), _) => Ok(Box::new(LabelsPerception)),
         (Some(PerceptionKind::Seg) | None, Some(w)) => {
-            let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
+            let device = a.device.resolve()?;
             Ok(Box::new(
                 SegPerception::load(&w, device, a.precision)?.with_conf(a.seg_conf),
             ))
@@ -438,7 +425,7 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
                 "init_max_deg": a.start.init_max_deg.unwrap_or(s.agent_init_max_deg),
                 "start_level": s.filter.level.map(|l| l.name()),
                 "start_mix": s.filter.level.is_none().then(|| s.filter.mix.name()),
-                "seed": a.seed, "image_size": a.image_size, "robot": s.robot, "threads": a.threads,
+                "seed": a.seed, "image_size": a.image_size, "robot": s.robot, "threads": a.threads.threads,
                 "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
                 "gate": a.heart_rate.map(|_| a.gate),
                 "mean_sim_time_s": mean_sim_time_s(records),
@@ -453,7 +440,7 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
 
 pub fn run(a: Args) -> Result<()> {
     check_args(&a)?;
-    util::set_threads(a.threads)?;
+    a.threads.apply()?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
     // the live server before the work: a port in use fails at once
@@ -465,7 +452,7 @@ pub fn run(a: Args) -> Result<()> {
         .map(HeartRate::new)
         .transpose()
         .map_err(anyhow::Error::msg)?;
-    let render = load_render_config(&a.config, a.special_case)?;
+    let render = super::args::load_render_config(&a.config, a.special_case, "acquire")?;
     let (agent, agent_cfg) = rl::load_agent(&a.weights).with_context(|| {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
     })?;

@@ -25,9 +25,8 @@ pub struct Args {
     /// `seg`: segmenter weights to time (repeatable; default: the shipped ones that exist).
     #[arg(long = "seg-weights")]
     pub seg_weights: Vec<PathBuf>,
-    /// `seg`: libtorch intra-op threads (ours and Ultralytics').
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub threads: super::args::Threads,
     /// `seg`: Python of an Ultralytics environment for the baseline (default
     /// $USVIEW_ULTRALYTICS_PYTHON, else ~/.cache/usview/ultralytics/bin/python; skipped if absent).
     #[arg(long)]
@@ -292,7 +291,7 @@ fn ultralytics_predict_ms(
         .arg(frames)
         .args([
             "--threads",
-            &a.threads.to_string(),
+            &a.threads.threads.to_string(),
             "--scale",
             scale,
             "--nc",
@@ -330,7 +329,7 @@ fn ultralytics_predict_ms(
 
 fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     use crate::seg::{Precision, Segmenter};
-    crate::util::set_threads(a.threads)?;
+    a.threads.apply()?;
     let weights: Vec<PathBuf> = if a.seg_weights.is_empty() {
         crate::acquire::DEFAULT_SEG_WEIGHTS
             .iter()
@@ -410,7 +409,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({} threads; {}; {:.1} instances/frame){}",
                 w.display(),
                 p.name(),
-                a.threads,
+                a.threads.threads,
                 seg.layout_description(),
                 instances as f64 / n as f64,
                 baseline
@@ -428,7 +427,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             );
         }
         rows.push(
-            json!({"weights": w, "srg": cfg.srg.is_some(), "threads": a.threads, "frames": n,
+            json!({"weights": w, "srg": cfg.srg.is_some(), "threads": a.threads.threads, "frames": n,
                          "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
                          "auto": crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
                          "ultralytics_predict_ms": baseline, "usview": per}),

@@ -41,9 +41,8 @@ pub struct Args {
     /// Skip the random and greedy baselines.
     #[arg(long)]
     pub no_baselines: bool,
-    /// Threads for libtorch.
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub threads: super::args::Threads,
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -81,7 +80,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be >= 1");
     }
-    util::set_threads(a.threads)?;
+    a.threads.apply()?;
     let (agent, mut cfg) = rl::load_agent(&a.weights)?;
     if let Some(b) = a.heart_rate {
         cfg.env.heart_rate_bpm = Some(b);

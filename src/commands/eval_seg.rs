@@ -1,7 +1,7 @@
 //! `usview eval-seg`: mask and box mAP50 / mAP50-95 (Ultralytics' matching and 101-point AP),
 //! precision, recall, and the paper's mIoU / mDice, overall and per class, of trained weights on a
 //! dataset.
-use crate::seg::{evaluate, parse_device, prepare, DataOptions, LoadedModel, SegDataset, SegTrainConfig, ValConfig};
+use crate::seg::{evaluate, prepare, DataOptions, LoadedModel, SegDataset, SegTrainConfig, ValConfig};
 use crate::seg::{EvalConfig, SegMetrics};
 use crate::util;
 use anyhow::{bail, Result};
@@ -34,9 +34,8 @@ pub struct Args {
     /// Images per forward pass.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
-    /// Device: cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
+    #[command(flatten)]
+    pub device: super::args::DeviceArg,
     /// Arithmetic: exact = the model as trained (default; the parity numbers); fp32 = batch norm
     /// folded; bf16 = folded, bf16, channels-last (what `acquire` runs where bf16 is native);
     /// auto = bf16 where native, else fp32.
@@ -46,9 +45,8 @@ pub struct Args {
     /// low_contrast, dropout, clutter or gain; the special-case set's failure-mode subsets.
     #[arg(long)]
     pub artifact: Option<String>,
-    /// libtorch intra-op threads (default: libtorch's choice).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub threads: super::args::TorchThreads,
 }
 
 /// Class names and instance filter from the training config beside the weights, when it is one.
@@ -125,10 +123,8 @@ pub fn run(a: Args) -> Result<()> {
         &[("--json", a.json.as_deref())],
         &[crate::util::with_sidecars(&a.weights), vec![a.data.clone()]].concat(),
     )?;
-    let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
-    if let Some(n) = a.threads {
-        crate::util::set_threads(n)?;
-    }
+    let device = a.device.resolve()?;
+    a.threads.apply()?;
     if a.batch == 0 {
         bail!("--batch must be >= 1");
     }

@@ -42,12 +42,10 @@ pub struct Args {
     /// Segmenter arithmetic for --check (default: what the run logged; exact for older runs).
     #[arg(long, value_enum)]
     pub precision: Option<crate::seg::Precision>,
-    /// Threads for libtorch.
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
-    /// libtorch device of the segmenter.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
+    #[command(flatten)]
+    pub threads: super::args::Threads,
+    #[command(flatten)]
+    pub device: super::args::DeviceArg,
     /// Write the summary (and the check) as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -203,7 +201,7 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
                 .clone()
                 .or_else(|| probe.seg_weights())
                 .context("the run did not log its segmenter weights: pass --seg-weights")?;
-            let device = crate::seg::parse_device(&a.device).map_err(anyhow::Error::msg)?;
+            let device = a.device.resolve()?;
             let precision = a
                 .precision
                 .or_else(|| probe.seg_precision())
@@ -324,7 +322,7 @@ pub fn run(a: Args) -> Result<()> {
             &inputs,
         )?;
     }
-    crate::util::set_threads(a.threads)?;
+    a.threads.apply()?;
     let probe = scan_run(&a.run, |_| Ok(()))?;
     warn_truncation(&probe);
     println!("replay: {}: {}", a.run.display(), describe(&probe));

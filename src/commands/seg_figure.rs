@@ -27,9 +27,8 @@ pub struct Args {
     /// Rows when `--frames` is not given.
     #[arg(long, default_value_t = 4)]
     pub rows: usize,
-    /// libtorch threads.
-    #[arg(long, default_value_t = 1)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub threads: super::args::Threads,
     /// Output PNG.
     #[arg(long)]
     pub out: PathBuf,
@@ -51,7 +50,7 @@ pub fn run(a: Args) -> Result<()> {
     if a.rows == 0 {
         bail!("--rows must be >= 1");
     }
-    crate::util::set_threads(a.threads)?;
+    a.threads.apply()?;
     // the readers' errors name the file
     let frames: Vec<_> = DatasetSource::open(&a.data)?.collect::<Result<_, _>>()?;
     if frames.is_empty() {

@@ -3,7 +3,7 @@
 use crate::anatomy::{a4c, code, FeatureConfig, NUM_CLASSES};
 use crate::logs::polygon::{self, PolygonOptions};
 use crate::logs::{self, topics, LogWriter, SampleRecord, Stamp, UsviewMetadata, ViewKind, WriterOptions};
-use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
+use crate::sim::{ProbePose, Renderer, SectorGeometry, Slicer};
 use crate::util;
 use crate::volume::phantom::{self, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceConfig};
@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use nalgebra::UnitQuaternion;
 use rand::RngExt;
 use rayon::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Mutex;
 
 /// Which views to draw (`--views`).
@@ -86,6 +86,13 @@ pub struct Args {
     #[arg(long, default_value_t = 0.0)]
     #[serde(skip_serializing_if = "is_zero")]
     pub shift_mm: f64,
+    /// Keep only views where some chamber of LV/RV/LA/RA shows `MIN..MAX` pixels (of a 256 x 256
+    /// frame; scaled with `--size`), redrawing the rest: slivers at the sector edge, the partial
+    /// views of hard starts that plain sampling almost never gives (docs/acquire.md, "Session 21").
+    /// Applies to every `--views` kind; for random views on top of the two visible chambers.
+    #[arg(long, value_name = "MIN..MAX")]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub small_chamber_px: Option<String>,
     /// A beating heart at this rate (bpm; phantoms only): sample k shows the cardiac phase of its
     /// time stamp, k / 10 s, and records it. Absent: the still heart, byte for byte as before.
     #[arg(long)]
@@ -152,6 +159,49 @@ fn to_class_map(labels: &mut [u8]) {
     }
 }
 
+/// A pixel-count window `[min, max)` for one chamber of `c_in` (`--small-chamber-px`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SmallChamber {
+    min_px: f64,
+    max_px: f64,
+}
+
+impl SmallChamber {
+    /// Parse `MIN..MAX` (pixels of a 256 x 256 frame) and scale it to a frame of `area_scale`.
+    fn parse(s: &str, area_scale: f64) -> Result<Self> {
+        let (lo, hi) = s
+            .split_once("..")
+            .with_context(|| format!("--small-chamber-px: expected MIN..MAX, got {s:?}"))?;
+        let num = |t: &str| -> Result<f64> {
+            t.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .with_context(|| format!("--small-chamber-px: {t:?} is not a pixel count >= 0"))
+        };
+        let (lo, hi) = (num(lo)?, num(hi)?);
+        if hi <= lo {
+            bail!("--small-chamber-px: empty window {s:?} (MAX must exceed MIN)");
+        }
+        Ok(Self {
+            min_px: lo * area_scale,
+            max_px: hi * area_scale,
+        })
+    }
+
+    /// Whether some chamber of `c_in` in `map` has a pixel count in the window.
+    fn holds(&self, map: &[u8]) -> bool {
+        let mut counts = [0usize; 256];
+        for &c in map {
+            counts[c as usize] += 1;
+        }
+        a4c::C_IN.iter().any(|e| {
+            let n = counts[e.code() as usize] as f64;
+            n >= self.min_px && n < self.max_px
+        })
+    }
+}
+
 /// Entities of `c_in` visible in a class map (pixel count >= the spec §3 threshold).
 fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
     let mut counts = [0usize; 256];
@@ -186,6 +236,7 @@ struct ViewDraw {
     views: Views,
     max_angle_rad: f64,
     shift_mm: f64,
+    small: Option<SmallChamber>,
 }
 
 fn draw_view(
@@ -200,6 +251,7 @@ fn draw_view(
         views,
         max_angle_rad,
         shift_mm,
+        small,
     } = how;
     let g = slicer.geometry();
     let mut map = vec![0u8; g.height * g.width];
@@ -221,14 +273,17 @@ fn draw_view(
         };
         slicer.slice_into(vol, &pose, &mut map);
         to_class_map(&mut map);
-        if views != Views::Random || visible_in(&map, threshold_px).len() >= 2 {
+        let two_visible = views != Views::Random || visible_in(&map, threshold_px).len() >= 2;
+        if two_visible && small.is_none_or(|s| s.holds(&map)) {
             return Ok((pose, map, tries));
         }
     }
-    bail!(
-        "{}: no random view with 2 of LV/RV/LA/RA visible in {MAX_RANDOM_TRIES} draws",
-        v.name
-    )
+    let what = match (views, small) {
+        (Views::Random, None) => "with 2 of LV/RV/LA/RA visible".to_string(),
+        (Views::Random, Some(_)) => "with 2 of LV/RV/LA/RA visible and one chamber in --small-chamber-px".to_string(),
+        _ => "with a chamber in --small-chamber-px".to_string(),
+    };
+    bail!("{}: no view {what} in {MAX_RANDOM_TRIES} draws", v.name)
 }
 
 /// One rendered sample, ready to write.
@@ -321,20 +376,8 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
     Ok(out)
 }
 
-fn load_render_config(path: &Path, special: bool) -> Result<RenderConfig> {
-    let cfg = if path.exists() {
-        RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
-    } else if path == Path::new("configs/sim.toml") {
-        eprintln!("simulate: configs/sim.toml not found here, using the built-in renderer defaults");
-        RenderConfig::default()
-    } else {
-        bail!("{}: no such config file", path.display());
-    };
-    Ok(if special { cfg.with_special_case(true) } else { cfg })
-}
-
 /// Refuse bad flags and outputs onto inputs; the largest rotation (deg) and the heart rate.
-fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>)> {
+fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>, Option<SmallChamber>)> {
     let mut inputs = vec![a.config.clone()];
     if let Some(dir) = &a.volumes {
         if let Ok(rd) = std::fs::read_dir(dir) {
@@ -365,7 +408,13 @@ fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>)
             "--heart-rate needs generated phantoms (--phantom-seeds): a NIfTI label volume is one phase of the cycle"
         );
     }
-    Ok((max_angle_deg, heart))
+    let area_scale = (a.size * a.size) as f64 / (256.0 * 256.0);
+    let small = a
+        .small_chamber_px
+        .as_deref()
+        .map(|s| SmallChamber::parse(s, area_scale))
+        .transpose()?;
+    Ok((max_angle_deg, heart, small))
 }
 
 /// Renders sample `k` of a dataset (in parallel: one renderer per worker thread).
@@ -480,10 +529,10 @@ impl Tally {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    let (max_angle_deg, heart) = check_args(&a)?;
+    let (max_angle_deg, heart, small) = check_args(&a)?;
     let geom = SectorGeometry::with_size(a.size, a.size);
     geom.validate().map_err(anyhow::Error::msg).context("--size")?;
-    let rcfg = load_render_config(&a.config, a.special_case)?;
+    let rcfg = super::args::load_render_config(&a.config, a.special_case, "simulate")?;
     let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
     util::install_ctrlc();
     let t0 = std::time::Instant::now();
@@ -515,6 +564,7 @@ pub fn run(a: Args) -> Result<()> {
             views: a.views,
             max_angle_rad: max_angle_deg.to_radians(),
             shift_mm: a.shift_mm,
+            small,
         },
         threshold_px,
         special_case: rcfg.special_case,

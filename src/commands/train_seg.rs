@@ -1,6 +1,6 @@
 //! `usview train-seg`: train the YOLO11-seg baseline (or, by config, SRG-YOLO) on a dataset MCAP
 //! or a YOLO `data.yaml`, validating every epoch; writes a run folder.
-use crate::seg::{self, parse_device, DataOptions, SegDataset, SegTrainConfig, TrainOptions};
+use crate::seg::{self, DataOptions, SegDataset, SegTrainConfig, TrainOptions};
 use crate::util;
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -50,12 +50,10 @@ pub struct Args {
     /// `train.init_weights`.
     #[arg(long)]
     pub init_weights: Option<PathBuf>,
-    /// Device: cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
-    /// libtorch intra-op threads (default: libtorch's choice, one per core).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub device: super::args::DeviceArg,
+    #[command(flatten)]
+    pub threads: super::args::TorchThreads,
     /// Write the training summary here as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -123,10 +121,8 @@ pub fn run(a: Args) -> Result<()> {
             .flatten()
             .collect::<Vec<_>>(),
     )?;
-    let device = parse_device(&a.device).map_err(anyhow::Error::msg)?;
-    if let Some(n) = a.threads {
-        util::set_threads(n)?;
-    }
+    let device = a.device.resolve()?;
+    a.threads.apply()?;
     let mut cfg = if a.resume {
         let saved = a.out.join("config.toml");
         let cfg = SegTrainConfig::load(&saved).with_context(|| format!("--resume: {}", a.out.display()))?;

@@ -1,0 +1,103 @@
+//! Argument groups shared by several commands, each flattened into their `Args` and applied or
+//! loaded in one place: `--threads`, `--device`, the start distribution and the render config.
+
+use anyhow::{bail, Result};
+use std::path::Path;
+
+/// `--threads` of the inference and RL commands: 1 by default.
+#[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
+pub struct Threads {
+    /// libtorch intra-op threads. 1 by default: where another job shares the cores, a second
+    /// intra-op thread waits for a core and makes each step many times slower.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+impl Threads {
+    /// Validate the count and give libtorch that many intra-op threads.
+    pub fn apply(self) -> Result<()> {
+        crate::util::set_threads(self.threads)
+    }
+}
+
+/// `--threads` of the training and evaluation commands: libtorch's choice (one per core) unless given.
+#[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
+pub struct TorchThreads {
+    /// libtorch intra-op threads (default: libtorch's choice, one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+impl TorchThreads {
+    /// Validate and apply the count when given; leave libtorch's default otherwise.
+    pub fn apply(self) -> Result<()> {
+        match self.threads {
+            Some(n) => crate::util::set_threads(n),
+            None => Ok(()),
+        }
+    }
+}
+
+/// `--device` of the segmenter: `cpu`, `cuda` or `cuda:N`.
+#[derive(clap::Args, Debug, Clone, serde::Serialize)]
+pub struct DeviceArg {
+    /// libtorch device: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+impl DeviceArg {
+    /// The libtorch device named, or a one-line error.
+    pub fn resolve(&self) -> Result<tch::Device> {
+        crate::seg::parse_device(&self.device).map_err(anyhow::Error::msg)
+    }
+}
+
+/// The simulator config at `path` (its `[render]` table), with every special-case artifact on
+/// when `special`. The default path may be missing (a binary run outside the repository): then the
+/// built-in defaults, with a note from `command`; any other missing path is an error.
+pub fn load_render_config(path: &Path, special: bool, command: &str) -> Result<crate::sim::RenderConfig> {
+    let cfg = if path.exists() {
+        crate::sim::RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
+    } else if path == Path::new("configs/sim.toml") {
+        eprintln!("{command}: note: configs/sim.toml not found here, using the built-in renderer defaults");
+        crate::sim::RenderConfig::default()
+    } else {
+        bail!("{}: no such config file", path.display());
+    };
+    Ok(if special { cfg.with_special_case(true) } else { cfg })
+}
+
+/// Initial poses beyond the agent's training distribution (`eval-rl`, `acquire`).
+#[derive(clap::Args, Debug, Clone, Default, serde::Serialize)]
+pub struct StartArgs {
+    /// Largest initial rotation from the reference A4C pose (deg; default: the agent's
+    /// `init_max_deg`, 30). Wider starts leave more of the heart out of view.
+    #[arg(long)]
+    pub init_max_deg: Option<f64>,
+    /// Keep only initial views of this deviation level (each episode redraws until it has one).
+    #[arg(long, value_enum, conflicts_with = "start_mix")]
+    pub start_level: Option<crate::anatomy::DeviationLevel>,
+    /// Deviation levels of the starts: `paper` = the paper's 15 phantom trials (mild, moderate and
+    /// severe as 2 : 7 : 6, stratified: 15 episodes give exactly 2, 7 and 6), `spec` = as the
+    /// agent's initial-pose distribution draws them (about half mild, half moderate). Default:
+    /// paper for `acquire`, spec for `eval-rl`.
+    #[arg(long, value_enum)]
+    pub start_mix: Option<crate::rl::StartMix>,
+}
+
+impl StartArgs {
+    /// The filter, with `default_mix` when `--start-mix` is not given.
+    pub fn filter(&self, default_mix: crate::rl::StartMix) -> anyhow::Result<crate::rl::StartFilter> {
+        if let Some(m) = self.init_max_deg {
+            if !(m.is_finite() && m > 0.0 && m <= 180.0) {
+                anyhow::bail!("--init-max-deg must be in (0, 180], got {m}");
+            }
+        }
+        Ok(crate::rl::StartFilter {
+            max_deg: self.init_max_deg,
+            level: self.start_level,
+            mix: self.start_mix.unwrap_or(default_mix),
+        })
+    }
+}
