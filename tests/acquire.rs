@@ -21,6 +21,9 @@ use usview::sim::{EnvConfig, InitMode, RenderConfig, HOLD};
 use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;
 
+mod common;
+use common::usview;
+
 const SEEDS: [u64; 2] = [106, 107];
 
 fn priors() -> Priors {
@@ -301,10 +304,6 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
     assert_eq!(report.frames, frames);
     assert!(report.ok(), "{:?}", report.mismatches);
     assert!(report.max_state_diff < 1e-6 && report.max_q_diff < 1e-5, "{report:?}");
-}
-
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
 }
 
 fn acquire_args(weights: &Path, out: &Path, episodes: usize) -> Vec<String> {

@@ -5,9 +5,8 @@ use std::path::Path;
 use std::process::Command;
 use usview::anatomy::{Entity, Priors};
 
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
-}
+mod common;
+use common::usview;
 
 fn simulate(out: &Path, views: &str, count: &str) {
     let st = usview()

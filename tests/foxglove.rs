@@ -24,6 +24,9 @@ use usview::logs::topics::{self, Encoding, MAX_SAFE_INTEGER};
 use usview::rl::{self, AgentConfig, QAgent, QNetConfig, TrainedInfo};
 use usview::sim::{EnvConfig, SectorGeometry};
 
+mod common;
+use common::usview;
+
 // ---------------------------------------------------------------------------------------------
 // The viewer's rules
 
@@ -206,10 +209,6 @@ fn the_validator_rejects_what_the_viewer_rejects() {
 
 // ---------------------------------------------------------------------------------------------
 // The files
-
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
-}
 
 fn priors() -> Priors {
     Priors::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/priors-a4c.toml")).expect("shipped priors")

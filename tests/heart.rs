@@ -3,17 +3,12 @@
 //! end-diastole is the still heart; ECG gating shows the loop the still heart only; without the
 //! flag nothing changes. Tiny phantoms (2 mm voxels) and 64 px frames.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use usview::logs::read_frames;
 
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{agent, s, usview};
 
 fn ok(c: &mut Command) -> String {
     let o = c.output().unwrap();
@@ -46,10 +41,6 @@ fn simulate(out: &Path, extra: &[&str]) {
         ])
         .arg(out)
         .args(extra));
-}
-
-fn agent() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/dqn-a4c.safetensors")
 }
 
 fn acquire(out: &Path, extra: &[&str]) -> serde_json::Value {

@@ -8,21 +8,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
-}
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn agent() -> PathBuf {
-    root().join("weights/dqn-a4c.safetensors")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{agent, root, s, usview};
 
 fn run(args: &[&str]) -> Output {
     usview().args(args).output().unwrap()

@@ -4,13 +4,10 @@
 //! for loop frames the episode, step and perception. Tiny phantoms (2 mm voxels) and 64 px frames.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use usview::logs::{read_frames, DatasetFrame, ViewKind};
 
-fn usview() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_usview"))
-}
+mod common;
+use common::{agent, s, usview};
 
 fn run(args: &[&str]) -> String {
     let out = usview().args(args).output().unwrap();
@@ -21,14 +18,6 @@ fn run(args: &[&str]) -> String {
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
-}
-
-fn agent() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/dqn-a4c.safetensors")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
 }
 
 #[test]

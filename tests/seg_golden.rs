@@ -11,28 +11,15 @@ use usview::seg::{
     count_parameters, decode_predictions, Attention, C2Psa, C3k2, SegModelConfig, Segment, YoloSeg, NUM_MASKS,
 };
 
-const TOL: f64 = 1e-5;
+mod common;
+use common::assert_close;
+
+fn npy(name: &str) -> Tensor {
+    common::npy("seg", name)
+}
 
 fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/seg").join(name)
-}
-
-fn npy(name: &str) -> Tensor {
-    let path = data(&format!("{name}.npy"));
-    Tensor::read_npy(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
-}
-
-/// `max |got - want| / max |want|`, after checking the shapes agree.
-fn rel_err(got: &Tensor, want: &Tensor) -> f64 {
-    assert_eq!(got.size(), want.size(), "shape mismatch");
-    let diff = (got - want).abs().max().double_value(&[]);
-    diff / want.abs().max().double_value(&[]).max(1e-30)
-}
-
-fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
-    let err = rel_err(got, want);
-    eprintln!("{what}: relative error {err:.2e}");
-    assert!(err < TOL, "{what}: relative error {err:e} >= {TOL:e}");
 }
 
 /// A fresh store holding one block under `prefix`, its weights loaded from the fixture file;

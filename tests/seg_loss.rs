@@ -5,7 +5,6 @@
 //!
 //! Regenerate the fixtures: `. scripts/env.sh && $USVIEW_PYTHON tests/data/make_seg_loss_golden.py`.
 
-use std::path::Path;
 use tch::nn::{self, OptimizerConfig};
 use tch::{Device, Kind, Tensor};
 use usview::seg::{
@@ -13,27 +12,11 @@ use usview::seg::{
     YoloSeg, STRIDES,
 };
 
-const TOL: f64 = 1e-5;
+mod common;
+use common::{assert_close, TOL};
 
 fn npy(name: &str) -> Tensor {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/seg_loss")
-        .join(format!("{name}.npy"));
-    Tensor::read_npy(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
-}
-
-/// `max |got - want| / max |want|`.
-fn rel_err(got: &Tensor, want: &Tensor) -> f64 {
-    assert_eq!(got.size(), want.size(), "shape mismatch");
-    let got = got.to_kind(Kind::Double);
-    let want = want.to_kind(Kind::Double);
-    (&got - &want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]).max(1e-30)
-}
-
-fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
-    let err = rel_err(got, want);
-    eprintln!("{what}: relative error {err:.2e}");
-    assert!(err < TOL, "{what}: relative error {err:e} >= {TOL:e}");
+    common::npy("seg_loss", name)
 }
 
 #[test]

@@ -12,7 +12,12 @@ use tch::nn::{self, ModuleT};
 use tch::{Device, Kind, Tensor};
 use usview::seg::{LocalRelation, Srg, SrgConfig};
 
-const TOL: f64 = 1e-5;
+mod common;
+use common::assert_close;
+
+fn npy(name: &str) -> Tensor {
+    common::npy("srg", name)
+}
 
 /// One entry of `cases.json`.
 #[derive(Debug, Deserialize)]
@@ -27,11 +32,6 @@ fn data(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/srg").join(name)
 }
 
-fn npy(name: &str) -> Tensor {
-    let path = data(&format!("{name}.npy"));
-    Tensor::read_npy(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
-}
-
 fn cases() -> Vec<Case> {
     let path = data("cases.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
@@ -43,22 +43,6 @@ fn case(name: &str) -> Case {
         .into_iter()
         .find(|c| c.name == name)
         .unwrap_or_else(|| panic!("no case {name} in cases.json"))
-}
-
-/// `max |got - want| / max |want|`, after checking the shapes agree.
-fn rel_err(got: &Tensor, want: &Tensor) -> f64 {
-    assert_eq!(got.size(), want.size(), "shape mismatch");
-    let diff = (got.to_kind(Kind::Double) - want.to_kind(Kind::Double))
-        .abs()
-        .max()
-        .double_value(&[]);
-    diff / want.abs().max().to_kind(Kind::Double).double_value(&[]).max(1e-30)
-}
-
-fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
-    let err = rel_err(got, want);
-    eprintln!("{what}: relative error {err:.2e}");
-    assert!(err < TOL, "{what}: relative error {err:e} >= {TOL:e}");
 }
 
 /// The module of `case` with the fixture weights; its variables and the file's `name.*` tensors
