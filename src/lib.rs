@@ -11,6 +11,7 @@ pub mod anatomy;
 pub mod cli;
 pub mod commands;
 pub mod logs;
+pub mod mdp;
 pub mod rl;
 pub mod seg;
 pub mod sim;

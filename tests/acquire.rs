@@ -15,9 +15,10 @@ use usview::acquire::{
 };
 use usview::anatomy::Priors;
 use usview::logs::{LogWriter, UsviewMetadata};
+use usview::mdp::{phantom_volumes, EnvVolume};
+use usview::mdp::{EnvConfig, InitMode};
 use usview::rl::{self, AgentConfig, DqnPolicy, EvalSet, QAgent, QNetConfig, TrainedInfo};
-use usview::sim::env::{phantom_volumes, EnvVolume};
-use usview::sim::{EnvConfig, InitMode, RenderConfig, HOLD};
+use usview::sim::{RenderConfig, HOLD};
 use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;
 

@@ -21,8 +21,9 @@ use std::time::{Duration, Instant};
 use usview::acquire::scene::{IMAGE_ID, IMAGE_MESH_BEAMS, IMAGE_MESH_RINGS};
 use usview::anatomy::Priors;
 use usview::logs::topics::{self, Encoding, MAX_SAFE_INTEGER};
+use usview::mdp::EnvConfig;
 use usview::rl::{self, AgentConfig, QAgent, QNetConfig, TrainedInfo};
-use usview::sim::{EnvConfig, SectorGeometry};
+use usview::sim::SectorGeometry;
 
 mod common;
 use common::usview;

@@ -5,9 +5,10 @@
 use std::path::Path;
 use std::sync::Arc;
 use usview::anatomy::Priors;
+use usview::mdp::{phantom_volumes, BlindSpot, EnvVolume};
+use usview::mdp::{EnvConfig, EpisodeMode, InitMode, ProbeEnv, VecEnv};
 use usview::rl::{self, double_dqn_target, EvalSet, EvalSummary, RandomPolicy, RlConfig, StandardViews, TrainOptions};
-use usview::sim::env::{phantom_volumes, BlindSpot, EnvVolume};
-use usview::sim::{Action, EnvConfig, EpisodeMode, InitMode, ProbeEnv, VecEnv, HOLD};
+use usview::sim::{Action, HOLD};
 use usview::util;
 use usview::volume::phantom::PhantomConfig;
 use usview::volume::reference::ReferenceConfig;

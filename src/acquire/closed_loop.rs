@@ -3,7 +3,7 @@
 //! priors) → the DQN's greedy action → command the robot, until `K` consecutive holds or `T`
 //! actions. The observation is built by the agent's own [`DqnPolicy`] (its history included),
 //! exactly as in training and `eval-rl`; the step counter, hold counter and stop rule follow
-//! [`crate::sim::ProbeEnv::step`], so with the ideal robot and labels perception at the agent's
+//! [`crate::mdp::ProbeEnv::step`], so with the ideal robot and labels perception at the agent's
 //! image size an episode reproduces `eval-rl`'s.
 //!
 //! While the robot moves, the previous frame is handed to the log writer thread.
@@ -22,9 +22,10 @@ use super::robot::{Command, Robot, Workspace};
 use super::source::{Frame, ImageSource};
 use crate::anatomy::{self, DeviationLevel, FeatureExtractor, Priors, RewardConfig, RewardTerms, ViewFeatures};
 use crate::logs::{SampleRecord, SampleSource, Stamp, ViewKind};
+use crate::mdp::EnvConfig;
+use crate::mdp::State;
 use crate::rl::{argmax, DqnPolicy, Policy, QAgent};
-use crate::sim::env::State;
-use crate::sim::{Action, EnvConfig, ProbePose, HOLD, NUM_ACTIONS};
+use crate::sim::{Action, ProbePose, HOLD, NUM_ACTIONS};
 use crate::util;
 use anyhow::{Context, Result};
 use foxglove::messages::log::Level;

@@ -3,7 +3,7 @@
 //! episode with the B-mode renderer and also returns the ground-truth class map.
 
 use crate::anatomy::{code, NUM_CLASSES};
-use crate::sim::env::EnvVolume;
+use crate::mdp::EnvVolume;
 use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
 use anyhow::{anyhow, bail, Result};
 use std::sync::Arc;

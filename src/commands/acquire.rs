@@ -6,9 +6,10 @@ use crate::acquire::{
     SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::logs::{LogWriter, UsviewMetadata};
+use crate::mdp::InitMode;
+use crate::mdp::{phantom_volumes, EnvVolume};
 use crate::rl::{self, EvalSet};
-use crate::sim::env::{phantom_volumes, EnvVolume};
-use crate::sim::{InitMode, SectorGeometry};
+use crate::sim::SectorGeometry;
 use crate::util;
 use crate::volume::cycle::HeartRate;
 use crate::volume::phantom::PhantomConfig;
@@ -215,7 +216,7 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     // Only the phantoms the episodes visit.
     let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
     if let Some(bpm) = a.heart_rate {
-        let vols = crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?;
+        let vols = crate::mdp::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?;
         return Ok((vols, format!("{what}, beating at {bpm} bpm")));
     }
     Ok((phantom_volumes(seeds, &pc, &rc)?, what))
@@ -305,13 +306,7 @@ fn describe_levels(filter: &rl::StartFilter) -> String {
 }
 
 /// Episode `i` on its volume: the initial pose, the reference, the render seed and the scene.
-fn episode_spec(
-    a: &Args,
-    i: usize,
-    init: &crate::sim::env::Initial,
-    v: &EnvVolume,
-    geom: &SectorGeometry,
-) -> EpisodeSpec {
+fn episode_spec(a: &Args, i: usize, init: &crate::mdp::Initial, v: &EnvVolume, geom: &SectorGeometry) -> EpisodeSpec {
     EpisodeSpec {
         episode: i,
         volume: v.name.clone(),
@@ -350,7 +345,7 @@ fn episode_clock(a: &Args, i: usize, heart: Option<HeartRate>) -> Option<crate::
 fn run_episodes(
     a: &Args,
     lp: &mut ClosedLoop<'_, SimRobot, RenderSource>,
-    initials: &[crate::sim::env::Initial],
+    initials: &[crate::mdp::Initial],
     geom: &SectorGeometry,
     heart: Option<HeartRate>,
     out: &Path,

@@ -1,8 +1,8 @@
 //! `usview eval-rl`: success rate, steps and plane error of a trained agent with the stop rule,
 //! per deviation level, beside the `random` and `greedy` baselines on the same initial poses.
+use crate::mdp::phantom_volumes;
+use crate::mdp::InitMode;
 use crate::rl::{self, DqnPolicy, EvalSet, EvalSummary, GreedyPolicy, RandomPolicy};
-use crate::sim::env::phantom_volumes;
-use crate::sim::InitMode;
 use crate::util;
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
@@ -88,7 +88,7 @@ pub fn run(a: Args) -> Result<()> {
     let seeds = util::parse_seeds(&a.phantom_seeds)?;
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
     let vols: Arc<[_]> = match cfg.env.heart_rate_bpm {
-        Some(_) => crate::sim::env::beating_phantom_volumes(&seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?,
+        Some(_) => crate::mdp::beating_phantom_volumes(&seeds, &pc, &rc, crate::volume::cine::CINE_PHASES)?,
         None => phantom_volumes(&seeds, &pc, &rc)?,
     }
     .into();

@@ -123,7 +123,7 @@ fn is_zero(x: &f64) -> bool {
 }
 
 /// A volume with its reference A4C geometry (and its cine when the heart beats).
-pub type SimVolume = crate::sim::env::EnvVolume;
+pub type SimVolume = crate::mdp::EnvVolume;
 
 use crate::util::random_axis;
 

@@ -2,7 +2,7 @@
 //! hyper-parameters and the training schedule. Unknown keys are rejected; omitted keys take the
 //! defaults below. The resolved config travels with every run folder and checkpoint.
 
-use crate::sim::EnvConfig;
+use crate::mdp::EnvConfig;
 use crate::util::parse_seeds;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -124,9 +124,9 @@ pub struct TrainConfig {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub start_min_visible: Option<usize>,
     /// Training states only: a simulated segmenter blind spot (`{ min_px, max_px }`,
-    /// [`crate::sim::env::BlindSpot`]); validation sees the true views.
+    /// [`crate::mdp::BlindSpot`]); validation sees the true views.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub blind_spot: Option<crate::sim::env::BlindSpot>,
+    pub blind_spot: Option<crate::mdp::BlindSpot>,
 }
 
 impl Default for TrainConfig {

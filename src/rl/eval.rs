@@ -9,8 +9,9 @@
 use super::obs::ObsBuilder;
 use super::qnet::{argmax, QAgent};
 use crate::anatomy::{DeviationLevel, Priors};
-use crate::sim::env::{EnvError, EnvVolume, Initial, State};
-use crate::sim::{Action, EnvConfig, EpisodeMode, InitMode, ProbeEnv, HOLD, NUM_ACTIONS};
+use crate::mdp::{EnvConfig, EpisodeMode, InitMode, ProbeEnv};
+use crate::mdp::{EnvError, EnvVolume, Initial, State};
+use crate::sim::{Action, HOLD, NUM_ACTIONS};
 use crate::util::{self, Rng};
 use anyhow::Result;
 use rand::RngExt;

@@ -1,5 +1,5 @@
 //! Double DQN for probe adjustment (paper Sec. II-C) over the label-slice MDP of
-//! [`crate::sim::env`]: the Q-network ([`QNet`], [`QAgent`]), the observation ([`ObsBuilder`]),
+//! [`crate::mdp`]: the Q-network ([`QNet`], [`QAgent`]), the observation ([`ObsBuilder`]),
 //! replay ([`ReplayBuffer`]), exploration ([`EpsilonSchedule`]), the Double-DQN maths
 //! ([`double_dqn_target`], [`td_loss`], [`clip_grad_norm`], [`Adam`]) and learner
 //! ([`DqnLearner`]), the trainer ([`train`]), the evaluator with its baselines ([`EvalSet`],

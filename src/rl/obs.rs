@@ -8,7 +8,7 @@
 //! hold the policy chooses. At the start of an episode the history holds copies of `s_0` with an
 //! all-zero action (no move yet).
 
-use crate::sim::env::{State, STATE_DIM};
+use crate::mdp::{State, STATE_DIM};
 use crate::sim::{Action, NUM_ACTIONS};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;

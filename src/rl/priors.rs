@@ -3,7 +3,7 @@
 //! `train-rl` when no priors file is given, and reusable by `fit-priors`.
 
 use crate::anatomy::{FeatureConfig, FeatureExtractor, FitOptions, FitReport, Priors};
-use crate::sim::env::{phantom_volumes, EnvVolume};
+use crate::mdp::{phantom_volumes, EnvVolume};
 use crate::sim::{ProbePose, SectorGeometry, Slicer};
 use crate::util;
 use crate::volume::phantom::PhantomConfig;

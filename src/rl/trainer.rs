@@ -23,8 +23,9 @@ use super::qnet::{argmax, QAgent};
 use super::replay::{Batch, ReplayBuffer};
 use crate::anatomy::Priors;
 use crate::logs::{topics, LogWriter, Stamp, UsviewMetadata};
-use crate::sim::env::{phantom_volumes, EnvVolume};
-use crate::sim::{Action, EpisodeMode, InitMode, ProbeEnv, VecEnv, NUM_ACTIONS};
+use crate::mdp::{phantom_volumes, EnvVolume};
+use crate::mdp::{EpisodeMode, InitMode, ProbeEnv, VecEnv};
+use crate::sim::{Action, NUM_ACTIONS};
 use crate::util::{self, Rng};
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
@@ -146,7 +147,7 @@ type Volumes = Arc<[EnvVolume]>;
 fn env_volumes(cfg: &RlConfig) -> Result<(Volumes, Volumes)> {
     let (pc, rc) = (PhantomConfig::default(), ReferenceConfig::default());
     let volumes = |seeds: &[u64]| match cfg.env.heart_rate_bpm {
-        Some(_) => crate::sim::env::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES),
+        Some(_) => crate::mdp::beating_phantom_volumes(seeds, &pc, &rc, crate::volume::cine::CINE_PHASES),
         None => phantom_volumes(seeds, &pc, &rc),
     };
     Ok((
@@ -489,7 +490,7 @@ impl Run<'_> {
 
     /// Environment `i` finished an episode during the vector step at `self.step`: record it and
     /// start the next from its new initial state.
-    fn end_episode(&mut self, i: usize, e: &crate::sim::env::EpisodeEnd, eps: f64) -> Result<()> {
+    fn end_episode(&mut self, i: usize, e: &crate::mdp::EpisodeEnd, eps: f64) -> Result<()> {
         let n = self.cfg.train.num_envs;
         let global = self.step + i;
         let point = EpisodePoint {

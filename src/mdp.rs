@@ -10,8 +10,8 @@
 //! [`VecEnv`] steps many environments at once, on a rayon pool or in a plain loop, with the same
 //! results either way (every environment owns its RNG).
 
-use super::{Action, ProbePose, SectorGeometry, Slicer};
 use crate::anatomy::{self, DeviationLevel, FeatureConfig, FeatureExtractor, Priors, RewardConfig, ViewFeatures};
+use crate::sim::{Action, ProbePose, SectorGeometry, Slicer};
 use crate::util::{self, Rng};
 use crate::volume::phantom::{self, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceA4c, ReferenceConfig};
