@@ -9,7 +9,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use usview::acquire::replay::{check_run, json_close, scan_run};
-use usview::acquire::Recover;
 use usview::acquire::{
     ClosedLoop, EpisodeSpec, LabelsPerception, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger,
     SegPerception, SimRobot, SimRobotConfig, StopCheck, StopReason,
@@ -96,7 +95,7 @@ fn labels_run(
     set: &EvalSet,
     vols: &Arc<[EnvVolume]>,
     robot: SimRobotConfig,
-    (stop_check, recover): (StopCheck, Recover),
+    stop_check: StopCheck,
     path: &Path,
 ) -> (LoopSettings, Vec<usview::acquire::EpisodeRecord>) {
     let robot = SimRobot::new(robot, usview::util::rng(0, 0)).unwrap();
@@ -106,7 +105,6 @@ fn labels_run(
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check,
-        recover,
     };
     let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": cfg});
     let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
@@ -160,7 +158,6 @@ fn ideal_closed_loop_reproduces_eval_rl() {
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check: Default::default(),
-        recover: Recover::None,
     };
     let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
     for (spec, want) in specs(&set, &vols).iter().zip(&expected) {
@@ -209,16 +206,7 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
         ..SimRobotConfig::ideal()
     };
     let path = dir.path().join("run.mcap");
-    let (settings, records) = labels_run(
-        &agent,
-        &cfg,
-        &weights,
-        &set,
-        &vols,
-        robot_cfg,
-        (StopCheck::None, Recover::None),
-        &path,
-    );
+    let (settings, records) = labels_run(&agent, &cfg, &weights, &set, &vols, robot_cfg, StopCheck::None, &path);
     let refused: usize = records.iter().map(|r| r.refused).sum();
     assert!(refused > 0, "no command refused with a 0.5 deg cone");
 
@@ -288,7 +276,6 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check: Default::default(),
-        recover: Recover::None,
     };
     let perception = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
@@ -588,7 +575,7 @@ fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
             &set,
             &vols,
             SimRobotConfig::ideal(),
-            (check, Recover::None),
+            check,
             path,
         )
     };
@@ -612,120 +599,8 @@ fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
     // replay applies the rule the run logged: without it, the vetoed holds disagree
     let plain_settings = LoopSettings {
         stop_check: StopCheck::None,
-        recover: Recover::None,
         ..settings
     };
     let (_, report) = check_run(&checked, &agent, &plain_settings, &mut LabelsPerception).unwrap();
     assert_eq!(report.mismatches.len(), vetoed.len());
-}
-
-/// `--recover backtrack` in the loop: an agent that tilts +rx while it sees anything and holds on
-/// an empty view (hand-set weights) loses the heart from every start; the loop retraces its moves,
-/// forbids +rx at the best pose and the agent's next choice (hold) ends the episode with the heart
-/// in view. The backtracking steps are logged, and `replay --check` re-derives every one of them.
-#[test]
-fn backtrack_returns_to_the_heart_and_replay_rechecks_it() {
-    let dir = tempfile::tempdir().unwrap();
-    // 6-deg steps: a few take the heart out of view
-    let env = EnvConfig {
-        delta_deg: 6.0,
-        ..env_cfg(64, 40)
-    };
-    tch::manual_seed(7);
-    let net = QNetConfig {
-        hidden: vec![3, 1],
-        history: 0,
-        ..Default::default()
-    };
-    let agent = QAgent::new(rl::obs_dim(0), &net);
-    tch::no_grad(|| {
-        let mut v = agent.vs.variables();
-        for (_, t) in v.iter_mut() {
-            let _ = t.zero_();
-        }
-        // state: [alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]
-        let w0 = v.get_mut("l0.weight").unwrap();
-        let _ = w0.get(0).get(5).fill_(1.0); // relu(phi)
-        let _ = w0.get(1).get(5).fill_(-1.0); // relu(-phi)
-        let _ = w0.get(2).get(0).fill_(1.0); // relu(alpha_LV)
-        let w1 = v.get_mut("l1.weight").unwrap();
-        let _ = w1.get(0).fill_(-10.0);
-        let _ = v.get_mut("l1.bias").unwrap().fill_(1.0); // 1 on an empty view, 0 otherwise
-        let _ = v.get_mut("head.weight").unwrap().get(HOLD.0 as i64).fill_(1.0);
-        let hb = v.get_mut("head.bias").unwrap();
-        let _ = hb.get(0).fill_(1.0); // +rx
-        let _ = hb.get(HOLD.0 as i64).fill_(0.5);
-    });
-    let cfg = AgentConfig::new(&net, &env, &priors(), TrainedInfo::default());
-    let weights = dir.path().join("agent.safetensors");
-    rl::save_agent(&agent, &cfg, &weights).unwrap();
-    let (agent, cfg) = rl::load_agent(&weights).unwrap();
-    let vols = volumes();
-    let set = EvalSet::new(
-        vols.clone(),
-        Arc::new(cfg.priors.clone()),
-        &cfg.env,
-        InitMode::Apex,
-        2,
-        0,
-    )
-    .unwrap();
-    let run = |recover: Recover, path: &Path| {
-        labels_run(
-            &agent,
-            &cfg,
-            &weights,
-            &set,
-            &vols,
-            SimRobotConfig::ideal(),
-            (StopCheck::None, recover),
-            path,
-        )
-    };
-    let (plain, searched) = (dir.path().join("plain.mcap"), dir.path().join("searched.mcap"));
-    let (_, records) = run(Recover::None, &plain);
-    // the paper's loop: the agent tilts the heart out of view and holds on nothing
-    let log = scan_run(&plain, |_| Ok(())).unwrap();
-    assert!(log.steps.iter().all(|s| !s.backtrack));
-    // an empty view: no LV (alpha_LV = 0) and no chamber at all (phi_all = 0)
-    let empty = |state: &[f32]| state[0] == 0.0 && state[5] == 0.0;
-    let last_states = |log: &usview::acquire::replay::RunLog| -> Vec<Vec<f32>> {
-        log.steps
-            .iter()
-            .filter(|s| s.stop.is_some())
-            .map(|s| s.state.clone())
-            .collect()
-    };
-    assert!(records.iter().all(|r| r.stop == StopReason::Holds), "{records:?}");
-    assert!(last_states(&log).iter().all(|s| empty(s)), "{:?}", last_states(&log));
-    let (settings, records) = run(Recover::Backtrack, &searched);
-    let log = scan_run(&searched, |_| Ok(())).unwrap();
-    let back: Vec<_> = log.steps.iter().filter(|s| s.backtrack).collect();
-    assert!(!back.is_empty(), "no backtracking step");
-    // every undo is -rx, the inverse of the agent's +rx
-    assert!(back.iter().all(|s| s.action == Some(1)), "{back:?}");
-    assert!(records.iter().all(|r| r.stop == StopReason::Holds));
-    assert_eq!(last_states(&log).len(), records.len());
-    assert!(
-        last_states(&log).iter().all(|s| !empty(s)),
-        "ends with the heart in view: {:?}",
-        last_states(&log)
-    );
-    let (_, report) = check_run(&searched, &agent, &settings, &mut LabelsPerception).unwrap();
-    assert!(report.ok(), "{:?}", report.mismatches);
-    // without the recovery, replay disagrees on every backtracking step (and where the forbidden
-    // move binds after the return)
-    let plain_settings = LoopSettings {
-        recover: Recover::None,
-        ..settings
-    };
-    let (_, report) = check_run(&searched, &agent, &plain_settings, &mut LabelsPerception).unwrap();
-    for s in &back {
-        assert!(
-            report.mismatches.iter().any(|m| (m.0, m.1) == (s.episode, s.step)),
-            "episode {} step {}: not re-derived without --recover",
-            s.episode,
-            s.step
-        );
-    }
 }

@@ -44,8 +44,6 @@ pub struct LoopSettings {
     pub special_case: bool,
     /// When a hold counts towards the stop rule.
     pub stop_check: StopCheck,
-    /// What the loop does when the agent would hold on a view without the heart.
-    pub recover: super::search::Recover,
 }
 
 /// When the agent's holds may end an acquisition.
@@ -198,8 +196,6 @@ struct Decision {
     refused: Option<String>,
     /// The agent's greedy action was a hold that [`StopCheck`] refused.
     hold_vetoed: bool,
-    /// The action undoes an earlier move ([`super::search::Recover::Backtrack`]).
-    backtrack: bool,
     stop: Option<StopReason>,
 }
 
@@ -346,7 +342,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             q_values,
             refused,
             hold_vetoed,
-            backtrack,
             stop,
         } = d;
         let index = self.next_frame;
@@ -415,7 +410,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             holds,
             refused,
             hold_vetoed,
-            backtrack,
             stop,
             t_s: t_ep.elapsed().as_secs_f64(),
             pose_mm_xyzw: pose.to_array(),
@@ -467,7 +461,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         // Actions the robot refused since its last motion: the view has not changed, so the
         // greedy policy would ask again forever; they are skipped until the probe moves.
         let mut masked = [false; NUM_ACTIONS];
-        let mut search = super::search::Search::new(self.settings.recover);
         let stop = loop {
             if util::interrupted() {
                 let msg = format!("interrupted in episode {} after {t} steps", spec.episode);
@@ -478,7 +471,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     q_values: Vec::new(),
                     refused: None,
                     hold_vetoed: false,
-                    backtrack: false,
                     stop: None,
                 };
                 self.log_view(&mut view, spec, d, t_ep)?;
@@ -495,14 +487,15 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                     view.state
                 );
             }
-            let choice = search.choose(self.settings.stop_check, &q, &masked, &env.reward, &view.features);
-            let (action, hold_vetoed, backtrack) = (choice.action, choice.hold_vetoed, choice.backtrack);
+            let (action, hold_vetoed) = self
+                .settings
+                .stop_check
+                .choose(&q, &masked, &env.reward, &view.features);
             view.times.policy_ms += ms_since(t_policy);
             let refused = match action.is_hold() {
                 true => None,
                 false => self.command(action, &mut setpoint, &mut masked, spec, t)?,
             };
-            search.commanded(choice, refused.is_some());
             refused_count += refused.is_some() as usize;
             // The robot moves while the frame goes to the log.
             let d = Decision {
@@ -512,7 +505,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
                 q_values: q,
                 refused,
                 hold_vetoed,
-                backtrack,
                 stop: None,
             };
             self.log_view(&mut view, spec, d, t_ep)?;
@@ -544,7 +536,6 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             q_values: q,
             refused: None,
             hold_vetoed: false,
-            backtrack: false,
             stop: Some(stop),
         };
         self.log_view(&mut view, spec, d, t_ep)?;

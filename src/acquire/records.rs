@@ -82,10 +82,6 @@ pub struct StepRecord {
     /// `--stop-check perceived`: `action` is its best move instead.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub hold_vetoed: bool,
-    /// The action undoes an earlier move: `--recover backtrack` retraces the path after the agent
-    /// would have held on a view without the heart.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub backtrack: bool,
     /// Set on the last frame of an episode.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop: Option<StopReason>,

@@ -7,7 +7,6 @@ use super::closed_loop::{LoopSettings, StopCheck};
 use super::logger::CLASS_KEY;
 use super::perception::{Perception, PerceptionKind};
 use super::records::{EpisodeRecord, FeaturesRecord, StageTimes, StepRecord};
-use super::search::{Choice, Recover, Search};
 use super::source::Frame;
 use super::summary::AcquireSummary;
 use crate::anatomy::{self, FeatureExtractor};
@@ -106,14 +105,6 @@ impl RunLog {
     pub fn stop_check(&self) -> StopCheck {
         self.config("args")
             .and_then(|a| a.get("stop_check").cloned())
-            .and_then(|v| serde_json::from_value(v).ok())
-            .unwrap_or_default()
-    }
-
-    /// The recovery the run used (`args.recover`; `none` in runs before it existed).
-    pub fn recover(&self) -> Recover {
-        self.config("args")
-            .and_then(|a| a.get("recover").cloned())
             .and_then(|v| serde_json::from_value(v).ok())
             .unwrap_or_default()
     }
@@ -348,7 +339,6 @@ pub fn check_run(
     let mut extractor: Option<FeatureExtractor> = None;
     let mut prev_action: Option<Action> = None;
     let mut masked = [false; NUM_ACTIONS];
-    let mut search = Search::new(settings.recover);
     let log = scan_run(path, |f| {
         if extractor.is_none() {
             extractor = Some(FeatureExtractor::new(&f.geometry, &settings.env.features)?);
@@ -375,22 +365,14 @@ pub fn check_run(
         }
         if f.step.step == 0 {
             masked = [false; NUM_ACTIONS];
-            search.begin();
         }
         if let Some(logged) = f.step.action {
             report.actions += 1;
-            let choice = search.choose(settings.stop_check, &q, &masked, &settings.env.reward, &features);
-            let mine = choice.action.0;
+            let (mine, _) = settings.stop_check.choose(&q, &masked, &settings.env.reward, &features);
+            let mine = mine.0;
             if mine != logged {
                 report.mismatches.push((f.step.episode, f.step.step, logged, mine));
             }
-            // the search follows what the run did, so one mismatch does not derail the rest
-            let done = Choice {
-                action: Action(logged),
-                hold_vetoed: f.step.hold_vetoed,
-                backtrack: f.step.backtrack,
-            };
-            search.commanded(done, f.step.refused.is_some());
             match (&f.step.refused, Action(logged).is_hold()) {
                 (Some(_), _) => masked[logged as usize % NUM_ACTIONS] = true,
                 (None, false) => masked = [false; NUM_ACTIONS],
@@ -414,7 +396,6 @@ pub fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
         priors: cfg.priors,
         special_case: false,
         stop_check: log.stop_check(),
-        recover: log.recover(),
     })
 }
 
@@ -453,7 +434,6 @@ pub fn check_settings(log: &RunLog, agent: &AgentConfig) -> Result<(LoopSettings
                 priors: agent.priors.clone(),
                 special_case: false,
                 stop_check: log.stop_check(),
-                recover: log.recover(),
             },
             true,
         ));

@@ -98,13 +98,6 @@ pub struct Args {
     /// mis-segmented partial view cannot end the episode (docs/acquire.md, "Session 20").
     #[arg(long, value_enum, default_value = "none")]
     pub stop_check: crate::acquire::StopCheck,
-    /// When the agent would hold on a view where no chamber is perceived. none: the paper's loop;
-    /// backtrack: retrace the moves to the pose of the path with the most chambers in view, forbid
-    /// there the move that led away and let the agent choose again (at most 3 times per episode;
-    /// the steps count towards the horizon; docs/acquire.md, "Session 21").
-    #[arg(long, value_enum, default_value = "none")]
-    #[serde(skip_serializing_if = "is_no_recovery")]
-    pub recover: crate::acquire::Recover,
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
@@ -187,11 +180,6 @@ fn default_out() -> PathBuf {
 fn mean_sim_time_s(records: &[EpisodeRecord]) -> Option<f64> {
     let t: Vec<f64> = records.iter().filter_map(|r| r.sim_time_s).collect();
     (!t.is_empty()).then(|| t.iter().sum::<f64>() / t.len() as f64)
-}
-
-/// Runs without `--recover` record their arguments as before the flag existed.
-fn is_no_recovery(r: &crate::acquire::Recover) -> bool {
-    *r == crate::acquire::Recover::None
 }
 
 /// The volumes of the run and a one-line description.
@@ -485,7 +473,6 @@ pub fn run(a: Args) -> Result<()> {
         priors: agent_cfg.priors.clone(),
         special_case: render.special_case,
         stop_check: a.stop_check,
-        recover: a.recover,
     };
     let config = serde_json::json!({
         "args": &a,

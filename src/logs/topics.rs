@@ -459,10 +459,6 @@ static RL_STEP_SCHEMA: LazyLock<String> = LazyLock::new(|| {
                     boolean("the agent chose hold on a view perceived as not acquired and --stop-check perceived took its best move instead; absent otherwise"),
                 ),
                 (
-                    "backtrack",
-                    boolean("the action undoes an earlier move: --recover backtrack retraces the path after the agent would have held on a view without the heart; absent otherwise"),
-                ),
-                (
                     "stop",
                     one_of(&["holds", "horizon"], "set on the last frame of an episode"),
                 ),
