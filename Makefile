@@ -58,40 +58,49 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --json runs/rl-dqn-a4c/eval-test-apex.json
 	@$(ENV) && $(BIN) eval-rl --weights weights/dqn-a4c.safetensors --phantom-seeds 106..120 --episodes 300 --init phantom-like --json runs/rl-dqn-a4c/eval-test-phantom-like.json
 
-## weights/srg-yolo11n-seg.safetensors: train the shipped SRG-YOLO11n-seg (configs/srg-n.toml = the
-## baseline's settings plus the paper's SRG module) with the converged protocol (docs/seg-benchmark.md):
-## 8 epochs, batch 8, on the seg-data training set (3215 frames of phantoms 1-12, the loop's views
-## included), model selection on phantoms 101-105, seed 0, 2 threads (~1.5 h on 2 cores; the shipped
-## run did its first 3 epochs on 1 thread, so its bytes differ slightly from a 2-thread run); then
-## fine-tune it 2 epochs (1 thread, ~30 min) on half of that set plus 600 views of any orientation
-## (seg-ft-train: `simulate --views random` covers up to 180 deg, the converged set 60); copy the
-## fine-tune's best weights + config and evaluate them on the test sets of phantoms 106-120
-weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
-	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/srg-n-conv runs/srg-n-ft
+## weights/srg-yolo11n-seg.safetensors and weights/yolo11n-seg.safetensors: the shipped segmenters
+## (configs/srg-n.toml = the baseline configs/seg-n.toml plus the paper's SRG module; everything else is
+## identical, seed 0). Three stages (docs/seg-benchmark.md, docs/acquire.md "Session 21"):
+##  1. converged protocol: 8 epochs, batch 8, on seg-loop-train (3215 frames of phantoms 1-12, the
+##     loop's views included), model selection on phantoms 101-105 (runs/*-conv; SRG on 2 threads,
+##     ~1.5 h on 2 cores; the shipped SRG run did its first 3 epochs on 1 thread, so its bytes differ
+##     slightly from a 2-thread run);
+##  2. small-chamber fine-tune: 2 epochs from stage 1 on seg-sm-train (half of seg-ft-train plus 900
+##     views with a chamber sliver of 40-190 px, `simulate --small-chamber-px`) (runs/*-sm);
+##  3. severe-start fine-tune: 2 epochs from stage 2 on seg-sv-train (the frames the loop visits from
+##     severe starts on the training phantoms, the sliver views, a quarter of seg-ft-train) (runs/*-sv);
+## then copy stage 3's best weights + config and evaluate them on the test sets of phantoms 106-120.
+## (The paper's 15-epoch protocol: configs/protocol-15ep/.)
+SEG_DATA := data/generated
+SEG_TESTS := seg-test106 seg-special106 seg-random106 seg-visit106 seg-small106
+# the stages' weights are kept (make would delete a pattern chain's intermediate files)
+.PRECIOUS: runs/%-n-sm/best.safetensors runs/%-n-sv/best.safetensors
+runs/srg-n-conv/best.safetensors:
 	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/srg-n-conv --seed 0 --threads 2
-	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-ft-train.mcap --val $(SEG_DATA)/seg-ft-val.mcap \
-	  --out runs/srg-n-ft --epochs 2 --init-weights runs/srg-n-conv/best.safetensors --seed 0 --threads 1
-	@mkdir -p weights && cp runs/srg-n-ft/best.safetensors weights/srg-yolo11n-seg.safetensors && cp runs/srg-n-ft/best.toml weights/srg-yolo11n-seg.toml
-	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
-	  $(BIN) eval-seg --weights weights/srg-yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-conv/eval-$$d.json --threads 1; done
-
-## weights/yolo11n-seg.safetensors: train the shipped YOLO11n-seg baseline from scratch with the same
-## converged protocol, fine-tune and data as the SRG above (configs/seg-n.toml, seed 0), copy its best
-## weights + config and evaluate them on the test sets of phantoms 106-120. (The paper's 15-epoch
-## protocol: configs/protocol-15ep/, docs/seg-benchmark.md.)
-SEG_DATA := data/generated
-weights/yolo11n-seg.safetensors: configs/seg-n.toml
-	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/seg-n-conv runs/seg-n-ft
+runs/seg-n-conv/best.safetensors:
 	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/seg-n-conv --seed 0 --threads 1
-	@$(BIN) train-seg --config configs/seg-n.toml --data $(SEG_DATA)/seg-ft-train.mcap --val $(SEG_DATA)/seg-ft-val.mcap \
-	  --out runs/seg-n-ft --epochs 2 --init-weights runs/seg-n-conv/best.safetensors --seed 0 --threads 1
-	@mkdir -p weights && cp runs/seg-n-ft/best.safetensors weights/yolo11n-seg.safetensors && cp runs/seg-n-ft/best.toml weights/yolo11n-seg.toml
-	@for d in seg-test106 seg-special106 seg-random106 seg-visit106; do \
-	  $(BIN) eval-seg --weights weights/yolo11n-seg.safetensors --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-conv/eval-$$d.json --threads 1; done
+runs/%-n-sm/best.safetensors: runs/%-n-conv/best.safetensors
+	@$(BIN) train-seg --config configs/$*-n.toml --data $(SEG_DATA)/seg-sm-train.mcap --val $(SEG_DATA)/seg-sm-val.mcap \
+	  --out runs/$*-n-sm --epochs 2 --init-weights runs/$*-n-conv/best.safetensors --seed 0 --threads 1
+runs/%-n-sv/best.safetensors: runs/%-n-sm/best.safetensors $(SEG_DATA)/seg-sv-train.mcap
+	@$(BIN) train-seg --config configs/$*-n.toml --data $(SEG_DATA)/seg-sv-train.mcap --val $(SEG_DATA)/seg-sv-val.mcap \
+	  --out runs/$*-n-sv --epochs 2 --init-weights runs/$*-n-sm/best.safetensors --seed 0 --threads 1
+weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
+	@$(MAKE) --no-print-directory seg-data
+	@rm -rf runs/srg-n-conv runs/srg-n-sm runs/srg-n-sv
+	@$(MAKE) --no-print-directory runs/srg-n-sv/best.safetensors
+	@mkdir -p weights && cp runs/srg-n-sv/best.safetensors $@ && cp runs/srg-n-sv/best.toml weights/srg-yolo11n-seg.toml
+	@for d in $(SEG_TESTS); do \
+	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-sv/eval-$$d.json --threads 1; done
+weights/yolo11n-seg.safetensors: configs/seg-n.toml
+	@$(MAKE) --no-print-directory seg-data
+	@rm -rf runs/seg-n-conv runs/seg-n-sm runs/seg-n-sv $(SEG_DATA)/seg-sv-train.mcap
+	@$(MAKE) --no-print-directory runs/seg-n-sv/best.safetensors
+	@mkdir -p weights && cp runs/seg-n-sv/best.safetensors $@ && cp runs/seg-n-sv/best.toml weights/yolo11n-seg.toml
+	@for d in $(SEG_TESTS); do \
+	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-sv/eval-$$d.json --threads 1; done
 
 ## seg-data: the segmenter's converged training set and its validation and test sets (docs/seg-benchmark.md,
 ## "Converged protocol"). Training frames come from the training phantoms 1-12 only: the protocol's 415
@@ -132,3 +141,21 @@ seg-data: build
 	@$(BIN) simulate --phantom-seeds 106..120 --views random --count 100 --seed 33 --out $(SEG_DATA)/seg-random106.mcap
 	@$(BIN) acquire --robot-sim --phantom-seeds 106..120 --episodes 30 --perception labels --seed 34 --max-tilt-deg 80 --out $(SEG_LOOP)/test-visit.mcap
 	@$(BIN) merge-data --data $(SEG_LOOP)/test-visit.mcap --every 3 --out $(SEG_DATA)/seg-visit106.mcap
+	@$(BIN) simulate --phantom-seeds 1..12 --views random --max-angle-deg 90 --shift-mm 10 --small-chamber-px 40..190 --count 900 --seed 14 --out $(SEG_LOOP)/train-small.mcap
+	@$(BIN) simulate --phantom-seeds 101..105 --views random --max-angle-deg 90 --shift-mm 10 --small-chamber-px 40..190 --count 60 --seed 24 --out $(SEG_LOOP)/val-small.mcap
+	@$(BIN) simulate --phantom-seeds 106..120 --views random --max-angle-deg 90 --shift-mm 10 --small-chamber-px 40..190 --count 150 --seed 35 --out $(SEG_DATA)/seg-small106.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-ft-train.mcap --data $(SEG_LOOP)/train-small.mcap --every 2,1 --out $(SEG_DATA)/seg-sm-train.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-ft-val.mcap --data $(SEG_LOOP)/val-small.mcap --out $(SEG_DATA)/seg-sm-val.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --start-level severe --max-tilt-deg 80 --seed 104 --perception labels --out $(SEG_LOOP)/train-visit-severe-labels.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 101..105 --episodes 15 --start-level severe --max-tilt-deg 80 --seed 25 --perception labels --out $(SEG_LOOP)/val-visit-severe.mcap
+	@$(BIN) merge-data --data $(SEG_DATA)/seg-sm-val.mcap --data $(SEG_LOOP)/val-visit-severe.mcap --every 1,3 --out $(SEG_DATA)/seg-sv-val.mcap
+
+## seg-sv-train: the severe-start set of the last fine-tune (docs/acquire.md, "Session 21"): the frames the
+## loop visits from severe starts on the training phantoms, with ideal perception and with the plain
+## segmenter after its small-chamber fine-tune (runs/seg-n-sm, trained by the yolo11n-seg target), plus the
+## small-chamber views and a quarter of seg-ft-train
+$(SEG_DATA)/seg-sv-train.mcap: runs/seg-n-sm/best.safetensors
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..12 --episodes 48 --start-level severe --max-tilt-deg 80 --seed 104 \
+	  --seg-weights runs/seg-n-sm/best.safetensors --out $(SEG_LOOP)/train-visit-severe-seg.mcap
+	@$(BIN) merge-data --data $(SEG_LOOP)/train-visit-severe-labels.mcap --data $(SEG_LOOP)/train-visit-severe-seg.mcap \
+	  --data $(SEG_LOOP)/train-small.mcap --data $(SEG_DATA)/seg-ft-train.mcap --every 4,4,1,4 --out $@
