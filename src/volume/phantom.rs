@@ -334,34 +334,14 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         Wobble::new(&mut r, irr),
     );
     let rv_outer = rv.grown(r.random_range(3.0..5.0));
-    // LA behind the mitral annulus: posterior, towards the base.
-    let la_axes = Vector3::new(
-        r.random_range(18.0..23.0),
-        r.random_range(15.0..20.0),
-        r.random_range(22.0..28.0),
-    );
-    let la = Blob::new(
-        Vector3::new(r.random_range(-2.0..4.0), r.random_range(-7.0..-3.0), -0.78 * la_axes.z),
+    let Atria {
+        la,
+        la_outer,
         la_axes,
-        Wobble::new(&mut r, irr),
-    );
-    let la_outer = la.grown(2.5);
-    // RA behind the tricuspid annulus.
-    let ra_axes = Vector3::new(
-        r.random_range(17.0..22.0),
-        r.random_range(15.0..20.0),
-        r.random_range(19.0..25.0),
-    );
-    let ra = Blob::new(
-        Vector3::new(
-            -outer - r.random_range(11.0..16.0),
-            r.random_range(-3.0..3.0),
-            tv_z - 0.74 * ra_axes.z,
-        ),
+        ra,
+        ra_outer,
         ra_axes,
-        Wobble::new(&mut r, irr),
-    );
-    let ra_outer = ra.grown(2.5);
+    } = atria(&mut r, irr, outer, tv_z);
     // Aorta: from the LV outflow anterior to the MV towards base, right and anterior.
     let ao_r = r.random_range(12.0..15.5);
     let ao_start = Vector3::new(-0.25 * rr, ao_r + r.random_range(6.0..9.0), 2.0);
@@ -418,6 +398,57 @@ fn build(seed: u64, cfg: &PhantomConfig) -> (Heart, PhantomParams, Rotation3<f64
         roll_deg: roll.to_degrees(),
     };
     (heart, params, world_from_heart)
+}
+
+/// The atria of [`build`] (its draws, in its order): each blob and its wall, and the axes drawn.
+struct Atria {
+    la: Blob,
+    la_outer: Blob,
+    la_axes: Vector3<f64>,
+    ra: Blob,
+    ra_outer: Blob,
+    ra_axes: Vector3<f64>,
+}
+
+/// The LA behind the mitral annulus and the RA behind the tricuspid annulus (at `tv_z`), right of
+/// the LV epicardium at `outer`; `irr` is the wobble amplitude.
+fn atria(r: &mut Rng, irr: f64, outer: f64, tv_z: f64) -> Atria {
+    // LA behind the mitral annulus: posterior, towards the base.
+    let la_axes = Vector3::new(
+        r.random_range(18.0..23.0),
+        r.random_range(15.0..20.0),
+        r.random_range(22.0..28.0),
+    );
+    let la = Blob::new(
+        Vector3::new(r.random_range(-2.0..4.0), r.random_range(-7.0..-3.0), -0.78 * la_axes.z),
+        la_axes,
+        Wobble::new(r, irr),
+    );
+    let la_outer = la.grown(2.5);
+    // RA behind the tricuspid annulus.
+    let ra_axes = Vector3::new(
+        r.random_range(17.0..22.0),
+        r.random_range(15.0..20.0),
+        r.random_range(19.0..25.0),
+    );
+    let ra = Blob::new(
+        Vector3::new(
+            -outer - r.random_range(11.0..16.0),
+            r.random_range(-3.0..3.0),
+            tv_z - 0.74 * ra_axes.z,
+        ),
+        ra_axes,
+        Wobble::new(r, irr),
+    );
+    let ra_outer = ra.grown(2.5);
+    Atria {
+        la,
+        la_outer,
+        la_axes,
+        ra,
+        ra_outer,
+        ra_axes,
+    }
 }
 
 /// The lungs lateral to both ventricles: beyond the LV epicardium (at `outer` on +x_H) and the
