@@ -65,9 +65,9 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 ##     loop's views included), model selection on phantoms 101-105 (runs/*-conv; SRG on 2 threads,
 ##     ~1.5 h on 2 cores; the shipped SRG run did its first 3 epochs on 1 thread, so its bytes differ
 ##     slightly from a 2-thread run);
-##  2. small-chamber fine-tune: 2 epochs from stage 1 on seg-sm-train (half of seg-ft-train plus 900
+##  2. fine-tune 1, sliver views: 2 epochs from stage 1 on seg-sm-train (half of seg-ft-train plus 900
 ##     views with a chamber sliver of 40-190 px, `simulate --small-chamber-px`) (runs/*-sm);
-##  3. severe-start fine-tune: 2 epochs from stage 2 on seg-sv-train (the frames the loop visits from
+##  3. fine-tune 2, severe starts: 2 epochs from stage 2 on seg-sv-train (the frames the loop visits from
 ##     severe starts on the training phantoms, the sliver views, a quarter of seg-ft-train) (runs/*-sv);
 ## then copy stage 3's best weights + config and evaluate them on the test sets of phantoms 106-120.
 ## (The paper's 15-epoch protocol: configs/protocol-15ep/.)
