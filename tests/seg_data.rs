@@ -20,22 +20,17 @@ fn run(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
-#[test]
-fn merged_dataset_keeps_ground_truth_and_provenance() {
-    let dir = tempfile::tempdir().unwrap();
-    let sim = dir.path().join("sim.mcap");
-    let run_log = dir.path().join("run.mcap");
-    let merged = dir.path().join("merged.mcap");
-    let merged_all = dir.path().join("merged-all.mcap");
-    let summary = dir.path().join("merged.json");
-    run(&[
+/// `simulate` of 6 random views of tiny phantoms 1 and 2 (64 px, 2 mm voxels) up to
+/// `max_angle_deg` through windows shifted up to 10 mm; the caller adds `--out` and the rest.
+fn wide_views<'a>(max_angle_deg: &'a str, seed: &'a str) -> Vec<&'a str> {
+    vec![
         "simulate",
         "--phantom-seeds",
         "1,2",
         "--views",
         "random",
         "--max-angle-deg",
-        "60",
+        max_angle_deg,
         "--shift-mm",
         "10",
         "--count",
@@ -45,10 +40,21 @@ fn merged_dataset_keeps_ground_truth_and_provenance() {
         "--spacing-mm",
         "2",
         "--seed",
-        "5",
-        "--out",
-        s(&sim),
-    ]);
+        seed,
+    ]
+}
+
+#[test]
+fn merged_dataset_keeps_ground_truth_and_provenance() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = dir.path().join("sim.mcap");
+    let run_log = dir.path().join("run.mcap");
+    let merged = dir.path().join("merged.mcap");
+    let merged_all = dir.path().join("merged-all.mcap");
+    let summary = dir.path().join("merged.json");
+    let mut args = wide_views("60", "5");
+    args.extend(["--out", s(&sim)]);
+    run(&args);
     run(&[
         "acquire",
         "--robot-sim",
@@ -180,25 +186,7 @@ fn merged_dataset_keeps_ground_truth_and_provenance() {
 fn small_chamber_views_hold_a_sliver() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("small.mcap");
-    let common = [
-        "simulate",
-        "--phantom-seeds",
-        "1,2",
-        "--views",
-        "random",
-        "--max-angle-deg",
-        "90",
-        "--shift-mm",
-        "10",
-        "--count",
-        "6",
-        "--size",
-        "64",
-        "--spacing-mm",
-        "2",
-        "--seed",
-        "9",
-    ];
+    let common = wide_views("90", "9");
     // 40..190 px of a 256 x 256 frame = 2.5..11.9 px of this 64 x 64 one
     let mut args = common.to_vec();
     args.extend(["--small-chamber-px", "40..190", "--out", s(&out)]);
