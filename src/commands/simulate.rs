@@ -189,12 +189,8 @@ impl SmallChamber {
         })
     }
 
-    /// Whether some chamber of `c_in` in `map` has a pixel count in the window.
-    fn holds(&self, map: &[u8]) -> bool {
-        let mut counts = [0usize; 256];
-        for &c in map {
-            counts[c as usize] += 1;
-        }
+    /// Whether some chamber of `c_in` has a pixel count in the window (`counts`: [`class_counts`]).
+    fn holds(&self, counts: &[usize; 256]) -> bool {
         a4c::C_IN.iter().any(|e| {
             let n = counts[e.code() as usize] as f64;
             n >= self.min_px && n < self.max_px
@@ -202,17 +198,26 @@ impl SmallChamber {
     }
 }
 
-/// Entities of `c_in` visible in a class map (pixel count >= the spec §3 threshold).
-fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
+/// Pixels per class code of a class map.
+fn class_counts(map: &[u8]) -> [usize; 256] {
     let mut counts = [0usize; 256];
     for &c in map {
         counts[c as usize] += 1;
     }
+    counts
+}
+
+/// Entities of `c_in` with at least `threshold_px` pixels in `counts` ([`class_counts`]).
+fn visible_of(counts: &[usize; 256], threshold_px: f64) -> impl Iterator<Item = &'static str> + '_ {
     a4c::C_IN
         .iter()
-        .filter(|e| counts[e.code() as usize] as f64 >= threshold_px)
+        .filter(move |e| counts[e.code() as usize] as f64 >= threshold_px)
         .map(|e| e.name())
-        .collect()
+}
+
+/// Entities of `c_in` visible in a class map (pixel count >= the spec §3 threshold).
+fn visible_in(map: &[u8], threshold_px: f64) -> Vec<&'static str> {
+    visible_of(&class_counts(map), threshold_px).collect()
 }
 
 /// `pose` with its origin moved in the skin plane of `reference` (its x and y axes) to a point
@@ -273,8 +278,13 @@ fn draw_view(
         };
         slicer.slice_into(vol, &pose, &mut map);
         to_class_map(&mut map);
-        let two_visible = views != Views::Random || visible_in(&map, threshold_px).len() >= 2;
-        if two_visible && small.is_none_or(|s| s.holds(&map)) {
+        // without either test every draw is kept; with one or both, one histogram serves them
+        let random = views == Views::Random;
+        let accept = (!random && small.is_none()) || {
+            let c = class_counts(&map);
+            (!random || visible_of(&c, threshold_px).count() >= 2) && small.is_none_or(|s| s.holds(&c))
+        };
+        if accept {
             return Ok((pose, map, tries));
         }
     }
@@ -408,7 +418,7 @@ fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>,
             "--heart-rate needs generated phantoms (--phantom-seeds): a NIfTI label volume is one phase of the cycle"
         );
     }
-    let area_scale = (a.size * a.size) as f64 / (256.0 * 256.0);
+    let area_scale = SectorGeometry::with_size(a.size, a.size).area_scale();
     let small = a
         .small_chamber_px
         .as_deref()
