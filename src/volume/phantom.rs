@@ -4,7 +4,8 @@
 //! long axis from base to apex, `+x_H` from the RV side to the LV lateral wall (within the A4C plane),
 //! `+y_H = z_H x x_H` pointing anterior (towards the aorta). Chambers are smooth implicit solids
 //! (ellipsoids with seeded low-frequency shape irregularity); sizes are drawn within the normal
-//! adult ranges of ASE/EACVI 2015 (see `shared/reference/cardiac-anatomy.md`):
+//! adult ranges of the ASE/EACVI 2015 chamber-quantification recommendations (docs/anatomy.md,
+//! "Phantom sizes"):
 //! - LV cavity: truncated prolate ellipsoid, cavity length 72-90 mm (long axis incl. wall and
 //!   base 80-100 mm), short-axis diameter 40-54 mm, inside a myocardial shell 8-11 mm thick (apex
 //!   thinner); the septum is the part of the shell facing the RV.
