@@ -4,7 +4,6 @@
 //! tensors against the config.
 
 use super::config::QNetConfig;
-use super::obs::obs_dim;
 use super::qnet::QAgent;
 use crate::anatomy::Priors;
 use crate::mdp::EnvConfig;
@@ -51,7 +50,7 @@ impl AgentConfig {
         Self {
             format: AGENT_FORMAT.into(),
             num_actions: NUM_ACTIONS,
-            obs_dim: obs_dim(network.history),
+            obs_dim: network.obs_dim(),
             network: network.clone(),
             env: *env,
             priors: priors.clone(),
@@ -70,13 +69,14 @@ impl AgentConfig {
                 self.num_actions
             );
         }
-        if self.obs_dim != obs_dim(self.network.history) {
+        if self.obs_dim != self.network.obs_dim() {
             bail!(
-                "{}: obs_dim = {} does not match network.history = {} ({} expected)",
+                "{}: obs_dim = {} does not match network.history = {} and state = {:?} ({} expected)",
                 path.display(),
                 self.obs_dim,
                 self.network.history,
-                obs_dim(self.network.history)
+                self.network.state,
+                self.network.obs_dim()
             );
         }
         self.env.validate().with_context(|| path.display().to_string())?;
