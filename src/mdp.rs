@@ -22,12 +22,10 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// Length of the environment state: the paper's 7 values and the position extension.
-pub const STATE_DIM: usize = anatomy::FULL_STATE_DIM;
+/// Length of the environment state (spec §5).
+pub const STATE_DIM: usize = anatomy::STATE_DIM;
 
-/// The 7 anatomical values `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all,
-/// s_position]` (spec §5), then [`anatomy::positions`]; an agent reads the first
-/// [`anatomy::StateKind::dim`] of them.
+/// The 7 anatomical values `[alpha_LV, alpha_RV, alpha_LA, alpha_RA, alpha_AO, phi_all, s_position]`.
 pub type State = [f32; STATE_DIM];
 
 /// How an episode starts (spec §6).
@@ -642,10 +640,10 @@ impl ProbeEnv {
         self.features = self.features_of_buf();
         self.terms = anatomy::reward(&self.features, &self.priors, &self.cfg.reward);
         self.state = match self.perceived_features() {
-            None => anatomy::full_state(&self.features, self.terms.s_position),
+            None => anatomy::state_with_s_position(&self.features, self.terms.s_position),
             Some(f) => {
                 let s_position = anatomy::reward(&f, &self.priors, &self.cfg.reward).s_position;
-                anatomy::full_state(&f, s_position)
+                anatomy::state_with_s_position(&f, s_position)
             }
         };
     }

@@ -57,7 +57,7 @@ fn tiny_agent(dir: &Path, env: &EnvConfig) -> (PathBuf, QAgent, AgentConfig) {
         history: 1,
         ..Default::default()
     };
-    let agent = QAgent::new(net.obs_dim(), &net);
+    let agent = QAgent::new(rl::obs_dim(net.history), &net);
     let cfg = AgentConfig::new(&net, env, &priors(), TrainedInfo::default());
     let path = dir.join("agent.safetensors");
     rl::save_agent(&agent, &cfg, &path).expect("save agent");

@@ -229,7 +229,7 @@ fn tiny_agent(dir: &Path) -> PathBuf {
     };
     let path = dir.join("agent.safetensors");
     usview::util::with_torch_seed(7, || {
-        let agent = QAgent::new(net.obs_dim(), &net);
+        let agent = QAgent::new(rl::obs_dim(net.history), &net);
         let cfg = AgentConfig::new(&net, &env, &priors(), TrainedInfo::default());
         rl::save_agent(&agent, &cfg, &path).expect("save agent");
     });

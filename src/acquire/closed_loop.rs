@@ -309,7 +309,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let t = Instant::now();
         let features = percept.features(&mut self.extractor)?;
         let terms = anatomy::reward(&features, &self.settings.priors, &self.settings.env.reward);
-        let state = anatomy::full_state(&features, terms.s_position);
+        let state = anatomy::state_with_s_position(&features, terms.s_position);
         let ground_truth = match &frame.labels {
             Some(l) => Some(self.extractor.from_class_map(l)?),
             None => None,
@@ -406,7 +406,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
             q_values,
             reward: view.terms.total,
             epsilon: 0.0,
-            state: view.state[..anatomy::STATE_DIM].to_vec(),
+            state: view.state.to_vec(),
             holds,
             refused,
             hold_vetoed,

@@ -351,7 +351,7 @@ pub fn check_run(
             .with_context(|| format!("frame {}", f.index))?;
         let features = percept.features(ex)?;
         let terms = anatomy::reward(&features, &settings.priors, &settings.env.reward);
-        let state = anatomy::full_state(&features, terms.s_position);
+        let state = anatomy::state_with_s_position(&features, terms.s_position);
         match prev_action {
             Some(a) if f.step.step > 0 => policy.observe(a, state),
             _ => policy.begin(state),

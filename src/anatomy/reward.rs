@@ -287,67 +287,6 @@ pub fn state_with_s_position(f: &ViewFeatures, s_position: f64) -> [f32; STATE_D
     ]
 }
 
-/// Entities whose size and position extend the state in [`StateKind::Positions`], in order.
-pub const POSITION_ENTITIES: [Entity; 5] = [Entity::LV, Entity::RV, Entity::LA, Entity::RA, Entity::AO];
-
-/// Length of the position extension: `[size, theta_rad, r_norm]` per [`POSITION_ENTITIES`].
-pub const POSITIONS_DIM: usize = 3 * POSITION_ENTITIES.len();
-
-/// Length of the full state: the paper's 7 values, then the position extension.
-pub const FULL_STATE_DIM: usize = STATE_DIM + POSITIONS_DIM;
-
-/// Which state an agent observes (docs/rl.md, "The position state").
-#[derive(clap::ValueEnum, Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum StateKind {
-    /// The paper's 7 values (spec §5): areas relative to the LV, `phi_all`, `s_position`.
-    #[default]
-    Paper,
-    /// **Deviation**: the paper's 7 values, then the size and polar position of each of LV, RV,
-    /// LA, RA and AO on its own ([`positions`]), which survive a missing LV: the paper's state
-    /// is all zero alphas when the LV is not seen, whatever else is.
-    Positions,
-}
-
-impl StateKind {
-    /// Length of this state.
-    pub fn dim(self) -> usize {
-        match self {
-            Self::Paper => STATE_DIM,
-            Self::Positions => FULL_STATE_DIM,
-        }
-    }
-    pub fn is_paper(&self) -> bool {
-        *self == Self::Paper
-    }
-}
-
-/// The position extension of the state: per [`POSITION_ENTITIES`] entry, `[size, theta_rad,
-/// r_norm]` of a visible entity (all three 0 when it is not visible), where `size =
-/// sqrt(area / visibility threshold) / 16`, the linear size in units that do not depend on the
-/// image resolution (1/16 at the threshold, about 0.7 for an LV of 5000 px at 256 x 256).
-pub fn positions(f: &ViewFeatures) -> [f32; POSITIONS_DIM] {
-    let mut out = [0.0; POSITIONS_DIM];
-    for (k, &e) in POSITION_ENTITIES.iter().enumerate() {
-        let ef = f.entity(e);
-        if ef.visible && f.visible_threshold_px > 0.0 {
-            out[3 * k] = ((ef.area_px as f64 / f.visible_threshold_px).sqrt() / 16.0) as f32;
-            out[3 * k + 1] = ef.theta_rad as f32;
-            out[3 * k + 2] = ef.r_norm as f32;
-        }
-    }
-    out
-}
-
-/// The paper's state followed by [`positions`]: what an environment hands its agent, which
-/// reads the first [`StateKind::dim`] values.
-pub fn full_state(f: &ViewFeatures, s_position: f64) -> [f32; FULL_STATE_DIM] {
-    let mut out = [0.0; FULL_STATE_DIM];
-    out[..STATE_DIM].copy_from_slice(&state_with_s_position(f, s_position));
-    out[STATE_DIM..].copy_from_slice(&positions(f));
-    out
-}
-
 /// Success (spec §6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`.
 pub fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
     f.n_visible_in() == a4c::C_IN.len() && f.phi_all_rad.abs() <= phi_max_rad
@@ -465,38 +404,6 @@ mod tests {
         let st = state(&f, &priors, &c);
         assert_eq!(st, [1.0, 0.8, 0.55, 0.6, 0.0, 0.0, 1.0]);
         assert_eq!(state_with_s_position(&f, t.s_position), st);
-    }
-
-    #[test]
-    fn positions_survive_a_missing_lv_and_do_not_depend_on_resolution() {
-        let mut f = ViewFeatures {
-            visible_threshold_px: 40.0,
-            ..ViewFeatures::default()
-        };
-        let rv = &mut f.entities[Entity::RV.class_id()];
-        (rv.visible, rv.area_px, rv.theta_rad, rv.r_norm) = (true, 2560, -0.3, 0.5);
-        let ao = &mut f.entities[Entity::AO.class_id()];
-        (ao.visible, ao.area_px, ao.theta_rad, ao.r_norm) = (true, 640, 0.1, 0.6);
-        // a pixel count under the threshold is not visible: no position
-        let lv = &mut f.entities[Entity::LV.class_id()];
-        (lv.visible, lv.area_px, lv.theta_rad, lv.r_norm) = (false, 30, 0.2, 0.4);
-        let p = positions(&f);
-        assert_eq!(&p[0..3], &[0.0; 3], "LV not visible");
-        assert_eq!(&p[3..6], &[0.5, -0.3, 0.5], "RV: sqrt(2560 / 40) / 16 = 0.5");
-        assert_eq!(&p[12..15], &[0.25, 0.1, 0.6], "AO: sqrt(640 / 40) / 16");
-        assert_eq!(&p[6..12], &[0.0; 6]);
-        // the paper's alphas are all 0 here; the full state carries the rest
-        let full = full_state(&f, 0.0);
-        assert_eq!(&full[..5], &[0.0; 5]);
-        assert_eq!(&full[STATE_DIM..], &p);
-        // the same view at half the resolution: a quarter of the pixels and of the threshold
-        let mut half = f;
-        half.visible_threshold_px = 10.0;
-        half.entities[Entity::RV.class_id()].area_px = 640;
-        half.entities[Entity::AO.class_id()].area_px = 160;
-        assert_eq!(positions(&half), p);
-        assert_eq!(StateKind::Paper.dim(), 7);
-        assert_eq!(StateKind::Positions.dim(), 22);
     }
 
     #[test]

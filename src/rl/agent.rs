@@ -4,6 +4,7 @@
 //! tensors against the config.
 
 use super::config::QNetConfig;
+use super::obs::obs_dim;
 use super::qnet::QAgent;
 use crate::anatomy::Priors;
 use crate::mdp::EnvConfig;
@@ -50,7 +51,7 @@ impl AgentConfig {
         Self {
             format: AGENT_FORMAT.into(),
             num_actions: NUM_ACTIONS,
-            obs_dim: network.obs_dim(),
+            obs_dim: obs_dim(network.history),
             network: network.clone(),
             env: *env,
             priors: priors.clone(),
@@ -69,14 +70,13 @@ impl AgentConfig {
                 self.num_actions
             );
         }
-        if self.obs_dim != self.network.obs_dim() {
+        if self.obs_dim != obs_dim(self.network.history) {
             bail!(
-                "{}: obs_dim = {} does not match network.history = {} and state = {:?} ({} expected)",
+                "{}: obs_dim = {} does not match network.history = {} ({} expected)",
                 path.display(),
                 self.obs_dim,
                 self.network.history,
-                self.network.state,
-                self.network.obs_dim()
+                obs_dim(self.network.history)
             );
         }
         self.env.validate().with_context(|| path.display().to_string())?;

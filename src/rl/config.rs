@@ -2,9 +2,7 @@
 //! hyper-parameters and the training schedule. Unknown keys are rejected; omitted keys take the
 //! defaults below. The resolved config travels with every run folder and checkpoint.
 
-use crate::anatomy::StateKind;
 use crate::mdp::EnvConfig;
-use crate::rl::obs::obs_dim;
 use crate::util::parse_seeds;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -21,17 +19,6 @@ pub struct QNetConfig {
     pub history: usize,
     /// Dueling head (Wang et al. 2016): `Q = V + A - mean(A)` from a shared trunk.
     pub dueling: bool,
-    /// The state the agent observes: `paper` (7 values) or `positions` (**deviation**: with the
-    /// size and position of each chamber and the aorta, docs/rl.md).
-    #[serde(default, skip_serializing_if = "StateKind::is_paper")]
-    pub state: StateKind,
-}
-
-impl QNetConfig {
-    /// Length of the observation (state and history) this network reads.
-    pub fn obs_dim(&self) -> usize {
-        obs_dim(self.history, self.state)
-    }
 }
 
 impl Default for QNetConfig {
@@ -40,7 +27,6 @@ impl Default for QNetConfig {
             hidden: vec![128, 128],
             history: 0,
             dueling: false,
-            state: StateKind::Paper,
         }
     }
 }

@@ -38,7 +38,7 @@ pub struct DqnPolicy<'a> {
 
 impl<'a> DqnPolicy<'a> {
     pub fn new(agent: &'a QAgent) -> Self {
-        let obs = ObsBuilder::new(&agent.config);
+        let obs = ObsBuilder::new(agent.config.history);
         Self {
             buf: vec![0.0; obs.dim()],
             obs,

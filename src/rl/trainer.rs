@@ -17,7 +17,7 @@ use super::curve::{Curve, EpisodePoint, ValPoint};
 use super::dqn::{n_step_return, DqnLearner};
 use super::eval::{DqnPolicy, EvalSet, EvalSummary};
 use super::explore::EpsilonSchedule;
-use super::obs::ObsBuilder;
+use super::obs::{obs_dim, ObsBuilder};
 use super::plot;
 use super::qnet::{argmax, QAgent};
 use super::replay::{Batch, ReplayBuffer};
@@ -85,7 +85,7 @@ struct StepRecord<'a> {
     q_values: &'a [f32],
     reward: f64,
     epsilon: f64,
-    state: &'a [f32],
+    state: [f32; 7],
 }
 
 /// The `/episode` record.
@@ -174,7 +174,7 @@ impl Progress {
     /// Every environment reset, nothing done yet.
     fn fresh(cfg: &RlConfig, venv: &mut VecEnv) -> Result<Self> {
         let n = cfg.train.num_envs;
-        let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(&cfg.network)).collect();
+        let mut obs: Vec<ObsBuilder> = (0..n).map(|_| ObsBuilder::new(cfg.network.history)).collect();
         for (b, s) in obs.iter_mut().zip(venv.reset()?) {
             b.reset(s);
         }
@@ -275,7 +275,7 @@ impl<'a> Run<'a> {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let mut venv = VecEnv::new(envs, opts.threads)?;
-        let dim = cfg.network.obs_dim();
+        let dim = obs_dim(cfg.network.history);
         let (online, target) = util::with_torch_seed(cfg.seed, || {
             let online = QAgent::new(dim, &cfg.network);
             (online, QAgent::new(dim, &cfg.network))
@@ -388,7 +388,7 @@ impl Run<'_> {
     fn loop_until_done(&mut self, t0: Instant) -> Result<bool> {
         let cfg = self.cfg;
         let n = cfg.train.num_envs;
-        let dim = cfg.network.obs_dim();
+        let dim = obs_dim(cfg.network.history);
         let sched = EpsilonSchedule {
             start: cfg.dqn.eps_start,
             end: cfg.dqn.eps_end,
@@ -430,7 +430,7 @@ impl Run<'_> {
     /// One vector step: epsilon-greedy actions for every environment, the transitions into the
     /// replay (through the n-step queues), `/rl/step` and `/episode` records, episode ends.
     fn collect(&mut self, eps: f64, bufs: &mut StepBuffers) -> Result<()> {
-        let dim = self.cfg.network.obs_dim();
+        let dim = obs_dim(self.cfg.network.history);
         for (i, b) in self.obs.iter().enumerate() {
             b.write(&mut bufs.obs[i * dim..(i + 1) * dim]);
         }
@@ -468,7 +468,7 @@ impl Run<'_> {
                     q_values: &q[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS],
                     reward: r.reward,
                     epsilon: eps,
-                    state: &r.next_state[..self.cfg.network.state.dim()],
+                    state: r.next_state,
                 };
                 self.log.write_json(
                     topics::RL_STEP,
