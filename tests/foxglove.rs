@@ -476,7 +476,7 @@ fn beating_heart_logs_pass_the_viewer_rules() {
     let weights = tiny_agent(dir.path());
     let run = dir.path().join("beating.mcap");
     let mut args = acquire_args(&weights, &run, 1);
-    args.extend(["--heart-rate".into(), "90".into(), "--start-mix".into(), "spec".into()]);
+    args.extend(["--heart-rate", "90", "--gate", "none", "--start-mix", "spec"].map(String::from));
     run_ok(usview().args(args), "acquire --heart-rate");
     let seen = check_file(&run);
     let phases: Vec<f64> = json_of(&seen, topics::ANATOMY_FEATURES)

@@ -105,8 +105,18 @@ fn simulate_beats_from_end_diastole_and_repeats_itself() {
 fn the_loop_sees_the_beat_and_gating_sees_the_still_heart() {
     let dir = tempfile::tempdir().unwrap();
     let still = acquire(&dir.path().join("still.mcap"), &[]);
-    let beating = acquire(&dir.path().join("beating.mcap"), &["--heart-rate", "72"]);
-    let again = acquire(&dir.path().join("again.mcap"), &["--heart-rate", "72"]);
+    let beating = acquire(
+        &dir.path().join("beating.mcap"),
+        &["--heart-rate", "72", "--gate", "none"],
+    );
+    let again = acquire(
+        &dir.path().join("again.mcap"),
+        &["--heart-rate", "72", "--gate", "none"],
+    );
+    // the default gate: the end-diastolic window
+    let default = acquire(&dir.path().join("default.mcap"), &["--heart-rate", "72"]);
+    assert_eq!(default["setup"]["gate"], "window");
+    assert_eq!(default["setup"]["gate_phases"], serde_json::json!([0.97, 0.05]));
     let gated = acquire(&dir.path().join("gated.mcap"), &["--heart-rate", "72", "--gate", "ed"]);
     let actions = |j: &serde_json::Value| -> Vec<(u64, bool)> {
         j["episode_results"]
@@ -144,6 +154,39 @@ fn the_loop_sees_the_beat_and_gating_sees_the_still_heart() {
         .collect();
     phases.dedup();
     assert!(phases.len() > 3, "{phases:?}");
+    // a gate window: every frame inside the window's phases, the decisions on ED-like views
+    let window = acquire(
+        &dir.path().join("window.mcap"),
+        &["--heart-rate", "72", "--gate", "window", "--gate-phases", "0.9..0.05"],
+    );
+    let (_, wf) = read_frames(dir.path().join("window.mcap")).unwrap();
+    assert!(!wf.is_empty());
+    for f in &wf {
+        let psi = f.sample.as_ref().unwrap().cardiac_phase.unwrap();
+        assert!(psi >= 0.9 - 1e-9 || psi < 0.05 + 1e-9, "a frame at phase {psi}");
+    }
+    // per step, the window waits less than a beat and more than a frame period
+    let per_step = |j: &serde_json::Value| sim(j) / j["mean_steps"].as_f64().unwrap();
+    assert!(per_step(&window) < per_step(&gated) && per_step(&window) > per_step(&beating));
+    assert_eq!(window["setup"]["gate_phases"], serde_json::json!([0.9, 0.05]));
+    for bad in ["0.5", "0.2..0.2", "0.9..1.2", "a..0.1"] {
+        let o = usview()
+            .args([
+                "acquire",
+                "--robot-sim",
+                "--heart-rate",
+                "72",
+                "--gate",
+                "window",
+                "--gate-phases",
+                bad,
+            ])
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{bad} accepted");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("--gate-phases"), "{bad}: {err}");
+    }
     // a loaded volume cannot beat: a clear error
     let o = usview()
         .args(["acquire", "--robot-sim", "--heart-rate", "72", "--volume", "x.nii.gz"])

@@ -130,8 +130,8 @@ impl Clock {
 
 /// The simulated clock of a beating-heart run: the time of each frame decides the cardiac phase
 /// the source renders. Frames come one frame period apart, a robot motion adds its settling time,
-/// and with ECG gating each frame waits for the next end-diastole (the R wave). Deterministic:
-/// nothing depends on the wall clock.
+/// and with ECG gating a frame waits for the gate. Deterministic: nothing depends on the wall
+/// clock.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SimClock {
     /// Time of the next frame (s).
@@ -139,20 +139,109 @@ pub struct SimClock {
     pub frame_period_s: f64,
     /// Settling time of one robot motion (s).
     pub motion_s: f64,
-    /// ECG gating: the beat length (s); frames are taken at end-diastole only.
-    pub gate_beat_s: Option<f64>,
+    /// ECG gating: frames are taken only inside this window of each beat.
+    pub gate: Option<GateWindow>,
+}
+
+/// The part of each beat in which an ECG-gated scanner takes its frames, in fractions of the
+/// beat after the R wave (end-diastole): from `start_frac` for `len_frac` (wrapping past the next
+/// R wave). A window of length 0 is the R wave itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateWindow {
+    /// The beat length (s).
+    pub beat_s: f64,
+    pub start_frac: f64,
+    pub len_frac: f64,
+}
+
+impl GateWindow {
+    /// Frames at end-diastole only (the R wave).
+    pub fn end_diastole(beat_s: f64) -> Self {
+        Self {
+            beat_s,
+            start_frac: 0.0,
+            len_frac: 0.0,
+        }
+    }
+
+    /// The frames whose resting-cycle phase lies in `[from_psi, to_psi)` (wrapping past 1) on a
+    /// heart beating at `bpm`.
+    pub fn phases(bpm: f64, from_psi: f64, to_psi: f64) -> Self {
+        let start = crate::volume::cycle::beat_fraction(from_psi, bpm);
+        let end = crate::volume::cycle::beat_fraction(to_psi, bpm);
+        Self {
+            beat_s: 60.0 / bpm,
+            start_frac: start,
+            len_frac: (end - start).rem_euclid(1.0),
+        }
+    }
+
+    /// The first time at or after `t_s` inside the window.
+    fn next_open(&self, t_s: f64) -> f64 {
+        let beat = self.beat_s;
+        if self.len_frac == 0.0 && self.start_frac == 0.0 {
+            // the next R wave (a frame already at one is taken at once)
+            return (t_s / beat - 1e-9).ceil().max(0.0) * beat;
+        }
+        let x = t_s / beat - self.start_frac;
+        let into = x - x.floor();
+        if into < self.len_frac {
+            t_s
+        } else {
+            (x - 1e-9).ceil() * beat + self.start_frac * beat
+        }
+    }
 }
 
 impl SimClock {
     /// The time of the frame about to be grabbed; the clock moves on by a frame period.
     fn next_frame(&mut self) -> f64 {
-        if let Some(beat) = self.gate_beat_s {
-            // the next R wave (a frame already at one is taken at once)
-            self.t_s = (self.t_s / beat - 1e-9).ceil().max(0.0) * beat;
+        if let Some(g) = &self.gate {
+            self.t_s = g.next_open(self.t_s);
         }
         let now = self.t_s;
         self.t_s += self.frame_period_s;
         now
+    }
+}
+
+#[cfg(test)]
+mod clock_tests {
+    use super::*;
+
+    #[test]
+    fn gate_windows_take_frames_inside_only() {
+        let ed = GateWindow::end_diastole(1.0);
+        assert_eq!(ed.next_open(0.0), 0.0);
+        assert_eq!(ed.next_open(0.2), 1.0);
+        assert_eq!(ed.next_open(2.0), 2.0);
+        let w = GateWindow {
+            beat_s: 1.0,
+            start_frac: 0.9,
+            len_frac: 0.2,
+        };
+        assert_eq!(w.next_open(0.95), 0.95);
+        assert_eq!(w.next_open(1.05), 1.05);
+        assert!((w.next_open(1.2) - 1.9).abs() < 1e-12);
+        assert!((w.next_open(0.5) - 0.9).abs() < 1e-12);
+        // every frame of a 30 Hz clock lands in the window, and the window's frames all come
+        let mut c = SimClock {
+            t_s: 0.31,
+            frame_period_s: 1.0 / 30.0,
+            motion_s: 0.0,
+            gate: Some(GateWindow::phases(72.0, 0.9, 0.05)),
+        };
+        let g = c.gate.unwrap();
+        let mut n = 0;
+        while c.t_s < 10.0 {
+            let t = c.next_frame();
+            let psi = crate::volume::cycle::phase_at(t, 72.0);
+            assert!(!(0.05 + 1e-9..0.9 - 1e-9).contains(&psi), "frame at psi {psi}");
+            n += 1;
+        }
+        // 12 beats, each window open for len_frac of a beat: 30 Hz frames, one more or less per beat
+        let expected = (10.0 - 0.31) * g.len_frac * 30.0;
+        assert!((n as f64 - expected).abs() <= 13.0, "{n} frames, {expected} expected");
     }
 }
 

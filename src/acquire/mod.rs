@@ -16,7 +16,9 @@ mod seg_perception;
 mod source;
 mod summary;
 
-pub use closed_loop::{choose_action, ClosedLoop, EpisodeSpec, LoopSettings, LoopTotals, SimClock, StopCheck};
+pub use closed_loop::{
+    choose_action, ClosedLoop, EpisodeSpec, GateWindow, LoopSettings, LoopTotals, SimClock, StopCheck,
+};
 pub use live::{LiveServer, DEFAULT_LIVE_ADDR};
 pub use logger::{FrameLog, LogItem, LogStats, RunLogger, CLASS_KEY};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};

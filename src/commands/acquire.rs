@@ -1,9 +1,9 @@
 //! `usview acquire --robot-sim`: the closed loop on test phantoms (or a volume) with the shipped
 //! agent and segmenter, the paper's results table, the run MCAP and `--json`.
 use crate::acquire::{
-    find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, LabelsPerception,
-    LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception, SimRobot,
-    SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
+    find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, GateWindow,
+    LabelsPerception, LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception,
+    SimRobot, SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::logs::{LogWriter, UsviewMetadata};
 use crate::mdp::InitMode;
@@ -30,6 +30,29 @@ pub enum Gate {
     None,
     /// Frames at end-diastole only (one per beat).
     Ed,
+    /// Frames whose cardiac phase lies in `--gate-phases`: by default the end-diastolic plateau
+    /// around the R wave (pre-systole and isovolumic contraction: the ventricles at their ED
+    /// volume, the atria within 5 % of their smallest), about two frames per beat at 30 Hz.
+    Window,
+}
+
+/// `FROM..TO`, two cardiac phases in [0, 1) that differ.
+fn parse_phase_window(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s
+        .split_once("..")
+        .ok_or_else(|| format!("expected FROM..TO (phases in [0, 1)), got {s:?}"))?;
+    let parse = |x: &str| -> Result<f64, String> {
+        let v: f64 = x.trim().parse().map_err(|_| format!("{x:?} is not a number"))?;
+        if !(0.0..1.0).contains(&v) {
+            return Err(format!("a cardiac phase is in [0, 1), got {v}"));
+        }
+        Ok(v)
+    };
+    let (a, b) = (parse(a)?, parse(b)?);
+    if a == b {
+        return Err(format!("the window {s:?} is empty"));
+    }
+    Ok((a, b))
 }
 
 /// The robot's tilt limit (deg) when the starts include severe ones.
@@ -142,11 +165,17 @@ pub struct Args {
     /// adds --latency-ms.
     #[arg(long, default_value_t = 30.0, requires = "heart_rate")]
     pub frame_rate: f64,
-    /// With --heart-rate: ECG gating. `ed` takes every frame at end-diastole (the next R wave), so
-    /// the agent sees the heart as the still phantoms and the priors show it; each step then
-    /// costs a beat.
-    #[arg(long, value_enum, default_value = "none", requires = "heart_rate")]
+    /// With --heart-rate: ECG gating, as an echo scanner triggers on the R wave. `window` (the
+    /// default) takes frames only on the end-diastolic plateau of each beat (`--gate-phases`),
+    /// `ed` only at the R wave (one frame per beat), `none` at every frame period whatever the
+    /// phase. The agent and its priors know the heart at end-diastole, so gated frames are the
+    /// views they were made for; the price is waiting for the window (docs/anatomy.md).
+    #[arg(long, value_enum, default_value = "window", requires = "heart_rate")]
     pub gate: Gate,
+    /// With --gate window: the cardiac phases `FROM..TO` (resting cycle, 0 = end-diastole, 0.35 =
+    /// end-systole; wraps past 1) in which frames are taken.
+    #[arg(long, default_value = "0.97..0.05", value_parser = parse_phase_window, requires = "heart_rate")]
+    pub gate_phases: (f64, f64),
     /// Run MCAP (default `runs/acquire-<UTC time>-<pid>.mcap`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -334,7 +363,11 @@ fn episode_clock(a: &Args, i: usize, heart: Option<HeartRate>) -> Option<crate::
             t_s: util::rng(a.seed, (4 << 40) + i as u64).random::<f64>() * beat,
             frame_period_s: 1.0 / a.frame_rate,
             motion_s: a.latency_ms / 1000.0,
-            gate_beat_s: (a.gate == Gate::Ed).then_some(beat),
+            gate: match a.gate {
+                Gate::None => None,
+                Gate::Ed => Some(GateWindow::end_diastole(beat)),
+                Gate::Window => Some(GateWindow::phases(h.bpm, a.gate_phases.0, a.gate_phases.1)),
+            },
         }
     })
 }
@@ -423,6 +456,7 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
                 "seed": a.seed, "image_size": a.image_size, "robot": s.robot, "threads": a.threads.threads,
                 "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
                 "gate": a.heart_rate.map(|_| a.gate),
+                "gate_phases": (a.heart_rate.is_some() && a.gate == Gate::Window).then_some(a.gate_phases),
                 "mean_sim_time_s": mean_sim_time_s(records),
                 "out": s.out, "interrupted": s.interrupted,
                 "log_writer_ms_per_frame": s.writer_ms_per_frame,

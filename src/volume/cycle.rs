@@ -112,6 +112,18 @@ pub fn resting_phase(frac: f64, bpm: f64) -> f64 {
     }
 }
 
+/// The fraction of a beat at `bpm` at which the resting-cycle phase `psi` falls: the inverse of
+/// [`resting_phase`], in `[0, 1)`.
+pub fn beat_fraction(psi: f64, bpm: f64) -> f64 {
+    let psi = psi.rem_euclid(1.0);
+    let es = es_fraction(bpm);
+    if psi < ES_PHASE {
+        psi / ES_PHASE * es
+    } else {
+        es + (psi - ES_PHASE) / (1.0 - ES_PHASE) * (1.0 - es)
+    }
+}
+
 /// End-systole as a fraction of the beat at `bpm` (see [`resting_phase`]).
 pub fn es_fraction(bpm: f64) -> f64 {
     let rr = 60.0 / bpm;
@@ -201,6 +213,18 @@ impl HeartRate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn beat_fraction_inverts_the_resting_phase() {
+        for bpm in [50.0, 72.0, 110.0] {
+            for i in 0..100 {
+                let frac = i as f64 / 100.0 + 0.003;
+                let psi = resting_phase(frac, bpm);
+                assert!((beat_fraction(psi, bpm) - frac).abs() < 1e-12, "{bpm} bpm, {frac}");
+            }
+            assert!((beat_fraction(ES_PHASE, bpm) - es_fraction(bpm)).abs() < 1e-12);
+        }
+    }
 
     #[test]
     fn curves_have_their_events_where_the_table_says() {
