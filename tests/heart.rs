@@ -163,7 +163,7 @@ fn the_loop_sees_the_beat_and_gating_sees_the_still_heart() {
     assert!(!wf.is_empty());
     for f in &wf {
         let psi = f.sample.as_ref().unwrap().cardiac_phase.unwrap();
-        assert!(psi >= 0.9 - 1e-9 || psi < 0.05 + 1e-9, "a frame at phase {psi}");
+        assert!(!(0.05 + 1e-9..0.9 - 1e-9).contains(&psi), "a frame at phase {psi}");
     }
     // per step, the window waits less than a beat and more than a frame period
     let per_step = |j: &serde_json::Value| sim(j) / j["mean_steps"].as_f64().unwrap();
@@ -187,11 +187,103 @@ fn the_loop_sees_the_beat_and_gating_sees_the_still_heart() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains("--gate-phases"), "{bad}: {err}");
     }
-    // a loaded volume cannot beat: a clear error
+}
+
+/// A loaded NIfTI volume beats too: it is taken as end-diastole and animated by
+/// `volume::deform` with the typical normal heart; without the flag it is the still volume.
+#[test]
+fn a_loaded_volume_beats() {
+    let dir = tempfile::tempdir().unwrap();
+    let volumes = dir.path().join("volumes");
+    std::fs::create_dir(&volumes).unwrap();
+    let nii = volumes.join("heart.nii.gz");
+    ok(usview().args(["phantom", "--seed", "3", "--spacing-mm", "2", "--out", s(&nii)]));
+    // simulate: sample k at the phase of k / 10 s, sample 0 the still volume
+    let (still_sim, beat_sim) = (dir.path().join("s.mcap"), dir.path().join("b.mcap"));
+    let sim = |out: &Path, extra: &[&str]| {
+        ok(usview()
+            .args(["simulate", "--volumes", s(&volumes), "--views", "a4c", "--count", "6"])
+            .args(["--size", "64", "--seed", "3", "--out", s(out)])
+            .args(extra));
+        read_frames(out).unwrap().1
+    };
+    let (fs, fb) = (sim(&still_sim, &[]), sim(&beat_sim, &["--heart-rate", "72"]));
+    assert_eq!(fb[0].labels, fs[0].labels);
+    assert_eq!(fb[0].sample.as_ref().unwrap().cardiac_phase, Some(0.0));
+    let differ = (1..6).filter(|&k| fb[k].labels != fs[k].labels).count();
+    assert!(differ >= 4, "only {differ} of 5 samples show another phase");
+    let run = |name: &str, extra: &[&str]| -> (serde_json::Value, Vec<usview::logs::DatasetFrame>) {
+        let (out, json) = (
+            dir.path().join(format!("{name}.mcap")),
+            dir.path().join(format!("{name}.json")),
+        );
+        ok(usview()
+            .args([
+                "acquire",
+                "--robot-sim",
+                "--perception",
+                "labels",
+                "--volume",
+                s(&nii),
+                "--image-size",
+                "64",
+                "--scene-cell-mm",
+                "8",
+                "--episodes",
+                "1",
+                "--start-mix",
+                "spec",
+                "--weights",
+            ])
+            .arg(agent())
+            .args(["--out", s(&out), "--json", s(&json)])
+            .args(extra));
+        let j = serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap();
+        (j, read_frames(&out).unwrap().1)
+    };
+    let (still, sf) = run("still", &[]);
+    assert!(still["setup"]["heart_rate_bpm"].is_null());
+    assert!(sf.iter().all(|f| f.sample.as_ref().unwrap().cardiac_phase.is_none()));
+    let (beating, bf) = run("beating", &["--heart-rate", "72", "--gate", "none"]);
+    assert_eq!(beating["setup"]["heart_rate_bpm"], 72.0);
+    assert!(beating["setup"]["anatomy"]
+        .as_str()
+        .unwrap()
+        .contains("beating at 72 bpm"));
+    // the frames carry several phases of the beat, and the labels move with them
+    let phases: Vec<f64> = bf
+        .iter()
+        .map(|f| f.sample.as_ref().unwrap().cardiac_phase.unwrap())
+        .collect();
+    let mut distinct = phases.clone();
+    distinct.sort_by(f64::total_cmp);
+    distinct.dedup();
+    assert!(distinct.len() > 3, "{phases:?}");
+    assert!(
+        phases.iter().any(|&p| (0.15..0.6).contains(&p)),
+        "no systolic frame: {phases:?}"
+    );
+    let labels: std::collections::BTreeSet<&[u8]> =
+        bf.iter().map(|f| f.labels.as_deref().expect("label maps")).collect();
+    assert!(labels.len() > 3, "only {} distinct label maps", labels.len());
+    // a volume the deformation cannot animate: a one-line error
+    let lv_only = dir.path().join("lv.nii.gz");
+    let mut v = usview::volume::load_label_nifti(&nii).unwrap();
+    for c in v.data.iter_mut() {
+        if *c != usview::anatomy::code::LV {
+            *c = 0;
+        }
+    }
+    usview::volume::save_label_nifti(&v, &lv_only).unwrap();
     let o = usview()
-        .args(["acquire", "--robot-sim", "--heart-rate", "72", "--volume", "x.nii.gz"])
+        .args(["acquire", "--robot-sim", "--perception", "labels", "--heart-rate", "72"])
+        .args(["--volume", s(&lv_only), "--weights"])
+        .arg(agent())
+        .args(["--out", s(&dir.path().join("lv.mcap"))])
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("phantoms"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no RV voxels"), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
 }

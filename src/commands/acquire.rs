@@ -157,7 +157,8 @@ pub struct Args {
     #[serde(flatten)]
     pub device: super::args::DeviceArg,
     /// A beating heart at this rate (bpm): every frame shows the cardiac phase of its time on the
-    /// simulated clock (docs/anatomy.md, "The beating heart"); phantoms only. Absent: the still
+    /// simulated clock (docs/anatomy.md, "The beating heart"). A --volume is taken as end-diastole
+    /// and animated with the typical normal heart's function (volume::deform). Absent: the still
     /// heart, exactly as without the flag.
     #[arg(long)]
     pub heart_rate: Option<f64>,
@@ -214,11 +215,6 @@ fn mean_sim_time_s(records: &[EpisodeRecord]) -> Option<f64> {
 /// The volumes of the run and a one-line description.
 fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     let rc = ReferenceConfig::default();
-    if a.heart_rate.is_some() && a.volume.is_some() {
-        bail!(
-            "--heart-rate needs generated phantoms (--phantom-seed(s)): a NIfTI label volume is one phase of the cycle"
-        );
-    }
     if let Some(path) = &a.volume {
         let vol = crate::volume::load_label_nifti(path)?;
         let name = path
@@ -226,8 +222,25 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
         let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
-        let v = EnvVolume::new(name.clone(), None, vol, &rc).with_context(|| format!("{}", path.display()))?;
-        return Ok((vec![v], format!("volume {}", path.display())));
+        let cine = match a.heart_rate {
+            // a real volume is end-diastole: the typical normal heart animates it (volume::deform)
+            Some(_) => Some(Arc::new(
+                crate::volume::deform::cine_of_volume(
+                    &vol,
+                    &crate::volume::cycle::CycleParams::typical(),
+                    crate::volume::cine::CINE_PHASES,
+                )
+                .with_context(|| format!("{}: animating the volume for --heart-rate", path.display()))?,
+            )),
+            None => None,
+        };
+        let mut v = EnvVolume::new(name.clone(), None, vol, &rc).with_context(|| format!("{}", path.display()))?;
+        let mut what = format!("volume {}", path.display());
+        if let (Some(c), Some(bpm)) = (cine, a.heart_rate) {
+            v = v.with_cine(c);
+            what = format!("{what}, beating at {bpm} bpm (typical normal function)");
+        }
+        return Ok((vec![v], what));
     }
     let (seeds, what) = match (&a.phantom_seed, &a.phantom_seeds) {
         (Some(s), _) => (vec![*s], format!("phantom {s}")),

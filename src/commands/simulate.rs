@@ -93,8 +93,9 @@ pub struct Args {
     #[arg(long, value_name = "MIN..MAX")]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub small_chamber_px: Option<String>,
-    /// A beating heart at this rate (bpm; phantoms only): sample k shows the cardiac phase of its
-    /// time stamp, k / 10 s, and records it. Absent: the still heart, byte for byte as before.
+    /// A beating heart at this rate (bpm): sample k shows the cardiac phase of its time stamp,
+    /// k / 10 s, and records it; --volumes are taken as end-diastole and animated with the typical
+    /// normal heart's function (volume::deform). Absent: the still heart, byte for byte as before.
     #[arg(long)]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub heart_rate: Option<f64>,
@@ -372,12 +373,24 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
                 .unwrap_or_default();
             let name = name.trim_end_matches(".gz").trim_end_matches(".nii").to_string();
             let reference = reference(&name, &vol)?;
+            // a real volume is end-diastole: the typical normal heart animates it (volume::deform)
+            let cine = match a.heart_rate {
+                Some(_) => Some(std::sync::Arc::new(
+                    crate::volume::deform::cine_of_volume(
+                        &vol,
+                        &crate::volume::cycle::CycleParams::typical(),
+                        crate::volume::cine::CINE_PHASES,
+                    )
+                    .with_context(|| format!("{}: animating the volume for --heart-rate", f.display()))?,
+                )),
+                None => None,
+            };
             out.push(SimVolume {
                 name,
                 phantom_seed: None,
                 vol,
                 reference,
-                cine: None,
+                cine,
             });
             pb.inc(1);
         }
@@ -413,11 +426,6 @@ fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>,
         .map(crate::volume::cycle::HeartRate::new)
         .transpose()
         .map_err(anyhow::Error::msg)?;
-    if heart.is_some() && a.volumes.is_some() {
-        bail!(
-            "--heart-rate needs generated phantoms (--phantom-seeds): a NIfTI label volume is one phase of the cycle"
-        );
-    }
     let area_scale = SectorGeometry::with_size(a.size, a.size).area_scale();
     let small = a
         .small_chamber_px

@@ -162,6 +162,22 @@ impl CycleParams {
             ra_emptying_fraction: r.random_range(0.35..0.50),
         }
     }
+
+    /// The mid-range normal adult heart, used to animate a real (single-phase) volume
+    /// ([`super::deform`]): the midpoints of the ranges [`CycleParams::of_seed`] draws the
+    /// phantoms' functions from, to two decimals (rounded down): LV EF 0.60 (0.50-0.70), LV
+    /// long-axis shortening 0.15 (0.12-0.18), RV EF 0.53 (0.45-0.62), RV shortening 0.18
+    /// (0.15-0.22), LA emptying 0.47 (0.40-0.55), RA emptying 0.42 (0.35-0.50).
+    pub fn typical() -> Self {
+        Self {
+            lv_ejection_fraction: 0.60,
+            lv_long_shortening: 0.15,
+            rv_ejection_fraction: 0.53,
+            rv_long_shortening: 0.18,
+            la_emptying_fraction: 0.47,
+            ra_emptying_fraction: 0.42,
+        }
+    }
 }
 
 /// How a chamber is scaled at one phase: long axis, cross-section, and (atria) every axis.

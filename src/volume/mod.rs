@@ -2,6 +2,7 @@
 //! the reference A4C pose.
 pub mod cine;
 pub mod cycle;
+pub mod deform;
 mod label_volume;
 pub mod nifti;
 pub mod phantom;
