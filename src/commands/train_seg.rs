@@ -41,8 +41,8 @@ pub struct Args {
     #[arg(long)]
     pub seed: Option<u64>,
     /// Override `train.precision`: fp32, or bf16 (bf16 channels-last forward and backward with fp32
-    /// batch norm and fp32 master weights; about 2x faster on CPUs with AMX / AVX-512-BF16, see
-    /// docs/benchmarks.md).
+    /// batch norm and fp32 master weights; faster on CPUs with AMX or AVX-512 BF16, slower where
+    /// bf16 is emulated: docs/seg.md and docs/benchmarks.md give the measured ratio per CPU).
     #[arg(long, value_enum)]
     pub precision: Option<crate::seg::TrainPrecision>,
     /// Fine-tune: start from these weights (same model config as --config, e.g.
