@@ -10,7 +10,7 @@ use tch::{Kind, Tensor};
 /// exactly as Ultralytics' `bbox_iou(box1, box2, xywh=False, CIoU=True, eps)`: heights get `+ eps`,
 /// the aspect term's `alpha` carries no gradient. Not symmetric in floating point: keep the
 /// argument order of the reference (assigner: GT first; box loss: prediction first).
-pub fn bbox_ciou(box1: &Tensor, box2: &Tensor, eps: f64) -> Tensor {
+pub(super) fn bbox_ciou(box1: &Tensor, box2: &Tensor, eps: f64) -> Tensor {
     let b1 = box1.chunk(4, -1);
     let b2 = box2.chunk(4, -1);
     let (b1_x1, b1_y1, b1_x2, b1_y2) = (&b1[0], &b1[1], &b1[2], &b1[3]);
@@ -207,7 +207,7 @@ impl TaskAlignedAssigner {
 }
 
 /// `(B, M, A)` Float: anchor centre strictly inside the GT box (every side distance > `eps`).
-pub fn candidates_in_gts(xy_centers: &Tensor, gt_bboxes: &Tensor, eps: f64) -> Tensor {
+pub(super) fn candidates_in_gts(xy_centers: &Tensor, gt_bboxes: &Tensor, eps: f64) -> Tensor {
     let na = xy_centers.size()[0];
     let (bs, n_boxes, _) = gt_bboxes.size3().expect("gt_bboxes must be (B, M, 4)");
     let corners = gt_bboxes.view([-1, 1, 4]).chunk(2, 2); // lt, rb: (B*M, 1, 2)

@@ -69,7 +69,7 @@ impl ModuleT for Attention {
 /// `PSABlock(c, attn_ratio, heads, shortcut)`: `x += attn(x)`, `x += ffn(x)` with
 /// ffn = Conv1x1 c→2c (SiLU), Conv1x1 2c→c (no act). Paths `attn`, `ffn.0`, `ffn.1`.
 #[derive(Debug)]
-pub struct PsaBlock {
+pub(super) struct PsaBlock {
     attn: Attention,
     ffn0: Conv,
     ffn1: Conv,
@@ -77,7 +77,7 @@ pub struct PsaBlock {
 }
 
 impl PsaBlock {
-    pub fn new(p: &nn::Path, c: i64, attn_ratio: f64, num_heads: i64, shortcut: bool) -> Self {
+    pub(super) fn new(p: &nn::Path, c: i64, attn_ratio: f64, num_heads: i64, shortcut: bool) -> Self {
         Self {
             attn: Attention::new(&(p / "attn"), c, num_heads, attn_ratio),
             ffn0: Conv::new(&(p / "ffn" / 0), c, 2 * c, 1, 1),

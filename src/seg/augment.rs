@@ -83,29 +83,29 @@ impl AugmentConfig {
 
 /// A 2-D affine map `[x', y'] = A [x, y, 1]` in pixel-centre coordinates (OpenCV's convention).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Affine(pub [[f64; 3]; 2]);
+pub(super) struct Affine(pub [[f64; 3]; 2]);
 
 impl Affine {
-    pub fn identity() -> Self {
+    pub(super) fn identity() -> Self {
         Self([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     }
 
     /// Ultralytics' `random_perspective` matrix without perspective and shear:
     /// `T · R(angle, scale) · C`, `C` moving the source centre `(cx, cy)` to the origin.
-    pub fn centred(cx: f64, cy: f64, angle_deg: f64, scale: f64, tx: f64, ty: f64) -> Self {
+    pub(super) fn centred(cx: f64, cy: f64, angle_deg: f64, scale: f64, tx: f64, ty: f64) -> Self {
         // cv2.getRotationMatrix2D(center=(0, 0), angle, scale): [[a, b], [-b, a]]
         let (s, c) = angle_deg.to_radians().sin_cos();
         let (a, b) = (scale * c, scale * s);
         Self([[a, b, tx - a * cx - b * cy], [-b, a, ty + b * cx - a * cy]])
     }
 
-    pub fn apply(&self, x: f64, y: f64) -> (f64, f64) {
+    pub(super) fn apply(&self, x: f64, y: f64) -> (f64, f64) {
         let m = &self.0;
         (m[0][0] * x + m[0][1] * y + m[0][2], m[1][0] * x + m[1][1] * y + m[1][2])
     }
 
     /// The inverse map (`None` when singular).
-    pub fn inverse(&self) -> Option<Self> {
+    pub(super) fn inverse(&self) -> Option<Self> {
         let m = &self.0;
         let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
         if det.abs() < 1e-12 {
@@ -119,7 +119,7 @@ impl Affine {
     }
 
     /// Uniform scale factor (the determinant's square root).
-    pub fn scale(&self) -> f64 {
+    pub(super) fn scale(&self) -> f64 {
         let m = &self.0;
         (m[0][0] * m[1][1] - m[0][1] * m[1][0]).abs().sqrt()
     }
@@ -128,7 +128,7 @@ impl Affine {
 /// Ultralytics' 4-image mosaic on a `2s x 2s` grey canvas: a centre drawn uniformly from
 /// `[s/2, 3s/2]²`, the images placed top-left, top-right, bottom-left, bottom-right of it and cut
 /// at the canvas edge. Images must not exceed `s` on either side.
-pub fn mosaic(images: [&InstanceImage; 4], s: usize, rng: &mut Rng) -> InstanceImage {
+pub(super) fn mosaic(images: [&InstanceImage; 4], s: usize, rng: &mut Rng) -> InstanceImage {
     let cs = 2 * s;
     let xc = rng.random_range(s as f64 / 2.0..1.5 * s as f64) as i64;
     let yc = rng.random_range(s as f64 / 2.0..1.5 * s as f64) as i64;
@@ -170,7 +170,7 @@ pub fn mosaic(images: [&InstanceImage; 4], s: usize, rng: &mut Rng) -> InstanceI
 
 /// `img` centred on an `s x s` grey canvas (Ultralytics' LetterBox for an image whose long side
 /// is `s`; see [`InstanceImage::letterboxed`]).
-pub fn letterbox(img: &InstanceImage, s: usize) -> InstanceImage {
+pub(super) fn letterbox(img: &InstanceImage, s: usize) -> InstanceImage {
     img.letterboxed(s).0
 }
 
@@ -178,7 +178,7 @@ pub fn letterbox(img: &InstanceImage, s: usize) -> InstanceImage {
 /// nearest neighbour, then keeps the instances that pass Ultralytics' `box_candidates` (warped box
 /// wider and taller than 2 px, at least 1 % of the scaled source box area — the segment value —
 /// and an aspect ratio below 100); the others become background.
-pub fn warp(src: &InstanceImage, m: &Affine, out_w: usize, out_h: usize) -> InstanceImage {
+pub(super) fn warp(src: &InstanceImage, m: &Affine, out_w: usize, out_h: usize) -> InstanceImage {
     let inv = m.inverse().unwrap_or_else(Affine::identity);
     let mut image = vec![PAD_VALUE; out_w * out_h];
     let mut ids = vec![0u16; out_w * out_h];
@@ -217,7 +217,7 @@ pub fn warp(src: &InstanceImage, m: &Affine, out_w: usize, out_h: usize) -> Inst
 }
 
 /// Ultralytics' `box_candidates(box1 * scale, box2, wh_thr=2, ar_thr=100, area_thr)`.
-pub fn box_candidate(before: &[f32; 4], after: &[f32; 4], scale: f64, area_thr: f64) -> bool {
+pub(super) fn box_candidate(before: &[f32; 4], after: &[f32; 4], scale: f64, area_thr: f64) -> bool {
     let (w1, h1) = (
         (before[2] - before[0]) as f64 * scale,
         (before[3] - before[1]) as f64 * scale,
@@ -247,7 +247,7 @@ fn drop_instances(img: InstanceImage, keep: &[bool]) -> InstanceImage {
 
 /// Ultralytics' random affine for an output of `s x s`: rotation `± degrees`, scale `1 ± scale`,
 /// the source centre moved to `(0.5 ± translate) s`.
-pub fn random_affine(src_w: usize, src_h: usize, s: usize, cfg: &AugmentConfig, rng: &mut Rng) -> Affine {
+pub(super) fn random_affine(src_w: usize, src_h: usize, s: usize, cfg: &AugmentConfig, rng: &mut Rng) -> Affine {
     let uni = |rng: &mut Rng, lo: f64, hi: f64| if hi > lo { rng.random_range(lo..hi) } else { lo };
     let angle = uni(rng, -cfg.degrees, cfg.degrees);
     let scale = uni(rng, 1.0 - cfg.scale, 1.0 + cfg.scale);
@@ -258,7 +258,7 @@ pub fn random_affine(src_w: usize, src_h: usize, s: usize, cfg: &AugmentConfig, 
 
 /// Grey gain `1 ± gain` (Ultralytics' HSV-v LUT: `floor(clip(v * g, 0, 255))`), then a contrast
 /// factor `1 ± contrast` around the image mean.
-pub fn gain_contrast(image: &mut [u8], cfg: &AugmentConfig, rng: &mut Rng) {
+pub(super) fn gain_contrast(image: &mut [u8], cfg: &AugmentConfig, rng: &mut Rng) {
     if cfg.gain > 0.0 {
         let g = 1.0 + rng.random_range(-1.0..1.0) * cfg.gain;
         let lut: Vec<u8> = (0..256).map(|v| (v as f64 * g).clamp(0.0, 255.0) as u8).collect();

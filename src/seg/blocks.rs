@@ -6,14 +6,14 @@ use tch::Tensor;
 /// `Bottleneck(c1, c2, shortcut, k, e)`: Conv k0 c1→h, Conv k1 h→c2 with `h = int(c2*e)`;
 /// residual when `shortcut && c1 == c2`. Paths `cv1`, `cv2`.
 #[derive(Debug)]
-pub struct Bottleneck {
+pub(super) struct Bottleneck {
     cv1: Conv,
     cv2: Conv,
     add: bool,
 }
 
 impl Bottleneck {
-    pub fn new(p: &nn::Path, c1: i64, c2: i64, shortcut: bool, k: (i64, i64), e: f64) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c2: i64, shortcut: bool, k: (i64, i64), e: f64) -> Self {
         let h = hidden(c2, e);
         Self {
             cv1: Conv::new(&(p / "cv1"), c1, h, k.0, 1),
@@ -46,7 +46,7 @@ impl ModuleT for Bottleneck {
 /// Bottleneck(c_, c_, k×k, e=1); cv2 (c1→c_) on the input; cv3 over the concat (2c_→c2).
 /// Paths `cv1`, `cv2`, `cv3`, `m.{i}`.
 #[derive(Debug)]
-pub struct C3k {
+pub(super) struct C3k {
     cv1: Conv,
     cv2: Conv,
     cv3: Conv,
@@ -54,7 +54,7 @@ pub struct C3k {
 }
 
 impl C3k {
-    pub fn new(p: &nn::Path, c1: i64, c2: i64, n: i64, shortcut: bool, e: f64, k: i64) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c2: i64, n: i64, shortcut: bool, e: f64, k: i64) -> Self {
         let c_ = hidden(c2, e);
         let m = (0..n)
             .map(|i| Bottleneck::new(&(p / "m" / i), c_, c_, shortcut, (k, k), 1.0))
@@ -165,14 +165,14 @@ impl ModuleT for C3k2 {
 /// `SPPF(c1, c2, k)`: cv1 1x1 c1→c1/2, three k×k stride-1 max pools in series, cv2 1x1 over
 /// [x, p1, p2, p3] → c2. Paths `cv1`, `cv2`.
 #[derive(Debug)]
-pub struct Sppf {
+pub(super) struct Sppf {
     cv1: Conv,
     cv2: Conv,
     k: i64,
 }
 
 impl Sppf {
-    pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c2: i64, k: i64) -> Self {
         let c_ = c1 / 2;
         Self {
             cv1: Conv::new(&(p / "cv1"), c1, c_, 1, 1),

@@ -98,7 +98,7 @@ fn default_in_channels() -> usize {
 }
 
 /// Default network input: the simulator's 256 x 256 sector image (docs/spec.md Sec. 2).
-pub const DEFAULT_IMGSZ: usize = 256;
+pub(super) const DEFAULT_IMGSZ: usize = 256;
 
 impl SegModelConfig {
     /// YOLO11n-seg with `num_classes` classes at the default input size.

@@ -4,7 +4,7 @@ use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
-/// Numeric layout of an inference model after [`FoldBn::fold_bn`]: the dtype of every weight and
+/// Numeric layout of an inference model after `FoldBn::fold_bn`: the dtype of every weight and
 /// activation, and whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
 /// convolutions run faster in (bf16 especially).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -41,25 +41,25 @@ pub fn to_channels_last(t: &Tensor) -> Tensor {
 /// convert the folded weights to an [`InferLayout`]. The fold is exact maths (done in fp32):
 /// `W' = W * gamma / sqrt(var + eps)`, `b' = beta - mean * gamma / sqrt(var + eps)`. A folded
 /// module no longer trains (its batch norm is gone): use it for inference only.
-pub trait FoldBn {
+pub(super) trait FoldBn {
     fn fold_bn(&mut self, layout: &InferLayout);
 }
 
 /// PyTorch's default conv weight init, `kaiming_uniform_(a = sqrt(5))` = U(±1/sqrt(fan_in)).
-pub const TORCH_CONV_WEIGHT_INIT: Init = Init::Kaiming {
+pub(super) const TORCH_CONV_WEIGHT_INIT: Init = Init::Kaiming {
     dist: NormalOrUniform::Uniform,
     fan: FanInOut::FanIn,
     non_linearity: NonLinearity::ExplicitGain(0.577_350_269_189_625_8), // 1/sqrt(3)
 };
 
 /// PyTorch's default conv bias init, U(±1/sqrt(fan_in)), `fan_in = c_in/groups * k*k`.
-pub fn torch_conv_bias_init(fan_in: i64) -> Init {
+pub(super) fn torch_conv_bias_init(fan_in: i64) -> Init {
     let bound = 1.0 / (fan_in as f64).sqrt();
     Init::Uniform { lo: -bound, up: bound }
 }
 
 /// BatchNorm as Ultralytics sets it: eps 1e-3, momentum 0.03 (PyTorch meaning), weight 1, bias 0.
-pub fn yolo_batch_norm_config() -> nn::BatchNormConfig {
+pub(super) fn yolo_batch_norm_config() -> nn::BatchNormConfig {
     nn::BatchNormConfig {
         eps: 1e-3,
         momentum: 0.03,
@@ -71,7 +71,7 @@ pub fn yolo_batch_norm_config() -> nn::BatchNormConfig {
 
 /// A plain biased `nn.Conv2d(c1, c2, 1)` (the heads' prediction convs) with PyTorch's default
 /// init; `bias` replaces the default bias init.
-pub fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> nn::Conv2D {
+pub(super) fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> nn::Conv2D {
     nn::conv2d(
         p,
         c1,
@@ -89,7 +89,7 @@ pub fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> n
 ///
 /// Paths: `conv.weight`, `bn.{weight,bias,running_mean,running_var}`.
 #[derive(Debug)]
-pub struct Conv {
+pub(super) struct Conv {
     conv: nn::Conv2D,
     bn: nn::BatchNorm,
     act: bool,
@@ -99,12 +99,12 @@ pub struct Conv {
 
 impl Conv {
     /// Conv with SiLU and no grouping.
-    pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64) -> Self {
         Self::with_options(p, c1, c2, k, s, 1, true)
     }
 
     /// Conv with groups `g`; `act = false` leaves out the SiLU.
-    pub fn with_options(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, g: i64, act: bool) -> Self {
+    pub(super) fn with_options(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, g: i64, act: bool) -> Self {
         let cfg = nn::ConvConfig {
             stride: s,
             padding: k / 2,
@@ -163,10 +163,10 @@ impl FoldBn for Conv {
 /// Ultralytics `DWConv`: a [`Conv`] with `groups = gcd(c1, c2)` (depthwise when c1 == c2).
 /// Same paths as [`Conv`].
 #[derive(Debug)]
-pub struct DwConv(Conv);
+pub(super) struct DwConv(Conv);
 
 impl DwConv {
-    pub fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, act: bool) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c2: i64, k: i64, s: i64, act: bool) -> Self {
         Self(Conv::with_options(p, c1, c2, k, s, gcd(c1, c2), act))
     }
 }

@@ -14,9 +14,9 @@ use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
 /// Pixel value of letterbox / mosaic / affine padding (Ultralytics' grey 114).
-pub const PAD_VALUE: u8 = 114;
+pub(super) const PAD_VALUE: u8 = 114;
 /// Prototype (mask) resolution is the input size divided by this (Ultralytics `mask_ratio`).
-pub const MASK_RATIO: usize = 4;
+pub(super) const MASK_RATIO: usize = 4;
 
 /// Errors reading a segmentation dataset (all caused by the input files).
 #[derive(Debug, thiserror::Error)]
@@ -260,7 +260,7 @@ impl TrainSample {
     /// then sorted by that area, largest first, and painted `k + 1` (smaller ones on top).
     ///
     /// # Panics
-    /// If `img` is not square or its side is not a multiple of [`MASK_RATIO`].
+    /// If `img` is not square or its side is not a multiple of `MASK_RATIO`.
     pub fn from_image(img: &InstanceImage) -> Self {
         assert!(
             img.width == img.height && img.width.is_multiple_of(MASK_RATIO),
@@ -522,7 +522,7 @@ impl SegDataset {
 
 /// The sample order of one training epoch: a permutation of `0..n` drawn from `(seed, epoch)`
 /// only, so that a resumed run sees the same order.
-pub fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
+pub(super) fn epoch_order(n: usize, seed: u64, epoch: usize) -> Vec<usize> {
     let mut order: Vec<usize> = (0..n).collect();
     let mut rng = util::rng(seed, ORDER_STREAM + epoch as u64);
     order.shuffle(&mut rng);

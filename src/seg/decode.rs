@@ -5,7 +5,12 @@ use tch::{Device, Kind, Tensor};
 
 /// Anchor points (cell centres, `x + 0.5`, `y + 0.5`, in grid cells of their level) and their
 /// strides, levels concatenated P3 first, row-major: `((A, 2) [x, y], (A, 1))`.
-pub fn anchor_points(feature_sizes: &[(i64, i64)], strides: &[i64], kind: Kind, device: Device) -> (Tensor, Tensor) {
+pub(super) fn anchor_points(
+    feature_sizes: &[(i64, i64)],
+    strides: &[i64],
+    kind: Kind,
+    device: Device,
+) -> (Tensor, Tensor) {
     let mut points = Vec::with_capacity(feature_sizes.len());
     let mut stride_col = Vec::with_capacity(feature_sizes.len());
     for (&(h, w), &s) in feature_sizes.iter().zip(strides) {
@@ -28,7 +33,7 @@ pub fn dfl_expectation(box_dist: &Tensor) -> Tensor {
 
 /// Distances `(B, 4, A)` [l, t, r, b] around anchors `(A, 2)` → boxes `(B, 4, A)` [x1, y1, x2, y2],
 /// in the anchors' units.
-pub fn dist_to_xyxy(ltrb: &Tensor, anchors: &Tensor) -> Tensor {
+pub(super) fn dist_to_xyxy(ltrb: &Tensor, anchors: &Tensor) -> Tensor {
     let a = anchors.transpose(0, 1).unsqueeze(0); // [1, 2, A]
     let lt = ltrb.narrow(1, 0, 2);
     let rb = ltrb.narrow(1, 2, 2);
@@ -36,7 +41,7 @@ pub fn dist_to_xyxy(ltrb: &Tensor, anchors: &Tensor) -> Tensor {
 }
 
 /// Boxes `(B, 4, A)` [x1, y1, x2, y2] → [cx, cy, w, h].
-pub fn xyxy_to_xywh(xyxy: &Tensor) -> Tensor {
+pub(super) fn xyxy_to_xywh(xyxy: &Tensor) -> Tensor {
     let p1 = xyxy.narrow(1, 0, 2);
     let p2 = xyxy.narrow(1, 2, 2);
     Tensor::cat(&[(&p1 + &p2) / 2.0, &p2 - &p1], 1)

@@ -7,13 +7,13 @@ use tch::nn::VarStore;
 use tch::{Kind, Tensor};
 
 /// The EMA decay after `updates` optimizer steps.
-pub fn ema_decay(decay: f64, tau: f64, updates: u64) -> f64 {
+pub(super) fn ema_decay(decay: f64, tau: f64, updates: u64) -> f64 {
     decay * (1.0 - (-(updates as f64) / tau).exp())
 }
 
 /// An EMA copy of a model: its own VarStore and [`YoloSeg`], used for validation and saved as the
 /// run's weights.
-pub struct ModelEma {
+pub(super) struct ModelEma {
     pub vs: VarStore,
     pub model: YoloSeg,
     /// Optimizer steps averaged so far.
@@ -36,7 +36,7 @@ impl std::fmt::Debug for ModelEma {
 
 impl ModelEma {
     /// A copy of the model in `src` (same config, same device), starting from its current values.
-    pub fn new(src: &VarStore, cfg: &SegModelConfig, decay: f64, tau: f64) -> Result<Self, tch::TchError> {
+    pub(super) fn new(src: &VarStore, cfg: &SegModelConfig, decay: f64, tau: f64) -> Result<Self, tch::TchError> {
         let mut vs = VarStore::new(src.device());
         let model = YoloSeg::new(&vs.root(), cfg);
         vs.copy(src)?;
@@ -61,7 +61,7 @@ impl ModelEma {
     }
 
     /// One EMA step towards the source model's current values.
-    pub fn update(&mut self) {
+    pub(super) fn update(&mut self) {
         self.updates += 1;
         let d = ema_decay(self.decay, self.tau, self.updates);
         tch::no_grad(|| {

@@ -5,7 +5,7 @@ use tch::nn::{self, Module, ModuleT};
 use tch::{Kind, Tensor};
 
 /// DFL bins per box side (`reg_max`).
-pub const REG_MAX: i64 = 16;
+pub(super) const REG_MAX: i64 = 16;
 /// Strides of the three detection levels P3, P4, P5, in input pixels.
 pub const STRIDES: [i64; 3] = [8, 16, 32];
 /// Number of mask prototypes / coefficients (Ultralytics `nm`).
@@ -50,7 +50,7 @@ impl Module for Dfl {
 /// Mask prototypes from P3: Conv3x3 c1→c_, ConvTranspose2d(c_, c_, 2, stride 2, bias),
 /// Conv3x3 c_→c_, Conv1x1 c_→c2. Paths `cv1`, `upsample`, `cv2`, `cv3`.
 #[derive(Debug)]
-pub struct Proto {
+pub(super) struct Proto {
     cv1: Conv,
     upsample: nn::ConvTranspose2D,
     cv2: Conv,
@@ -58,7 +58,7 @@ pub struct Proto {
 }
 
 impl Proto {
-    pub fn new(p: &nn::Path, c1: i64, c_: i64, c2: i64) -> Self {
+    pub(super) fn new(p: &nn::Path, c1: i64, c_: i64, c2: i64) -> Self {
         let up_cfg = nn::ConvTransposeConfig {
             stride: 2,
             ws_init: TORCH_CONV_WEIGHT_INIT,
@@ -163,11 +163,11 @@ impl ClassBranch {
 }
 
 /// Initial bias of the box prediction convs (Ultralytics 8.3; 8.4 uses 2.0).
-pub const BOX_BIAS_INIT: f64 = 1.0;
+pub(super) const BOX_BIAS_INIT: f64 = 1.0;
 
 /// Initial class bias at `stride`: `ln(5 / nc / (640/stride)^2)`, a prior of about 5 objects per
 /// 640² image spread over the classes (Ultralytics keeps 640 whatever the input size).
-pub fn class_bias_init(nc: i64, stride: i64) -> f64 {
+pub(super) fn class_bias_init(nc: i64, stride: i64) -> f64 {
     (5.0 / nc as f64 / (640.0 / stride as f64).powi(2)).ln()
 }
 
@@ -295,7 +295,7 @@ impl SegOutput {
     }
 }
 
-/// The YOLO11 Segment head = [`Detect`] + mask-coefficient branch `cv4.i` + [`Proto`] on P3.
+/// The YOLO11 Segment head = [`Detect`] + mask-coefficient branch `cv4.i` + `Proto` on P3.
 /// `c4 = max(ch0/4, nm)`. All paths relative to the head (`model.23` in the full model).
 #[derive(Debug)]
 pub struct Segment {

@@ -84,7 +84,7 @@ impl Precision {
 
 /// Whether this CPU computes bf16 dot products natively (AVX-512 BF16; AMX-capable CPUs have it
 /// too). Without it libtorch emulates bf16 and is slower than fp32.
-pub fn cpu_has_native_bf16() -> bool {
+pub(super) fn cpu_has_native_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512bf16")

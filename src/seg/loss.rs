@@ -338,7 +338,7 @@ fn bbox_to_dist(anchors: &Tensor, bbox: &Tensor) -> Tensor {
 
 /// Distribution focal loss: logits `(n*4, REG_MAX)`, targets `(n, 4)` in bins → `(n, 1)`, the
 /// mean over the 4 sides of `(tr - t) CE(tl) + (t - tl) CE(tr)` with `tl = floor(t)`, `tr = tl + 1`.
-pub fn dfl_loss(pred_dist: &Tensor, target: &Tensor) -> Tensor {
+pub(super) fn dfl_loss(pred_dist: &Tensor, target: &Tensor) -> Tensor {
     let target = target.clamp(0.0, DFL_TARGET_MAX);
     let tl = target.to_kind(Kind::Int64);
     let tr = &tl + 1;
@@ -419,7 +419,13 @@ fn mask_loss(x: &MaskLossInputs<'_>) -> Tensor {
 /// Mask loss of one image: per-pixel BCE of `coeffs (n, 32) @ proto (32, Hm, Wm)` against
 /// `gt_mask (n, Hm, Wm)`, zeroed outside the GT box `xyxy (n, 4)` (mask pixels), averaged over
 /// the `Hm * Wm` pixels and divided by the normalised box area `area (n)`; summed over instances.
-pub fn single_mask_loss(gt_mask: &Tensor, coeffs: &Tensor, proto: &Tensor, xyxy: &Tensor, area: &Tensor) -> Tensor {
+pub(super) fn single_mask_loss(
+    gt_mask: &Tensor,
+    coeffs: &Tensor,
+    proto: &Tensor,
+    xyxy: &Tensor,
+    area: &Tensor,
+) -> Tensor {
     let pred_mask = Tensor::einsum("in,nhw->ihw", &[coeffs, proto], None::<i64>); // [n, Hm, Wm]
     let loss = pred_mask.binary_cross_entropy_with_logits::<Tensor>(gt_mask, None, None, Reduction::None);
     (crop_mask(&loss, xyxy).mean_dim([1, 2].as_slice(), false, Kind::Float) / area).sum(Kind::Float)
@@ -427,7 +433,7 @@ pub fn single_mask_loss(gt_mask: &Tensor, coeffs: &Tensor, proto: &Tensor, xyxy:
 
 /// Zeroes `masks (n, H, W)` outside the boxes `(n, 4)` given in mask pixels: pixel `(r, c)` is kept
 /// when `x1 <= c < x2` and `y1 <= r < y2` (pixel indices, not centres, as Ultralytics' `crop_mask`).
-pub fn crop_mask(masks: &Tensor, boxes: &Tensor) -> Tensor {
+pub(super) fn crop_mask(masks: &Tensor, boxes: &Tensor) -> Tensor {
     let (_, h, w) = masks.size3().expect("masks are (n, H, W)");
     let b = boxes.unsqueeze(-1).chunk(4, 1); // 4 x [n, 1, 1]
     let kind = boxes.kind();

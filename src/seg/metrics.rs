@@ -25,7 +25,7 @@ use tch::{Device, Kind, Tensor};
 pub const NUM_IOU: usize = 10;
 
 /// The IoU thresholds as Ultralytics holds them: `torch.linspace(0.5, 0.95, 10)` in fp32.
-pub fn iou_thresholds() -> [f32; NUM_IOU] {
+pub(super) fn iou_thresholds() -> [f32; NUM_IOU] {
     let v: Vec<f32> = Vec::try_from(Tensor::linspace(0.5, 0.95, NUM_IOU as i64, (Kind::Float, Device::Cpu)))
         .expect("linspace converts to Vec<f32>");
     let mut out = [0.0; NUM_IOU];
@@ -35,7 +35,7 @@ pub fn iou_thresholds() -> [f32; NUM_IOU] {
 
 /// Pairwise box IoU `(M, N)` row-major (GT rows), fp32 as Ultralytics' `box_iou`:
 /// `inter / (area_gt + area_pred - inter + 1e-7)`.
-pub fn box_iou(gt_xyxy: &[[f32; 4]], pred_xyxy: &[[f32; 4]]) -> Vec<f32> {
+pub(super) fn box_iou(gt_xyxy: &[[f32; 4]], pred_xyxy: &[[f32; 4]]) -> Vec<f32> {
     let mut out = Vec::with_capacity(gt_xyxy.len() * pred_xyxy.len());
     for a in gt_xyxy {
         for b in pred_xyxy {
@@ -52,7 +52,7 @@ pub fn box_iou(gt_xyxy: &[[f32; 4]], pred_xyxy: &[[f32; 4]]) -> Vec<f32> {
 
 /// Pairwise mask IoU `(M, N)` (fp32, GT rows) of masks `(M, H, W)` and `(N, H, W)` (nonzero =
 /// inside): `inter / (area_gt + area_pred - inter + 1e-7)`.
-pub fn mask_iou(gt_masks: &Tensor, pred_masks: &Tensor) -> Tensor {
+pub(super) fn mask_iou(gt_masks: &Tensor, pred_masks: &Tensor) -> Tensor {
     let m = gt_masks.size()[0];
     let n = pred_masks.size()[0];
     let g = gt_masks.ne(0).to_kind(Kind::Float).view([m, -1]);
@@ -108,7 +108,7 @@ pub fn match_predictions(pred_classes: &[i64], gt_classes: &[i64], iou: &[f32]) 
 
 /// `np.interp(x, xp, fp, left, right)` for non-decreasing `xp` (NumPy's algorithm: the last `j`
 /// with `xp[j] <= x`, exact hits return `fp[j]`).
-pub fn interp(x: f64, xp: &[f64], fp: &[f64], left: f64, right: f64) -> f64 {
+pub(super) fn interp(x: f64, xp: &[f64], fp: &[f64], left: f64, right: f64) -> f64 {
     let n = xp.len();
     if n == 0 || x.is_nan() {
         return f64::NAN;
@@ -146,7 +146,7 @@ pub fn interp(x: f64, xp: &[f64], fp: &[f64], left: f64, right: f64) -> f64 {
 }
 
 /// `np.linspace(0, 1, num)`: `i * (1 / (num - 1))`, the last point exactly 1.
-pub fn linspace01(num: usize) -> Vec<f64> {
+pub(super) fn linspace01(num: usize) -> Vec<f64> {
     let step = 1.0 / (num - 1) as f64;
     let mut v: Vec<f64> = (0..num).map(|i| i as f64 * step).collect();
     if let Some(last) = v.last_mut() {
@@ -182,7 +182,7 @@ fn numpy_sum(a: &[f64]) -> f64 {
 
 /// Average precision of one recall / precision curve (Ultralytics `compute_ap`): sentinels
 /// `(0, 1)` and `(1, 0)`, monotone precision envelope, 101-point interpolation, trapezoid rule.
-pub fn compute_ap(recall: &[f64], precision: &[f64]) -> f64 {
+pub(super) fn compute_ap(recall: &[f64], precision: &[f64]) -> f64 {
     let mut mrec = Vec::with_capacity(recall.len() + 2);
     mrec.push(0.0);
     mrec.extend_from_slice(recall);
@@ -206,7 +206,7 @@ pub fn compute_ap(recall: &[f64], precision: &[f64]) -> f64 {
 }
 
 /// Box filter of fraction `f` with edge padding (Ultralytics `smooth`).
-pub fn smooth(y: &[f64], f: f64) -> Vec<f64> {
+pub(super) fn smooth(y: &[f64], f: f64) -> Vec<f64> {
     let nf = ((y.len() as f64 * f * 2.0).round_ties_even() as usize) / 2 + 1;
     let pad = nf / 2;
     let (first, last) = (y[0], y[y.len() - 1]);
@@ -316,7 +316,7 @@ pub fn ap_per_class(tp: &[[bool; NUM_IOU]], conf: &[f64], pred_cls: &[i64], targ
 
 /// Dataset summary of one task (boxes or masks).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct TaskSummary {
+pub(super) struct TaskSummary {
     pub map50: f64,
     pub map50_95: f64,
     pub precision: f64,
@@ -325,7 +325,7 @@ pub struct TaskSummary {
 
 impl TaskSummary {
     /// Means over the classes present in GT (Ultralytics `Metric.mean_results`).
-    pub fn from_classes(classes: &[ClassAp]) -> Self {
+    pub(super) fn from_classes(classes: &[ClassAp]) -> Self {
         if classes.is_empty() {
             return Self::default();
         }
@@ -340,7 +340,7 @@ impl TaskSummary {
     }
 
     /// Ultralytics' fitness of one task: `0.1 mAP50 + 0.9 mAP50-95`.
-    pub fn fitness(&self) -> f64 {
+    pub(super) fn fitness(&self) -> f64 {
         0.1 * self.map50 + 0.9 * self.map50_95
     }
 }
@@ -436,7 +436,7 @@ pub struct Evaluator {
     images_per_class: Vec<usize>,
     pixels: Vec<PixelCounts>,
     images: usize,
-    failures: crate::seg::FailureCounts,
+    failures: crate::seg::failures::FailureCounts,
 }
 
 fn to_vec_f32(t: &Tensor) -> Vec<f32> {
@@ -461,11 +461,11 @@ impl Evaluator {
             images_per_class: vec![0; nc],
             pixels: vec![PixelCounts::default(); nc],
             images: 0,
-            failures: crate::seg::FailureCounts::new(nc),
+            failures: crate::seg::failures::FailureCounts::new(nc),
         }
     }
 
-    /// Adds one image's failure-mode data ([`crate::seg::FailureCounts::add_image`]): the GT
+    /// Adds one image's failure-mode data ([`crate::seg::failures::FailureCounts::add_image`]): the GT
     /// classes, the confident detections' classes and their `(M, N)` mask IoU.
     pub fn add_failures(&mut self, gt_classes: &[i64], pred_classes: &[i64], iou: &[f32]) {
         self.failures.add_image(gt_classes, pred_classes, iou);
@@ -809,10 +809,10 @@ pub struct SegMetrics {
     pub images: usize,
     pub instances: usize,
     pub per_class: Vec<ClassMetrics>,
-    /// The paper's failure modes on the confident detections ([`crate::seg::FailureCounts`]);
+    /// The paper's failure modes on the confident detections ([`crate::seg::failures::FailureCounts`]);
     /// empty when the caller added no failure data.
     #[serde(default)]
-    pub failures: crate::seg::FailureCounts,
+    pub failures: crate::seg::failures::FailureCounts,
 }
 
 #[cfg(test)]

@@ -5,7 +5,8 @@ use super::blocks::{C3k2, Sppf};
 use super::config::SegModelConfig;
 use super::conv::{Conv, FoldBn, InferLayout};
 use super::head::{SegOutput, Segment, NUM_MASKS, STRIDES};
-pub use super::neck::{NeckLevel, NeckModule, NeckOp};
+use super::neck::NeckModule;
+pub use super::neck::{NeckLevel, NeckOp};
 use tch::nn;
 use tch::Tensor;
 
@@ -47,7 +48,7 @@ impl YoloSeg {
     /// If `cfg` does not [`validate`](SegModelConfig::validate): validate user configs first.
     pub fn new(p: &nn::Path, cfg: &SegModelConfig) -> Self {
         match &cfg.srg {
-            Some(srg) => Self::with_neck_modules(p, cfg, crate::seg::srg_neck_modules(srg)),
+            Some(srg) => Self::with_neck_modules(p, cfg, crate::seg::srg::srg_neck_modules(srg)),
             None => Self::with_neck_modules(p, cfg, |_, _| None),
         }
     }
@@ -147,8 +148,8 @@ impl YoloSeg {
     }
 
     /// Folds every batch norm into its convolution and converts the folded weights to `layout`
-    /// (inference only; see [`FoldBn`]). The other variables (prediction convs, the DFL, the
-    /// neck modules) stay in the VarStore: convert them with [`convert_var_store`] to the same
+    /// (inference only; see `FoldBn`). The other variables (prediction convs, the DFL, the
+    /// neck modules) stay in the VarStore: convert them with `convert_var_store` to the same
     /// layout. [`crate::seg::Segmenter`] does both.
     pub fn fold_bn(&mut self, layout: &InferLayout) {
         for c in [
@@ -246,7 +247,7 @@ impl YoloSeg {
 
 /// Converts every floating-point variable of `vs` to `layout` in place (dtype; 4-d weights to
 /// channels-last when asked), so the modules that hold them see the change.
-pub fn convert_var_store(vs: &nn::VarStore, layout: &InferLayout) {
+pub(super) fn convert_var_store(vs: &nn::VarStore, layout: &InferLayout) {
     let _guard = tch::no_grad_guard();
     for (_, mut v) in vs.variables() {
         if v.is_floating_point() {
@@ -275,7 +276,8 @@ pub fn count_parameters(vs: &nn::VarStore) -> i64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::seg::{class_bias_init, decode_predictions, Scale, BOX_BIAS_INIT};
+    use crate::seg::head::{class_bias_init, BOX_BIAS_INIT};
+    use crate::seg::{decode_predictions, Scale};
     use tch::{Device, Kind};
 
     fn build(cfg: &SegModelConfig) -> (nn::VarStore, YoloSeg) {

@@ -14,7 +14,7 @@ pub struct NeckLevel {
 }
 
 /// A module applied to one neck output before the head; it must keep `(B, C, H, W)`.
-pub type NeckModule = Box<dyn NeckOp>;
+pub(super) type NeckModule = Box<dyn NeckOp>;
 
 /// What a neck module must be: a module, told when the model becomes an inference model (after
 /// which its weights no longer change, so weight-only products may be cached).

@@ -23,7 +23,7 @@ pub enum OptimizerChoice {
 
 /// The optimizer Ultralytics' `auto` rule picks: `(kind, lr, momentum)`.
 /// `iterations = ceil(num_images / max(batch, nominal_batch)) * epochs`.
-pub fn auto_optimizer(iterations: usize, num_classes: usize) -> (OptimizerChoice, f64, f64) {
+pub(super) fn auto_optimizer(iterations: usize, num_classes: usize) -> (OptimizerChoice, f64, f64) {
     if iterations > 10_000 {
         (OptimizerChoice::Sgd, 0.01, 0.9)
     } else {
@@ -96,7 +96,7 @@ impl std::fmt::Debug for SegOptimizer {
 
 impl SegOptimizer {
     /// Optimizer over the trainable variables of `vars` (name → tensor; frozen ones are skipped),
-    /// `kind` SGD or AdamW (resolve `Auto` with [`auto_optimizer`] first), decay on the weight group.
+    /// `kind` SGD or AdamW (resolve `Auto` with `auto_optimizer` first), decay on the weight group.
     ///
     /// # Panics
     /// If `kind` is `Auto`.

@@ -105,7 +105,7 @@ impl NmsConfig {
 /// scores sorted descending (stable), a box is suppressed when its IoU with a kept box is
 /// `> iou_threshold`; IoU in f32 as `inter / (area_i + area_j - inter)`. Stops after `max_keep`
 /// boxes (the first `max_keep` of the full result).
-pub fn nms_indices(boxes_xyxy: &[[f32; 4]], scores: &[f32], iou_threshold: f64, max_keep: usize) -> Vec<usize> {
+pub(super) fn nms_indices(boxes_xyxy: &[[f32; 4]], scores: &[f32], iou_threshold: f64, max_keep: usize) -> Vec<usize> {
     let n = boxes_xyxy.len().min(scores.len());
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| scores[b].partial_cmp(&scores[a]).unwrap_or(std::cmp::Ordering::Equal));
@@ -151,7 +151,7 @@ fn xywh_to_xyxy(xywh: &Tensor) -> Tensor {
 /// `pred`: `(B, 4 + nc + nm, A)` from [`decode_predictions`] (xywh input pixels, sigmoid scores,
 /// raw coefficients) → per image `(N, 6 + nm)` rows `[x1, y1, x2, y2, conf, cls, coeffs…]` in fp32,
 /// sorted by `conf` descending, `N <= max_det`. Unlike Ultralytics there is no time limit.
-pub fn nms(pred: &Tensor, num_classes: usize, cfg: &NmsConfig) -> Result<Vec<Tensor>, PostprocessError> {
+pub(super) fn nms(pred: &Tensor, num_classes: usize, cfg: &NmsConfig) -> Result<Vec<Tensor>, PostprocessError> {
     cfg.validate()?;
     let nc = num_classes as i64;
     let shape_err = || PostprocessError::PredictionShape {
@@ -244,7 +244,7 @@ pub enum MaskMode {
 /// `proto`: `(nm, Hm, Wm)` prototypes of one image; `dets`: `(N, 6 + nm)` rows from [`nms`] (boxes
 /// in input pixels); `input_hw` the network input size → `(N, Hm, Wm)` ([`MaskMode::Proto`]) or
 /// `(N, H, W)` Bool, `true` where the mask logit `coeffs · proto` is `> 0` inside the box.
-pub fn decode_masks(
+pub(super) fn decode_masks(
     proto: &Tensor,
     dets: &Tensor,
     input_hw: (i64, i64),
@@ -300,7 +300,7 @@ pub fn decode_masks(
 
 /// Detections and masks of one image.
 #[derive(Debug)]
-pub struct ImageDetections {
+pub(super) struct ImageDetections {
     /// `(N, 6 + 32)` rows `[x1, y1, x2, y2, conf, cls, coeffs…]`, input pixels, by score descending.
     pub detections: Tensor,
     /// `(N, H, W)` Bool masks (prototype or input resolution, by [`MaskMode`]).
@@ -308,7 +308,11 @@ pub struct ImageDetections {
 }
 
 /// Model outputs → per image NMS detections and decoded masks (network-input frame).
-pub fn postprocess(out: &SegOutput, cfg: &NmsConfig, mode: MaskMode) -> Result<Vec<ImageDetections>, PostprocessError> {
+pub(super) fn postprocess(
+    out: &SegOutput,
+    cfg: &NmsConfig,
+    mode: MaskMode,
+) -> Result<Vec<ImageDetections>, PostprocessError> {
     let nc = out.cls_logits.size().get(1).copied().unwrap_or(0).max(0) as usize;
     let pred = decode_predictions(out);
     let (p3_h, p3_w) = out.feature_sizes[0];
@@ -352,7 +356,7 @@ pub fn class_map(dets: &Tensor, masks: &Tensor) -> Result<Tensor, PostprocessErr
 ///
 /// # Panics
 /// If the lengths disagree or an id is outside `0..255` (use [`detection_class_ids`]).
-pub fn class_map_host(scores: &[f32], class_ids: &[i64], masks: &[u8], hw: usize) -> Vec<u8> {
+pub(super) fn class_map_host(scores: &[f32], class_ids: &[i64], masks: &[u8], hw: usize) -> Vec<u8> {
     assert_eq!(scores.len(), class_ids.len(), "one score per class id");
     assert_eq!(masks.len(), scores.len() * hw, "masks must be (N, H W)");
     let mut order: Vec<usize> = (0..scores.len()).collect();
@@ -371,7 +375,7 @@ pub fn class_map_host(scores: &[f32], class_ids: &[i64], masks: &[u8], hw: usize
 }
 
 /// Per-class unions of instance masks `(nc, H, W)` Bool (a pixel may belong to several classes).
-pub fn class_unions(dets: &Tensor, masks: &Tensor, num_classes: usize) -> Result<Tensor, PostprocessError> {
+pub(super) fn class_unions(dets: &Tensor, masks: &Tensor, num_classes: usize) -> Result<Tensor, PostprocessError> {
     let (n, h, w) = check_masks(dets, masks)?;
     let nc = num_classes as i64;
     let classes = detection_class_ids(dets, nc)?;
@@ -409,7 +413,7 @@ fn check_masks(dets: &Tensor, masks: &Tensor) -> Result<(i64, i64, i64), Postpro
 }
 
 /// Class ids of detection rows `(N, >= 6)`, each checked to lie in `0..num_classes`.
-pub fn detection_class_ids(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
+pub(super) fn detection_class_ids(dets: &Tensor, num_classes: i64) -> Result<Vec<i64>, PostprocessError> {
     let raw: Vec<f32> = Vec::try_from(
         dets.select(1, 5)
             .to_kind(Kind::Float)
@@ -454,7 +458,7 @@ pub struct Letterbox {
 }
 
 /// Grey value of the letterbox padding (0..255).
-pub const LETTERBOX_FILL: f64 = 114.0;
+pub(super) const LETTERBOX_FILL: f64 = 114.0;
 
 impl Letterbox {
     /// Geometry of letterboxing `src_hw` into `dst_hw`; `scale_up: false` never enlarges (Ultralytics

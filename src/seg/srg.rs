@@ -30,15 +30,18 @@
 //! YOLO weights starts close to the plain model.
 mod bias;
 mod config;
+#[cfg(test)]
 mod cost;
 mod geometry;
 mod pairs;
 pub use pairs::simd_path as pair_loop_simd_path;
 
-pub use bias::OffsetBiasModule;
-pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError, MAX_BIAS_BINS};
-pub use cost::{srg_cost, srg_params, CostPart, SrgCost};
-pub use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
+pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError};
+
+use bias::OffsetBiasModule;
+#[cfg(test)]
+use cost::{srg_cost, srg_params};
+use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
 use super::conv::TORCH_CONV_WEIGHT_INIT;
 use super::conv::{host_f32, InferLayout};
@@ -49,17 +52,17 @@ use tch::nn::{self, Init, ModuleT};
 use tch::{Device, Kind, Tensor};
 
 /// Negative slope `alpha` of the scorer's LeakyReLU (paper: 0.2).
-pub const LEAKY_SLOPE: f64 = 0.2;
+pub(super) const LEAKY_SLOPE: f64 = 0.2;
 
 /// Scale of the fusion conv's initial weights relative to PyTorch's default (see the module doc).
-pub const FUSE_INIT_GAIN: f64 = 0.1;
+pub(super) const FUSE_INIT_GAIN: f64 = 0.1;
 
 /// Elements of one `(B, P, N, d)` chunk of the pairwise scorer tensor: rows `p` are processed in
 /// chunks of at most this size (64 MiB in fp32), which bounds the transient memory of inference.
-pub const PAIR_CHUNK_ELEMS: i64 = 1 << 24;
+pub(super) const PAIR_CHUNK_ELEMS: i64 = 1 << 24;
 
 /// Hidden width of the relation scorer for `channels` input channels: `d = max(C / 2, 1)`.
-pub fn scorer_width(channels: i64) -> i64 {
+pub(super) fn scorer_width(channels: i64) -> i64 {
     (channels / 2).max(1)
 }
 
@@ -98,7 +101,7 @@ const GEOMETRY_CACHE_SIZE: usize = 8;
 
 /// The factorised local relation scorer `s_pq = w_b^T LeakyReLU(W_a xi_pq)`.
 #[derive(Debug)]
-pub struct RelationScorer {
+pub(super) struct RelationScorer {
     /// `(d, 2C + 2)`: the paper's `W_a`, columns `[x_p (C), x_q (C), dtheta, dr]`.
     pub w_a: Tensor,
     /// `(1, d)`: `w_b^T`.
@@ -107,7 +110,7 @@ pub struct RelationScorer {
 }
 
 impl RelationScorer {
-    pub fn new(p: &nn::Path, channels: i64, bias: OffsetBias) -> Self {
+    pub(super) fn new(p: &nn::Path, channels: i64, bias: OffsetBias) -> Self {
         let d = scorer_width(channels);
         Self {
             w_a: (p / "w_a").var("weight", &[d, 2 * channels + 2], TORCH_CONV_WEIGHT_INIT),
@@ -125,7 +128,7 @@ impl RelationScorer {
 /// # Shapes
 /// `xt (B, N, C)`, `w_a (d, 2C + 2)`, `w_b (1, d)`, `offsets (N, N, 2)`, `slope (1,)` →
 /// `(B, N, N)`.
-pub fn relation_scores(
+pub(super) fn relation_scores(
     xt: &Tensor,
     w_a: &Tensor,
     w_b: &Tensor,
@@ -158,7 +161,7 @@ pub fn relation_scores(
 
 /// Rows of the pair stage per chunk at inference: `P N d` elements of about 1 MiB (fp32), so a
 /// chunk's pre-activation stays in the core's L2 cache through its add, ReLU and reduction.
-pub const INFER_CHUNK_ELEMS: i64 = 1 << 18;
+pub(super) const INFER_CHUNK_ELEMS: i64 = 1 << 18;
 
 /// Weight-only products of a frozen scorer for one node geometry: the offset term
 /// `pos_pq = W_pos [dtheta_pq, dr_pq]` `(N, N, d)`, and `0.2 w_b^T pos_pq + b_pq` `(N, N)`.
@@ -513,7 +516,7 @@ impl NeckOp for Srg {
 }
 
 /// Builder of the per-level SRG modules for `YoloSeg::with_neck_modules` (all three levels).
-pub fn srg_neck_modules(cfg: &SrgConfig) -> impl FnMut(&nn::Path, &NeckLevel) -> Option<NeckModule> + '_ {
+pub(super) fn srg_neck_modules(cfg: &SrgConfig) -> impl FnMut(&nn::Path, &NeckLevel) -> Option<NeckModule> + '_ {
     move |root, level| Some(Box::new(Srg::for_level(root, cfg, level)) as NeckModule)
 }
 

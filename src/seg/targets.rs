@@ -53,7 +53,7 @@ pub fn overlap_label_map(masks: &Tensor) -> (Tensor, Vec<usize>) {
 
 /// Per-instance Bool masks `(n, H, W)` from an overlap label map `(H, W)`: mask `k` is `map == k + 1`
 /// (what Ultralytics' validator compares predictions with).
-pub fn masks_from_overlap(map: &Tensor, n: i64) -> Tensor {
+pub(super) fn masks_from_overlap(map: &Tensor, n: i64) -> Tensor {
     let index = Tensor::arange_start(1, n + 1, (Kind::Int64, map.device())).view([n, 1, 1]);
     map.to_kind(Kind::Int64).unsqueeze(0).eq_tensor(&index)
 }

@@ -165,7 +165,7 @@ pub fn read_header(path: &Path) -> Result<BTreeMap<String, TensorInfo>, WeightsE
 
 /// Checks a weights file's tensors against the variables of `vs`: every variable present with
 /// the same shape, no extra tensor, float dtypes only. `config` names the config in messages.
-pub fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), WeightsError> {
+pub(super) fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), WeightsError> {
     let header = read_header(weights)?;
     let path = weights.display().to_string();
     let vars = vs.variables();
@@ -211,7 +211,7 @@ pub fn check_tensors(vs: &VarStore, weights: &Path, config: &str) -> Result<(), 
 }
 
 /// Loads checked weights into `vs` (values become fp32, whatever the file holds).
-pub fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), WeightsError> {
+pub(super) fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), WeightsError> {
     check_tensors(vs, weights, config)?;
     let path = weights.display().to_string();
     vs.load(weights).map_err(|err| WeightsError::Tch {
@@ -227,7 +227,7 @@ pub fn load_into(vs: &mut VarStore, weights: &Path, config: &str) -> Result<(), 
 
 /// The first tensor (by name) with a NaN or infinite value, and how many it has: weights that
 /// would make every output NaN are refused at load time, not acted upon.
-pub fn first_non_finite(vars: &std::collections::HashMap<String, Tensor>) -> Option<(String, i64)> {
+pub(super) fn first_non_finite(vars: &std::collections::HashMap<String, Tensor>) -> Option<(String, i64)> {
     let mut names: Vec<&String> = vars.keys().collect();
     names.sort();
     names.into_iter().find_map(|name| {

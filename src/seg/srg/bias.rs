@@ -1,21 +1,21 @@
 //! The learnable offset bias `b_pq` over the pairwise (dtheta, dr) node offsets: a binned
 //! table (default) or a small MLP. Both start at zero, so an untrained bias leaves `A` unchanged.
 use super::config::OffsetBias;
-use crate::seg::TORCH_CONV_WEIGHT_INIT;
+use crate::seg::conv::TORCH_CONV_WEIGHT_INIT;
 use tch::nn::{self, Init};
 use tch::Tensor;
 
 /// `b_pq` as configured by [`OffsetBias`]. Paths: `table` (`bins x bins`, rows dtheta, columns
 /// dr), or `fc1.{weight,bias}` (`hidden x 2`, `hidden`) and `fc2.weight` (`1 x hidden`).
 #[derive(Debug)]
-pub enum OffsetBiasModule {
+pub(crate) enum OffsetBiasModule {
     Table { table: Tensor },
     Mlp { fc1: nn::Linear, fc2: nn::Linear },
     None,
 }
 
 impl OffsetBiasModule {
-    pub fn new(p: &nn::Path, cfg: OffsetBias) -> Self {
+    pub(crate) fn new(p: &nn::Path, cfg: OffsetBias) -> Self {
         match cfg {
             OffsetBias::Table { bins } => {
                 let n = bins as i64;
@@ -46,7 +46,8 @@ impl OffsetBiasModule {
     }
 
     /// Number of parameters `cfg` creates (`bins^2`, `4 hidden` or 0).
-    pub fn num_params(cfg: OffsetBias) -> i64 {
+    #[cfg(test)]
+    pub(crate) fn num_params(cfg: OffsetBias) -> i64 {
         match cfg {
             OffsetBias::Table { bins } => (bins * bins) as i64,
             OffsetBias::Mlp { hidden } => 4 * hidden as i64,
@@ -56,7 +57,7 @@ impl OffsetBiasModule {
 
     /// `(N, N)` bias from the pair offsets `(N, N, 2)` or, for the table, the precomputed flat
     /// bin index `(N, N)` (see [`super::geometry::table_index`]); `None` without a bias.
-    pub fn forward(&self, offsets: &Tensor, table_index: Option<&Tensor>) -> Option<Tensor> {
+    pub(crate) fn forward(&self, offsets: &Tensor, table_index: Option<&Tensor>) -> Option<Tensor> {
         match self {
             Self::Table { table } => {
                 let index = table_index.expect("a table bias needs the bin index (built with the node geometry)");

@@ -73,7 +73,7 @@ fn default_nodes_hw() -> usize {
 }
 
 /// Largest accepted offset-table side (the table has `bins^2` entries).
-pub const MAX_BIAS_BINS: usize = 255;
+pub(crate) const MAX_BIAS_BINS: usize = 255;
 
 /// Configuration of the SRG module, one per neck level (P3, P4, P5; weights not shared).
 ///

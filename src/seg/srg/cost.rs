@@ -15,7 +15,7 @@ use super::scorer_width;
 /// elements too many for `global = off` at batch 1 on a native lattice); "created"
 /// is every intermediate the forward allocates (an upper bound on inference memory).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct SrgCost {
+pub(crate) struct SrgCost {
     /// Nodes `N = H' W'`.
     pub nodes: i64,
     /// Scorer width `d`.
@@ -32,7 +32,7 @@ pub struct SrgCost {
 
 /// One part (per sample or shared) of an [`SrgCost`]; elements are in the model dtype.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct CostPart {
+pub(crate) struct CostPart {
     /// FLOPs in matrix products and 1x1 convolutions.
     pub matmul_flops: i64,
     /// All FLOPs: `matmul_flops` plus element-wise work (pooling, activations, softmax, adds,
@@ -50,22 +50,22 @@ impl SrgCost {
     }
 
     /// Matmul / 1x1-conv FLOPs of one forward at `batch`.
-    pub fn matmul_flops(&self, batch: i64) -> i64 {
+    pub(crate) fn matmul_flops(&self, batch: i64) -> i64 {
         self.total(batch, |p| p.matmul_flops)
     }
 
     /// All FLOPs of one forward at `batch`.
-    pub fn flops(&self, batch: i64) -> i64 {
+    pub(crate) fn flops(&self, batch: i64) -> i64 {
         self.total(batch, |p| p.flops)
     }
 
     /// Bytes autograd keeps for the backward pass at `batch` (`bytes_per_elem` 4 for fp32, 2 for bf16).
-    pub fn saved_bytes(&self, batch: i64, bytes_per_elem: i64) -> i64 {
+    pub(crate) fn saved_bytes(&self, batch: i64, bytes_per_elem: i64) -> i64 {
         self.total(batch, |p| p.saved_elems) * bytes_per_elem + self.index_bytes
     }
 
     /// Bytes of every intermediate the forward creates at `batch`.
-    pub fn created_bytes(&self, batch: i64, bytes_per_elem: i64) -> i64 {
+    pub(crate) fn created_bytes(&self, batch: i64, bytes_per_elem: i64) -> i64 {
         self.total(batch, |p| p.created_elems) * bytes_per_elem
     }
 }
@@ -73,7 +73,7 @@ impl SrgCost {
 /// Parameters of one SRG module with `channels` channels:
 /// `W_g: C (C + 2 | C)`, `W_a: d (2C + 2)`, `w_b: d`, bias (`bins^2 | 4 hidden | 0`; the last three
 /// only for `local = full`), `W_v: H C^2`, `W_o: C^2`, fusion `2 C^2 + C`, residual `C^2 + C`.
-pub fn srg_params(cfg: &SrgConfig, channels: i64) -> i64 {
+pub(crate) fn srg_params(cfg: &SrgConfig, channels: i64) -> i64 {
     let c = channels;
     let d = scorer_width(c);
     let h = cfg.heads as i64;
@@ -94,7 +94,7 @@ fn global_width(cfg: &SrgConfig, c: i64) -> i64 {
 
 /// Cost of one SRG module with `channels` channels on a `feat_hw` map (see [`SrgCost`]), op by
 /// op as `Srg::forward_t` runs them.
-pub fn srg_cost(cfg: &SrgConfig, channels: i64, feat_hw: (i64, i64)) -> SrgCost {
+pub(crate) fn srg_cost(cfg: &SrgConfig, channels: i64, feat_hw: (i64, i64)) -> SrgCost {
     let c = channels;
     let d = scorer_width(c);
     let h = cfg.heads as i64;

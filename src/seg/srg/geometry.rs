@@ -1,13 +1,13 @@
 //! Where the SRG nodes sit: the pooled node lattice of a feature map, each node centre mapped
 //! back through the letterbox to the source image and on to polar coordinates (docs/spec.md Sec. 2),
 //! and the pairwise node offsets `(dtheta_pq, dr_pq)` of the local relation scorer.
-use crate::seg::Letterbox;
+use crate::seg::postprocess::Letterbox;
 use crate::sim::SectorGeometry;
 use std::f64::consts::PI;
 
 /// Node lattice `(H', W') = (min(nodes_hw, H), min(nodes_hw, W))` of an `(H, W)` feature map:
 /// adaptive average pooling down to `nodes_hw`, the native size where the map is smaller.
-pub fn lattice_hw(feat_hw: (i64, i64), nodes_hw: usize) -> (i64, i64) {
+pub(crate) fn lattice_hw(feat_hw: (i64, i64), nodes_hw: usize) -> (i64, i64) {
     let n = nodes_hw as i64;
     (feat_hw.0.min(n), feat_hw.1.min(n))
 }
@@ -15,7 +15,7 @@ pub fn lattice_hw(feat_hw: (i64, i64), nodes_hw: usize) -> (i64, i64) {
 /// Centre of adaptive-average-pooling bin `i` of `bins` over `len` cells, in continuous cell
 /// coordinates (cell `k` spans `[k, k + 1)`): PyTorch's bin is `[floor(i len / bins),
 /// ceil((i + 1) len / bins))`.
-pub fn pool_bin_centre(i: i64, bins: i64, len: i64) -> f64 {
+pub(super) fn pool_bin_centre(i: i64, bins: i64, len: i64) -> f64 {
     let start = (i * len).div_euclid(bins);
     let end = ((i + 1) * len + bins - 1).div_euclid(bins);
     (start + end) as f64 / 2.0
@@ -29,7 +29,12 @@ pub fn pool_bin_centre(i: i64, bins: i64, len: i64) -> f64 {
 /// through the letterbox to source pixels, to the probe-frame point `(x, z)` and so to
 /// `r = sqrt(x^2 + z^2) / D`, `theta = atan2(x, z)`. Centres in the padding or outside the sector
 /// keep their (extrapolated) coordinates: the geometry stays smooth over the whole lattice.
-pub fn node_polar(sector: &SectorGeometry, feat_hw: (i64, i64), nodes: (i64, i64), stride: i64) -> Vec<(f64, f64)> {
+pub(crate) fn node_polar(
+    sector: &SectorGeometry,
+    feat_hw: (i64, i64),
+    nodes: (i64, i64),
+    stride: i64,
+) -> Vec<(f64, f64)> {
     let src_hw = (sector.height as i64, sector.width as i64);
     let dst_hw = (feat_hw.0 * stride, feat_hw.1 * stride);
     let (scale, pad_top, pad_left) = match Letterbox::new(src_hw, dst_hw, true) {
@@ -51,14 +56,14 @@ pub fn node_polar(sector: &SectorGeometry, feat_hw: (i64, i64), nodes: (i64, i64
 }
 
 /// Wrapped angular offset `atan2(sin(a - b), cos(a - b))` in `(-pi, pi]`.
-pub fn wrapped_angle_diff(a: f64, b: f64) -> f64 {
+pub(super) fn wrapped_angle_diff(a: f64, b: f64) -> f64 {
     let d = a - b;
     d.sin().atan2(d.cos())
 }
 
 /// Pairwise offsets, row-major over `(p, q)`: `[dtheta_pq, dr_pq]` with
 /// `dtheta_pq = atan2(sin(theta_p - theta_q), cos(theta_p - theta_q))`, `dr_pq = r_p - r_q`.
-pub fn pair_offsets(polar: &[(f64, f64)]) -> Vec<[f64; 2]> {
+pub(crate) fn pair_offsets(polar: &[(f64, f64)]) -> Vec<[f64; 2]> {
     let mut out = Vec::with_capacity(polar.len() * polar.len());
     for &(rp, tp) in polar {
         for &(rq, tq) in polar {
@@ -70,7 +75,7 @@ pub fn pair_offsets(polar: &[(f64, f64)]) -> Vec<[f64; 2]> {
 
 /// Bin of `value` among `bins` uniform bins over `[-max_abs, max_abs]` (clamped; nearest bin
 /// centre, `floor(x + 0.5)`), so 0 falls in the centre bin when `bins` is odd.
-pub fn offset_bin(value: f64, max_abs: f64, bins: usize) -> i64 {
+pub(super) fn offset_bin(value: f64, max_abs: f64, bins: usize) -> i64 {
     if bins <= 1 {
         return 0;
     }
@@ -80,12 +85,12 @@ pub fn offset_bin(value: f64, max_abs: f64, bins: usize) -> i64 {
 
 /// Range of the binned offsets: `dtheta` over `[-2 theta_h, 2 theta_h]` (capped at pi), `dr`
 /// over `[-1, 1]`.
-pub fn offset_ranges(sector: &SectorGeometry) -> (f64, f64) {
+pub(super) fn offset_ranges(sector: &SectorGeometry) -> (f64, f64) {
     ((2.0 * sector.half_angle_rad()).min(PI), 1.0)
 }
 
 /// Flat index `bin(dtheta) * bins + bin(dr)` into a `bins x bins` table, per pair.
-pub fn table_index(offsets: &[[f64; 2]], sector: &SectorGeometry, bins: usize) -> Vec<i64> {
+pub(crate) fn table_index(offsets: &[[f64; 2]], sector: &SectorGeometry, bins: usize) -> Vec<i64> {
     let (max_dtheta, max_dr) = offset_ranges(sector);
     offsets
         .iter()

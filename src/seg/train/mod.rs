@@ -22,12 +22,13 @@ mod schedule;
 mod trainer;
 
 pub use config::{DataConfig, SegTrainConfig, TrainHyper, ValConfig};
-pub use records::{EpochRecord, TrainSummary, ValRecord};
-pub use schedule::{lr_factor, mosaic_on, schedule_at, ResolvedOptimizer};
+pub use records::{TrainSummary, ValRecord};
+pub use schedule::ResolvedOptimizer;
 pub use trainer::{train, TrainOptions};
 
 #[cfg(test)]
 mod tests {
+    use super::schedule::{lr_factor, mosaic_on, schedule_at};
     use super::*;
     use crate::seg::config::SegModelConfig;
     use crate::seg::optim::OptimizerChoice;

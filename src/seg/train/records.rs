@@ -47,7 +47,7 @@ impl From<&SegMetrics> for ValRecord {
 
 /// One row of `metrics.json` / `metrics.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpochRecord {
+pub(crate) struct EpochRecord {
     /// 1-based epoch.
     pub epoch: usize,
     /// Learning rates `[bias, weight, bn]` at the end of the epoch.

@@ -31,7 +31,7 @@ pub(super) struct CheckpointState {
 
 impl CheckpointState {
     /// The state of a run before its first epoch.
-    pub fn fresh() -> Self {
+    pub(super) fn fresh() -> Self {
         Self {
             last_opt_step: -1,
             ..Self::default()
@@ -43,24 +43,24 @@ impl CheckpointState {
 pub(super) struct RunDir(pub PathBuf);
 
 impl RunDir {
-    pub fn p(&self, name: &str) -> PathBuf {
+    pub(super) fn p(&self, name: &str) -> PathBuf {
         self.0.join(name)
     }
 
     /// The complete checkpoint of the run, if it has one (`util::checkpoint::find`).
-    pub fn checkpoint(&self) -> Option<PathBuf> {
+    pub(super) fn checkpoint(&self) -> Option<PathBuf> {
         util::checkpoint::find(&self.0, STATE_FILE)
     }
 
     /// Writes weights + the config beside them (`<stem>.safetensors`, `<stem>.toml`).
-    pub fn save_weights(&self, vs: &VarStore, cfg: &SegTrainConfig, stem: &str) -> Result<()> {
+    pub(super) fn save_weights(&self, vs: &VarStore, cfg: &SegTrainConfig, stem: &str) -> Result<()> {
         save_atomic(vs, &self.p(&format!("{stem}.safetensors"))).map_err(|e: WeightsError| anyhow::anyhow!(e))?;
         util::write_atomic(&self.p(&format!("{stem}.toml")), cfg.to_toml().as_bytes())
     }
 
     /// Writes a new `checkpoint/` (training weights, EMA, optimizer state, `state.json` last)
     /// through `util::checkpoint::write`, so a crash leaves the previous one whole.
-    pub fn write_checkpoint(
+    pub(super) fn write_checkpoint(
         &self,
         vs: &VarStore,
         ema: &ModelEma,

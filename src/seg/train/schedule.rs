@@ -53,7 +53,7 @@ impl ResolvedOptimizer {
 
 /// Learning-rate factor of epoch `e` of `epochs` (Ultralytics `lf`): linear
 /// `(1 - e/E)(1 - lrf) + lrf` or cosine `((1 - cos(pi e / E)) / 2)(lrf - 1) + 1`.
-pub fn lr_factor(epoch: usize, epochs: usize, lrf: f64, cosine: bool) -> f64 {
+pub(crate) fn lr_factor(epoch: usize, epochs: usize, lrf: f64, cosine: bool) -> f64 {
     let x = epoch as f64 / epochs as f64;
     if cosine {
         ((1.0 - (x * std::f64::consts::PI).cos()) / 2.0) * (lrf - 1.0) + 1.0
@@ -75,7 +75,12 @@ fn interp(x: f64, x1: f64, y0: f64, y1: f64) -> f64 {
 
 /// Learning rates `[bias, weight, bn]`, momentum and accumulation at global iteration `ni` of
 /// epoch `epoch` (warmup interpolation up to `warmup_iters`, then the epoch's schedule value).
-pub fn schedule_at(cfg: &SegTrainConfig, opt: &ResolvedOptimizer, epoch: usize, ni: usize) -> ([f64; 3], f64, usize) {
+pub(crate) fn schedule_at(
+    cfg: &SegTrainConfig,
+    opt: &ResolvedOptimizer,
+    epoch: usize,
+    ni: usize,
+) -> ([f64; 3], f64, usize) {
     let t = &cfg.train;
     let lr = opt.lr0 * lr_factor(epoch, t.epochs, t.lrf, t.cos_lr);
     let sgd = opt.kind == OptimizerChoice::Sgd;
@@ -103,6 +108,6 @@ pub fn schedule_at(cfg: &SegTrainConfig, opt: &ResolvedOptimizer, epoch: usize, 
 }
 
 /// Whether mosaic is on in `epoch` (Ultralytics closes it at `epoch == epochs - close_mosaic`).
-pub fn mosaic_on(aug: &AugmentConfig, epoch: usize, epochs: usize) -> bool {
+pub(crate) fn mosaic_on(aug: &AugmentConfig, epoch: usize, epochs: usize) -> bool {
     !(aug.close_mosaic > 0 && epochs >= aug.close_mosaic && epoch >= epochs - aug.close_mosaic)
 }
