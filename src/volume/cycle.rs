@@ -30,7 +30,7 @@ use serde::{Deserialize, Serialize};
 /// End-systole in the resting cycle.
 pub const ES_PHASE: f64 = 0.35;
 /// The heart rate of the resting cycle (bpm): phases given without a rate refer to it.
-pub const REST_BPM: f64 = 72.0;
+pub(crate) const REST_BPM: f64 = 72.0;
 
 /// Piecewise-linear knots `(psi, value)` smoothed with a cosine between knots (continuous,
 /// flat at the knots, so velocities vanish at the valve events as the volumes' do).
@@ -49,7 +49,7 @@ fn smooth_knots(knots: &[(f64, f64)], psi: f64) -> f64 {
 
 /// Ventricular contraction `c(psi)` in `[0, 1]`: 0 at ED, 1 at ES; the ventricular volume is
 /// `EDV - (EDV - ESV) c`.
-pub fn ventricular_contraction(psi: f64) -> f64 {
+pub(crate) fn ventricular_contraction(psi: f64) -> f64 {
     smooth_knots(
         &[
             (0.0, 0.0),
@@ -67,7 +67,7 @@ pub fn ventricular_contraction(psi: f64) -> f64 {
 
 /// Atrial filling `a(psi)` in `[0, 1]`: 0 at ED (smallest, right after the atrial kick), 1 at
 /// the opening of the AV valves (largest); the atrial volume is `Vmin + (Vmax - Vmin) a`.
-pub fn atrial_filling(psi: f64) -> f64 {
+pub(crate) fn atrial_filling(psi: f64) -> f64 {
     smooth_knots(
         &[
             (0.0, 0.0),
@@ -84,13 +84,14 @@ pub fn atrial_filling(psi: f64) -> f64 {
 }
 
 /// Whether the AV valves (mitral, tricuspid) are open: during ventricular filling.
-pub fn av_valves_open(psi: f64) -> bool {
+pub(crate) fn av_valves_open(psi: f64) -> bool {
     let psi = psi.rem_euclid(1.0);
     (0.43..0.97).contains(&psi)
 }
 
 /// Whether the aortic valve is open: during ejection.
-pub fn aortic_valve_open(psi: f64) -> bool {
+#[cfg(test)]
+pub(crate) fn aortic_valve_open(psi: f64) -> bool {
     let psi = psi.rem_euclid(1.0);
     (0.05..ES_PHASE).contains(&psi)
 }
@@ -100,7 +101,7 @@ pub fn aortic_valve_open(psi: f64) -> bool {
 /// (the square-root law of electromechanical systole with the RR interval), so at 110 bpm it
 /// takes 0.43 of the beat and at 50 bpm 0.29. The systolic part of the beat maps linearly onto
 /// `[0, ES_PHASE]` and the diastolic part onto `[ES_PHASE, 1)`.
-pub fn resting_phase(frac: f64, bpm: f64) -> f64 {
+pub(crate) fn resting_phase(frac: f64, bpm: f64) -> f64 {
     let frac = frac.rem_euclid(1.0);
     // a time on a beat boundary up to rounding is that beat's end-diastole
     let frac = if !(1e-9..1.0 - 1e-9).contains(&frac) { 0.0 } else { frac };
@@ -113,7 +114,7 @@ pub fn resting_phase(frac: f64, bpm: f64) -> f64 {
 }
 
 /// The fraction of a beat at `bpm` at which the resting-cycle phase `psi` falls: the inverse of
-/// [`resting_phase`], in `[0, 1)`.
+/// `resting_phase`, in `[0, 1)`.
 pub fn beat_fraction(psi: f64, bpm: f64) -> f64 {
     let psi = psi.rem_euclid(1.0);
     let es = es_fraction(bpm);
@@ -125,7 +126,7 @@ pub fn beat_fraction(psi: f64, bpm: f64) -> f64 {
 }
 
 /// End-systole as a fraction of the beat at `bpm` (see [`resting_phase`]).
-pub fn es_fraction(bpm: f64) -> f64 {
+pub(crate) fn es_fraction(bpm: f64) -> f64 {
     let rr = 60.0 / bpm;
     let rr_rest = 60.0 / REST_BPM;
     (ES_PHASE * rr_rest * (rr / rr_rest).sqrt() / rr).clamp(0.15, 0.6)
@@ -182,7 +183,7 @@ impl CycleParams {
 
 /// How a chamber is scaled at one phase: long axis, cross-section, and (atria) every axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ChamberScale {
+pub(crate) struct ChamberScale {
     /// Long-axis scale of the ventricles (1 at ED).
     pub long: f64,
     /// Cross-section axis scale of the ventricles (1 at ED).
@@ -191,7 +192,7 @@ pub struct ChamberScale {
 
 /// Ventricular scales at contraction `c` for ejection fraction `ef` and long-axis shortening
 /// `ls`: the cavity volume `1 - ef c` (a prolate ellipsoid's volume goes with `radial^2 long`).
-pub fn ventricle_scale(c: f64, ef: f64, ls: f64) -> ChamberScale {
+pub(crate) fn ventricle_scale(c: f64, ef: f64, ls: f64) -> ChamberScale {
     let long = 1.0 - ls * c;
     let volume = 1.0 - ef * c;
     ChamberScale {
@@ -201,7 +202,7 @@ pub fn ventricle_scale(c: f64, ef: f64, ls: f64) -> ChamberScale {
 }
 
 /// Axis scale of an atrium at filling `a`: volume `1 + a (1 / (1 - emptying) - 1)` of its ED size.
-pub fn atrium_scale(a: f64, emptying: f64) -> f64 {
+pub(crate) fn atrium_scale(a: f64, emptying: f64) -> f64 {
     let vmax = 1.0 / (1.0 - emptying);
     (1.0 + a * (vmax - 1.0)).cbrt()
 }

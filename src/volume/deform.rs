@@ -10,12 +10,12 @@
 //!   axis (the eigenvector of the largest eigenvalue of the covariance of the voxel centres). MV
 //!   voxels count as LV and TV voxels as RV: the derived valves are bands on the chamber
 //!   interfaces.
-//! * **Ventricles** are scaled by [`cycle::ventricle_scale`]`(`[`cycle::ventricular_contraction`]`(psi),
+//! * **Ventricles** are scaled by `cycle::ventricle_scale``(``cycle::ventricular_contraction``(psi),
 //!   EF, LS)`: `long` along the principal axis and `radial` across it, about the apex, the end of
 //!   the principal axis farthest from the centroid of the ventricle's atrium (LV -> LA, RV -> RA),
 //!   at the extreme projection of the ventricle's voxels on the axis. The apex stays, the base
 //!   descends towards it and the cavity narrows.
-//! * **Atria** are scaled isotropically by [`cycle::atrium_scale`]`(`[`cycle::atrial_filling`]`(psi),
+//! * **Atria** are scaled isotropically by `cycle::atrium_scale``(``cycle::atrial_filling``(psi),
 //!   emptying)` about their centroid.
 //! * **Backward mapping**, nearest neighbour: an output voxel `p` belongs to chamber `k` when the
 //!   source point `anchor + S^-1 (p - anchor)` falls on a voxel of `k` in the input. Ventricles are
@@ -25,7 +25,7 @@
 //!   myocardium, the aorta or the pulmonary artery. Voxels a chamber leaves become myocardium for
 //!   the LV (its wall thickens inward) and background for the others.
 //! * **Valves**: MV and TV are removed (merged into their ventricles) and, when the input had any,
-//!   re-derived on the result with [`valves::derive_valves`] at the NIfTI loader's default half
+//!   re-derived on the result with `valves::derive_valves` at the NIfTI loader's default half
 //!   width ([`LoadOptions::default`]).
 //!
 //! Phase 0 (and any phase where neither the ventricles nor the atria move) returns the input byte
@@ -35,7 +35,8 @@
 
 use super::cine::Cine;
 use super::cycle::{self, CycleParams};
-use super::{valves, LabelVolume, LoadOptions};
+use super::nifti::LoadOptions;
+use super::{valves, LabelVolume};
 use crate::anatomy::code;
 use nalgebra::{Matrix3, Matrix4, Point3, SymmetricEigen, Vector3, Vector4};
 use rayon::prelude::*;
@@ -81,7 +82,7 @@ struct Frame {
 
 /// The frames of the four chambers of a volume and the ventricles' apices.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ChamberFrames {
+pub(crate) struct ChamberFrames {
     frames: [Frame; 4],
     /// Apex of the LV and of the RV (world mm), the ventricles' scaling anchors.
     apex: [Point3<f64>; 2],
@@ -135,7 +136,7 @@ fn slot(c: u8) -> Option<usize> {
 
 impl ChamberFrames {
     /// The frames of `vol`: an error when a chamber is missing.
-    pub fn of(vol: &LabelVolume) -> Result<Self, DeformError> {
+    pub(crate) fn of(vol: &LabelVolume) -> Result<Self, DeformError> {
         let [nx, ny, _] = vol.dims;
         let slice = nx * ny;
         // per z-slice moments in voxel indices, merged in slice order (deterministic)
@@ -234,17 +235,20 @@ impl ChamberFrames {
     }
 
     /// Centroid of a chamber (world mm).
-    pub fn centroid(&self, chamber: u8) -> Option<Point3<f64>> {
+    #[cfg(test)]
+    pub(crate) fn centroid(&self, chamber: u8) -> Option<Point3<f64>> {
         slot(chamber).map(|c| self.frames[c].centroid)
     }
 
     /// Unit principal axis of a chamber (world; its sign is arbitrary).
-    pub fn axis(&self, chamber: u8) -> Option<Vector3<f64>> {
+    #[cfg(test)]
+    pub(crate) fn axis(&self, chamber: u8) -> Option<Vector3<f64>> {
         slot(chamber).map(|c| self.frames[c].axis)
     }
 
     /// Scaling anchor of a chamber: the apex of a ventricle, the centroid of an atrium.
-    pub fn anchor(&self, chamber: u8) -> Option<Point3<f64>> {
+    #[cfg(test)]
+    pub(crate) fn anchor(&self, chamber: u8) -> Option<Point3<f64>> {
         match chamber {
             code::LV => Some(self.apex[0]),
             code::RV => Some(self.apex[1]),
@@ -302,13 +306,14 @@ fn vacated(k: u8) -> u8 {
 }
 
 /// `vol` at resting-cycle phase `psi` with the functions `params` (module documentation).
-pub fn volume_at_phase(vol: &LabelVolume, params: &CycleParams, psi: f64) -> Result<LabelVolume, DeformError> {
+#[cfg(test)]
+pub(crate) fn volume_at_phase(vol: &LabelVolume, params: &CycleParams, psi: f64) -> Result<LabelVolume, DeformError> {
     let frames = ChamberFrames::of(vol)?;
     Ok(deform_with(vol, &frames, params, psi))
 }
 
 /// As [`volume_at_phase`] with the frames of `vol` computed once.
-pub fn deform_with(vol: &LabelVolume, frames: &ChamberFrames, params: &CycleParams, psi: f64) -> LabelVolume {
+pub(crate) fn deform_with(vol: &LabelVolume, frames: &ChamberFrames, params: &CycleParams, psi: f64) -> LabelVolume {
     let c = cycle::ventricular_contraction(psi);
     let a = cycle::atrial_filling(psi);
     if c == 0.0 && a == 0.0 {

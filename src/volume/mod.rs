@@ -9,5 +9,7 @@ pub mod phantom;
 pub mod reference;
 pub mod valves;
 
-pub use self::nifti::{load_label_nifti, load_label_nifti_with, save_label_nifti, LoadOptions, NiftiLoadError};
-pub use label_volume::*;
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
+pub use self::nifti::{load_label_nifti, save_label_nifti};
+pub use label_volume::{axis_aligned_affine, LabelVolume, VolumeError};

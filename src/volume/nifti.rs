@@ -15,11 +15,11 @@
 //! of metres or micrometres (`xyzt_units`) are converted to millimetres.
 //!
 //! **Labels.** Voxels may be stored as any integer type, float32 or float64 (`scl_slope` /
-//! `scl_inter` applied when set); float values must be integral within [`LABEL_ROUND_TOL`] and
+//! `scl_inter` applied when set); float values must be integral within `LABEL_ROUND_TOL` and
 //! are rounded. File values map to compact codes with [`code::from_file_label`] (MM-WHS codes,
 //! the valve codes 421/551, phantom tissue codes 1020-1025); unknown values become background
 //! and are counted in the [`NiftiLoadReport`]. A volume with none of LV, RV, LA, RA is an error.
-//! After loading, the valves are derived ([`valves::derive_valves`], spec §1) unless
+//! After loading, the valves are derived (`valves::derive_valves`, spec §1) unless
 //! [`LoadOptions::derive_valves`] is off.
 //!
 //! **Saving** writes int16 labels in MM-WHS codes ([`code::to_mmwhs`]) with the affine as sform
@@ -29,7 +29,8 @@
 //!
 //! Nothing here panics on file contents: every problem is a one-line [`NiftiLoadError`].
 
-use super::{valves, LabelVolume, VolumeError};
+use super::label_volume::VolumeError;
+use super::{valves, LabelVolume};
 use crate::anatomy::code;
 use anyhow::{bail, ensure, Context};
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
@@ -42,7 +43,7 @@ use std::path::{Path, PathBuf};
 
 /// Largest distance of a float label value from the nearest integer that is still rounded
 /// (float noise of resampling pipelines); anything farther is an interpolated, unusable label.
-pub const LABEL_ROUND_TOL: f64 = 1e-3;
+pub(crate) const LABEL_ROUND_TOL: f64 = 1e-3;
 
 /// Size of a NIfTI-1 header in bytes.
 const HEADER_LEN: usize = 348;

@@ -25,7 +25,7 @@
 use super::{valves, LabelVolume};
 use crate::anatomy::code;
 use crate::util::{rng, Rng};
-use nalgebra::{Matrix3, Matrix4, Point3, Rotation3, Unit, Vector3};
+use nalgebra::{Matrix3, Matrix4, Rotation3, Unit, Vector3};
 use rand::RngExt;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -600,7 +600,8 @@ pub fn chamber_volumes_ml(seed: u64, cfg: &PhantomConfig, psi: f64) -> [f64; 4] 
 }
 
 /// Voxels of the myocardium (`code::MYO`) of `seed` at phase `psi` (its volume is conserved).
-pub fn myocardium_voxels(seed: u64, cfg: &PhantomConfig, psi: f64) -> usize {
+#[cfg(test)]
+pub(crate) fn myocardium_voxels(seed: u64, cfg: &PhantomConfig, psi: f64) -> usize {
     let (vol, _) = generate_inner(seed, cfg, psi, false);
     vol.data.iter().filter(|&&v| v == code::MYO).count()
 }
@@ -709,7 +710,7 @@ impl Grid {
 /// The phantom of `seed` at the phases `k / n`, `k = 0..n` (what [`generate_at_phase`] gives for
 /// each, byte for byte), faster: what does not beat (lungs, chest wall, soft tissue) is
 /// evaluated once for the whole cycle.
-pub fn generate_cine(seed: u64, cfg: &PhantomConfig, n: usize) -> Vec<LabelVolume> {
+pub(crate) fn generate_cine(seed: u64, cfg: &PhantomConfig, n: usize) -> Vec<LabelVolume> {
     let (still, _, world_from_heart) = build(seed, cfg);
     let grid = Grid::of(&still, &world_from_heart, cfg);
     let body = grid.fill(|p| {
@@ -744,24 +745,11 @@ pub fn generate_cine(seed: u64, cfg: &PhantomConfig, n: usize) -> Vec<LabelVolum
 
 /// Length of an open AV valve leaflet drawn into its ventricle (mm): the mitral posterior
 /// leaflet's 10-15 mm; the anterior one is longer, the tricuspid ones similar.
-pub const OPEN_LEAFLET_MM: f64 = 12.0;
+pub(crate) const OPEN_LEAFLET_MM: f64 = 12.0;
 
 /// Generate the phantom of `seed` (see [`generate_with_params`]).
 pub fn generate(seed: u64, cfg: &PhantomConfig) -> LabelVolume {
     generate_with_params(seed, cfg).0
-}
-
-/// The heart-frame axes of a seed in world coordinates `(x_H, y_H, z_H)`: y_H is anterior,
-/// z_H the long axis towards the apex (for tests and scene drawing).
-pub fn heart_axes(seed: u64, cfg: &PhantomConfig) -> [Vector3<f64>; 3] {
-    let (_, _, w) = build(seed, cfg);
-    let m = w.matrix();
-    [m.column(0).into(), m.column(1).into(), m.column(2).into()]
-}
-
-/// Origin of the heart frame (mitral annulus centre) in the world: always the world origin.
-pub fn heart_origin() -> Point3<f64> {
-    Point3::origin()
 }
 
 #[cfg(test)]

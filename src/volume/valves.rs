@@ -9,7 +9,7 @@ use super::LabelVolume;
 use crate::anatomy::code;
 
 /// Derive MV (from LA/LV) and TV (from RA/RV) in place. Returns (MV voxels, TV voxels).
-pub fn derive_valves(vol: &mut LabelVolume, half_width_mm: f64) -> (usize, usize) {
+pub(crate) fn derive_valves(vol: &mut LabelVolume, half_width_mm: f64) -> (usize, usize) {
     let mv = derive_band(vol, code::LA, code::LV, code::MV, half_width_mm);
     let tv = derive_band(vol, code::RA, code::RV, code::TV, half_width_mm);
     (mv, tv)
@@ -20,7 +20,7 @@ pub fn derive_valves(vol: &mut LabelVolume, half_width_mm: f64) -> (usize, usize
 /// atrium within `half_width_mm` of the ventricle, and voxels of the ventricle within `leaflet_mm`
 /// of the atrium, both only within `half_width_mm` of the chambers' outside (the walls). Returns
 /// (MV voxels, TV voxels).
-pub fn derive_open_valves(vol: &mut LabelVolume, half_width_mm: f64, leaflet_mm: f64) -> (usize, usize) {
+pub(crate) fn derive_open_valves(vol: &mut LabelVolume, half_width_mm: f64, leaflet_mm: f64) -> (usize, usize) {
     let mv = derive_leaflets(vol, code::LA, code::LV, code::MV, half_width_mm, leaflet_mm);
     let tv = derive_leaflets(vol, code::RA, code::RV, code::TV, half_width_mm, leaflet_mm);
     (mv, tv)
@@ -179,7 +179,7 @@ fn bounding_box(vol: &LabelVolume, codes: &[u8], spacing: [f64; 3], grow_mm: f64
 
 /// Squared Euclidean distance (mm²) from each voxel centre to the nearest `true` voxel centre
 /// (Felzenszwalb & Huttenlocher separable transform). Voxels with no `true` voxel get `f32::MAX`.
-pub fn squared_edt(mask: &[bool], dims: [usize; 3], spacing_mm: [f64; 3]) -> Vec<f32> {
+pub(crate) fn squared_edt(mask: &[bool], dims: [usize; 3], spacing_mm: [f64; 3]) -> Vec<f32> {
     let inf = 1e20f64;
     let mut d: Vec<f64> = mask.iter().map(|&m| if m { 0.0 } else { inf }).collect();
     let strides = [1, dims[0], dims[0] * dims[1]];
