@@ -5,7 +5,9 @@ mod pose;
 pub mod render;
 mod slicer;
 
-pub use geometry::*;
-pub use pose::*;
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
+pub use geometry::SectorGeometry;
+pub use pose::{Action, ProbePose, HOLD, NUM_ACTIONS};
 pub use render::{Artifacts, RenderConfig, Renderer};
-pub use slicer::*;
+pub use slicer::Slicer;

@@ -25,7 +25,10 @@ mod config;
 mod noise;
 
 pub use artifacts::{Artifacts, ARTIFACT_TAGS};
-pub use config::*;
+pub use config::{
+    ArtifactsConfig, ClutterConfig, DropoutConfig, DropoutSide, GainConfig, LowContrastConfig, LungShadowConfig,
+    RenderConfig, RenderConfigError, TissueParams, TissueTable,
+};
 
 use super::{ProbePose, SectorGeometry};
 use crate::anatomy::code;

@@ -177,7 +177,8 @@ fn div_ceil(a: i64, b: i64) -> i64 {
 
 /// The straightforward per-pixel reference (float maths per pixel); the fast path is tested
 /// against it.
-pub fn slice_reference(vol: &LabelVolume, pose: &ProbePose, geom: &SectorGeometry) -> Vec<u8> {
+#[cfg(test)]
+pub(super) fn slice_reference(vol: &LabelVolume, pose: &ProbePose, geom: &SectorGeometry) -> Vec<u8> {
     let mut out = vec![0u8; geom.height * geom.width];
     for i in 0..geom.height {
         for j in 0..geom.width {

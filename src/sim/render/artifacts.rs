@@ -58,7 +58,7 @@ impl Artifacts {
 ///
 /// Every artifact always consumes the same three uniforms (on/off, strength, geometry), so each
 /// one's draw does not depend on the other artifacts' settings.
-pub fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64) -> Artifacts {
+pub(super) fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64) -> Artifacts {
     let (l, c, d, k, g) = (
         &cfg.lung_shadow,
         &cfg.low_contrast,

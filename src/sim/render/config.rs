@@ -14,7 +14,8 @@ fn err(msg: String) -> RenderConfigError {
 }
 
 /// The shipped `configs/sim.toml`; [`RenderConfig::default`] equals its `[render]` table (tested).
-pub const SHIPPED_SIM_TOML: &str = include_str!("../../../configs/sim.toml");
+#[cfg(test)]
+pub(super) const SHIPPED_SIM_TOML: &str = include_str!("../../../configs/sim.toml");
 
 /// Acoustic parameters of one tissue class.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -12,7 +12,7 @@ const UNIFORM_TO_HALF_VAR: f32 = 1.224_744_9; // sqrt(3/2)
 
 /// MurmurHash3's 64-bit finaliser: a cheap bijective avalanche.
 #[inline(always)]
-pub fn mix64(mut h: u64) -> u64 {
+pub(super) fn mix64(mut h: u64) -> u64 {
     h ^= h >> 33;
     h = h.wrapping_mul(0xFF51_AFD7_ED55_8CCD);
     h ^= h >> 33;
@@ -39,7 +39,7 @@ fn unit_pair(h: u64) -> (f32, f32) {
 
 /// A zero-mean complex value with E|z|^2 = 1 from an index hash (for noise not tied to anatomy).
 #[inline(always)]
-pub fn complex_white(index: u64, seed: u64) -> (f32, f32) {
+pub(super) fn complex_white(index: u64, seed: u64) -> (f32, f32) {
     let (a, b) = unit_pair(mix64(index.wrapping_mul(PX) ^ seed));
     (a * UNIFORM_TO_HALF_VAR, b * UNIFORM_TO_HALF_VAR)
 }
@@ -47,7 +47,7 @@ pub fn complex_white(index: u64, seed: u64) -> (f32, f32) {
 /// `floor(x)` as an integer without a libm call (the SSE2 baseline has no rounding instruction).
 /// Exact for |x| < 2^31; saturates beyond (callers bound-check the result).
 #[inline(always)]
-pub fn fast_floor(x: f32) -> i32 {
+pub(super) fn fast_floor(x: f32) -> i32 {
     let i = x as i32;
     i - ((i as f32) > x) as i32
 }
@@ -64,7 +64,7 @@ fn lattice_base(p: [f32; 3]) -> ([u64; 3], [f32; 3]) {
 /// of hashed complex lattice values, divided by the root of the summed squared weights so that
 /// E|z|^2 = 1 everywhere (no variance dip between lattice points) while staying continuous in `p`.
 #[inline]
-pub fn complex_value_noise(p: [f32; 3], seed: u64) -> (f32, f32) {
+pub(super) fn complex_value_noise(p: [f32; 3], seed: u64) -> (f32, f32) {
     let ([hx, hy, hz], [fx, fy, fz]) = lattice_base(p);
     let wx = [1.0 - fx, fx];
     let wy = [1.0 - fy, fy];
@@ -91,7 +91,7 @@ pub fn complex_value_noise(p: [f32; 3], seed: u64) -> (f32, f32) {
 /// Smooth real value noise in [-1, 1] at lattice coordinates `p`: smoothstep-faded trilinear
 /// interpolation of hashed lattice values (used for the coarse echogenicity texture).
 #[inline]
-pub fn smooth_value_noise(p: [f32; 3], seed: u64) -> f32 {
+pub(super) fn smooth_value_noise(p: [f32; 3], seed: u64) -> f32 {
     let ([hx, hy, hz], f) = lattice_base(p);
     let s = f.map(|t| t * t * (3.0 - 2.0 * t));
     let mut acc = 0.0f32;
@@ -112,7 +112,7 @@ pub fn smooth_value_noise(p: [f32; 3], seed: u64) -> f32 {
 
 /// Smooth 1D value noise in [-1, 1] at lattice coordinate `t`.
 #[inline]
-pub fn smooth_noise_1d(t: f32, seed: u64) -> f32 {
+pub(super) fn smooth_noise_1d(t: f32, seed: u64) -> f32 {
     let f = fast_floor(t);
     let s = t - f as f32;
     let s = s * s * (3.0 - 2.0 * s);
@@ -124,13 +124,13 @@ pub fn smooth_noise_1d(t: f32, seed: u64) -> f32 {
 
 /// SplitMix64: the per-frame decision stream (artifact draws). Deterministic from its seed.
 #[derive(Debug, Clone)]
-pub struct SplitMix64(u64);
+pub(super) struct SplitMix64(u64);
 
 impl SplitMix64 {
-    pub fn new(seed: u64) -> Self {
+    pub(super) fn new(seed: u64) -> Self {
         Self(seed)
     }
-    pub fn next_u64(&mut self) -> u64 {
+    pub(super) fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(PX);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -138,7 +138,7 @@ impl SplitMix64 {
         z ^ (z >> 31)
     }
     /// Uniform in [0, 1).
-    pub fn next_f64(&mut self) -> f64 {
+    pub(super) fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 }

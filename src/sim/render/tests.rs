@@ -1,6 +1,7 @@
 //! Renderer tests on a hand-made volume: an LV blood pool in a myocardial shell and an RV with a
 //! thin wall, inside unlabelled (code 0) tissue under a chest-wall layer.
 
+use super::config::SHIPPED_SIM_TOML;
 use super::*;
 use crate::sim::Slicer;
 use crate::volume::axis_aligned_affine;
