@@ -119,7 +119,7 @@ pub mod code {
     pub const FIRST_TISSUE: u8 = 20;
 
     /// MM-WHS 2017 label value to compact code (`None` for unknown values).
-    pub fn from_mmwhs(label: i64) -> Option<u8> {
+    pub(crate) fn from_mmwhs(label: i64) -> Option<u8> {
         Some(match label {
             0 => BACKGROUND,
             600 => RV,
@@ -167,7 +167,7 @@ pub mod code {
 pub mod a4c {
     use super::Entity;
     pub const C_IN: [Entity; 4] = [Entity::LV, Entity::RV, Entity::LA, Entity::RA];
-    pub const C_EX: [Entity; 1] = [Entity::AO];
+    pub(crate) const C_EX: [Entity; 1] = [Entity::AO];
     pub const P_TAR: [(Entity, Entity); 4] = [
         (Entity::LV, Entity::RV),
         (Entity::LA, Entity::RA),

@@ -186,7 +186,7 @@ impl ViewFeatures {
 }
 
 /// Wrap an angle to `(-pi, pi]` (rad). NaN stays NaN.
-pub fn wrap_to_pi(angle_rad: f64) -> f64 {
+pub(super) fn wrap_to_pi(angle_rad: f64) -> f64 {
     let a = (angle_rad + PI).rem_euclid(TAU) - PI;
     if a <= -PI {
         a + TAU

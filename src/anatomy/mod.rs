@@ -4,7 +4,17 @@ mod features;
 mod priors;
 mod reward;
 
-pub use entities::*;
-pub use features::*;
-pub use priors::*;
-pub use reward::*;
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
+pub use entities::{a4c, class_rgb, code, Entity, NUM_CLASSES};
+pub use features::{
+    EntityFeatures, FeatureConfig, FeatureError, FeatureExtractor, MaskRef, PairFeatures, ViewFeatures,
+};
+pub use priors::{FeatureFit, FitOptions, FitReport, Gaussian, PairTable, Priors, PriorsError, Provenance, RatioTable};
+pub use reward::{
+    reward, state, state_with_s_position, DeviationLevel, ExWeights, RewardConfig, RewardConfigError, RewardTerms,
+    STATE_DIM,
+};
+
+// Crate-internal: the TOML error position that the `rl` config readers report too.
+pub(crate) use priors::toml_error_parts;

@@ -21,7 +21,7 @@ use super::features::ViewFeatures;
 /// Peak-normalised Gaussian `exp(-(x - mu)^2 / (2 sigma^2))`, in (0, 1], 1 at `x = mu`: the prior
 /// density over its peak (spec §5). Requires `sigma > 0` (validated priors guarantee it).
 #[inline]
-pub fn g(x: f64, mu: f64, sigma: f64) -> f64 {
+pub(super) fn g(x: f64, mu: f64, sigma: f64) -> f64 {
     debug_assert!(sigma > 0.0, "g: sigma must be > 0, got {sigma}");
     let z = (x - mu) / sigma;
     (-0.5 * z * z).exp()
@@ -68,7 +68,7 @@ pub struct Gaussian {
 }
 
 impl Gaussian {
-    /// Peak-normalised density `g(x) = exp(-(x - mu)^2 / (2 sigma^2))` (see [`g`]).
+    /// Peak-normalised density `g(x) = exp(-(x - mu)^2 / (2 sigma^2))` (see `g`).
     pub fn g(&self, x: f64) -> f64 {
         g(x, self.mu, self.sigma)
     }
@@ -125,9 +125,9 @@ impl<T> PairTable<T> {
 }
 
 /// Entities with an area-ratio prior and weight (LV is left out: its ratio is 1 by definition).
-pub const RATIO_ENTITIES: [Entity; 3] = [Entity::RV, Entity::LA, Entity::RA];
+pub(super) const RATIO_ENTITIES: [Entity; 3] = [Entity::RV, Entity::LA, Entity::RA];
 
-/// One value per area ratio of [`RATIO_ENTITIES`], keyed `RV`, `LA`, `RA` in files.
+/// One value per area ratio of `RATIO_ENTITIES`, keyed `RV`, `LA`, `RA` in files.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 #[allow(non_snake_case)]
@@ -138,11 +138,11 @@ pub struct RatioTable<T> {
 }
 
 impl<T> RatioTable<T> {
-    /// The three values in [`RATIO_ENTITIES`] order.
+    /// The three values in `RATIO_ENTITIES` order.
     pub fn as_array(&self) -> [&T; 3] {
         [&self.RV, &self.LA, &self.RA]
     }
-    /// Build from values in [`RATIO_ENTITIES`] order.
+    /// Build from values in `RATIO_ENTITIES` order.
     pub fn from_array([rv, la, ra]: [T; 3]) -> Self {
         Self { RV: rv, LA: la, RA: ra }
     }
@@ -152,9 +152,9 @@ impl<T> RatioTable<T> {
 }
 
 /// Gaussian priors of the four pair offsets.
-pub type PairPriors = PairTable<Gaussian>;
+pub(super) type PairPriors = PairTable<Gaussian>;
 /// Gaussian priors of the three area ratios.
-pub type AlphaPriors = RatioTable<Gaussian>;
+pub(super) type AlphaPriors = RatioTable<Gaussian>;
 
 /// Where the priors come from. The named fields are optional; any other key is kept verbatim
 /// (spec §4: the table is free-form).

@@ -41,7 +41,7 @@ pub struct ExWeights {
 }
 
 impl ExWeights {
-    /// The weights in [`a4c::C_EX`] order.
+    /// The weights in `a4c::C_EX` order.
     pub fn as_array(&self) -> [f64; 1] {
         [self.AO]
     }
@@ -174,12 +174,12 @@ impl RewardConfig {
         Self::from_toml_str(&text, path)
     }
 
-    /// [`is_success`] with this config's threshold.
+    /// `is_success` with this config's threshold.
     pub fn is_success(&self, f: &ViewFeatures) -> bool {
         is_success(f, self.success_phi_max_rad)
     }
 
-    /// [`deviation_level`] with this config's threshold.
+    /// `deviation_level` with this config's threshold.
     pub fn deviation_level(&self, f: &ViewFeatures) -> DeviationLevel {
         deviation_level(f, self.deviation_phi_rad)
     }
@@ -204,20 +204,9 @@ pub struct RewardTerms {
 /// Length of the RL state.
 pub const STATE_DIM: usize = 7;
 
-/// Names of the state entries, in order.
-pub const STATE_NAMES: [&str; STATE_DIM] = [
-    "alpha_LV",
-    "alpha_RV",
-    "alpha_LA",
-    "alpha_RA",
-    "alpha_AO",
-    "phi_all_rad",
-    "s_position",
-];
-
 /// `s_position = sum_ij w_ij [g(dtheta_ij) + g(dr_ij)] / (2 sum_ij w_ij)`, in [0, 1]; an undefined
 /// pair (an entity not visible) contributes 0.
-pub fn s_position(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
+pub(super) fn s_position(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
     let w = config.w_pair.as_array();
     let (pt, pr) = (priors.dtheta.as_array(), priors.dr.as_array());
     let mut sum = 0.0;
@@ -230,7 +219,7 @@ pub fn s_position(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f
 }
 
 /// `r_in = sum_c w_c g(alpha_c) / sum_c w_c` over RV, LA, RA, in [0, 1]; 0 when LV is not visible.
-pub fn r_in(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
+pub(super) fn r_in(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
     if !f.is_visible(Entity::LV) {
         return 0.0;
     }
@@ -246,7 +235,7 @@ pub fn r_in(f: &ViewFeatures, priors: &Priors, config: &RewardConfig) -> f64 {
 
 /// `r_ex = sum_{c in c_ex} w_c (-alpha_c) / sum w_c`, <= 0 (0 when LV is not visible, as every
 /// alpha is then 0).
-pub fn r_ex(f: &ViewFeatures, config: &RewardConfig) -> f64 {
+pub(super) fn r_ex(f: &ViewFeatures, config: &RewardConfig) -> f64 {
     let w = config.w_ex.as_array();
     let weighted: f64 = a4c::C_EX.iter().zip(w).map(|(&e, w_c)| w_c * f.alpha(e)).sum();
     // `0.0 - x` rather than `-x`: no negative zero in the logs when nothing is excluded
@@ -288,7 +277,7 @@ pub fn state_with_s_position(f: &ViewFeatures, s_position: f64) -> [f32; STATE_D
 }
 
 /// Success (spec §6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`.
-pub fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
+pub(super) fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
     f.n_visible_in() == a4c::C_IN.len() && f.phi_all_rad.abs() <= phi_max_rad
 }
 
@@ -321,7 +310,7 @@ impl std::fmt::Display for DeviationLevel {
 }
 
 /// Deviation level of a view, split at `|phi_all| = phi_rad` (spec §6: 0.5 rad).
-pub fn deviation_level(f: &ViewFeatures, phi_rad: f64) -> DeviationLevel {
+pub(super) fn deviation_level(f: &ViewFeatures, phi_rad: f64) -> DeviationLevel {
     let n = f.n_visible_in();
     let phi = f.phi_all_rad.abs();
     if n == a4c::C_IN.len() && phi <= phi_rad {
@@ -336,7 +325,8 @@ pub fn deviation_level(f: &ViewFeatures, phi_rad: f64) -> DeviationLevel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::anatomy::{g, FeatureConfig, Gaussian, PairTable, RatioTable, ViewFeatures};
+    use crate::anatomy::priors::g;
+    use crate::anatomy::{FeatureConfig, Gaussian, PairTable, RatioTable, ViewFeatures};
     use crate::sim::SectorGeometry;
 
     fn gauss(mu: f64, sigma: f64) -> Gaussian {
