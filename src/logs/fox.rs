@@ -87,7 +87,7 @@ pub fn world_probe_transform(log_time_ns: u64, pose: &ProbePose) -> FrameTransfo
 
 /// Rotation `probe_from_image` of the Foxglove image frame (+x right = x_P, +y down = z_P,
 /// +z = x x y = -y_P): +90 deg about x_P.
-pub fn probe_from_image_rotation() -> nalgebra::UnitQuaternion<f64> {
+pub(super) fn probe_from_image_rotation() -> nalgebra::UnitQuaternion<f64> {
     nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
 }
 
@@ -117,7 +117,7 @@ pub fn probe_pose_in_frame(log_time_ns: u64, pose: &ProbePose) -> PoseInFrame {
 
 /// `[x, y, z (mm), qx, qy, qz, qw]` of a `/probe/pose` message (the layout of
 /// [`ProbePose::to_array`]); `None` when a field is missing or not finite.
-pub fn pose_array_mm(p: &PoseInFrame) -> Option<[f64; 7]> {
+pub(super) fn pose_array_mm(p: &PoseInFrame) -> Option<[f64; 7]> {
     let pose = p.pose.as_ref()?;
     let t = pose.position.as_ref()?;
     let q = pose.orientation.as_ref()?;

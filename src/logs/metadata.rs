@@ -6,7 +6,7 @@ use crate::sim::SectorGeometry;
 use std::collections::BTreeMap;
 
 /// Format tag written under `format`; readers accept any `usview-mcap/1*`.
-pub const FORMAT: &str = "usview-mcap/1";
+pub(super) const FORMAT: &str = "usview-mcap/1";
 
 /// Contents of the `usview` MCAP metadata record (all values are strings in the file).
 ///
@@ -137,7 +137,7 @@ impl UsviewMetadata {
 }
 
 /// Fractional `(row, col)` of the sector apex for the spec §2 geometry: `(-0.5, W/2 - 0.5)`.
-pub fn apex_pixel(g: &SectorGeometry) -> (f64, f64) {
+pub(super) fn apex_pixel(g: &SectorGeometry) -> (f64, f64) {
     g.probe_to_pixel(0.0, 0.0)
 }
 

@@ -16,9 +16,14 @@ pub mod topics;
 mod writer;
 pub mod yolo;
 
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
 pub use error::LogError;
-pub use fox::*;
-pub use metadata::{apex_pixel, UsviewMetadata, FORMAT};
+pub use fox::{
+    class_color, class_rgb8, label_rgb_image, log_line, mask_outlines, mono8_image, probe_image_transform,
+    probe_pose_in_frame, timestamp, world_probe_transform, MM_PER_M,
+};
+pub use metadata::UsviewMetadata;
 pub use reader::{read_frames, DatasetFrame, DatasetReader, McapScan, RawMessage, ScanItem, Truncation};
 pub use records::{opt_u64_string, u64_string, SampleRecord, SampleSource, ViewKind};
 pub use source::DatasetSource;

@@ -84,7 +84,7 @@ pub fn components(map: &[u8], w: usize, h: usize) -> (Vec<u32>, Vec<Component>) 
 /// screen (interior on the right), starting at the top-left corner of `c.first`. Diagonal
 /// pinches are walked around, so the whole 8-connected component is enclosed; holes are not
 /// traced.
-pub fn trace_outer(ids: &[u32], w: usize, h: usize, c: &Component) -> Vec<(i64, i64)> {
+pub(crate) fn trace_outer(ids: &[u32], w: usize, h: usize, c: &Component) -> Vec<(i64, i64)> {
     let inside = |row: i64, col: i64| -> bool {
         row >= 0 && col >= 0 && (row as usize) < h && (col as usize) < w && ids[row as usize * w + col as usize] == c.id
     };
@@ -156,7 +156,7 @@ fn dp_chain(pts: &[(f64, f64)], i0: usize, i1: usize, eps: f64, keep: &mut [bool
 /// Douglas-Peucker simplification of a closed polygon with tolerance `eps` (pixels): split at
 /// the first vertex and the vertex farthest from it, simplify both chains. Outlines that would
 /// collapse below 3 vertices are returned unchanged.
-pub fn simplify_closed(poly: &[(f64, f64)], eps: f64) -> Polygon {
+pub(crate) fn simplify_closed(poly: &[(f64, f64)], eps: f64) -> Polygon {
     let n = poly.len();
     if n <= 3 || eps <= 0.0 {
         return poly.to_vec();
@@ -190,7 +190,7 @@ pub fn simplify_closed(poly: &[(f64, f64)], eps: f64) -> Polygon {
 }
 
 /// Shoelace area of a closed polygon (pixels squared, unsigned).
-pub fn polygon_area(poly: &[(f64, f64)]) -> f64 {
+pub(crate) fn polygon_area(poly: &[(f64, f64)]) -> f64 {
     let n = poly.len();
     let mut s = 0.0;
     for i in 0..n {
@@ -232,7 +232,7 @@ pub fn class_polygons(
 
 /// Even-odd scanline fill: calls `span(row, col0, col1)` for every half-open run of pixels
 /// whose centres lie inside `poly`, clipped to the `w x h` image.
-pub fn fill_spans(poly: &[(f64, f64)], w: usize, h: usize, mut span: impl FnMut(usize, usize, usize)) {
+pub(crate) fn fill_spans(poly: &[(f64, f64)], w: usize, h: usize, mut span: impl FnMut(usize, usize, usize)) {
     let n = poly.len();
     if n < 3 {
         return;

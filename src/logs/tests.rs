@@ -1,5 +1,6 @@
 //! Behaviour of the writer and readers together: round trip, recovery of cut files, errors.
 
+use super::fox::pose_array_mm;
 use super::*;
 use crate::sim::{ProbePose, SectorGeometry};
 use nalgebra::{Point3, Vector3};

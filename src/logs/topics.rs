@@ -76,39 +76,39 @@ pub struct TopicSpec {
 mod schema {
     use serde_json::{json, Map, Value};
 
-    pub fn num(description: &str) -> Value {
+    pub(super) fn num(description: &str) -> Value {
         described(json!({"type": "number"}), description)
     }
-    pub fn int(description: &str) -> Value {
+    pub(super) fn int(description: &str) -> Value {
         described(
             json!({"type": "integer", "minimum": 0, "maximum": MAX_SAFE_INTEGER}),
             description,
         )
     }
-    pub fn string(description: &str) -> Value {
+    pub(super) fn string(description: &str) -> Value {
         described(json!({"type": "string"}), description)
     }
-    pub fn boolean(description: &str) -> Value {
+    pub(super) fn boolean(description: &str) -> Value {
         described(json!({"type": "boolean"}), description)
     }
-    pub fn one_of(values: &[&str], description: &str) -> Value {
+    pub(super) fn one_of(values: &[&str], description: &str) -> Value {
         described(json!({"type": "string", "enum": values}), description)
     }
     /// A `u64` that may exceed 2^53, as its decimal string (`logs::u64_string`).
-    pub fn u64_string(description: &str) -> Value {
+    pub(super) fn u64_string(description: &str) -> Value {
         described(json!({"type": "string", "pattern": "^[0-9]{1,20}$"}), description)
     }
-    pub fn array(items: Value, description: &str) -> Value {
+    pub(super) fn array(items: Value, description: &str) -> Value {
         described(json!({"type": "array", "items": items}), description)
     }
-    pub fn pose(description: &str) -> Value {
+    pub(super) fn pose(description: &str) -> Value {
         described(
             json!({"type": "array", "items": {"type": "number"}, "minItems": 7, "maxItems": 7}),
             description,
         )
     }
     /// An object with the given properties; `required` are always written.
-    pub fn object(props: Vec<(&str, Value)>, required: &[&str], description: &str) -> Value {
+    pub(super) fn object(props: Vec<(&str, Value)>, required: &[&str], description: &str) -> Value {
         let mut m = Map::new();
         for (k, v) in props {
             m.insert(k.to_string(), v);
@@ -122,7 +122,7 @@ mod schema {
         )
     }
     /// An object keyed by `keys`, every value of schema `value`.
-    pub fn keyed(keys: &[String], value: Value, required: bool, description: &str) -> Value {
+    pub(super) fn keyed(keys: &[String], value: Value, required: bool, description: &str) -> Value {
         let props = keys.iter().map(|k| (k.as_str(), value.clone())).collect();
         let req: Vec<&str> = if required {
             keys.iter().map(|k| k.as_str()).collect()
@@ -132,7 +132,7 @@ mod schema {
         object(props, &req, description)
     }
     /// A root schema (`$schema`, `title`).
-    pub fn root(title: &str, mut body: Value) -> String {
+    pub(super) fn root(title: &str, mut body: Value) -> String {
         if let Value::Object(m) = &mut body {
             m.insert("$schema".into(), json!("https://json-schema.org/draft/2020-12/schema"));
             m.insert("title".into(), json!(title));
@@ -146,7 +146,7 @@ mod schema {
         v
     }
     /// Largest integer a JavaScript number holds exactly (2^53 - 1).
-    pub const MAX_SAFE_INTEGER: u64 = (1 << 53) - 1;
+    pub(super) const MAX_SAFE_INTEGER: u64 = (1 << 53) - 1;
 }
 
 /// Largest integer a JavaScript JSON reader (the Foxglove viewer) holds exactly: 2^53 - 1. Every

@@ -14,7 +14,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// The splits a dataset folder may hold.
-pub const SPLITS: [&str; 3] = ["train", "val", "test"];
+pub(crate) const SPLITS: [&str; 3] = ["train", "val", "test"];
 
 fn yerr(msg: String) -> LogError {
     LogError::Yolo(msg)
@@ -22,7 +22,7 @@ fn yerr(msg: String) -> LogError {
 
 /// `data.yaml` as written by [`YoloWriter`].
 #[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct DataYaml {
+pub(crate) struct DataYaml {
     pub path: String,
     pub train: Option<String>,
     pub val: Option<String>,
@@ -149,7 +149,7 @@ impl YoloWriter {
 }
 
 /// Label file text for `(class id, polygon in pixels)`: one row per polygon, normalised.
-pub fn label_text(polys: &[(usize, Polygon)], w: usize, h: usize) -> String {
+pub(crate) fn label_text(polys: &[(usize, Polygon)], w: usize, h: usize) -> String {
     let mut s = String::new();
     for (class, poly) in polys {
         let _ = write!(s, "{class}");
@@ -167,7 +167,7 @@ pub fn label_text(polys: &[(usize, Polygon)], w: usize, h: usize) -> String {
 }
 
 /// Parse a label file's text into `(class id, polygon in pixels)` for a `w x h` image.
-pub fn parse_label_text(text: &str, w: usize, h: usize, what: &str) -> Result<Vec<(usize, Polygon)>, LogError> {
+pub(crate) fn parse_label_text(text: &str, w: usize, h: usize, what: &str) -> Result<Vec<(usize, Polygon)>, LogError> {
     let mut out = Vec::new();
     for (ln, line) in text.lines().enumerate() {
         let line = line.trim();
@@ -249,7 +249,7 @@ fn is_image(p: &Path) -> bool {
 
 /// Ultralytics' label path of an image: the last `images` path component becomes `labels`,
 /// the extension `.txt`.
-pub fn label_path_for(image: &Path) -> PathBuf {
+pub(crate) fn label_path_for(image: &Path) -> PathBuf {
     let comps: Vec<_> = image.components().collect();
     let pos = comps.iter().rposition(|c| c.as_os_str() == "images");
     let mut p = PathBuf::new();
