@@ -67,7 +67,7 @@ impl StopCheck {
         }
     }
 
-    /// The action the loop takes: the greedy one among those not `masked` ([`choose_action`]),
+    /// The action the loop takes: the greedy one among those not `masked` (`choose_action`),
     /// unless it is a hold this check refuses on a view with these perceived features; then the
     /// best move instead, and `true`. The loop and `replay --check` both decide through here.
     pub fn choose(
@@ -260,7 +260,7 @@ struct View {
 
 /// The greedy action among those not `masked` (first on ties, as [`argmax`]); hold when every
 /// action is masked. The robot never refuses a hold; only [`StopCheck::Perceived`] masks it.
-pub fn choose_action(q: &[f32], masked: &[bool; NUM_ACTIONS]) -> Action {
+pub(super) fn choose_action(q: &[f32], masked: &[bool; NUM_ACTIONS]) -> Action {
     if !masked.iter().any(|&m| m) {
         return Action(argmax(q) as u8);
     }

@@ -20,7 +20,7 @@ use std::sync::mpsc::{sync_channel, SyncSender};
 use std::thread::JoinHandle;
 
 /// Metadata key of a `/seg/annotations` outline holding its class id.
-pub const CLASS_KEY: &str = "class_id";
+pub(super) const CLASS_KEY: &str = "class_id";
 
 /// Frames in flight between the loop and the writer thread.
 const CHANNEL_FRAMES: usize = 8;

@@ -16,13 +16,13 @@ mod seg_perception;
 mod source;
 mod summary;
 
-pub use closed_loop::{
-    choose_action, ClosedLoop, EpisodeSpec, GateWindow, LoopSettings, LoopTotals, SimClock, StopCheck,
-};
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
+pub use closed_loop::{ClosedLoop, EpisodeSpec, GateWindow, LoopSettings, LoopTotals, SimClock, StopCheck};
 pub use live::{LiveServer, DEFAULT_LIVE_ADDR};
-pub use logger::{FrameLog, LogItem, LogStats, RunLogger, CLASS_KEY};
+pub use logger::{FrameLog, LogItem, LogStats, RunLogger};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
-pub use records::{visible_in, EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
+pub use records::{EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
 pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
 pub use seg_perception::{find_default_seg_weights, SegPerception, DEFAULT_SEG_WEIGHTS};
 pub use source::{to_class_map, Frame, ImageSource, RenderSource};

@@ -184,7 +184,7 @@ impl FeaturesRecord {
 }
 
 /// Names of the visible entities of `c_in`.
-pub fn visible_in(f: &ViewFeatures) -> Vec<String> {
+pub(super) fn visible_in(f: &ViewFeatures) -> Vec<String> {
     a4c::C_IN
         .iter()
         .filter(|&&e| f.is_visible(e))

@@ -387,7 +387,7 @@ pub fn check_run(
 }
 
 /// The perception a check needs and the `LoopSettings` of the logged agent.
-pub fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
+pub(crate) fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
     let cfg = log
         .agent_config()
         .ok_or_else(|| anyhow!("{}: the metadata has no agent config (not an acquire run?)", log.path))?;

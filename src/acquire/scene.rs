@@ -90,12 +90,12 @@ fn sector_fan(geom: &SectorGeometry, color: Color) -> TriangleListPrimitive {
 }
 
 /// Entity id of the probe body.
-pub const PROBE_ID: &str = "probe";
+pub(crate) const PROBE_ID: &str = "probe";
 /// Entity id of the B-mode image in its plane.
 pub const IMAGE_ID: &str = "us-image";
 
 /// The probe body, in the `probe` frame (the image sector is [`ImageMesh`]'s entity).
-pub fn probe_entity(log_time_ns: u64) -> SceneEntity {
+pub(crate) fn probe_entity(log_time_ns: u64) -> SceneEntity {
     let mut e = entity(PROBE_ID, frame::PROBE, log_time_ns);
     e.cubes.push(CubePrimitive {
         pose: Some(Pose {
@@ -127,7 +127,7 @@ pub fn probe_entity(log_time_ns: u64) -> SceneEntity {
 }
 
 /// The reference A4C image plane, in the world frame.
-pub fn reference_plane_entity(geom: &SectorGeometry, reference: &ProbePose, log_time_ns: u64) -> SceneEntity {
+pub(crate) fn reference_plane_entity(geom: &SectorGeometry, reference: &ProbePose, log_time_ns: u64) -> SceneEntity {
     let mut e = entity("reference-a4c", frame::WORLD, log_time_ns);
     let mut fan = sector_fan(
         geom,
@@ -145,7 +145,7 @@ pub fn reference_plane_entity(geom: &SectorGeometry, reference: &ProbePose, log_
 
 /// The heart: for each segmentation class, the faces between a coarse cell of that class and a
 /// neighbour of another label (cells of about `cell_mm`, labelled by their centre voxel).
-pub fn heart_entity(vol: &LabelVolume, cell_mm: f64, log_time_ns: u64) -> SceneEntity {
+pub(crate) fn heart_entity(vol: &LabelVolume, cell_mm: f64, log_time_ns: u64) -> SceneEntity {
     let sp = vol.spacing_mm();
     let min_sp = sp.iter().copied().fold(f64::INFINITY, f64::min).max(1e-6);
     let s = ((cell_mm / min_sp).round() as usize).max(1);
@@ -292,7 +292,7 @@ pub fn frame_scene(log_time_ns: u64) -> SceneUpdate {
 
 /// Set every timestamp of `update` (entities, deletions) to `log_time_ns`: a scene built before
 /// its frame (the episode's) is written with the frame's log time.
-pub fn set_timestamps(update: &mut SceneUpdate, log_time_ns: u64) {
+pub(crate) fn set_timestamps(update: &mut SceneUpdate, log_time_ns: u64) {
     for e in &mut update.entities {
         e.timestamp = Some(timestamp(log_time_ns));
     }
