@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Format tag of agent configs.
-pub const AGENT_FORMAT: &str = "usview-dqn/1";
+pub(super) const AGENT_FORMAT: &str = "usview-dqn/1";
 
 /// How the weights were obtained (informative; not checked on load).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -86,7 +86,7 @@ impl AgentConfig {
 }
 
 /// `weights.safetensors` -> `weights.toml`.
-pub fn config_path_of(weights: &Path) -> PathBuf {
+pub(super) fn config_path_of(weights: &Path) -> PathBuf {
     weights.with_extension("toml")
 }
 
@@ -99,7 +99,7 @@ pub fn save_agent(agent: &QAgent, cfg: &AgentConfig, weights: &Path) -> Result<(
 
 /// Resolve `--weights`: a weights file (config beside it: same stem, `.toml` or `.json`) or a run
 /// folder (its `best.safetensors`).
-pub fn resolve_weights(path: &Path) -> Result<(PathBuf, PathBuf)> {
+pub(super) fn resolve_weights(path: &Path) -> Result<(PathBuf, PathBuf)> {
     let weights = if path.is_dir() {
         path.join("best.safetensors")
     } else {

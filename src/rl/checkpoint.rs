@@ -66,7 +66,7 @@ pub(super) struct CheckpointState {
 
 impl CheckpointState {
     /// A state of `config` (the format tag filled in).
-    pub fn new(config: RlConfig) -> Self {
+    pub(super) fn new(config: RlConfig) -> Self {
         Self {
             format: CHECKPOINT_FORMAT.into(),
             config,
@@ -84,7 +84,7 @@ impl CheckpointState {
 
     /// The checkpoint of the run in `out` (its folder and state), refused when its format or
     /// its config is not `cfg`'s.
-    pub fn read(out: &Path, cfg: &RlConfig) -> Result<(PathBuf, Self)> {
+    pub(super) fn read(out: &Path, cfg: &RlConfig) -> Result<(PathBuf, Self)> {
         let dir = util::checkpoint::find(out, STATE_FILE)
             .with_context(|| format!("--resume: no checkpoint in {}", out.display()))?;
         let path = dir.join(STATE_FILE);
@@ -103,7 +103,7 @@ impl CheckpointState {
     }
 
     /// Serialised into `dir` (the last file of a checkpoint).
-    pub fn write(&self, dir: &Path) -> Result<()> {
+    pub(super) fn write(&self, dir: &Path) -> Result<()> {
         let text = toml::to_string(self).context("serialising the checkpoint state")?;
         util::write_atomic(&dir.join(STATE_FILE), text.as_bytes())
     }

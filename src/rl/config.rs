@@ -15,7 +15,7 @@ pub struct QNetConfig {
     /// Widths of the hidden layers (ReLU after each).
     pub hidden: Vec<i64>,
     /// Previous (state, action) pairs appended to the current state in the observation
-    /// (0 = the paper's 7-value state only). See [`crate::rl::ObsBuilder`].
+    /// (0 = the paper's 7-value state only). See `ObsBuilder` (`src/rl/obs.rs`).
     pub history: usize,
     /// Dueling head (Wang et al. 2016): `Q = V + A - mean(A)` from a shared trunk.
     pub dueling: bool,

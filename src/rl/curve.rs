@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// One finished training episode (a point of the learning curve).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpisodePoint {
+pub(super) struct EpisodePoint {
     /// Completion index.
     pub episode: usize,
     /// Transitions collected when it ended.
@@ -42,7 +42,7 @@ impl ValPoint {
 
 /// The learning curves.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Curve {
+pub(super) struct Curve {
     pub episodes: Vec<EpisodePoint>,
     pub evals: Vec<ValPoint>,
 }

@@ -31,7 +31,7 @@ pub fn double_dqn_target(
 }
 
 /// The m-step return `sum_{k<m} gamma^k r_k` of `rewards` and its bootstrap discount `gamma^m`.
-pub fn n_step_return(rewards: &[f64], gamma: f64) -> (f64, f64) {
+pub(super) fn n_step_return(rewards: &[f64], gamma: f64) -> (f64, f64) {
     let mut ret = 0.0;
     let mut g = 1.0;
     for r in rewards {
@@ -42,13 +42,13 @@ pub fn n_step_return(rewards: &[f64], gamma: f64) -> (f64, f64) {
 }
 
 /// Huber TD loss, mean over the batch: `0.5 x^2` for `|x| <= delta`, else `delta (|x| - 0.5 delta)`.
-pub fn td_loss(q_taken: &Tensor, target: &Tensor, delta: f64) -> Tensor {
+pub(super) fn td_loss(q_taken: &Tensor, target: &Tensor, delta: f64) -> Tensor {
     q_taken.huber_loss(target, Reduction::Mean, delta)
 }
 
 /// Scale the gradients of `params` so that their global L2 norm is at most `max_norm`; returns
 /// the norm before clipping.
-pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
+pub(super) fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
     tch::no_grad(|| {
         let norms: Vec<Tensor> = params
             .iter()
@@ -76,7 +76,7 @@ pub fn clip_grad_norm(params: &[Tensor], max_norm: f64) -> f64 {
 /// Adam (Kingma & Ba) with its moments held here, so a checkpoint can save and restore them and
 /// a resumed run continues exactly.
 #[derive(Debug)]
-pub struct Adam {
+pub(super) struct Adam {
     pub lr: f64,
     pub beta1: f64,
     pub beta2: f64,
@@ -87,7 +87,7 @@ pub struct Adam {
 }
 
 impl Adam {
-    pub fn new(params: &[Tensor], lr: f64, eps: f64) -> Self {
+    pub(super) fn new(params: &[Tensor], lr: f64, eps: f64) -> Self {
         let zeros = |p: &Tensor| p.zeros_like();
         Self {
             lr,
@@ -101,7 +101,7 @@ impl Adam {
     }
 
     /// One update of `params` (same order as at construction) from their gradients.
-    pub fn update(&mut self, params: &[Tensor]) {
+    pub(super) fn update(&mut self, params: &[Tensor]) {
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
@@ -123,7 +123,7 @@ impl Adam {
     }
 
     /// Moments as named tensors (`m.<i>`, `v.<i>`) for a checkpoint.
-    pub fn named_tensors(&self) -> Vec<(String, Tensor)> {
+    pub(super) fn named_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
         for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
             out.push((format!("m.{i}"), m.shallow_clone()));
@@ -134,7 +134,7 @@ impl Adam {
     }
 
     /// Restore moments saved by [`Adam::named_tensors`].
-    pub fn load(&mut self, path: &Path) -> Result<()> {
+    pub(super) fn load(&mut self, path: &Path) -> Result<()> {
         let loaded = Tensor::read_safetensors(path).with_context(|| format!("reading {}", path.display()))?;
         let get = |name: &str| {
             loaded
@@ -163,7 +163,7 @@ impl Adam {
 }
 
 /// `target <- tau online + (1 - tau) target`, variable by variable.
-pub fn polyak_update(target: &QAgent, online: &QAgent, tau: f64) {
+pub(super) fn polyak_update(target: &QAgent, online: &QAgent, tau: f64) {
     let src = online.vs.variables();
     tch::no_grad(|| {
         for (name, t) in target.vs.variables() {
@@ -177,7 +177,7 @@ pub fn polyak_update(target: &QAgent, online: &QAgent, tau: f64) {
 }
 
 /// Online and target Q-networks, the optimiser and the update counter.
-pub struct DqnLearner {
+pub(super) struct DqnLearner {
     pub online: QAgent,
     pub target: QAgent,
     pub adam: Adam,
@@ -188,14 +188,14 @@ pub struct DqnLearner {
 
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct UpdateStats {
+pub(super) struct UpdateStats {
     pub loss: f64,
     pub grad_norm: f64,
     pub mean_q: f64,
 }
 
 impl DqnLearner {
-    pub fn new(online: QAgent, mut target: QAgent, cfg: &DqnConfig) -> Result<Self> {
+    pub(super) fn new(online: QAgent, mut target: QAgent, cfg: &DqnConfig) -> Result<Self> {
         target.copy_from(&online)?;
         // Adam and the checkpoint keep the variables in name order.
         let params: Vec<Tensor> = online.named_tensors().into_iter().map(|(_, t)| t).collect();
@@ -212,7 +212,7 @@ impl DqnLearner {
 
     /// One gradient step on `batch`; hard-copies the online network into the target every
     /// `target_update_every` updates.
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+    pub(super) fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         let (b, d) = (batch.size as i64, self.online.obs_dim as i64);
         let obs = Tensor::from_slice(&batch.obs).view([b, d]);
         let next_obs = Tensor::from_slice(&batch.next_obs).view([b, d]);
@@ -253,14 +253,14 @@ impl DqnLearner {
     }
 
     /// Save the online and target networks and the optimiser state under `dir`.
-    pub fn save(&self, dir: &Path) -> Result<()> {
+    pub(super) fn save(&self, dir: &Path) -> Result<()> {
         self.online.save(&dir.join("online.safetensors"))?;
         self.target.save(&dir.join("target.safetensors"))?;
         save_tensors(&self.adam.named_tensors(), &dir.join("adam.safetensors"))
     }
 
     /// Restore what [`DqnLearner::save`] wrote.
-    pub fn load(&mut self, dir: &Path, updates: usize) -> Result<()> {
+    pub(super) fn load(&mut self, dir: &Path, updates: usize) -> Result<()> {
         self.online.load(&dir.join("online.safetensors"))?;
         self.target.load(&dir.join("target.safetensors"))?;
         self.adam.load(&dir.join("adam.safetensors"))?;

@@ -120,7 +120,7 @@ pub struct EpisodeOutcome {
 
 /// Run one episode from `initial` until the stop rule or the horizon. `env` must be in
 /// [`EpisodeMode::Acquire`].
-pub fn run_episode(env: &mut ProbeEnv, policy: &mut dyn Policy, initial: Initial) -> Result<EpisodeOutcome> {
+pub(super) fn run_episode(env: &mut ProbeEnv, policy: &mut dyn Policy, initial: Initial) -> Result<EpisodeOutcome> {
     let s0 = env.reset_to(initial);
     let level = env.deviation_level();
     let initial_plane_error_deg = env.plane_error_rad().to_degrees();
@@ -244,7 +244,7 @@ impl EvalSummary {
 }
 
 /// Draws of initial poses per episode before [`EvalSet::with_starts`] gives up on a level.
-pub const MAX_LEVEL_TRIES: usize = 5000;
+pub(super) const MAX_LEVEL_TRIES: usize = 5000;
 
 /// How the deviation levels of an evaluation's starts are distributed (`--start-mix`).
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -316,7 +316,7 @@ pub fn stratified_levels(episodes: usize, weights: &[(DeviationLevel, usize)]) -
 
 /// With [`StartMix::Paper`] and no explicit `--init-max-deg`: the wider ranges (deg) tried in turn
 /// for a volume that has no start of the wanted level in the agent's own range.
-pub const PAPER_WIDER_STARTS_DEG: [f64; 2] = [45.0, 60.0];
+pub(super) const PAPER_WIDER_STARTS_DEG: [f64; 2] = [45.0, 60.0];
 
 /// Which initial poses an evaluation uses beyond the agent's own `EnvConfig` (the paper's
 /// phantom trials include "severe" starts, which 5-30 deg rotations at the window rarely give).

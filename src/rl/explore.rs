@@ -4,14 +4,14 @@ use serde::{Deserialize, Serialize};
 
 /// `epsilon(t)` decays linearly from `start` to `end` over `decay_steps` transitions, then stays.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EpsilonSchedule {
+pub(super) struct EpsilonSchedule {
     pub start: f64,
     pub end: f64,
     pub decay_steps: usize,
 }
 
 impl EpsilonSchedule {
-    pub fn value(&self, step: usize) -> f64 {
+    pub(super) fn value(&self, step: usize) -> f64 {
         if self.decay_steps == 0 || step >= self.decay_steps {
             return self.end;
         }

@@ -1,8 +1,8 @@
 //! Double DQN for probe adjustment (paper Sec. II-C) over the label-slice MDP of
-//! [`crate::mdp`]: the Q-network ([`QNet`], [`QAgent`]), the observation ([`ObsBuilder`]),
-//! replay ([`ReplayBuffer`]), exploration ([`EpsilonSchedule`]), the Double-DQN maths
-//! ([`double_dqn_target`], [`td_loss`], [`clip_grad_norm`], [`Adam`]) and learner
-//! ([`DqnLearner`]), the trainer ([`train`]), the evaluator with its baselines ([`EvalSet`],
+//! [`crate::mdp`]: the Q-network ([`QNet`], [`QAgent`]), the observation (`ObsBuilder`),
+//! replay (`ReplayBuffer`), exploration (`EpsilonSchedule`), the Double-DQN maths
+//! ([`double_dqn_target`], `td_loss`, `clip_grad_norm`, `Adam`) and learner
+//! (`DqnLearner`), the trainer ([`train`]), the evaluator with its baselines ([`EvalSet`],
 //! [`DqnPolicy`], [`RandomPolicy`], [`GreedyPolicy`]), the shipped agent files and priors fitted
 //! from phantoms.
 mod agent;
@@ -19,20 +19,23 @@ mod qnet;
 mod replay;
 mod trainer;
 
-pub use agent::{config_path_of, load_agent, resolve_weights, save_agent, AgentConfig, TrainedInfo, AGENT_FORMAT};
+// The public surface: what other layers, tests and examples use, and the types their signatures
+// name; everything else in the module is `pub(crate)` or narrower.
+
+// The agent: its files, configuration, Q-network and observation.
+pub use agent::{load_agent, save_agent, AgentConfig, TrainedInfo};
 pub use config::{DqnConfig, QNetConfig, RlConfig, TrainConfig};
-pub use curve::{Curve, EpisodePoint, ValPoint};
-pub use dqn::{
-    clip_grad_norm, double_dqn_target, n_step_return, polyak_update, td_loss, Adam, DqnLearner, UpdateStats,
-};
-pub use eval::{
-    run_episode, stratified_levels, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary,
-    Policy, RandomPolicy, StartFilter, StartMix, Stats, MAX_LEVEL_TRIES, PAPER_TRIAL_LEVELS,
-};
-pub use explore::EpsilonSchedule;
-pub use obs::{obs_dim, ObsBuilder};
-pub use plot::learning_curves;
+pub use obs::obs_dim;
+pub use qnet::{argmax, QAgent, QNet};
+
+// Training: the Double-DQN target, the trainer and its validation points, priors from phantoms.
+pub use curve::ValPoint;
+pub use dqn::double_dqn_target;
 pub use priors::{priors_from_phantoms, priors_from_volumes, StandardViews};
-pub use qnet::{argmax, save_tensors, QAgent, QNet};
-pub use replay::{Batch, ReplayBuffer};
-pub use trainer::{train, TrainOptions, TrainSummary, VAL_SALT};
+pub use trainer::{train, TrainOptions, TrainSummary};
+
+// Evaluation: the evaluator, its policies and baselines, the summaries.
+pub use eval::{
+    stratified_levels, DqnPolicy, EpisodeOutcome, EvalSet, EvalSummary, GreedyPolicy, LevelSummary, Policy,
+    RandomPolicy, StartFilter, StartMix, Stats, PAPER_TRIAL_LEVELS,
+};

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// Action code of the history entries before the episode's first action (all-zero one-hot).
-pub const NO_ACTION: u8 = u8::MAX;
+pub(super) const NO_ACTION: u8 = u8::MAX;
 
 /// Length of the observation for a history of `history` steps.
 pub fn obs_dim(history: usize) -> usize {
@@ -23,7 +23,7 @@ pub fn obs_dim(history: usize) -> usize {
 
 /// Builds the observation of one episode as it unfolds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ObsBuilder {
+pub(super) struct ObsBuilder {
     history: usize,
     current: State,
     /// Most recent first: `(s_{t-k}, a_{t-k})`, [`NO_ACTION`] before the first action.
@@ -31,7 +31,7 @@ pub struct ObsBuilder {
 }
 
 impl ObsBuilder {
-    pub fn new(history: usize) -> Self {
+    pub(super) fn new(history: usize) -> Self {
         Self {
             history,
             current: [0.0; STATE_DIM],
@@ -39,12 +39,12 @@ impl ObsBuilder {
         }
     }
 
-    pub fn dim(&self) -> usize {
+    pub(super) fn dim(&self) -> usize {
         obs_dim(self.history)
     }
 
     /// Start an episode in state `s0`.
-    pub fn reset(&mut self, s0: State) {
+    pub(super) fn reset(&mut self, s0: State) {
         self.current = s0;
         self.past.clear();
         for _ in 0..self.history {
@@ -53,7 +53,7 @@ impl ObsBuilder {
     }
 
     /// `action` was taken in the current state and led to `next` (a hold changes nothing).
-    pub fn push(&mut self, action: Action, next: State) {
+    pub(super) fn push(&mut self, action: Action, next: State) {
         if action.is_hold() {
             return;
         }
@@ -65,7 +65,7 @@ impl ObsBuilder {
     }
 
     /// Write the observation into `out` (length [`ObsBuilder::dim`]).
-    pub fn write(&self, out: &mut [f32]) {
+    pub(super) fn write(&self, out: &mut [f32]) {
         debug_assert_eq!(out.len(), self.dim());
         out[..STATE_DIM].copy_from_slice(&self.current);
         let mut o = STATE_DIM;
@@ -82,7 +82,8 @@ impl ObsBuilder {
     }
 
     /// The observation as a new vector.
-    pub fn to_vec(&self) -> Vec<f32> {
+    #[cfg(test)]
+    pub(super) fn to_vec(&self) -> Vec<f32> {
         let mut v = vec![0.0; self.dim()];
         self.write(&mut v);
         v

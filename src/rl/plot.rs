@@ -21,7 +21,7 @@ fn rolling(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
 }
 
 /// Write the learning curves of `curve` to `path`.
-pub fn learning_curves(curve: &Curve, path: &Path) -> Result<()> {
+pub(super) fn learning_curves(curve: &Curve, path: &Path) -> Result<()> {
     let kx = |s: usize| s as f64 / 1000.0;
     let ep = &curve.episodes;
     let ret: Vec<(f64, f64)> = ep.iter().map(|e| (kx(e.step), e.episode_return)).collect();

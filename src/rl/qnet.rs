@@ -150,7 +150,7 @@ impl QAgent {
 }
 
 /// Write named tensors as safetensors, atomically (temporary file, then rename).
-pub fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
+pub(super) fn save_tensors(tensors: &[(String, Tensor)], path: &Path) -> Result<()> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())

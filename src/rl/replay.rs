@@ -11,7 +11,7 @@ use tch::{Kind, Tensor};
 
 /// The replay memory.
 #[derive(Debug, Clone)]
-pub struct ReplayBuffer {
+pub(super) struct ReplayBuffer {
     capacity: usize,
     obs_dim: usize,
     obs: Vec<f32>,
@@ -27,7 +27,7 @@ pub struct ReplayBuffer {
 
 /// One sampled minibatch, row-major.
 #[derive(Debug, Clone, Default)]
-pub struct Batch {
+pub(super) struct Batch {
     pub size: usize,
     pub obs: Vec<f32>,
     pub action: Vec<i64>,
@@ -40,7 +40,7 @@ pub struct Batch {
 }
 
 impl ReplayBuffer {
-    pub fn new(capacity: usize, obs_dim: usize) -> Self {
+    pub(super) fn new(capacity: usize, obs_dim: usize) -> Self {
         Self {
             capacity,
             obs_dim,
@@ -55,18 +55,20 @@ impl ReplayBuffer {
         }
     }
 
-    pub fn len(&self) -> usize {
+    pub(super) fn len(&self) -> usize {
         self.len
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-    pub fn capacity(&self) -> usize {
-        self.capacity
     }
 
     /// Store one transition, overwriting the oldest when full.
-    pub fn push(&mut self, obs: &[f32], action: usize, reward: f32, next_obs: &[f32], terminated: bool, discount: f32) {
+    pub(super) fn push(
+        &mut self,
+        obs: &[f32],
+        action: usize,
+        reward: f32,
+        next_obs: &[f32],
+        terminated: bool,
+        discount: f32,
+    ) {
         let d = self.obs_dim;
         let i = self.pos;
         self.obs[i * d..(i + 1) * d].copy_from_slice(obs);
@@ -80,7 +82,7 @@ impl ReplayBuffer {
     }
 
     /// Sample `size` transitions uniformly with replacement into `batch`.
-    pub fn sample_into(&self, size: usize, rng: &mut Rng, batch: &mut Batch) {
+    pub(super) fn sample_into(&self, size: usize, rng: &mut Rng, batch: &mut Batch) {
         let d = self.obs_dim;
         batch.size = size;
         batch.obs.resize(size * d, 0.0);
@@ -101,7 +103,7 @@ impl ReplayBuffer {
     }
 
     /// Write the stored transitions (safetensors) for a checkpoint.
-    pub fn save(&self, path: &Path) -> Result<()> {
+    pub(super) fn save(&self, path: &Path) -> Result<()> {
         let (n, d) = (self.len as i64, self.obs_dim as i64);
         // Ring order is kept as is; `pos` travels in the checkpoint state.
         let t = |v: &[f32], shape: &[i64]| Tensor::from_slice(v).view(shape);
@@ -121,7 +123,7 @@ impl ReplayBuffer {
     }
 
     /// Read a buffer written by [`ReplayBuffer::save`] into this (empty) one.
-    pub fn load(&mut self, path: &Path) -> Result<()> {
+    pub(super) fn load(&mut self, path: &Path) -> Result<()> {
         let loaded = Tensor::read_safetensors(path).with_context(|| format!("reading {}", path.display()))?;
         let get = |name: &str| {
             loaded

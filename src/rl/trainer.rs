@@ -38,7 +38,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 /// Salt of the validation episodes' seed.
-pub const VAL_SALT: u64 = 0x5641_4c49_4441_5445;
+pub(super) const VAL_SALT: u64 = 0x5641_4c49_4441_5445;
 /// How to run a training (not part of the config: it does not change the result).
 #[derive(Debug, Clone)]
 pub struct TrainOptions {
