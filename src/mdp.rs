@@ -113,13 +113,13 @@ pub struct EnvConfig {
     /// heart, and the config serialises exactly as before.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub heart_rate_bpm: Option<f64>,
-    /// The frame rate of the beating heart's clock (Hz; default [`DEFAULT_FRAME_RATE_HZ`]).
+    /// The frame rate of the beating heart's clock (Hz; default `DEFAULT_FRAME_RATE_HZ`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub frame_rate_hz: Option<f64>,
 }
 
 /// The frame rate of a beating environment when the config gives none (Hz).
-pub const DEFAULT_FRAME_RATE_HZ: f64 = 30.0;
+pub(crate) const DEFAULT_FRAME_RATE_HZ: f64 = 30.0;
 
 impl Default for EnvConfig {
     fn default() -> Self {

@@ -1,11 +1,11 @@
 //! Small imaging helpers: label colours, side-by-side panels, PNG output.
 use crate::anatomy::code;
 use anyhow::{Context, Result};
-use image::{GrayImage, RgbImage};
+use image::RgbImage;
 use std::path::Path;
 
 /// Display colour of a compact label code (entities first, then tissue).
-pub fn label_rgb(c: u8) -> [u8; 3] {
+pub(crate) fn label_rgb(c: u8) -> [u8; 3] {
     match c {
         code::RV => [66, 135, 245],
         code::LV => [230, 57, 70],
@@ -31,11 +31,6 @@ pub fn colorize(map: &[u8], height: usize, width: usize) -> RgbImage {
     RgbImage::from_fn(width as u32, height as u32, |x, y| {
         image::Rgb(label_rgb(map[y as usize * width + x as usize]))
     })
-}
-
-/// Grey image of a row-major mono8 buffer.
-pub fn gray(buf: &[u8], height: usize, width: usize) -> GrayImage {
-    GrayImage::from_raw(width as u32, height as u32, buf.to_vec()).expect("buffer size matches dims")
 }
 
 /// Paste panels left to right with a 4 px black gutter.
@@ -73,11 +68,6 @@ pub fn overlay_class_map(gray: &[u8], map: &[u8], width: usize, height: usize) -
         let k = rgb(c);
         image::Rgb(std::array::from_fn(|i| ((1.0 - a) * v as f32 + a * k[i]).round() as u8))
     })
-}
-
-/// Grey → RGB.
-pub fn to_rgb(g: &GrayImage) -> RgbImage {
-    image::DynamicImage::ImageLuma8(g.clone()).to_rgb8()
 }
 
 /// Save a PNG atomically.

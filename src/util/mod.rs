@@ -67,7 +67,7 @@ pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
 
 /// The path a file would have after resolving symbolic links: the file itself when it exists,
 /// else its (resolved) folder joined with its name, so a not-yet-written output compares too.
-pub fn resolved_path(p: &Path) -> PathBuf {
+pub(crate) fn resolved_path(p: &Path) -> PathBuf {
     if let Ok(c) = std::fs::canonicalize(p) {
         return c;
     }
@@ -83,7 +83,11 @@ pub fn resolved_path(p: &Path) -> PathBuf {
 
 /// Refuse an output path (`flag` names it in the message) that is one of `inputs`, symbolic
 /// links resolved: writing it would destroy the input it is computed from.
-pub fn refuse_output_onto_inputs<'a>(out: &Path, inputs: impl IntoIterator<Item = &'a Path>, flag: &str) -> Result<()> {
+pub(crate) fn refuse_output_onto_inputs<'a>(
+    out: &Path,
+    inputs: impl IntoIterator<Item = &'a Path>,
+    flag: &str,
+) -> Result<()> {
     let o = resolved_path(out);
     for i in inputs {
         if resolved_path(i) == o {
@@ -161,7 +165,7 @@ pub fn cpu_summary() -> String {
 
 /// The most libtorch intra-op threads a command accepts (beyond this, thread stacks alone exhaust
 /// memory, and no machine this runs on has the cores).
-pub const MAX_THREADS: usize = 512;
+pub(crate) const MAX_THREADS: usize = 512;
 
 /// The median of `v` (the upper one of an even count); NaN-safe ordering.
 pub fn median(mut v: Vec<f64>) -> f64 {
@@ -196,7 +200,7 @@ pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     s.lines().next().unwrap_or(s).to_string()
 }
 
-/// Validate `--threads` (1..=[`MAX_THREADS`]) and give libtorch that many intra-op threads.
+/// Validate `--threads` (1..=`MAX_THREADS`) and give libtorch that many intra-op threads.
 pub fn set_threads(n: usize) -> Result<()> {
     if !(1..=MAX_THREADS).contains(&n) {
         bail!("--threads must be in 1..={MAX_THREADS}, got {n}");
@@ -255,7 +259,7 @@ pub fn utc_now() -> [i64; 6] {
 }
 
 /// `[year, month, day, hour, minute, second]` of a Unix time in seconds.
-pub fn utc_from_unix(secs: i64) -> [i64; 6] {
+pub(crate) fn utc_from_unix(secs: i64) -> [i64; 6] {
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     let z = days + 719_468;
     let era = z.div_euclid(146_097);
