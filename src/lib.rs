@@ -6,6 +6,9 @@
 //!
 //! Modules follow the pipeline: [`volume`] (label volumes, phantoms, reference pose) →
 //! [`sim`] (probe, slicer, renderer) → [`anatomy`] (features, priors, reward) → [`logs`] (MCAP).
+// The public surface has an edge (docs/design.md, "Architecture"): a `pub` item nobody outside
+// the crate can reach, or a reachable type nobody can name, is a warning (an error under `make lint`).
+#![warn(unreachable_pub, unnameable_types)]
 pub mod acquire;
 pub mod anatomy;
 pub mod cli;
