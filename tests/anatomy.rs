@@ -171,7 +171,10 @@ fn priors_unknown_key_is_rejected_in_one_line() {
     ] {
         let err = Priors::from_toml_str(&bad, Path::new("priors.toml")).unwrap_err();
         let msg = err.to_string();
-        assert!(matches!(err, PriorsError::Parse { .. }), "{what}: {msg}");
+        assert!(
+            matches!(err, PriorsError::File(usview::util::TomlFileError::Parse { .. })),
+            "{what}: {msg}"
+        );
         assert!(
             msg.starts_with("priors.toml:") && !msg.contains('\n'),
             "{what}: {msg:?}"

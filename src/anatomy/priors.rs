@@ -41,19 +41,17 @@ pub enum PriorsError {
     SigmaMin(f64),
     #[error("{feature}: {message}")]
     Invalid { feature: String, message: String },
-    #[error("reading {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
-    #[error("{path}:{line}:{column}: {message}")]
-    Parse {
+    /// Reading the file or parsing its TOML (`path:line:column: message`).
+    #[error(transparent)]
+    File(#[from] crate::util::TomlFileError),
+    #[error("serialising priors")]
+    Serialize(#[from] toml::ser::Error),
+    #[error("writing {}", .path.display())]
+    Write {
         path: PathBuf,
-        line: usize,
-        column: usize,
-        message: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
-    #[error("serialising priors: {0}")]
-    Serialize(String),
-    #[error("writing {path}: {message}")]
-    Write { path: PathBuf, message: String },
 }
 
 /// One fitted Gaussian `N(mu, sigma^2)` and its sample count.
@@ -399,7 +397,7 @@ impl Priors {
     /// Parse and validate priors from TOML text; `path` only names the source in errors, which
     /// are one line: `path:line:column: message`.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Priors, PriorsError> {
-        let priors: Priors = toml::from_str(text).map_err(|e| toml_error(&e, text, path))?;
+        let priors: Priors = crate::util::parse_toml(text, path)?;
         priors.validate()?;
         Ok(priors)
     }
@@ -407,16 +405,12 @@ impl Priors {
     /// TOML text in the layout of spec §4 (f64 values are written in their shortest exact
     /// form, so [`Priors::from_toml_str`] gives back the same bits).
     pub fn to_toml_string(&self) -> Result<String, PriorsError> {
-        toml::to_string(self).map_err(|e| PriorsError::Serialize(e.to_string()))
+        Ok(toml::to_string(self)?)
     }
 
     /// Read priors from a TOML file.
     pub fn load(path: &Path) -> Result<Priors, PriorsError> {
-        let text = std::fs::read_to_string(path).map_err(|source| PriorsError::Read {
-            path: path.into(),
-            source,
-        })?;
-        Self::from_toml_str(&text, path)
+        Self::from_toml_str(&crate::util::read_text(path)?, path)
     }
 
     /// Validate and write atomically (temporary file, then rename).
@@ -425,28 +419,8 @@ impl Priors {
         let text = self.to_toml_string()?;
         crate::util::write_atomic(path, text.as_bytes()).map_err(|e| PriorsError::Write {
             path: path.into(),
-            message: format!("{e:#}"),
+            source: e.into(),
         })
-    }
-}
-
-/// One-line `path:line:column: message` from a TOML error (its `Display` spans several lines).
-pub(crate) fn toml_error_parts(e: &toml::de::Error, text: &str) -> (usize, usize, String) {
-    let offset = e.span().map(|s| s.start).unwrap_or(0).min(text.len());
-    let before = &text[..offset];
-    let line = before.matches('\n').count() + 1;
-    let column = before.rsplit('\n').next().map(|l| l.chars().count()).unwrap_or(0) + 1;
-    let message = e.message().split_whitespace().collect::<Vec<_>>().join(" ");
-    (line, column, message)
-}
-
-fn toml_error(e: &toml::de::Error, text: &str, path: &Path) -> PriorsError {
-    let (line, column, message) = toml_error_parts(e, text);
-    PriorsError::Parse {
-        path: path.into(),
-        line,
-        column,
-        message,
     }
 }
 

@@ -12,24 +12,18 @@
 
 use super::entities::{a4c, Entity};
 use super::features::ViewFeatures;
-use super::priors::{toml_error_parts, PairTable, Priors, RatioTable};
+use super::priors::{PairTable, Priors, RatioTable};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Errors from the reward config.
 #[derive(Debug, thiserror::Error)]
 pub enum RewardConfigError {
     #[error("reward config: {field}: {message}")]
     Invalid { field: String, message: String },
-    #[error("reading {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
-    #[error("{path}:{line}:{column}: {message}")]
-    Parse {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        message: String,
-    },
+    /// Reading the file or parsing its TOML (`path:line:column: message`).
+    #[error(transparent)]
+    File(#[from] crate::util::TomlFileError),
 }
 
 /// Weight of the view-excluded entities `c_ex` (A4C: the aorta).
@@ -152,26 +146,14 @@ impl RewardConfig {
 
     /// Parse and validate a file holding a `[reward]` table; `path` names the source in errors.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, RewardConfigError> {
-        let file: RewardFile = toml::from_str(text).map_err(|e| {
-            let (line, column, message) = toml_error_parts(&e, text);
-            RewardConfigError::Parse {
-                path: path.into(),
-                line,
-                column,
-                message,
-            }
-        })?;
+        let file: RewardFile = crate::util::parse_toml(text, path)?;
         file.reward.validate()?;
         Ok(file.reward)
     }
 
     /// Read `configs/reward.toml`-style files (one `[reward]` table).
     pub fn load(path: &Path) -> Result<Self, RewardConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| RewardConfigError::Read {
-            path: path.into(),
-            source,
-        })?;
-        Self::from_toml_str(&text, path)
+        Self::from_toml_str(&crate::util::read_text(path)?, path)
     }
 
     /// [`is_success`] with this config's threshold.

@@ -156,9 +156,8 @@ fn file_name(p: &Path) -> String {
 }
 
 fn load_geometry(p: &Path) -> Result<SectorGeometry> {
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    let g: SectorGeometry = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", p.display(), e.message()))?;
-    g.validate().map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    let g: SectorGeometry = crate::util::load_toml(p)?;
+    g.validate().with_context(|| p.display().to_string())?;
     Ok(g)
 }
 

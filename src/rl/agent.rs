@@ -128,14 +128,11 @@ pub fn resolve_weights(path: &Path) -> Result<(PathBuf, PathBuf)> {
 /// Load an agent (weights + config) from a weights file or a run folder.
 pub fn load_agent(path: &Path) -> Result<(QAgent, AgentConfig)> {
     let (weights, cfg_path) = resolve_weights(path)?;
-    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?;
+    let text = crate::util::read_text(&cfg_path)?;
     let cfg: AgentConfig = if cfg_path.extension().is_some_and(|e| e == "json") {
         serde_json::from_str(&text).with_context(|| format!("parsing {}", cfg_path.display()))?
     } else {
-        toml::from_str(&text).map_err(|e| {
-            let (line, column, message) = crate::anatomy::toml_error_parts(&e, &text);
-            anyhow::anyhow!("{}:{line}:{column}: {message}", cfg_path.display())
-        })?
+        crate::util::parse_toml(&text, &cfg_path)?
     };
     cfg.check(&cfg_path)?;
     let mut agent = QAgent::new(cfg.obs_dim, &cfg.network);

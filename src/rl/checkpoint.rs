@@ -88,8 +88,7 @@ impl CheckpointState {
         let dir = util::checkpoint::find(out, STATE_FILE)
             .with_context(|| format!("--resume: no checkpoint in {}", out.display()))?;
         let path = dir.join(STATE_FILE);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let st: Self = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let st: Self = crate::util::load_toml(&path)?;
         if st.format != CHECKPOINT_FORMAT {
             bail!("checkpoint format {:?} is not {CHECKPOINT_FORMAT}", st.format);
         }

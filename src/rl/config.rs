@@ -192,18 +192,14 @@ impl RlConfig {
 
     /// Parse and validate TOML text; `path` names the source in errors.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self> {
-        let cfg: RlConfig = toml::from_str(text).map_err(|e| {
-            let (line, column, message) = crate::anatomy::toml_error_parts(&e, text);
-            anyhow::anyhow!("{}:{line}:{column}: {message}", path.display())
-        })?;
+        let cfg: RlConfig = crate::util::parse_toml(text, path)?;
         cfg.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
 
     /// Read and validate a config file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        Self::from_toml_str(&text, path)
+        Self::from_toml_str(&crate::util::read_text(path)?, path)
     }
 
     /// TOML text of the resolved config.

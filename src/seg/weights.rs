@@ -19,12 +19,37 @@ pub enum WeightsError {
     EmptyRun { dir: String },
     #[error("{weights}: no config beside it ({stem}.toml or {stem}.json)")]
     NoConfig { weights: String, stem: String },
-    #[error("{path}: {msg}")]
-    BadConfig { path: String, msg: String },
+    /// A JSON model config that does not parse (`what`: "not JSON" or "model").
+    #[error("{path}: {what}")]
+    ConfigJson {
+        path: String,
+        what: &'static str,
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A TOML model config that cannot be read or parsed.
+    #[error(transparent)]
+    ConfigToml(#[from] crate::util::TomlFileError),
     #[error("{path}: invalid model config: {err}")]
     InvalidConfig { path: String, err: SegConfigError },
     #[error("{path}: not a safetensors file ({msg})")]
     Header { path: String, msg: String },
+    /// The header of a safetensors file cannot be read.
+    #[error("{path}: not a safetensors file (cannot read the {what})")]
+    HeaderRead {
+        path: String,
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The header of a safetensors file, or one tensor's entry in it (`what`), is not valid JSON.
+    #[error("{path}: not a safetensors file ({what})")]
+    HeaderJson {
+        path: String,
+        what: String,
+        #[source]
+        source: serde_json::Error,
+    },
     #[error("{path}: tensor {tensor} has shape {got:?}, the model of {config} expects {expected:?}")]
     Shape {
         path: String,
@@ -104,19 +129,27 @@ impl WeightsPath {
 pub fn load_model_config(path: &Path) -> Result<SegModelConfig, WeightsError> {
     let ps = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|err| WeightsError::Io { path: ps.clone(), err })?;
-    let bad = |msg: String| WeightsError::BadConfig { path: ps.clone(), msg };
+    let json = |what, source| WeightsError::ConfigJson {
+        path: ps.clone(),
+        what,
+        source,
+    };
     let cfg: SegModelConfig = if path.extension().is_some_and(|e| e == "json") {
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| json("not JSON", e))?;
         let table = v.get("model").cloned().unwrap_or(v);
-        SegModelConfig::deserialize(table).map_err(|e| bad(format!("model: {e}")))?
+        SegModelConfig::deserialize(table).map_err(|e| json("model", e))?
     } else {
-        let v: toml::Table = toml::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        match v.get("model") {
-            Some(t) => t
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| bad(format!("[model]: {}", e.message())))?,
-            None => toml::from_str(&text).map_err(|e| bad(e.message().to_string()))?,
+        /// A file with a `[model]` table among others (a training config).
+        #[derive(Deserialize)]
+        struct WithModel {
+            model: SegModelConfig,
+        }
+        // Parsed from the text each time (not from a table), so errors keep their line.
+        let v: toml::Table = crate::util::parse_toml(&text, path)?;
+        if v.contains_key("model") {
+            crate::util::parse_toml::<WithModel>(&text, path)?.model
+        } else {
+            crate::util::parse_toml(&text, path)?
         }
     };
     cfg.validate()
@@ -141,8 +174,11 @@ pub fn read_header(path: &Path) -> Result<BTreeMap<String, TensorInfo>, WeightsE
         .map_err(|err| WeightsError::Io { path: ps.clone(), err })?
         .len();
     let mut len = [0u8; 8];
-    f.read_exact(&mut len)
-        .map_err(|e| header_err(format!("cannot read the header length: {e}")))?;
+    f.read_exact(&mut len).map_err(|source| WeightsError::HeaderRead {
+        path: ps.clone(),
+        what: "header length",
+        source,
+    })?;
     let n = u64::from_le_bytes(len);
     if n == 0 || n > file_len.saturating_sub(8) || n > 100_000_000 {
         return Err(header_err(format!(
@@ -150,14 +186,22 @@ pub fn read_header(path: &Path) -> Result<BTreeMap<String, TensorInfo>, WeightsE
         )));
     }
     let mut buf = vec![0u8; n as usize];
-    f.read_exact(&mut buf)
-        .map_err(|e| header_err(format!("cannot read the header: {e}")))?;
+    f.read_exact(&mut buf).map_err(|source| WeightsError::HeaderRead {
+        path: ps.clone(),
+        what: "header",
+        source,
+    })?;
+    let json = |what: String, source| WeightsError::HeaderJson {
+        path: ps.clone(),
+        what,
+        source,
+    };
     let raw: BTreeMap<String, serde_json::Value> =
-        serde_json::from_slice(&buf).map_err(|e| header_err(format!("header is not JSON: {e}")))?;
+        serde_json::from_slice(&buf).map_err(|e| json("header is not JSON".into(), e))?;
     raw.into_iter()
         .filter(|(k, _)| k != "__metadata__")
         .map(|(k, v)| {
-            let info: TensorInfo = serde_json::from_value(v).map_err(|e| header_err(format!("tensor {k}: {e}")))?;
+            let info: TensorInfo = serde_json::from_value(v).map_err(|e| json(format!("tensor {k}"), e))?;
             Ok((k, info))
         })
         .collect()

@@ -2,12 +2,15 @@
 pub mod checkpoint;
 pub mod imaging;
 pub mod plot;
+pub mod toml_file;
 
 use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+
+pub use toml_file::{load_toml, parse_toml, read_text, TomlFileError};
 
 /// The one RNG type for every stochastic part (reproducible across rand versions).
 pub type Rng = ChaCha8Rng;

@@ -167,8 +167,7 @@ impl SegTrainConfig {
 
     /// Reads a TOML config (unknown keys rejected) and validates it.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let cfg: Self = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.message()))?;
+        let cfg: Self = crate::util::load_toml(path)?;
         cfg.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
