@@ -63,8 +63,22 @@ pub enum EpisodeMode {
 pub enum EnvError {
     #[error("env config: {field}: {message}")]
     Invalid { field: &'static str, message: String },
-    #[error("volume {name}: {message}")]
-    Volume { name: String, message: String },
+    #[error("env config: image_size")]
+    Geometry(#[source] crate::sim::GeometryError),
+    #[error("env config: heart_rate_bpm")]
+    HeartRate(#[source] crate::volume::cycle::HeartRateError),
+    #[error("env config: features")]
+    Features(#[source] anatomy::FeatureError),
+    #[error("env config: reward")]
+    Reward(#[source] anatomy::RewardConfigError),
+    #[error("env config: threads")]
+    Threads(#[source] rayon::ThreadPoolBuildError),
+    #[error("volume {name}")]
+    Volume {
+        name: String,
+        #[source]
+        source: crate::volume::reference::ReferenceError,
+    },
     #[error("volume {name}: no initial view with {need} of LV/RV/LA/RA visible in {tries} draws")]
     NoInitialView { name: String, need: usize, tries: usize },
     #[error(
@@ -144,10 +158,7 @@ impl Default for EnvConfig {
 impl EnvConfig {
     pub fn validate(&self) -> Result<(), EnvError> {
         let bad = |field, message: String| Err(EnvError::Invalid { field, message });
-        self.geometry().validate().map_err(|message| EnvError::Invalid {
-            field: "image_size",
-            message,
-        })?;
+        self.geometry().validate().map_err(EnvError::Geometry)?;
         if !(self.delta_deg.is_finite() && self.delta_deg > 0.0 && self.delta_deg <= 45.0) {
             return bad("delta_deg", format!("must be in (0, 45], got {}", self.delta_deg));
         }
@@ -173,10 +184,7 @@ impl EnvConfig {
             );
         }
         if let Some(b) = self.heart_rate_bpm {
-            crate::volume::cycle::HeartRate::new(b).map_err(|message| EnvError::Invalid {
-                field: "heart_rate_bpm",
-                message,
-            })?;
+            crate::volume::cycle::HeartRate::new(b).map_err(EnvError::HeartRate)?;
         }
         if let Some(f) = self.frame_rate_hz {
             if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
@@ -192,14 +200,8 @@ impl EnvConfig {
                 format!("must be <= 4, got {}", self.init_min_visible),
             );
         }
-        self.features.validate().map_err(|e| EnvError::Invalid {
-            field: "features",
-            message: e.to_string(),
-        })?;
-        self.reward.validate().map_err(|e| EnvError::Invalid {
-            field: "reward",
-            message: e.to_string(),
-        })?;
+        self.features.validate().map_err(EnvError::Features)?;
+        self.reward.validate().map_err(EnvError::Reward)?;
         Ok(())
     }
 
@@ -235,9 +237,9 @@ impl EnvVolume {
         vol: LabelVolume,
         rc: &ReferenceConfig,
     ) -> Result<Self, EnvError> {
-        let reference = reference_a4c(&vol, rc).map_err(|e| EnvError::Volume {
+        let reference = reference_a4c(&vol, rc).map_err(|source| EnvError::Volume {
             name: name.clone(),
-            message: e.to_string(),
+            source,
         })?;
         Ok(Self {
             name,
@@ -337,15 +339,23 @@ pub struct BlindSpot {
 }
 
 impl BlindSpot {
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), BlindSpotError> {
         if !(self.min_px.is_finite() && self.min_px >= 0.0 && self.max_px.is_finite() && self.max_px >= self.min_px) {
-            return Err(format!(
-                "the blind spot needs 0 <= min_px <= max_px, got [{}, {}]",
-                self.min_px, self.max_px
-            ));
+            return Err(BlindSpotError {
+                min_px: self.min_px,
+                max_px: self.max_px,
+            });
         }
         Ok(())
     }
+}
+
+/// A blind spot whose thresholds are not `0 <= min_px <= max_px`.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("the blind spot needs 0 <= min_px <= max_px, got [{min_px}, {max_px}]")]
+pub struct BlindSpotError {
+    pub min_px: f64,
+    pub max_px: f64,
 }
 
 /// Initial condition of one episode: which volume, which pose.
@@ -438,10 +448,7 @@ impl ProbeEnv {
             return Err(EnvError::NoVolumes);
         }
         let geom = cfg.geometry();
-        let extractor = FeatureExtractor::new(&geom, &cfg.features).map_err(|e| EnvError::Invalid {
-            field: "features",
-            message: e.to_string(),
-        })?;
+        let extractor = FeatureExtractor::new(&geom, &cfg.features).map_err(EnvError::Features)?;
         let pose = volumes[0].reference.pose;
         let mut env = Self {
             slicer: Slicer::new(geom),
@@ -771,10 +778,7 @@ impl VecEnv {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
-                    .map_err(|e| EnvError::Invalid {
-                        field: "threads",
-                        message: e.to_string(),
-                    })?,
+                    .map_err(EnvError::Threads)?,
             )
         } else {
             None

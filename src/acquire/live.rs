@@ -13,7 +13,7 @@
 //! reference plane) at once.
 
 use crate::logs::topics::{self, Encoding};
-use anyhow::{bail, Result};
+use anyhow::{bail, Context as _, Result};
 use foxglove::websocket::{ChannelView, Client, ServerListener};
 use foxglove::{Context, Encode, PartialMetadata, RawChannel, Schema, SinkId, WebSocketServerHandle};
 use std::collections::HashMap;
@@ -107,7 +107,7 @@ impl LiveServer {
                 .message_encoding(encoding)
                 .schema(schema)
                 .build_raw()
-                .map_err(|e| anyhow::anyhow!("live: channel {}: {e}", t.topic))?;
+                .with_context(|| format!("live: channel {}", t.topic))?;
             channels.insert(t.topic, ch);
         }
         let listener = Arc::new(Listener::default());

@@ -161,9 +161,15 @@ fn bad(path: &str, m: &RawMessage, msg: String) -> anyhow::Error {
     anyhow!("{path}: frame {}, topic {}: {msg}", m.sequence, m.topic)
 }
 
+/// [`bad`] keeping the decoder's error `e` as the source.
+fn undecodable(path: &str, m: &RawMessage, what: &str, e: impl Into<anyhow::Error>) -> anyhow::Error {
+    e.into()
+        .context(format!("{path}: frame {}, topic {}: {what}", m.sequence, m.topic))
+}
+
 fn decode_mono8(path: &str, m: &RawMessage, g: &SectorGeometry) -> Result<Vec<u8>> {
     let img = foxglove::messages::RawImage::decode(&m.data[..])
-        .map_err(|e| bad(path, m, format!("not a foxglove.RawImage: {e}")))?;
+        .map_err(|e| undecodable(path, m, "not a foxglove.RawImage", e))?;
     let (w, h, step) = (img.width as usize, img.height as usize, img.step as usize);
     if (w, h) != (g.width, g.height) || step < w || img.data.len() < step * h.saturating_sub(1) + w {
         return Err(bad(
@@ -179,7 +185,7 @@ fn decode_mono8(path: &str, m: &RawMessage, g: &SectorGeometry) -> Result<Vec<u8
 
 fn decode_outlines(path: &str, m: &RawMessage) -> Result<Vec<(usize, Polygon)>> {
     let ann = foxglove::messages::ImageAnnotations::decode(&m.data[..])
-        .map_err(|e| bad(path, m, format!("not a foxglove.ImageAnnotations: {e}")))?;
+        .map_err(|e| undecodable(path, m, "not a foxglove.ImageAnnotations", e))?;
     Ok(ann
         .points
         .iter()
@@ -237,12 +243,12 @@ pub fn scan_run(path: &Path, mut on_frame: impl FnMut(RunFrame) -> Result<()>) -
         };
         log.messages += 1;
         let json = |m: &RawMessage| -> Result<serde_json::Value> {
-            serde_json::from_slice(&m.data).map_err(|e| bad(&ps, m, format!("bad JSON: {e}")))
+            serde_json::from_slice(&m.data).map_err(|e| undecodable(&ps, m, "bad JSON", e))
         };
         match &*m.topic {
             topics::EPISODE => {
                 let r: EpisodeRecord = serde_json::from_value(json(&m)?)
-                    .map_err(|e| bad(&ps, &m, format!("not an acquisition episode record: {e}")))?;
+                    .map_err(|e| undecodable(&ps, &m, "not an acquisition episode record", e))?;
                 log.episodes.push(r);
                 continue;
             }
@@ -267,12 +273,12 @@ pub fn scan_run(path: &Path, mut on_frame: impl FnMut(RunFrame) -> Result<()>) -
             topics::SEG_ANNOTATIONS => p.outlines = decode_outlines(&ps, &m)?,
             topics::ANATOMY_FEATURES => {
                 p.features = Some(
-                    serde_json::from_value(json(&m)?).map_err(|e| bad(&ps, &m, format!("bad features record: {e}")))?,
+                    serde_json::from_value(json(&m)?).map_err(|e| undecodable(&ps, &m, "bad features record", e))?,
                 )
             }
             topics::RL_STEP => {
                 let s: StepRecord =
-                    serde_json::from_value(json(&m)?).map_err(|e| bad(&ps, &m, format!("bad step record: {e}")))?;
+                    serde_json::from_value(json(&m)?).map_err(|e| undecodable(&ps, &m, "bad step record", e))?;
                 log.steps.push(s.clone());
                 p.step = Some(s);
             }

@@ -108,8 +108,8 @@ fn segmented(frame: &RunFrame) -> RgbImage {
     crate::util::imaging::overlay_class_map(&frame.image, &map, w, h)
 }
 
-fn draw_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow!("drawing the report: {e:?}")
+fn draw_err<E: std::error::Error + Send + Sync + 'static>(e: E) -> anyhow::Error {
+    anyhow::Error::new(e).context("drawing the report")
 }
 
 /// Render a plotters drawing of `w x h` into an image.

@@ -5,7 +5,7 @@
 use crate::anatomy::{code, NUM_CLASSES};
 use crate::mdp::EnvVolume;
 use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Context, Result};
 use std::sync::Arc;
 
 /// One frame: the mono8 B-mode image and, in simulation, the ground-truth class map.
@@ -62,7 +62,7 @@ impl RenderSource {
         if volumes.is_empty() {
             bail!("the render source has no volumes");
         }
-        let renderer = Renderer::new(geometry, render).map_err(|e| anyhow!("renderer: {}", e.0))?;
+        let renderer = Renderer::new(geometry, render).context("renderer")?;
         Ok(Self {
             renderer,
             slicer: Slicer::new(geometry),

@@ -22,8 +22,8 @@ use std::f64::consts::{PI, TAU};
 /// Errors from feature extraction (all caused by the caller's data or settings).
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum FeatureError {
-    #[error("invalid sector geometry: {0}")]
-    Geometry(String),
+    #[error("invalid sector geometry")]
+    Geometry(#[from] crate::sim::GeometryError),
     #[error("invalid feature config: {0}")]
     Config(String),
     #[error("class map has {got} pixels, expected {height}x{width} = {expected}")]
@@ -295,7 +295,7 @@ pub struct FeatureExtractor {
 impl FeatureExtractor {
     /// Tables for `geom`; fails on an invalid geometry or config.
     pub fn new(geom: &SectorGeometry, config: &FeatureConfig) -> Result<Self, FeatureError> {
-        geom.validate().map_err(FeatureError::Geometry)?;
+        geom.validate()?;
         config.validate()?;
         let (h, w) = (geom.height, geom.width);
         let row_spans: Vec<(usize, usize)> = if config.sector_only {

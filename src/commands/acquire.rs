@@ -252,9 +252,7 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
         window_offset_mm: rc.window_offset_mm,
         ..Default::default()
     };
-    pc.validate()
-        .map_err(anyhow::Error::msg)
-        .context("bad phantom settings")?;
+    pc.validate().context("bad phantom settings")?;
     // Only the phantoms the episodes visit.
     let seeds = &seeds[..seeds.len().min(a.episodes.max(1))];
     if let Some(bpm) = a.heart_rate {
@@ -484,16 +482,12 @@ pub fn run(a: Args) -> Result<()> {
     check_args(&a)?;
     a.threads.apply()?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
-    geom.validate().map_err(anyhow::Error::msg).context("--image-size")?;
+    geom.validate().context("--image-size")?;
     // the live server before the work: a port in use fails at once
     let live = a.live.as_deref().map(start_live).transpose()?;
     let filter = a.start.filter(rl::StartMix::Paper)?;
     let robot_cfg = robot_config(&a, &filter)?;
-    let heart = a
-        .heart_rate
-        .map(HeartRate::new)
-        .transpose()
-        .map_err(anyhow::Error::msg)?;
+    let heart = a.heart_rate.map(HeartRate::new).transpose()?;
     let render = super::args::load_render_config(&a.config, a.special_case, "acquire")?;
     let (agent, agent_cfg) = rl::load_agent(&a.weights).with_context(|| {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")

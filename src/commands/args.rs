@@ -49,7 +49,7 @@ pub struct DeviceArg {
 impl DeviceArg {
     /// The libtorch device named, or a one-line error.
     pub fn resolve(&self) -> Result<tch::Device> {
-        crate::seg::parse_device(&self.device).map_err(anyhow::Error::msg)
+        Ok(crate::seg::parse_device(&self.device)?)
     }
 }
 
@@ -58,7 +58,7 @@ impl DeviceArg {
 /// built-in defaults, with a note from `command`; any other missing path is an error.
 pub fn load_render_config(path: &Path, special: bool, command: &str) -> Result<crate::sim::RenderConfig> {
     let cfg = if path.exists() {
-        crate::sim::RenderConfig::load(path).map_err(|e| anyhow::anyhow!("{}", e.0))?
+        crate::sim::RenderConfig::load(path)?
     } else if path == Path::new("configs/sim.toml") {
         eprintln!("{command}: note: configs/sim.toml not found here, using the built-in renderer defaults");
         crate::sim::RenderConfig::default()

@@ -59,9 +59,7 @@ pub fn run(a: Args) -> Result<()> {
         spacing_mm: a.spacing_mm,
         ..Default::default()
     };
-    cfg.validate()
-        .map_err(anyhow::Error::msg)
-        .context("bad phantom settings")?;
+    cfg.validate().context("bad phantom settings")?;
     if !(a.phase.is_finite() && (0.0..1.0).contains(&a.phase)) {
         bail!("--phase must be in [0, 1), got {}", a.phase);
     }

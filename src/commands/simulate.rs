@@ -320,9 +320,7 @@ fn load_volumes(a: &Args, n_needed: usize) -> Result<Vec<SimVolume>> {
             window_offset_mm: rcfg.window_offset_mm,
             ..Default::default()
         };
-        pcfg.validate()
-            .map_err(anyhow::Error::msg)
-            .context("bad phantom settings")?;
+        pcfg.validate().context("bad phantom settings")?;
         let seeds = &seeds[..seeds.len().min(n_needed.max(1))];
         let pb = util::progress(seeds.len() as u64, "phantoms");
         for &s in seeds {
@@ -421,11 +419,7 @@ fn check_args(a: &Args) -> Result<(f64, Option<crate::volume::cycle::HeartRate>,
     if !(a.shift_mm.is_finite() && (0.0..=50.0).contains(&a.shift_mm)) {
         bail!("--shift-mm must be in [0, 50], got {}", a.shift_mm);
     }
-    let heart = a
-        .heart_rate
-        .map(crate::volume::cycle::HeartRate::new)
-        .transpose()
-        .map_err(anyhow::Error::msg)?;
+    let heart = a.heart_rate.map(crate::volume::cycle::HeartRate::new).transpose()?;
     let area_scale = SectorGeometry::with_size(a.size, a.size).area_scale();
     let small = a
         .small_chamber_px
@@ -549,9 +543,9 @@ impl Tally {
 pub fn run(a: Args) -> Result<()> {
     let (max_angle_deg, heart, small) = check_args(&a)?;
     let geom = SectorGeometry::with_size(a.size, a.size);
-    geom.validate().map_err(anyhow::Error::msg).context("--size")?;
+    geom.validate().context("--size")?;
     let rcfg = super::args::load_render_config(&a.config, a.special_case, "simulate")?;
-    let renderer = Renderer::new(geom, rcfg.clone()).map_err(|e| anyhow::anyhow!("{}", e.0))?;
+    let renderer = Renderer::new(geom, rcfg.clone())?;
     util::install_ctrlc();
     let t0 = std::time::Instant::now();
     let volumes = load_volumes(&a, a.count)?;

@@ -110,7 +110,10 @@ impl UsviewMetadata {
             depth_mm: num("depth_mm")?,
             half_angle_deg: num("half_angle_deg")?,
         };
-        geometry.validate().map_err(|e| bad("geometry", e))?;
+        geometry.validate().map_err(|source| LogError::BadGeometry {
+            path: path.to_string(),
+            source,
+        })?;
         let default_apex = apex_pixel(&geometry);
         let apex_row = if m.contains_key("apex_row") {
             num("apex_row")?
@@ -123,7 +126,11 @@ impl UsviewMetadata {
             default_apex.1
         };
         let config = match m.get("config") {
-            Some(s) => serde_json::from_str(s).map_err(|e| bad("config", format!("not JSON: {e}")))?,
+            Some(s) => serde_json::from_str(s).map_err(|source| LogError::MetadataJson {
+                path: path.to_string(),
+                key: "config",
+                source,
+            })?,
             None => serde_json::Value::Null,
         };
         Ok(Self {

@@ -576,9 +576,24 @@ impl DatasetReader {
         }
     }
 
+    fn decode_err<E: std::error::Error + Send + Sync + 'static>(
+        &self,
+        m: &RawMessage,
+        what: &'static str,
+    ) -> impl FnOnce(E) -> LogError + '_ {
+        let (frame, topic) = (m.sequence, m.topic.to_string());
+        move |e| LogError::Decode {
+            path: self.path().to_string(),
+            frame,
+            topic,
+            what,
+            source: Box::new(e),
+        }
+    }
+
     fn decode_image(&self, m: &RawMessage) -> Result<(usize, usize, Vec<u8>), LogError> {
-        let img = foxglove::messages::RawImage::decode(&m.data[..])
-            .map_err(|e| self.bad(m.sequence, &m.topic, format!("not a foxglove.RawImage: {e}")))?;
+        let img =
+            foxglove::messages::RawImage::decode(&m.data[..]).map_err(self.decode_err(m, "not a foxglove.RawImage"))?;
         if img.encoding != "mono8" && img.encoding != "8UC1" {
             return Err(self.bad(
                 m.sequence,
@@ -638,14 +653,14 @@ impl DatasetReader {
             }
             topics::PROBE_POSE => {
                 let p = foxglove::messages::PoseInFrame::decode(&m.data[..])
-                    .map_err(|e| self.bad(m.sequence, &m.topic, format!("not a foxglove.PoseInFrame: {e}")))?;
+                    .map_err(self.decode_err(&m, "not a foxglove.PoseInFrame"))?;
                 let a = fox::pose_array_mm(&p)
                     .ok_or_else(|| self.bad(m.sequence, &m.topic, "pose missing or not a unit quaternion".into()))?;
                 self.cur().pose = Some(a);
             }
             topics::DATASET_SAMPLE => {
-                let s: SampleRecord = serde_json::from_slice(&m.data)
-                    .map_err(|e| self.bad(m.sequence, &m.topic, format!("bad sample record: {e}")))?;
+                let s: SampleRecord =
+                    serde_json::from_slice(&m.data).map_err(self.decode_err(&m, "bad sample record"))?;
                 self.cur().sample = Some(s);
                 // The sample record is written last: it closes the frame.
                 self.close_frame();

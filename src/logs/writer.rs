@@ -245,6 +245,7 @@ impl LogWriter {
         let name = schema.name.clone();
         let id = self.channel(topic, Some(schema))?;
         self.buf.clear();
+        // `M::Error` is not bound `Send + Sync`, so it cannot be kept as the source: its text is.
         msg.encode(&mut self.buf).map_err(|e| LogError::Encode {
             schema: name,
             msg: e.to_string(),
@@ -256,9 +257,9 @@ impl LogWriter {
     pub fn write_json<T: serde::Serialize>(&mut self, topic: &str, stamp: Stamp, value: &T) -> Result<(), LogError> {
         let id = self.channel(topic, None)?;
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, value).map_err(|e| LogError::Encode {
+        serde_json::to_writer(&mut self.buf, value).map_err(|e| LogError::Encoder {
             schema: topic.to_string(),
-            msg: e.to_string(),
+            source: Box::new(e),
         })?;
         self.write_raw(id, stamp)
     }

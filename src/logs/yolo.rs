@@ -20,6 +20,14 @@ fn yerr(msg: String) -> LogError {
     LogError::Yolo(msg)
 }
 
+/// A YOLO file error keeping its cause; `path` names the file (and what was wrong with it).
+fn yfile<E: Into<Box<dyn std::error::Error + Send + Sync>>>(
+    path: impl std::fmt::Display,
+) -> impl FnOnce(E) -> LogError {
+    let path = path.to_string();
+    move |e| LogError::YoloFile { path, source: e.into() }
+}
+
 /// `data.yaml` as written by [`YoloWriter`].
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DataYaml {
@@ -107,8 +115,7 @@ impl YoloWriter {
         };
         let gray = image::GrayImage::from_raw(wu, hu, image.to_vec())
             .ok_or_else(|| yerr(format!("{name}: image buffer does not match {w}x{h}")))?;
-        gray.save(&img_path)
-            .map_err(|e| yerr(format!("{}: {e}", img_path.display())))?;
+        gray.save(&img_path).map_err(yfile(img_path.display()))?;
         let polys = polygon::class_polygons(class_map, w, h, NUM_CLASSES, &self.opts);
         let text = label_text(&polys, w, h);
         let lbl_path = lbl_dir.join(format!("{name}.txt"));
@@ -137,13 +144,16 @@ impl YoloWriter {
                 .map(|e| (e.class_id(), e.name().to_string()))
                 .collect(),
         };
-        let body = serde_yaml_ng::to_string(&yaml).map_err(|e| yerr(format!("data.yaml: {e}")))?;
+        let body = serde_yaml_ng::to_string(&yaml).map_err(yfile("data.yaml"))?;
         let text = format!(
             "# Ultralytics YOLO-seg dataset written by usview {}\n{body}",
             env!("CARGO_PKG_VERSION")
         );
         let p = self.root.join("data.yaml");
-        crate::util::write_atomic(&p, text.as_bytes()).map_err(|e| yerr(format!("{e:#}")))?;
+        crate::util::write_atomic(&p, text.as_bytes()).map_err(|e| LogError::YoloFile {
+            path: p.display().to_string(),
+            source: e.into(),
+        })?;
         Ok(p)
     }
 }
@@ -270,8 +280,7 @@ impl YoloDataset {
         let yaml = yaml.as_ref();
         let ys = yaml.display().to_string();
         let text = std::fs::read_to_string(yaml).map_err(|err| LogError::Io { path: ys.clone(), err })?;
-        let v: serde_yaml_ng::Value =
-            serde_yaml_ng::from_str(&text).map_err(|e| yerr(format!("{ys}: not YAML: {e}")))?;
+        let v: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).map_err(yfile(format!("{ys}: not YAML")))?;
         let base = yaml.parent().map(Path::to_path_buf).unwrap_or_default();
         let root = match v.get("path").and_then(|p| p.as_str()) {
             Some(p) if Path::new(p).is_absolute() => PathBuf::from(p),
@@ -355,7 +364,7 @@ impl YoloDataset {
     /// Load one item: decode the image to mono8, parse and rasterise its labels.
     pub fn load(&self, item: &YoloItem) -> Result<YoloSample, LogError> {
         let img = image::open(&item.image)
-            .map_err(|e| yerr(format!("{}: {e}", item.image.display())))?
+            .map_err(yfile(item.image.display()))?
             .into_luma8();
         let (w, h) = (img.width() as usize, img.height() as usize);
         let polygons = match std::fs::read_to_string(&item.label) {

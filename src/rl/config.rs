@@ -273,11 +273,11 @@ impl RlConfig {
             bail!("train.num_envs must be in 1..=1024, got {}", t.num_envs);
         }
         if let Some(b) = &t.blind_spot {
-            b.validate().map_err(|e| anyhow::anyhow!("train.blind_spot: {e}"))?;
+            b.validate().context("train.blind_spot")?;
         }
         self.train_env()
             .validate()
-            .map_err(|e| anyhow::anyhow!("train.start_max_deg / start_min_visible: {e}"))?;
+            .context("train.start_max_deg / start_min_visible")?;
         if t.phantom_like_envs > t.num_envs {
             bail!(
                 "train.phantom_like_envs ({}) exceeds num_envs ({})",

@@ -65,8 +65,7 @@ pub fn priors_from_volumes(volumes: &[EnvVolume], opts: &StandardViews) -> Resul
         bail!("priors: views_per_volume must be >= 1");
     }
     let geom = SectorGeometry::with_size(opts.image_size, opts.image_size);
-    geom.validate()
-        .map_err(|e| anyhow::anyhow!("priors: image_size: {e}"))?;
+    geom.validate().context("priors: image_size")?;
     let slicer = Slicer::new(geom);
     let extractor = FeatureExtractor::new(&geom, &opts.features).context("priors: feature extractor")?;
     let mut views = Vec::with_capacity(volumes.len() * opts.views_per_volume);

@@ -107,7 +107,7 @@ impl QAgent {
     /// a missing, extra or mis-shaped tensor is an error naming it.
     pub fn load(&mut self, path: &Path) -> Result<()> {
         // the header first: a damaged file gets a message naming the file and the cause
-        crate::seg::read_header(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+        crate::seg::read_header(path)?;
         let loaded = Tensor::read_safetensors(path).with_context(|| format!("reading {}", path.display()))?;
         let mine = self.vs.variables();
         for (name, _) in &loaded {

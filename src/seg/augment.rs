@@ -62,8 +62,8 @@ impl AugmentConfig {
         }
     }
 
-    /// Checks ranges; returns a one-line description of the first bad value.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks ranges; the error names the first bad value.
+    pub fn validate(&self) -> Result<(), AugmentError> {
         let checks = [
             ("mosaic", self.mosaic, 0.0, 1.0),
             ("translate", self.translate, 0.0, 0.5),
@@ -74,11 +74,21 @@ impl AugmentConfig {
         ];
         for (name, v, lo, hi) in checks {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
-                return Err(format!("augment.{name} = {v} is outside [{lo}, {hi}]"));
+                return Err(AugmentError { name, value: v, lo, hi });
             }
         }
         Ok(())
     }
+}
+
+/// An augmentation setting outside its range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("augment.{name} = {value} is outside [{lo}, {hi}]")]
+pub struct AugmentError {
+    pub name: &'static str,
+    pub value: f64,
+    pub lo: f64,
+    pub hi: f64,
 }
 
 /// A 2-D affine map `[x', y'] = A [x, y, 1]` in pixel-centre coordinates (OpenCV's convention).

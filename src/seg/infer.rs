@@ -10,26 +10,39 @@ use super::weights::{LoadedModel, WeightsError, WeightsPath};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
+/// A `--device` value that names no usable device.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceError {
+    #[error("--device {0}: expected cpu, cuda or cuda:N")]
+    Syntax(String),
+    #[error("--device {0}: no CUDA device is available (libtorch sees none)")]
+    NoCuda(String),
+    #[error("--device {device}: only {count} CUDA devices")]
+    NoSuchCuda { device: String, count: i64 },
+}
+
 /// `--device cpu|cuda|cuda:N` → a libtorch device (CUDA only where one is present).
-pub fn parse_device(s: &str) -> Result<Device, String> {
+pub fn parse_device(s: &str) -> Result<Device, DeviceError> {
     match s {
         "cpu" => Ok(Device::Cpu),
         _ => {
+            let syntax = || DeviceError::Syntax(s.into());
             let index = match s.strip_prefix("cuda") {
                 Some("") => 0,
                 Some(rest) => rest
                     .strip_prefix(':')
                     .and_then(|n| n.parse::<usize>().ok())
-                    .ok_or_else(|| format!("--device {s}: expected cpu, cuda or cuda:N"))?,
-                None => return Err(format!("--device {s}: expected cpu, cuda or cuda:N")),
+                    .ok_or_else(syntax)?,
+                None => return Err(syntax()),
             };
             if !tch::Cuda::is_available() {
-                return Err(format!(
-                    "--device {s}: no CUDA device is available (libtorch sees none)"
-                ));
+                return Err(DeviceError::NoCuda(s.into()));
             }
             if index >= tch::Cuda::device_count() as usize {
-                return Err(format!("--device {s}: only {} CUDA devices", tch::Cuda::device_count()));
+                return Err(DeviceError::NoSuchCuda {
+                    device: s.into(),
+                    count: tch::Cuda::device_count(),
+                });
             }
             Ok(Device::Cuda(index))
         }
@@ -310,7 +323,7 @@ mod tests {
         assert!(parse_device("gpu").is_err());
         assert!(parse_device("cuda:x").is_err());
         if !tch::Cuda::is_available() {
-            assert!(parse_device("cuda").unwrap_err().contains("no CUDA"));
+            assert!(parse_device("cuda").unwrap_err().to_string().contains("no CUDA"));
         }
     }
 }

@@ -47,10 +47,13 @@ impl Default for SegLossConfig {
 }
 
 /// Targets that do not fit the model output (all caused by the caller's data).
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, thiserror::Error)]
 pub enum SegLossError {
     #[error("model output is malformed: {0}")]
     Output(String),
+    /// A model output tensor whose shape cannot be read (the libtorch error is the source).
+    #[error("model output is malformed")]
+    OutputTensor(#[from] tch::TchError),
     #[error("targets have {got} images, the model output {expected}")]
     BatchSize { got: usize, expected: usize },
     #[error("image {image}, instance {instance}: class id {class_id} is not below the {num_classes} classes")]
@@ -126,7 +129,7 @@ impl SegLoss {
         let (bs, nc, na) = check_output(out)?;
         let device = out.cls_logits.device();
         let gt = GtTensors::new(targets, bs, nc, device)?;
-        let (_, _, mask_h, mask_w) = out.proto.size4().map_err(|e| SegLossError::Output(e.to_string()))?;
+        let (_, _, mask_h, mask_w) = out.proto.size4()?;
         let got = targets.overlap_masks.size();
         if got != [bs, mask_h, mask_w] {
             return Err(SegLossError::MaskShape {
@@ -165,8 +168,7 @@ impl SegLoss {
                 .fg_mask
                 .sum_dim_intlist([1].as_slice(), false, Kind::Int64)
                 .to_device(Device::Cpu),
-        )
-        .map_err(|e| SegLossError::Output(e.to_string()))?;
+        )?;
         let n_fg: i64 = fg_per_image.iter().sum();
         let zero_graph = || (&proto * 0.0).sum(Kind::Float) + (&pred_masks * 0.0).sum(Kind::Float);
 

@@ -47,8 +47,8 @@ pub use head::{
     class_bias_init, Detect, DetectOutput, Dfl, Proto, SegOutput, Segment, BOX_BIAS_INIT, NUM_MASKS, REG_MAX, STRIDES,
 };
 pub use infer::{
-    cpu_has_native_bf16, describe_layout, parse_device, InferError, Precision, SegInstance, Segmentation, Segmenter,
-    StageTimes,
+    cpu_has_native_bf16, describe_layout, parse_device, DeviceError, InferError, Precision, SegInstance, Segmentation,
+    Segmenter, StageTimes,
 };
 pub use loss::{crop_mask, dfl_loss, single_mask_loss, LossParts, SegLoss, SegLossConfig, SegLossError};
 pub use metrics::{

@@ -260,22 +260,22 @@ impl SegOptimizer {
     }
 
     /// Restores a [`state`](Self::state); a parameter missing from `state` is an error naming it.
-    pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<(), String> {
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<(), OptimStateError> {
         for p in &mut self.params {
             let step = state
                 .get(&format!("{}.step", p.name))
-                .ok_or_else(|| format!("no state for {}", p.name))?;
+                .ok_or_else(|| OptimStateError::Missing(p.name.clone()))?;
             p.step = step.int64_value(&[0]);
             let device = p.tensor.device();
-            let load = |key: String| -> Result<Option<Tensor>, String> {
+            let load = |key: String| -> Result<Option<Tensor>, OptimStateError> {
                 match state.get(&key) {
                     None => Ok(None),
                     Some(t) if t.size() == p.tensor.size() => Ok(Some(t.to_device(device).to_kind(p.tensor.kind()))),
-                    Some(t) => Err(format!(
-                        "{key} has shape {:?}, the parameter {:?}",
-                        t.size(),
-                        p.tensor.size()
-                    )),
+                    Some(t) => Err(OptimStateError::Shape {
+                        key,
+                        got: t.size(),
+                        expected: p.tensor.size(),
+                    }),
                 }
             };
             p.m = load(format!("{}.m", p.name))?;
@@ -289,6 +289,19 @@ impl SegOptimizer {
         }
         Ok(())
     }
+}
+
+/// An optimiser state that does not fit the parameters it is loaded into.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum OptimStateError {
+    #[error("no state for {0}")]
+    Missing(String),
+    #[error("{key} has shape {got:?}, the parameter {expected:?}")]
+    Shape {
+        key: String,
+        got: Vec<i64>,
+        expected: Vec<i64>,
+    },
 }
 
 #[cfg(test)]

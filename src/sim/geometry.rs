@@ -115,21 +115,30 @@ impl SectorGeometry {
     pub fn area_scale(&self) -> f64 {
         (self.height * self.width) as f64 / (256.0 * 256.0)
     }
-    pub fn validate(&self) -> Result<(), String> {
-        if self.height < 8 || self.width < 8 || self.height > 4096 || self.width > 4096 {
-            return Err(format!("image size {}x{} outside 8..4096", self.height, self.width));
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        let (height, width) = (self.height, self.width);
+        if height < 8 || width < 8 || height > 4096 || width > 4096 {
+            return Err(GeometryError::Size { height, width });
         }
         if !(self.depth_mm.is_finite() && self.depth_mm > 0.0) {
-            return Err(format!("depth_mm must be > 0, got {}", self.depth_mm));
+            return Err(GeometryError::Depth(self.depth_mm));
         }
         if !(self.half_angle_deg > 0.0 && self.half_angle_deg < 89.0) {
-            return Err(format!(
-                "half_angle_deg must be in (0, 89), got {}",
-                self.half_angle_deg
-            ));
+            return Err(GeometryError::HalfAngle(self.half_angle_deg));
         }
         Ok(())
     }
+}
+
+/// An invalid sector geometry, naming the value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GeometryError {
+    #[error("image size {height}x{width} outside 8..4096")]
+    Size { height: usize, width: usize },
+    #[error("depth_mm must be > 0, got {0}")]
+    Depth(f64),
+    #[error("half_angle_deg must be in (0, 89), got {0}")]
+    HalfAngle(f64),
 }
 
 #[cfg(test)]

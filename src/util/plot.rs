@@ -1,5 +1,5 @@
 //! Line plots as PNG (plotters bitmap backend + the DejaVu font, no system font libraries).
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -48,18 +48,21 @@ pub fn save_panels(path: &Path, panels: &[Panel], cols: usize, panel_w: u32, pan
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| anyhow!("plot: {e}"))?;
+        root.fill(&WHITE).context("plot")?;
         let areas = root.split_evenly((rows, cols));
         for (panel, area) in panels.iter().zip(areas.iter()) {
-            draw_panel(area, panel).map_err(|e| anyhow!("plot {}: {e}", panel.title))?;
+            draw_panel(area, panel).with_context(|| format!("plot {}", panel.title))?;
         }
-        root.present().map_err(|e| anyhow!("plot: {e}"))?;
+        root.present().context("plot")?;
     }
     let img = image::RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow!("plot buffer size"))?;
     super::imaging::save_png(&img, path)
 }
 
-fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, plotters::coord::Shift>, p: &Panel) -> Result<(), String>
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    p: &Panel,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>>
 where
     DB::ErrorType: 'static,
 {
@@ -88,26 +91,21 @@ where
         .margin(8)
         .x_label_area_size(30)
         .y_label_area_size(48)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| e.to_string())?;
+        .build_cartesian_2d(x0..x1, y0..y1)?;
     chart
         .configure_mesh()
         .x_desc(&p.x_label)
         .y_desc(&p.y_label)
         .label_style(("sans-serif", 12))
         .light_line_style(RGBColor(235, 235, 235))
-        .draw()
-        .map_err(|e| e.to_string())?;
+        .draw()?;
     if let Some(m) = p.x_marker {
-        chart
-            .draw_series(LineSeries::new([(m, y0), (m, y1)], BLACK.mix(0.4)))
-            .map_err(|e| e.to_string())?;
+        chart.draw_series(LineSeries::new([(m, y0), (m, y1)], BLACK.mix(0.4)))?;
     }
     for s in &p.series {
         let color = s.color;
         chart
-            .draw_series(LineSeries::new(s.points.iter().copied(), color.stroke_width(2)))
-            .map_err(|e| e.to_string())?
+            .draw_series(LineSeries::new(s.points.iter().copied(), color.stroke_width(2)))?
             .label(&s.name)
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
     }
@@ -118,8 +116,7 @@ where
             .border_style(BLACK.mix(0.3))
             .label_font(("sans-serif", 11))
             .position(SeriesLabelPosition::LowerRight)
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
     }
     Ok(())
 }

@@ -212,11 +212,16 @@ pub struct HeartRate {
     pub bpm: f64,
 }
 
+/// A heart rate outside 20-250 bpm (or not a number).
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[error("--heart-rate must be in [20, 250] bpm, got {0}")]
+pub struct HeartRateError(pub f64);
+
 impl HeartRate {
     /// Validated `--heart-rate` (20-250 bpm).
-    pub fn new(bpm: f64) -> Result<Self, String> {
+    pub fn new(bpm: f64) -> Result<Self, HeartRateError> {
         if !(bpm.is_finite() && (20.0..=250.0).contains(&bpm)) {
-            return Err(format!("--heart-rate must be in [20, 250] bpm, got {bpm}"));
+            return Err(HeartRateError(bpm));
         }
         Ok(Self { bpm })
     }

@@ -58,30 +58,57 @@ impl Default for PhantomConfig {
     }
 }
 
+/// A phantom setting out of its range: the field, what it must be, and its value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} must be {requirement}, got {value}")]
+pub struct PhantomConfigError {
+    pub field: &'static str,
+    pub requirement: &'static str,
+    pub value: f64,
+}
+
 impl PhantomConfig {
-    pub fn validate(&self) -> Result<(), String> {
-        if !(self.spacing_mm >= 0.2 && self.spacing_mm <= 5.0) {
-            return Err(format!("spacing_mm must be in [0.2, 5], got {}", self.spacing_mm));
+    pub fn validate(&self) -> Result<(), PhantomConfigError> {
+        let checks = [
+            (
+                "spacing_mm",
+                self.spacing_mm,
+                "in [0.2, 5]",
+                (0.2..=5.0).contains(&self.spacing_mm),
+            ),
+            (
+                "margin_mm",
+                self.margin_mm,
+                ">= 0",
+                self.margin_mm >= 0.0 && self.margin_mm.is_finite(),
+            ),
+            (
+                "window_offset_mm",
+                self.window_offset_mm,
+                "in (5, 80)",
+                self.window_offset_mm > 5.0 && self.window_offset_mm < 80.0,
+            ),
+            (
+                "valve_half_width_mm",
+                self.valve_half_width_mm,
+                "in (0, 10)",
+                self.valve_half_width_mm > 0.0 && self.valve_half_width_mm < 10.0,
+            ),
+            (
+                "irregularity",
+                self.irregularity,
+                "in [0, 3]",
+                (0.0..=3.0).contains(&self.irregularity),
+            ),
+        ];
+        match checks.into_iter().find(|c| !c.3) {
+            Some((field, value, requirement, _)) => Err(PhantomConfigError {
+                field,
+                requirement,
+                value,
+            }),
+            None => Ok(()),
         }
-        if !(self.margin_mm >= 0.0 && self.margin_mm.is_finite()) {
-            return Err(format!("margin_mm must be >= 0, got {}", self.margin_mm));
-        }
-        if !(self.window_offset_mm > 5.0 && self.window_offset_mm < 80.0) {
-            return Err(format!(
-                "window_offset_mm must be in (5, 80), got {}",
-                self.window_offset_mm
-            ));
-        }
-        if !(self.valve_half_width_mm > 0.0 && self.valve_half_width_mm < 10.0) {
-            return Err(format!(
-                "valve_half_width_mm must be in (0, 10), got {}",
-                self.valve_half_width_mm
-            ));
-        }
-        if !(self.irregularity >= 0.0 && self.irregularity <= 3.0) {
-            return Err(format!("irregularity must be in [0, 3], got {}", self.irregularity));
-        }
-        Ok(())
     }
 }
 

@@ -127,8 +127,8 @@ pub enum SrgConfigError {
     BadBins(usize),
     #[error("srg.bias.hidden must be at least 1, got {0}")]
     NoHidden(usize),
-    #[error("srg.sector: {0}")]
-    Sector(String),
+    #[error("srg.sector")]
+    Sector(#[source] crate::sim::GeometryError),
 }
 
 impl SrgConfig {

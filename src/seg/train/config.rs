@@ -1,7 +1,7 @@
 //! The saved configuration of a segmentation training run (`config.toml` of a run folder).
 use crate::anatomy::Entity;
 use crate::seg::augment::AugmentConfig;
-use crate::seg::config::{SegConfigError, SegModelConfig};
+use crate::seg::config::SegModelConfig;
 use crate::seg::loss::SegLossConfig;
 use crate::seg::metrics::EvalConfig;
 use crate::seg::mixed::TrainPrecision;
@@ -177,9 +177,7 @@ impl SegTrainConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        self.model
-            .validate()
-            .map_err(|e: SegConfigError| anyhow::anyhow!("model: {e}"))?;
+        self.model.validate().context("model")?;
         let t = &self.train;
         if t.epochs == 0 || t.batch == 0 || t.nominal_batch == 0 {
             bail!("train.epochs, train.batch and train.nominal_batch must be >= 1");
@@ -200,7 +198,7 @@ impl SegTrainConfig {
         if !(t.ema_decay >= 0.0 && t.ema_decay < 1.0 && t.grad_clip > 0.0) {
             bail!("train: ema_decay in [0, 1) and grad_clip > 0 required");
         }
-        self.augment.validate().map_err(|e| anyhow::anyhow!(e))?;
+        self.augment.validate()?;
         let (nc, names) = (self.model.num_classes, self.data.class_names.len());
         if names != nc {
             bail!(

@@ -3,7 +3,7 @@ use super::config::SegTrainConfig;
 use super::records::EpochRecord;
 use crate::seg::ema::ModelEma;
 use crate::seg::optim::SegOptimizer;
-use crate::seg::weights::{save_atomic, WeightsError};
+use crate::seg::weights::save_atomic;
 use crate::util;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -54,7 +54,7 @@ impl RunDir {
 
     /// Writes weights + the config beside them (`<stem>.safetensors`, `<stem>.toml`).
     pub fn save_weights(&self, vs: &VarStore, cfg: &SegTrainConfig, stem: &str) -> Result<()> {
-        save_atomic(vs, &self.p(&format!("{stem}.safetensors"))).map_err(|e: WeightsError| anyhow::anyhow!(e))?;
+        save_atomic(vs, &self.p(&format!("{stem}.safetensors")))?;
         util::write_atomic(&self.p(&format!("{stem}.toml")), cfg.to_toml().as_bytes())
     }
 

@@ -7,8 +7,8 @@ use super::schedule::{mosaic_on, schedule_at, ResolvedOptimizer};
 use crate::seg::augment::train_sample;
 use crate::seg::data::{collate, epoch_order, model_input, sample_rng, SegDataset, TrainSample};
 use crate::seg::ema::ModelEma;
-use crate::seg::eval::{evaluate, prepare, EvalRunError, ValItem};
-use crate::seg::loss::{SegLoss, SegLossError};
+use crate::seg::eval::{evaluate, prepare, ValItem};
+use crate::seg::loss::SegLoss;
 use crate::seg::metrics::SegMetrics;
 use crate::seg::mixed::{TrainPrecision, WorkingCopy};
 use crate::seg::model::{count_parameters, YoloSeg};
@@ -189,7 +189,7 @@ impl<'a> Trainer<'a> {
         self.ema.updates = self.state.ema_updates;
         self.opt
             .load_state(&read_tensors(&dir.join("optim.safetensors"))?)
-            .map_err(|e| anyhow::anyhow!("checkpoint/optim.safetensors: {e}"))?;
+            .context("checkpoint/optim.safetensors")?;
         if self.state.epochs_done >= self.cfg.train.epochs {
             eprintln!(
                 "train-seg: {} already finished {} epochs",
@@ -272,10 +272,7 @@ impl<'a> Trainer<'a> {
             Some(w) => w.forward(&x),
             None => self.model.forward_t(&x, true),
         };
-        let parts = self
-            .loss_fn
-            .loss(&out, &b.targets)
-            .map_err(|e: SegLossError| anyhow::anyhow!("loss: {e}"))?;
+        let parts = self.loss_fn.loss(&out, &b.targets).context("loss")?;
         parts.total.backward();
         if let Some(w) = &self.working {
             w.grads_to_master();
@@ -320,7 +317,7 @@ impl<'a> Trainer<'a> {
             self.opts.device,
             |done| vpb.set_position(done as u64),
         )
-        .map_err(|e: EvalRunError| anyhow::anyhow!("validation: {e}"))?;
+        .context("validation")?;
         vpb.finish_and_clear();
         Ok(Some(m))
     }
