@@ -86,11 +86,11 @@ struct Case {
 
 fn clean(c: &mut RenderConfig) {
     let a = &mut c.artifacts;
-    a.lung_shadow.probability = 0.0;
-    a.low_contrast.probability = 0.0;
-    a.dropout.probability = 0.0;
-    a.clutter.probability = 0.0;
-    a.gain.probability = 0.0;
+    a.lung_shadow.odds.probability = 0.0;
+    a.low_contrast.odds.probability = 0.0;
+    a.dropout.odds.probability = 0.0;
+    a.clutter.odds.probability = 0.0;
+    a.gain.odds.probability = 0.0;
 }
 
 fn main() -> Result<()> {
@@ -128,37 +128,37 @@ fn main() -> Result<()> {
         Case {
             name: "lung_shadow",
             set: |c| {
-                c.artifacts.lung_shadow.probability = 1.0;
-                c.artifacts.lung_shadow.strength = [0.9, 0.9];
+                c.artifacts.lung_shadow.odds.probability = 1.0;
+                c.artifacts.lung_shadow.odds.strength = [0.9, 0.9];
             },
         },
         Case {
             name: "low_contrast",
             set: |c| {
-                c.artifacts.low_contrast.probability = 1.0;
-                c.artifacts.low_contrast.strength = [0.9, 0.9];
+                c.artifacts.low_contrast.odds.probability = 1.0;
+                c.artifacts.low_contrast.odds.strength = [0.9, 0.9];
             },
         },
         Case {
             name: "dropout",
             set: |c| {
-                c.artifacts.dropout.probability = 1.0;
-                c.artifacts.dropout.strength = [0.9, 0.9];
+                c.artifacts.dropout.odds.probability = 1.0;
+                c.artifacts.dropout.odds.strength = [0.9, 0.9];
                 c.artifacts.dropout.side = DropoutSide::Right;
             },
         },
         Case {
             name: "clutter",
             set: |c| {
-                c.artifacts.clutter.probability = 1.0;
-                c.artifacts.clutter.strength = [0.9, 0.9];
+                c.artifacts.clutter.odds.probability = 1.0;
+                c.artifacts.clutter.odds.strength = [0.9, 0.9];
             },
         },
         Case {
             name: "gain",
             set: |c| {
-                c.artifacts.gain.probability = 1.0;
-                c.artifacts.gain.strength = [0.9, 0.9];
+                c.artifacts.gain.odds.probability = 1.0;
+                c.artifacts.gain.odds.strength = [0.9, 0.9];
             },
         },
     ];

@@ -160,8 +160,7 @@ pub struct Renderer {
 impl Renderer {
     /// A renderer for `geom` with `cfg`; both are validated.
     pub fn new(geom: SectorGeometry, cfg: RenderConfig) -> Result<Self, RenderConfigError> {
-        geom.validate()
-            .map_err(|e| RenderConfigError(format!("sector geometry: {e}")))?;
+        geom.validate()?;
         cfg.validate()?;
         let (beams, samples) = (cfg.beams, cfg.samples);
         let half = geom.half_angle_rad();

@@ -59,22 +59,15 @@ impl Artifacts {
 /// Every artifact always consumes the same three uniforms (on/off, strength, geometry), so each
 /// one's draw does not depend on the other artifacts' settings.
 pub fn draw(cfg: &ArtifactsConfig, special: bool, seed: u64, half_angle_deg: f64) -> Artifacts {
-    let (l, c, d, k, g) = (
-        &cfg.lung_shadow,
-        &cfg.low_contrast,
-        &cfg.dropout,
-        &cfg.clutter,
-        &cfg.gain,
-    );
+    let (l, d, g) = (&cfg.lung_shadow, &cfg.dropout, &cfg.gain);
     // (probability, strength range) per artifact, in ARTIFACT_TAGS order.
-    let chances = [
-        (l.probability, l.special_probability, l.strength, l.special_strength),
-        (c.probability, c.special_probability, c.strength, c.special_strength),
-        (d.probability, d.special_probability, d.strength, d.special_strength),
-        (k.probability, k.special_probability, k.strength, k.special_strength),
-        (g.probability, g.special_probability, g.strength, g.special_strength),
-    ]
-    .map(|(p, sp, s, ss)| if special { (sp, ss) } else { (p, s) });
+    let chances = cfg.odds().map(|(_, o)| {
+        if special {
+            (o.special_probability, o.special_strength)
+        } else {
+            (o.probability, o.strength)
+        }
+    });
     let mut rng = SplitMix64::new(seed ^ 0x5EC1_A1CA_5E00_0001);
     let forced = (rng.next_u64() % 5) as usize;
     let uniforms: [[f64; 3]; 5] = std::array::from_fn(|_| [rng.next_f64(), rng.next_f64(), rng.next_f64()]);
@@ -129,11 +122,11 @@ mod tests {
     fn draws_are_reproducible_and_special_forces_one() {
         let mut cfg = ArtifactsConfig::default();
         assert_eq!(draw(&cfg, false, 5, 40.0), draw(&cfg, false, 5, 40.0));
-        cfg.lung_shadow.special_probability = 0.0;
-        cfg.low_contrast.special_probability = 0.0;
-        cfg.dropout.special_probability = 0.0;
-        cfg.clutter.special_probability = 0.0;
-        cfg.gain.special_probability = 0.0;
+        cfg.lung_shadow.odds.special_probability = 0.0;
+        cfg.low_contrast.odds.special_probability = 0.0;
+        cfg.dropout.odds.special_probability = 0.0;
+        cfg.clutter.odds.special_probability = 0.0;
+        cfg.gain.odds.special_probability = 0.0;
         let mut counts = [0usize; 5];
         for seed in 0..200 {
             let a = draw(&cfg, true, seed, 40.0);
@@ -141,28 +134,12 @@ mod tests {
             counts[ARTIFACT_TAGS.iter().position(|t| *t == a.tags()[0]).unwrap_or(0)] += 1;
         }
         assert!(counts.iter().all(|&c| c > 10), "{counts:?}");
-        let none = ArtifactsConfig {
-            lung_shadow: super::super::LungShadowConfig {
-                probability: 0.0,
-                ..Default::default()
-            },
-            low_contrast: super::super::LowContrastConfig {
-                probability: 0.0,
-                ..Default::default()
-            },
-            dropout: super::super::DropoutConfig {
-                probability: 0.0,
-                ..Default::default()
-            },
-            clutter: super::super::ClutterConfig {
-                probability: 0.0,
-                ..Default::default()
-            },
-            gain: super::super::GainConfig {
-                probability: 0.0,
-                ..Default::default()
-            },
-        };
+        let mut none = ArtifactsConfig::default();
+        none.lung_shadow.odds.probability = 0.0;
+        none.low_contrast.odds.probability = 0.0;
+        none.dropout.odds.probability = 0.0;
+        none.clutter.odds.probability = 0.0;
+        none.gain.odds.probability = 0.0;
         assert!(!draw(&none, false, 9, 40.0).any());
     }
 }

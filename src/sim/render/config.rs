@@ -1,16 +1,48 @@
 //! Renderer configuration (`[render]` table of `configs/sim.toml`): physics, tissue table and the
 //! "Special Case" artifacts. Every field has a unit in its name or its doc line.
 
-use serde::{Deserialize, Serialize};
-use std::path::Path;
+use crate::sim::GeometryError;
+use crate::util::TomlFileError;
+use serde::{Deserialize, Deserializer, Serialize};
+use std::path::{Path, PathBuf};
 
-/// A bad renderer configuration: one line naming the key and the value.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{0}")]
-pub struct RenderConfigError(pub String);
-
-fn err(msg: String) -> RenderConfigError {
-    RenderConfigError(msg)
+/// A bad renderer configuration: one line naming the file, the key and the value.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderConfigError {
+    /// Reading or parsing the sim config (`path:line:column: message`).
+    #[error(transparent)]
+    File(#[from] TomlFileError),
+    #[error("{}: no [render] table", .0.display())]
+    NoRenderTable(PathBuf),
+    /// A value of the file at `path` is bad (the source names it).
+    #[error("{}", .path.display())]
+    InFile {
+        path: PathBuf,
+        #[source]
+        source: Box<RenderConfigError>,
+    },
+    #[error("{key} must be finite, got {value}")]
+    NotFinite { key: String, value: f64 },
+    #[error("{key} must be > 0, got {value}")]
+    NotPositive { key: String, value: f64 },
+    #[error("{key} must be in [{lo}, {hi}], got {value}")]
+    OutOfRange { key: String, value: f64, lo: f64, hi: f64 },
+    #[error("{key} must be in {lo}..={hi}, got {value}")]
+    CountOutOfRange {
+        key: &'static str,
+        value: usize,
+        lo: usize,
+        hi: usize,
+    },
+    #[error("{key} must be [min, max] with 0 <= min <= max <= 1, got {value:?}")]
+    NotUnitRange { key: String, value: [f64; 2] },
+    #[error("render.artifacts.lung_shadow.pleura_depth_mm must be [min, max] with 0 <= min <= max, got {0:?}")]
+    PleuraDepth([f64; 2]),
+    #[error("render.artifacts.dropout.side must be left, right, both or random, got none")]
+    DropoutSideNone,
+    /// The sector geometry the renderer was built for is invalid.
+    #[error("sector geometry")]
+    Geometry(#[from] GeometryError),
 }
 
 /// The shipped `configs/sim.toml`; [`RenderConfig::default`] equals its `[render]` table (tested).
@@ -123,11 +155,10 @@ pub enum DropoutSide {
     Random,
 }
 
-/// Lung shadowing: a lung wedge from the left sector edge (the RV side of A4C), a bright pleural
-/// reflection and an acoustic shadow behind it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LungShadowConfig {
+/// How often and how strongly one artifact appears: the keys every artifact table shares
+/// (flattened into it, so the TOML keys stay `probability`, `special_probability`, ...).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ArtifactOdds {
     /// Per-frame probability (normal rendering).
     pub probability: f64,
     /// Per-frame probability with `special_case = true`.
@@ -136,6 +167,82 @@ pub struct LungShadowConfig {
     pub strength: [f64; 2],
     /// Strength range with `special_case = true`.
     pub special_strength: [f64; 2],
+}
+
+impl ArtifactOdds {
+    const fn new(probability: f64) -> Self {
+        Self {
+            probability,
+            special_probability: 0.35,
+            strength: [0.4, 0.8],
+            special_strength: [0.6, 1.0],
+        }
+    }
+
+    /// Check the four values; `key` is the artifact's table (`render.artifacts.gain`).
+    fn validate(&self, key: &str) -> Result<(), RenderConfigError> {
+        in_range(&format!("{key}.probability"), self.probability, 0.0, 1.0)?;
+        in_range(
+            &format!("{key}.special_probability"),
+            self.special_probability,
+            0.0,
+            1.0,
+        )?;
+        unit_range(&format!("{key}.strength"), self.strength)?;
+        unit_range(&format!("{key}.special_strength"), self.special_strength)
+    }
+}
+
+/// An artifact config: its odds, and its default (which gives the odds keys a table leaves out).
+trait Artifact: Default {
+    fn odds(&self) -> ArtifactOdds;
+}
+
+/// The odds keys of an artifact table, each optional.
+#[derive(Deserialize)]
+struct OddsKeys {
+    probability: Option<f64>,
+    special_probability: Option<f64>,
+    strength: Option<[f64; 2]>,
+    special_strength: Option<[f64; 2]>,
+}
+
+/// Deserialises the flattened odds of artifact `A`: keys the table leaves out take `A`'s default.
+fn odds_or_default<'de, A: Artifact, D: Deserializer<'de>>(d: D) -> Result<ArtifactOdds, D::Error> {
+    let k = OddsKeys::deserialize(d)?;
+    let def = A::default().odds();
+    Ok(ArtifactOdds {
+        probability: k.probability.unwrap_or(def.probability),
+        special_probability: k.special_probability.unwrap_or(def.special_probability),
+        strength: k.strength.unwrap_or(def.strength),
+        special_strength: k.special_strength.unwrap_or(def.special_strength),
+    })
+}
+
+macro_rules! artifact {
+    ($t:ty) => {
+        impl Artifact for $t {
+            fn odds(&self) -> ArtifactOdds {
+                self.odds
+            }
+        }
+    };
+}
+artifact!(LungShadowConfig);
+artifact!(LowContrastConfig);
+artifact!(DropoutConfig);
+artifact!(ClutterConfig);
+artifact!(GainConfig);
+
+/// Lung shadowing: a lung wedge from the left sector edge (the RV side of A4C), a bright pleural
+/// reflection and an acoustic shadow behind it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LungShadowConfig {
+    /// How often and how strongly (keys `probability`, `special_probability`, `strength`,
+    /// `special_strength`).
+    #[serde(flatten, deserialize_with = "odds_or_default::<LungShadowConfig, _>")]
+    pub odds: ArtifactOdds,
     /// Angular width of the wedge from the left edge at strength 1 (deg).
     pub max_angle_deg: f64,
     /// Depth range `[min, max]` of the pleura at the left edge (mm).
@@ -147,10 +254,7 @@ pub struct LungShadowConfig {
 impl Default for LungShadowConfig {
     fn default() -> Self {
         Self {
-            probability: 0.05,
-            special_probability: 0.35,
-            strength: [0.4, 0.8],
-            special_strength: [0.6, 1.0],
+            odds: ArtifactOdds::new(0.05),
             max_angle_deg: 32.0,
             pleura_depth_mm: [20.0, 40.0],
             depth_spread_mm: 10.0,
@@ -162,10 +266,10 @@ impl Default for LungShadowConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LowContrastConfig {
-    pub probability: f64,
-    pub special_probability: f64,
-    pub strength: [f64; 2],
-    pub special_strength: [f64; 2],
+    /// How often and how strongly (keys `probability`, `special_probability`, `strength`,
+    /// `special_strength`).
+    #[serde(flatten, deserialize_with = "odds_or_default::<LowContrastConfig, _>")]
+    pub odds: ArtifactOdds,
     /// Blood echo raise at strength 1 (dB).
     pub blood_raise_db: f64,
     /// Fraction by which non-blood echo levels shrink towards myocardium at strength 1 (0..1).
@@ -177,10 +281,7 @@ pub struct LowContrastConfig {
 impl Default for LowContrastConfig {
     fn default() -> Self {
         Self {
-            probability: 0.05,
-            special_probability: 0.35,
-            strength: [0.4, 0.8],
-            special_strength: [0.6, 1.0],
+            odds: ArtifactOdds::new(0.05),
             blood_raise_db: 24.0,
             tissue_compress: 0.6,
             specular_drop_db: 12.0,
@@ -192,10 +293,10 @@ impl Default for LowContrastConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DropoutConfig {
-    pub probability: f64,
-    pub special_probability: f64,
-    pub strength: [f64; 2],
-    pub special_strength: [f64; 2],
+    /// How often and how strongly (keys `probability`, `special_probability`, `strength`,
+    /// `special_strength`).
+    #[serde(flatten, deserialize_with = "odds_or_default::<DropoutConfig, _>")]
+    pub odds: ArtifactOdds,
     /// Signal loss at the very edge at strength 1 (dB).
     pub max_loss_db: f64,
     /// Angular width of the affected band at strength 1 (deg): full loss over its outer 60 %,
@@ -210,10 +311,7 @@ pub struct DropoutConfig {
 impl Default for DropoutConfig {
     fn default() -> Self {
         Self {
-            probability: 0.1,
-            special_probability: 0.35,
-            strength: [0.4, 0.8],
-            special_strength: [0.6, 1.0],
+            odds: ArtifactOdds::new(0.1),
             max_loss_db: 35.0,
             width_deg: 30.0,
             side: DropoutSide::Random,
@@ -226,10 +324,10 @@ impl Default for DropoutConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ClutterConfig {
-    pub probability: f64,
-    pub special_probability: f64,
-    pub strength: [f64; 2],
-    pub special_strength: [f64; 2],
+    /// How often and how strongly (keys `probability`, `special_probability`, `strength`,
+    /// `special_strength`).
+    #[serde(flatten, deserialize_with = "odds_or_default::<ClutterConfig, _>")]
+    pub odds: ArtifactOdds,
     /// Haze level at the probe face at strength 1, relative to myocardium (dB).
     pub level_db: f64,
     /// Exponential decay length of the haze with depth (mm).
@@ -239,10 +337,7 @@ pub struct ClutterConfig {
 impl Default for ClutterConfig {
     fn default() -> Self {
         Self {
-            probability: 0.1,
-            special_probability: 0.35,
-            strength: [0.4, 0.8],
-            special_strength: [0.6, 1.0],
+            odds: ArtifactOdds::new(0.1),
             level_db: -6.0,
             decay_mm: 20.0,
         }
@@ -253,10 +348,10 @@ impl Default for ClutterConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GainConfig {
-    pub probability: f64,
-    pub special_probability: f64,
-    pub strength: [f64; 2],
-    pub special_strength: [f64; 2],
+    /// How often and how strongly (keys `probability`, `special_probability`, `strength`,
+    /// `special_strength`).
+    #[serde(flatten, deserialize_with = "odds_or_default::<GainConfig, _>")]
+    pub odds: ArtifactOdds,
     /// Gain offset magnitude at strength 1 (dB).
     pub max_db: f64,
 }
@@ -264,10 +359,7 @@ pub struct GainConfig {
 impl Default for GainConfig {
     fn default() -> Self {
         Self {
-            probability: 0.1,
-            special_probability: 0.35,
-            strength: [0.4, 0.8],
-            special_strength: [0.6, 1.0],
+            odds: ArtifactOdds::new(0.1),
             max_db: 12.0,
         }
     }
@@ -282,6 +374,19 @@ pub struct ArtifactsConfig {
     pub dropout: DropoutConfig,
     pub clutter: ClutterConfig,
     pub gain: GainConfig,
+}
+
+impl ArtifactsConfig {
+    /// `(name, odds)` of the five artifacts, in [`super::ARTIFACT_TAGS`] order.
+    pub fn odds(&self) -> [(&'static str, &ArtifactOdds); 5] {
+        [
+            ("lung_shadow", &self.lung_shadow.odds),
+            ("low_contrast", &self.low_contrast.odds),
+            ("dropout", &self.dropout.odds),
+            ("clutter", &self.clutter.odds),
+            ("gain", &self.gain.odds),
+        ]
+    }
 }
 
 /// B-mode renderer configuration. Missing keys take the shipped defaults; unknown keys are errors.
@@ -354,7 +459,10 @@ fn finite(key: &str, v: f64) -> Result<(), RenderConfigError> {
     if v.is_finite() {
         Ok(())
     } else {
-        Err(err(format!("{key} must be finite, got {v}")))
+        Err(RenderConfigError::NotFinite {
+            key: key.into(),
+            value: v,
+        })
     }
 }
 
@@ -362,7 +470,10 @@ fn positive(key: &str, v: f64) -> Result<(), RenderConfigError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(err(format!("{key} must be > 0, got {v}")))
+        Err(RenderConfigError::NotPositive {
+            key: key.into(),
+            value: v,
+        })
     }
 }
 
@@ -370,7 +481,12 @@ fn in_range(key: &str, v: f64, lo: f64, hi: f64) -> Result<(), RenderConfigError
     if v.is_finite() && (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(err(format!("{key} must be in [{lo}, {hi}], got {v}")))
+        Err(RenderConfigError::OutOfRange {
+            key: key.into(),
+            value: v,
+            lo,
+            hi,
+        })
     }
 }
 
@@ -378,17 +494,11 @@ fn unit_range(key: &str, r: [f64; 2]) -> Result<(), RenderConfigError> {
     if r.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)) && r[0] <= r[1] {
         Ok(())
     } else {
-        Err(err(format!(
-            "{key} must be [min, max] with 0 <= min <= max <= 1, got {r:?}"
-        )))
+        Err(RenderConfigError::NotUnitRange {
+            key: key.into(),
+            value: r,
+        })
     }
-}
-
-fn chance(key: &str, p: f64, sp: f64, s: [f64; 2], ss: [f64; 2]) -> Result<(), RenderConfigError> {
-    in_range(&format!("{key}.probability"), p, 0.0, 1.0)?;
-    in_range(&format!("{key}.special_probability"), sp, 0.0, 1.0)?;
-    unit_range(&format!("{key}.strength"), s)?;
-    unit_range(&format!("{key}.special_strength"), ss)
 }
 
 impl RenderConfig {
@@ -408,35 +518,44 @@ impl RenderConfig {
 
     /// Parse the `[render]` table of a `sim.toml` text (other top-level tables are left to their
     /// owners) and validate it.
+    /// Errors name the text "sim config".
     pub fn from_toml_str(text: &str) -> Result<Self, RenderConfigError> {
-        let mut table: toml::Table = toml::from_str(text).map_err(|e| err(format!("sim config: {}", one_line(&e))))?;
-        let render = table
-            .remove("render")
-            .ok_or_else(|| err("sim config has no [render] table".into()))?;
-        let cfg: Self = render
-            .try_into()
-            .map_err(|e| err(format!("[render]: {}", one_line(&e))))?;
+        let cfg = Self::parse(text, Path::new("sim config"))?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Read and parse a `sim.toml` file (see [`RenderConfig::from_toml_str`]).
     pub fn load(path: &Path) -> Result<Self, RenderConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| err(format!("reading {}: {e}", path.display())))?;
-        Self::from_toml_str(&text).map_err(|e| err(format!("{}: {}", path.display(), e.0)))
+        let cfg = Self::parse(&crate::util::read_text(path)?, path)?;
+        cfg.validate().map_err(|e| RenderConfigError::InFile {
+            path: path.into(),
+            source: Box::new(e),
+        })?;
+        Ok(cfg)
+    }
+
+    /// The `[render]` table of `text`, parsed straight from the text so errors keep their line.
+    fn parse(text: &str, path: &Path) -> Result<Self, RenderConfigError> {
+        /// A sim config: other top-level tables belong to their owners.
+        #[derive(Deserialize)]
+        struct SimFile {
+            render: Option<RenderConfig>,
+        }
+        let file: SimFile = crate::util::parse_toml(text, path)?;
+        file.render.ok_or_else(|| RenderConfigError::NoRenderTable(path.into()))
     }
 
     /// Check every value; the error is one line naming the key.
     pub fn validate(&self) -> Result<(), RenderConfigError> {
         in_range("render.frequency_mhz", self.frequency_mhz, 0.5, 20.0)?;
-        if !(8..=4096).contains(&self.beams) {
-            return Err(err(format!("render.beams must be in 8..=4096, got {}", self.beams)));
-        }
-        if !(16..=8192).contains(&self.samples) {
-            return Err(err(format!(
-                "render.samples must be in 16..=8192, got {}",
-                self.samples
-            )));
+        for (key, value, lo, hi) in [
+            ("render.beams", self.beams, 8, 4096),
+            ("render.samples", self.samples, 16, 8192),
+        ] {
+            if !(lo..=hi).contains(&value) {
+                return Err(RenderConfigError::CountOutOfRange { key, value, lo, hi });
+            }
         }
         in_range("render.speckle_cell_mm", self.speckle_cell_mm, 0.05, 5.0)?;
         in_range("render.texture_cell_mm", self.texture_cell_mm, 0.1, 50.0)?;
@@ -454,21 +573,14 @@ impl RenderConfig {
             t.validate(name)?;
         }
         let a = &self.artifacts;
+        for (name, odds) in a.odds() {
+            odds.validate(&format!("render.artifacts.{name}"))?;
+        }
         let l = &a.lung_shadow;
-        chance(
-            "render.artifacts.lung_shadow",
-            l.probability,
-            l.special_probability,
-            l.strength,
-            l.special_strength,
-        )?;
         in_range("render.artifacts.lung_shadow.max_angle_deg", l.max_angle_deg, 0.0, 90.0)?;
         let [d0, d1] = l.pleura_depth_mm;
         if !(d0.is_finite() && d1.is_finite() && 0.0 <= d0 && d0 <= d1) {
-            return Err(err(format!(
-                "render.artifacts.lung_shadow.pleura_depth_mm must be [min, max] with 0 <= min <= max, got {:?}",
-                l.pleura_depth_mm
-            )));
+            return Err(RenderConfigError::PleuraDepth(l.pleura_depth_mm));
         }
         in_range(
             "render.artifacts.lung_shadow.depth_spread_mm",
@@ -477,13 +589,6 @@ impl RenderConfig {
             1000.0,
         )?;
         let c = &a.low_contrast;
-        chance(
-            "render.artifacts.low_contrast",
-            c.probability,
-            c.special_probability,
-            c.strength,
-            c.special_strength,
-        )?;
         in_range(
             "render.artifacts.low_contrast.blood_raise_db",
             c.blood_raise_db,
@@ -503,43 +608,15 @@ impl RenderConfig {
             100.0,
         )?;
         let d = &a.dropout;
-        chance(
-            "render.artifacts.dropout",
-            d.probability,
-            d.special_probability,
-            d.strength,
-            d.special_strength,
-        )?;
         in_range("render.artifacts.dropout.max_loss_db", d.max_loss_db, 0.0, 100.0)?;
         in_range("render.artifacts.dropout.width_deg", d.width_deg, 0.1, 90.0)?;
         if d.side == DropoutSide::None {
-            return Err(err(
-                "render.artifacts.dropout.side must be left, right, both or random, got none".into(),
-            ));
+            return Err(RenderConfigError::DropoutSideNone);
         }
         in_range("render.artifacts.dropout.patch_mm", d.patch_mm, 0.1, 1000.0)?;
         let k = &a.clutter;
-        chance(
-            "render.artifacts.clutter",
-            k.probability,
-            k.special_probability,
-            k.strength,
-            k.special_strength,
-        )?;
         in_range("render.artifacts.clutter.level_db", k.level_db, -100.0, 40.0)?;
         in_range("render.artifacts.clutter.decay_mm", k.decay_mm, 0.1, 1000.0)?;
-        let g = &a.gain;
-        chance(
-            "render.artifacts.gain",
-            g.probability,
-            g.special_probability,
-            g.strength,
-            g.special_strength,
-        )?;
-        in_range("render.artifacts.gain.max_db", g.max_db, 0.0, 60.0)
+        in_range("render.artifacts.gain.max_db", a.gain.max_db, 0.0, 60.0)
     }
-}
-
-fn one_line(e: &dyn std::fmt::Display) -> String {
-    e.to_string().split_whitespace().collect::<Vec<_>>().join(" ")
 }

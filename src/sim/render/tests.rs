@@ -51,11 +51,11 @@ fn pose_at(x_mm: f64) -> ProbePose {
 fn clean_config() -> RenderConfig {
     let mut c = RenderConfig::default();
     let a = &mut c.artifacts;
-    a.lung_shadow.probability = 0.0;
-    a.low_contrast.probability = 0.0;
-    a.dropout.probability = 0.0;
-    a.clutter.probability = 0.0;
-    a.gain.probability = 0.0;
+    a.lung_shadow.odds.probability = 0.0;
+    a.low_contrast.odds.probability = 0.0;
+    a.dropout.odds.probability = 0.0;
+    a.clutter.odds.probability = 0.0;
+    a.gain.odds.probability = 0.0;
     c
 }
 
@@ -198,8 +198,8 @@ fn with_and_without(set: impl Fn(&mut RenderConfig)) -> (Vec<u8>, Vec<u8>, Artif
 fn lung_shadow_darkens_the_left() {
     let (on, off, art) = with_and_without(|c| {
         let l = &mut c.artifacts.lung_shadow;
-        l.probability = 1.0;
-        l.strength = [1.0, 1.0];
+        l.odds.probability = 1.0;
+        l.odds.strength = [1.0, 1.0];
         l.pleura_depth_mm = [20.0, 20.0];
     });
     assert_eq!(art.tags(), vec!["lung_shadow"]);
@@ -219,8 +219,8 @@ fn lung_shadow_darkens_the_left() {
 fn dropout_darkens_the_chosen_edge() {
     let (on, off, art) = with_and_without(|c| {
         let d = &mut c.artifacts.dropout;
-        d.probability = 1.0;
-        d.strength = [1.0, 1.0];
+        d.odds.probability = 1.0;
+        d.odds.strength = [1.0, 1.0];
         d.side = DropoutSide::Right;
     });
     assert_eq!(art.dropout_side, DropoutSide::Right);
@@ -239,8 +239,8 @@ fn dropout_darkens_the_chosen_edge() {
 fn clutter_hazes_the_near_field() {
     let mut cfg = clean_config();
     let k = &mut cfg.artifacts.clutter;
-    k.probability = 1.0;
-    k.strength = [1.0, 1.0];
+    k.odds.probability = 1.0;
+    k.odds.strength = [1.0, 1.0];
     // Probe 25 mm deeper: the LV apex cavity lies in the first centimetres.
     let g = SectorGeometry::default();
     let vol = heart_volume();
@@ -268,8 +268,8 @@ fn clutter_hazes_the_near_field() {
 fn gain_and_low_contrast_change_levels() {
     let (on, off, art) = with_and_without(|c| {
         let g = &mut c.artifacts.gain;
-        g.probability = 1.0;
-        g.strength = [1.0, 1.0];
+        g.odds.probability = 1.0;
+        g.odds.strength = [1.0, 1.0];
     });
     let all = |_: usize, _: usize| true;
     let delta = mean_where(&on, 256, all) - mean_where(&off, 256, all);
@@ -281,8 +281,8 @@ fn gain_and_low_contrast_change_levels() {
 
     let (on, off, art) = with_and_without(|c| {
         let l = &mut c.artifacts.low_contrast;
-        l.probability = 1.0;
-        l.strength = [1.0, 1.0];
+        l.odds.probability = 1.0;
+        l.odds.strength = [1.0, 1.0];
     });
     assert!(art.low_contrast > 0.0);
     let labels = Slicer::new(SectorGeometry::default()).slice(&heart_volume(), &pose_at(0.0));
@@ -318,6 +318,20 @@ fn shipped_config_is_the_default() {
     let partial = RenderConfig::from_toml_str("[render]\ngain_db = 3.0\n").expect("partial config");
     assert_eq!(partial.gain_db, 3.0);
     assert_eq!(partial.tissue, TissueTable::default());
+    // the flattened odds keys: a partial artifact table keeps that artifact's own defaults
+    let lung = RenderConfig::from_toml_str("[render.artifacts.lung_shadow]\nstrength = [0.5, 0.9]\n")
+        .expect("partial artifact table");
+    let want = ArtifactOdds {
+        strength: [0.5, 0.9],
+        ..RenderConfig::default().artifacts.lung_shadow.odds
+    };
+    assert_eq!(lung.artifacts.lung_shadow.odds, want);
+    assert_eq!(lung.artifacts.lung_shadow.odds.probability, 0.05);
+    assert_eq!(lung.artifacts.dropout, RenderConfig::default().artifacts.dropout);
+    let e = RenderConfig::from_toml_str("[render.artifacts.gain]\nprobabilty = 0.2\n")
+        .expect_err("misspelt odds key")
+        .to_string();
+    assert!(e.contains("probabilty") && !e.contains('\n'), "{e}");
 }
 
 #[test]
@@ -325,18 +339,19 @@ fn config_rejects_bad_values() {
     let bad = |f: &dyn Fn(&mut RenderConfig)| {
         let mut c = RenderConfig::default();
         f(&mut c);
-        let e = c.validate().expect_err("must be rejected").0;
+        let e = c.validate().expect_err("must be rejected").to_string();
         assert!(!e.contains('\n'), "one line: {e}");
         e
     };
-    assert!(bad(&|c| c.artifacts.lung_shadow.probability = -0.1).contains("lung_shadow.probability"));
-    assert!(bad(&|c| c.artifacts.gain.strength = [0.8, 0.2]).contains("gain.strength"));
+    assert!(bad(&|c| c.artifacts.lung_shadow.odds.probability = -0.1).contains("lung_shadow.probability"));
+    assert!(bad(&|c| c.artifacts.gain.odds.strength = [0.8, 0.2]).contains("gain.strength"));
     assert!(bad(&|c| c.beams = 2).contains("beams"));
     assert!(bad(&|c| c.dynamic_range_db = f64::NAN).contains("dynamic_range_db"));
     assert!(bad(&|c| c.tissue.blood.impedance_mrayl = 0.0).contains("blood.impedance_mrayl"));
     assert!(bad(&|c| c.tissue.rib.atten_db_cm_mhz = -1.0).contains("rib.atten"));
     let e = RenderConfig::from_toml_str("[render]\nbeems = 3\n").expect_err("unknown key");
-    assert!(e.0.contains("beems") && !e.0.contains('\n'), "{e}");
+    let e = e.to_string();
+    assert!(e.contains("beems") && !e.contains('\n'), "{e}");
     assert!(RenderConfig::from_toml_str("[render.artifacts.clutter]\nprobability = 2.0\n").is_err());
     assert!(
         RenderConfig::from_toml_str("[other]\nx = 1\n").is_err(),
