@@ -455,27 +455,88 @@ struct RunSetup<'s> {
 }
 
 fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[EpisodeRecord], s: &RunSetup) -> Result<()> {
-    let mut v = serde_json::to_value(summary)?;
-    if let serde_json::Value::Object(m) = &mut v {
-        m.insert(
-            "setup".into(),
-            serde_json::json!({
-                "weights": a.weights, "perception": s.detail, "anatomy": s.anatomy, "init": a.init.name(),
-                "init_max_deg": a.start.init_max_deg.unwrap_or(s.agent_init_max_deg),
-                "start_level": s.filter.level.map(|l| l.name()),
-                "start_mix": s.filter.level.is_none().then(|| s.filter.mix.name()),
-                "seed": a.seed, "image_size": a.image_size, "robot": s.robot, "threads": a.threads.threads,
-                "heart_rate_bpm": a.heart_rate, "frame_rate_hz": a.heart_rate.map(|_| a.frame_rate),
-                "gate": a.heart_rate.map(|_| a.gate),
-                "gate_phases": (a.heart_rate.is_some() && a.gate == Gate::Window).then_some(a.gate_phases),
-                "mean_sim_time_s": mean_sim_time_s(records),
-                "out": s.out, "interrupted": s.interrupted,
-                "log_writer_ms_per_frame": s.writer_ms_per_frame,
-            }),
-        );
-        m.insert("episode_results".into(), serde_json::to_value(records)?);
-    }
-    util::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())
+    let setup = AcquireSetup {
+        anatomy: s.anatomy,
+        frame_rate_hz: a.heart_rate.map(|_| a.frame_rate),
+        gate: a.heart_rate.map(|_| a.gate),
+        gate_phases: (a.heart_rate.is_some() && a.gate == Gate::Window).then_some(a.gate_phases),
+        heart_rate_bpm: a.heart_rate,
+        image_size: a.image_size,
+        init: a.init.name(),
+        init_max_deg: a.start.init_max_deg.unwrap_or(s.agent_init_max_deg),
+        interrupted: s.interrupted,
+        log_writer_ms_per_frame: s.writer_ms_per_frame,
+        mean_sim_time_s: mean_sim_time_s(records),
+        out: s.out,
+        perception: s.detail,
+        robot: s.robot,
+        seed: a.seed,
+        start_level: s.filter.level.map(|l| l.name()),
+        start_mix: s.filter.level.is_none().then(|| s.filter.mix.name()),
+        threads: a.threads.threads,
+        weights: &a.weights,
+    };
+    let out = AcquireJson {
+        episode_results: records,
+        setup,
+        summary,
+    };
+    util::write_json(path, &out)
+}
+
+/// The `--json` file of `acquire`: the summary at the top level, the setup and every episode.
+#[derive(serde::Serialize)]
+struct AcquireJson<'a> {
+    /// Every episode's record, in episode order.
+    episode_results: &'a [EpisodeRecord],
+    /// How the run was set up.
+    setup: AcquireSetup<'a>,
+    /// The acquisition summary (its keys at the top level).
+    #[serde(flatten)]
+    summary: &'a AcquireSummary,
+}
+
+/// The `setup` object of `acquire --json`.
+#[derive(serde::Serialize)]
+struct AcquireSetup<'a> {
+    /// What the perception saw anatomy through (labels or the segmenter's classes).
+    anatomy: &'a str,
+    /// Simulated frame rate (Hz) of a beating heart; `null` for a still one.
+    frame_rate_hz: Option<f64>,
+    /// ECG gating of a beating heart; `null` for a still one.
+    gate: Option<Gate>,
+    /// The gating window `[from, to]` in cardiac phase, with `--gate window`.
+    gate_phases: Option<(f64, f64)>,
+    /// The heart rate (`null`: a still heart).
+    heart_rate_bpm: Option<f64>,
+    /// Image size H = W (pixels).
+    image_size: usize,
+    /// Initial-view mode (`--init`).
+    init: &'a str,
+    /// Largest initial rotation from the reference (deg).
+    init_max_deg: f64,
+    /// Whether Ctrl-C cut the run short.
+    interrupted: bool,
+    /// Mean time the run logger took per frame (ms); `null` without a log.
+    log_writer_ms_per_frame: Option<f64>,
+    /// Mean simulated time of an episode (s); `null` for a still heart.
+    mean_sim_time_s: Option<f64>,
+    /// The run log MCAP.
+    out: &'a Path,
+    /// The perception, in words.
+    perception: &'a str,
+    /// The simulated robot's settings.
+    robot: SimRobotConfig,
+    /// Seed of the initial views.
+    seed: u64,
+    /// The deviation level every start was drawn at (`null` with a mix).
+    start_level: Option<&'a str>,
+    /// The mix of start levels (`null` with one level).
+    start_mix: Option<&'a str>,
+    /// libtorch intra-op threads.
+    threads: usize,
+    /// The agent's weights.
+    weights: &'a Path,
 }
 
 pub fn run(a: Args) -> Result<()> {

@@ -7,7 +7,6 @@ use crate::util;
 use crate::volume::phantom::PhantomConfig;
 use crate::volume::reference::ReferenceConfig;
 use anyhow::{bail, Result};
-use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -105,34 +104,75 @@ pub fn run(a: Args) -> Result<()> {
         a.weights.display()
     );
     println!("{}", line("dqn", &dqn));
-    let mut out = serde_json::to_value(&dqn)?;
-    if let Value::Object(m) = &mut out {
-        m.insert(
-            "setup".into(),
-            json!({
-                "weights": a.weights.display().to_string(),
-                "phantom_seeds": seeds,
-                "init": a.init.name(),
-                "seed": a.seed,
-                "init_max_deg": filter.max_deg.unwrap_or(cfg.env.init_max_deg),
-                "start_level": filter.level.map(|l| l.name()),
-                "start_mix": filter.level.is_none().then(|| filter.mix.name()),
-                "heart_rate_bpm": cfg.env.heart_rate_bpm,
-                "stop_holds": cfg.env.stop_holds,
-                "horizon": cfg.env.horizon,
-            }),
-        );
-        if !a.no_baselines {
-            let random = EvalSummary::of(&set.run(&mut RandomPolicy::new(util::rng(a.seed, 0xBA5E)))?);
-            let greedy = EvalSummary::of(&set.run(&mut GreedyPolicy)?);
-            println!("{}", line("random", &random));
-            println!("{}", line("greedy", &greedy));
-            m.insert("random".into(), serde_json::to_value(&random)?);
-            m.insert("greedy".into(), serde_json::to_value(&greedy)?);
-        }
+    let setup = EvalSetup {
+        heart_rate_bpm: cfg.env.heart_rate_bpm,
+        horizon: cfg.env.horizon,
+        init: a.init.name(),
+        init_max_deg: filter.max_deg.unwrap_or(cfg.env.init_max_deg),
+        phantom_seeds: &seeds,
+        seed: a.seed,
+        start_level: filter.level.map(|l| l.name()),
+        start_mix: filter.level.is_none().then(|| filter.mix.name()),
+        stop_holds: cfg.env.stop_holds,
+        weights: a.weights.display().to_string(),
+    };
+    let (mut random, mut greedy) = (None, None);
+    if !a.no_baselines {
+        let r = EvalSummary::of(&set.run(&mut RandomPolicy::new(util::rng(a.seed, 0xBA5E)))?);
+        let g = EvalSummary::of(&set.run(&mut GreedyPolicy)?);
+        println!("{}", line("random", &r));
+        println!("{}", line("greedy", &g));
+        (random, greedy) = (Some(r), Some(g));
     }
     if let Some(p) = &a.json {
-        util::write_atomic(p, serde_json::to_string_pretty(&out)?.as_bytes())?;
+        let out = EvalJson {
+            dqn: &dqn,
+            greedy: greedy.as_ref(),
+            random: random.as_ref(),
+            setup,
+        };
+        util::write_json(p, &out)?;
     }
     Ok(())
+}
+
+/// The `--json` file of `eval-rl`: the agent's summary at the top level, the baselines beside it.
+#[derive(serde::Serialize)]
+struct EvalJson<'a> {
+    /// The agent's (greedy Double DQN policy's) summary.
+    #[serde(flatten)]
+    dqn: &'a EvalSummary,
+    /// The feature-greedy baseline; absent with `--no-baselines`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    greedy: Option<&'a EvalSummary>,
+    /// The uniformly random baseline; absent with `--no-baselines`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    random: Option<&'a EvalSummary>,
+    /// How the evaluation was set up.
+    setup: EvalSetup<'a>,
+}
+
+/// The `setup` object of `eval-rl --json`.
+#[derive(serde::Serialize)]
+struct EvalSetup<'a> {
+    /// The beating heart's rate (`null`: a still heart).
+    heart_rate_bpm: Option<f64>,
+    /// Episode horizon T (steps).
+    horizon: usize,
+    /// Initial-view mode (`--init`).
+    init: &'a str,
+    /// Largest initial rotation from the reference (deg).
+    init_max_deg: f64,
+    /// The phantom seeds evaluated on.
+    phantom_seeds: &'a [u64],
+    /// Seed of the initial views.
+    seed: u64,
+    /// The deviation level every start was drawn at (`null` with a mix).
+    start_level: Option<&'a str>,
+    /// The mix of start levels (`null` with one level).
+    start_mix: Option<&'a str>,
+    /// Stop rule K: consecutive holds that end an episode.
+    stop_holds: usize,
+    /// The weights file evaluated.
+    weights: String,
 }

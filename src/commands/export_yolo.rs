@@ -5,7 +5,8 @@ use crate::logs::yolo::YoloWriter;
 use crate::logs::DatasetReader;
 use crate::util;
 use anyhow::{bail, Context, Result};
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 /// Export a dataset MCAP as an Ultralytics YOLO-seg folder: `data.yaml` (path, train, val,
 /// names 0: RV ... 6: AO), `images/<split>/<stem>_<frame>.png`, `labels/<split>/<stem>_<frame>.txt`
@@ -138,17 +139,49 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     if let Some(j) = &a.json {
-        let summary = serde_json::json!({
-            "data": a.data, "out": a.out, "data_yaml": yaml, "frames": k, "splits": yw.counts(),
-            "polygons": yw.polygons_written(), "background_only": empty, "skipped_unlabelled": unlabelled,
-            "truncated": reader.truncation().map(|t| t.cause), "args": &a,
-        });
-        util::write_atomic(j, serde_json::to_string_pretty(&summary)?.as_bytes())?;
+        let summary = ExportJson {
+            args: &a,
+            background_only: empty,
+            data: &a.data,
+            data_yaml: &yaml,
+            frames: k,
+            out: &a.out,
+            polygons: yw.polygons_written(),
+            skipped_unlabelled: unlabelled,
+            splits: yw.counts(),
+            truncated: reader.truncation().map(|t| t.cause),
+        };
+        util::write_json(j, &summary)?;
     }
     if interrupted {
         bail!("interrupted after {k} frames (data.yaml written)");
     }
     Ok(())
+}
+
+/// The `--json` summary of `export-yolo`.
+#[derive(serde::Serialize)]
+struct ExportJson<'a> {
+    /// The command's arguments.
+    args: &'a Args,
+    /// Frames exported with an empty label file (no instance in them).
+    background_only: u64,
+    /// The dataset MCAP read.
+    data: &'a Path,
+    /// The `data.yaml` written.
+    data_yaml: &'a Path,
+    /// Frames exported.
+    frames: u64,
+    /// The output folder.
+    out: &'a Path,
+    /// Polygons written over all label files.
+    polygons: usize,
+    /// Frames skipped for having no `/us/labels` image.
+    skipped_unlabelled: u64,
+    /// Images per split (`train`, `val`).
+    splits: &'a BTreeMap<String, usize>,
+    /// Why the input was cut short or damaged; `null` when it was whole.
+    truncated: Option<String>,
 }
 
 #[cfg(test)]

@@ -274,8 +274,13 @@ pub fn run(a: Args) -> Result<()> {
         written.chunks
     );
     if let Some(j) = &a.json {
-        let v = serde_json::json!({"out": a.out, "frames": next, "inputs": summaries, "interrupted": interrupted});
-        util::write_atomic(j, serde_json::to_string_pretty(&v)?.as_bytes())?;
+        let v = MergeJson {
+            frames: next,
+            inputs: &summaries,
+            interrupted,
+            out: &a.out,
+        };
+        util::write_json(j, &v)?;
     }
     if interrupted {
         bail!(
@@ -284,6 +289,19 @@ pub fn run(a: Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The `--json` summary of `merge-data`.
+#[derive(serde::Serialize)]
+struct MergeJson<'a> {
+    /// Frames written to the merged dataset.
+    frames: u32,
+    /// What each input contributed, in `--data` order.
+    inputs: &'a [InputSummary],
+    /// Whether Ctrl-C cut the merge short (the output holds the frames before it).
+    interrupted: bool,
+    /// The merged dataset MCAP.
+    out: &'a Path,
 }
 
 #[cfg(test)]

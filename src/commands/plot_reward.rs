@@ -6,7 +6,6 @@ use crate::volume::phantom::{generate, PhantomConfig};
 use crate::volume::reference::{reference_a4c, ReferenceConfig};
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
-use serde_json::json;
 use std::path::PathBuf;
 
 /// Plot the reward and each of its terms against rotations of the probe about x_P, y_P and z_P
@@ -55,7 +54,7 @@ pub fn run(a: Args) -> Result<()> {
     let geom = SectorGeometry::with_size(a.size, a.size);
     let n = (a.range_deg / a.step_deg).round() as i64;
     let angles: Vec<f64> = (-n..=n).map(|k| k as f64 * a.step_deg).collect();
-    let results: Vec<Result<serde_json::Value>> = seeds
+    let results: Vec<Result<PeakRow>> = seeds
         .par_iter()
         .map(|&seed| {
             let vol = generate(seed, &PhantomConfig::default());
@@ -105,7 +104,14 @@ pub fn run(a: Args) -> Result<()> {
                 });
             }
             save_panels(&a.out.join(format!("reward-seed-{seed}.png")), &panels, 3, 520, 360)?;
-            Ok(json!({"seed": seed, "peak_deg": {"x": peaks[0], "y": peaks[1], "z": peaks[2]}}))
+            Ok(PeakRow {
+                peak_deg: Peaks {
+                    x: peaks[0],
+                    y: peaks[1],
+                    z: peaks[2],
+                },
+                seed,
+            })
         })
         .collect();
     let mut rows = Vec::new();
@@ -113,15 +119,35 @@ pub fn run(a: Args) -> Result<()> {
         rows.push(r?);
     }
     for row in &rows {
+        // The line as it has always been printed: the values were JSON values, whose `Display`
+        // ignores width and precision (`{:?}` of an f64 gives the same digits).
+        let p = &row.peak_deg;
         println!(
-            "seed {:>3}: reward peaks at x_P {:+4.0} deg, y_P {:+4.0} deg, z_P {:+4.0} deg",
-            row["seed"], row["peak_deg"]["x"], row["peak_deg"]["y"], row["peak_deg"]["z"]
+            "seed {}: reward peaks at x_P {:?} deg, y_P {:?} deg, z_P {:?} deg",
+            row.seed, p.x, p.y, p.z
         );
     }
-    crate::util::write_atomic(
-        &a.out.join("peaks.json"),
-        serde_json::to_string_pretty(&rows)?.as_bytes(),
-    )?;
+    crate::util::write_json(&a.out.join("peaks.json"), &rows)?;
     println!("plots -> {}", a.out.display());
     Ok(())
+}
+
+/// One seed's line of `peaks.json`.
+#[derive(serde::Serialize)]
+struct PeakRow {
+    /// Where the reward peaks along each rotation axis.
+    peak_deg: Peaks,
+    /// The phantom seed.
+    seed: u64,
+}
+
+/// The rotation (deg from the reference pose) at the reward peak, per probe axis.
+#[derive(serde::Serialize)]
+struct Peaks {
+    /// About x_P (elevation tilt).
+    x: f64,
+    /// About y_P (in-plane).
+    y: f64,
+    /// About z_P (the beam).
+    z: f64,
 }

@@ -179,7 +179,7 @@ fn describe(log: &RunLog) -> String {
     )
 }
 
-fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
+fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, CheckJson)> {
     let weights = a
         .weights
         .clone()
@@ -224,10 +224,14 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, serde_json::Value)> {
     for (e, s, logged, mine) in report.mismatches.iter().take(10) {
         println!("  episode {e} step {s}: logged a{logged}, recomputed a{mine}");
     }
-    let j = serde_json::json!({
-        "frames": report.frames, "actions": report.actions, "mismatches": report.mismatches.len(),
-        "max_q_diff": report.max_q_diff, "max_state_diff": report.max_state_diff, "ok": report.ok(),
-    });
+    let j = CheckJson {
+        actions: report.actions,
+        frames: report.frames,
+        max_q_diff: report.max_q_diff,
+        max_state_diff: report.max_state_diff,
+        mismatches: report.mismatches.len(),
+        ok: report.ok(),
+    };
     if report.actions == 0 {
         bail!("check failed: the run has no logged action to re-decide");
     }
@@ -337,13 +341,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     let summary = probe.summary();
     println!("{}", summary.table());
-    let mut out = serde_json::to_value(&summary)?;
-    if a.check {
-        let (_, j) = run_check(&a, &probe)?;
-        if let serde_json::Value::Object(m) = &mut out {
-            m.insert("check".into(), j);
-        }
-    }
+    let check = if a.check { Some(run_check(&a, &probe)?.1) } else { None };
     if let Some(p) = &a.report {
         run_report(&a, &probe, p)?;
     }
@@ -351,16 +349,63 @@ pub fn run(a: Args) -> Result<()> {
         run_areas(&a, p)?;
     }
     if let Some(j) = &a.json {
-        if let serde_json::Value::Object(m) = &mut out {
-            m.insert(
-                "truncation".into(),
-                serde_json::json!(probe.truncation.as_ref().map(|t| serde_json::json!({
-                    "cause": t.cause, "messages_recovered": t.messages_recovered, "frames_recovered": t.frames_recovered,
-                    "chunks_skipped": t.chunks_skipped, "messages_lost": t.messages_lost,
-                }))),
-            );
-        }
-        util::write_atomic(j, serde_json::to_string_pretty(&out)?.as_bytes())?;
+        let out = ReplayJson {
+            check,
+            summary: &summary,
+            truncation: probe.truncation.as_ref().map(|t| TruncationJson {
+                cause: &t.cause,
+                chunks_skipped: t.chunks_skipped,
+                frames_recovered: t.frames_recovered,
+                messages_lost: t.messages_lost,
+                messages_recovered: t.messages_recovered,
+            }),
+        };
+        util::write_json(j, &out)?;
     }
     Ok(())
+}
+
+/// The `--json` file of `replay`: the run's summary, the `--check` result and the damage found.
+#[derive(serde::Serialize)]
+struct ReplayJson<'a> {
+    /// The `--check` result; absent without `--check`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    check: Option<CheckJson>,
+    /// The run's acquisition summary (its keys at the top level).
+    #[serde(flatten)]
+    summary: &'a crate::acquire::AcquireSummary,
+    /// How much of a cut-short or damaged log came back; `null` for a whole log.
+    truncation: Option<TruncationJson<'a>>,
+}
+
+/// `replay --check`: the logged actions re-decided from the logged frames.
+#[derive(serde::Serialize)]
+struct CheckJson {
+    /// Actions re-decided.
+    actions: usize,
+    /// Frames read.
+    frames: usize,
+    /// Largest |Q difference| between the log and the recomputation.
+    max_q_diff: f64,
+    /// Largest |state difference|.
+    max_state_diff: f64,
+    /// Actions that differ from the log.
+    mismatches: usize,
+    /// Whether every action matched (within tolerance).
+    ok: bool,
+}
+
+/// How much of a damaged run log was recovered.
+#[derive(serde::Serialize)]
+struct TruncationJson<'a> {
+    /// Why the log is incomplete.
+    cause: &'a str,
+    /// Damaged chunks skipped.
+    chunks_skipped: u64,
+    /// Whole frames recovered.
+    frames_recovered: u64,
+    /// Messages of the skipped chunks (a lower bound when an index is damaged too).
+    messages_lost: u64,
+    /// Messages recovered from whole chunks.
+    messages_recovered: u64,
 }

@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use nalgebra::UnitQuaternion;
 use rand::RngExt;
 use rayon::prelude::*;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 /// Which views to draw (`--views`).
@@ -641,13 +641,21 @@ fn report(
         }
     );
     if let Some(j) = &a.json {
-        let s = serde_json::json!({
-            "out": a.out, "samples": t.written, "volumes": volumes.iter().map(|v| &v.name).collect::<Vec<_>>(),
-            "views": a.views, "all_c_in_visible": t.visible_all, "with_artifacts": t.with_artifacts,
-            "draws_per_view": t.tries as f64 / t.written.max(1) as f64, "messages": summary.messages,
-            "chunks": summary.chunks, "bytes": size, "seconds": secs, "interrupted": t.interrupted,
-        });
-        util::write_atomic(j, serde_json::to_string_pretty(&s)?.as_bytes())?;
+        let s = SimulateJson {
+            all_c_in_visible: t.visible_all,
+            bytes: size,
+            chunks: summary.chunks,
+            draws_per_view: t.tries as f64 / t.written.max(1) as f64,
+            interrupted: t.interrupted,
+            messages: summary.messages,
+            out: &a.out,
+            samples: t.written,
+            seconds: secs,
+            views: a.views,
+            volumes: volumes.iter().map(|v| v.name.as_str()).collect(),
+            with_artifacts: t.with_artifacts,
+        };
+        util::write_json(j, &s)?;
     }
     if t.interrupted {
         bail!(
@@ -658,6 +666,35 @@ fn report(
         );
     }
     Ok(())
+}
+
+/// The `--json` summary of `simulate`.
+#[derive(serde::Serialize)]
+struct SimulateJson<'a> {
+    /// Views with every entity of `c_in` (LV, RV, LA, RA) visible.
+    all_c_in_visible: usize,
+    /// Size of the dataset MCAP (bytes).
+    bytes: u64,
+    /// MCAP chunks written.
+    chunks: u64,
+    /// Pose draws per view written (the `--small-chamber-px` filter and redraws raise it above 1).
+    draws_per_view: f64,
+    /// Whether Ctrl-C cut the run short.
+    interrupted: bool,
+    /// MCAP messages written.
+    messages: u64,
+    /// The dataset MCAP.
+    out: &'a Path,
+    /// Views written.
+    samples: usize,
+    /// Wall time of the run (s).
+    seconds: f64,
+    /// Which views were drawn (`--views`).
+    views: Views,
+    /// Names of the volumes the views were cut from.
+    volumes: Vec<&'a str>,
+    /// Views rendered with at least one special-case artifact.
+    with_artifacts: usize,
 }
 
 #[cfg(test)]

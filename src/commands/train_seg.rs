@@ -69,16 +69,43 @@ fn load(path: &Path, split: &str, opts: &DataOptions) -> Result<SegDataset> {
 }
 
 /// What the run was trained on: source, frame count and digest of each split.
-fn data_identity(train: &SegDataset, val: Option<&SegDataset>) -> serde_json::Value {
-    let id = |d: &SegDataset| serde_json::json!({"source": d.source, "frames": d.len(), "digest": format!("{:016x}", d.digest())});
-    serde_json::json!({"train": id(train), "val": val.map(id)})
+fn data_identity(train: &SegDataset, val: Option<&SegDataset>) -> Result<serde_json::Value> {
+    let id = |d: &SegDataset| SplitIdentity {
+        digest: format!("{:016x}", d.digest()),
+        frames: d.len(),
+        source: d.source.clone(),
+    };
+    Ok(serde_json::to_value(DataIdentity {
+        train: id(train),
+        val: val.map(id),
+    })?)
+}
+
+/// `data.json` of a run folder: what the run was trained on.
+#[derive(serde::Serialize)]
+struct DataIdentity {
+    /// The training split.
+    train: SplitIdentity,
+    /// The validation split; `null` without `--val`.
+    val: Option<SplitIdentity>,
+}
+
+/// One split of [`DataIdentity`].
+#[derive(serde::Serialize)]
+struct SplitIdentity {
+    /// [`SegDataset::digest`] of the frames, in hex.
+    digest: String,
+    /// Frames in the split.
+    frames: usize,
+    /// Where the frames came from.
+    source: String,
 }
 
 /// `data.json` of the run folder: written when a run starts, compared on `--resume` (a resumed
 /// run on other data would not be the run it continues).
 fn record_or_check_data(a: &Args, train: &SegDataset, val: Option<&SegDataset>) -> Result<()> {
     let path = a.out.join("data.json");
-    let now = data_identity(train, val);
+    let now = data_identity(train, val)?;
     if a.resume {
         let Ok(text) = std::fs::read_to_string(&path) else {
             return Ok(()); // a run of an earlier version: nothing recorded to compare

@@ -12,6 +12,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use toml_file::{load_toml, parse_toml, read_text, TomlFileError};
 
+/// Write `value` as pretty JSON, atomically, with the keys of every object in alphabetical order:
+/// it goes through `serde_json::Value`, whose maps sort their keys, so a `--json` file keeps the
+/// layout it always had whatever the field order of the struct (and of the structs inside it).
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<()> {
+    let v = serde_json::to_value(value).context("serialising to JSON")?;
+    write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())
+}
+
 /// The one RNG type for every stochastic part (reproducible across rand versions).
 pub type Rng = ChaCha8Rng;
 
