@@ -15,6 +15,3 @@ pub use reward::{
     reward, state, state_with_s_position, DeviationLevel, ExWeights, RewardConfig, RewardConfigError, RewardTerms,
     STATE_DIM,
 };
-
-// Crate-internal: the TOML error position that the `rl` config readers report too.
-pub(crate) use priors::toml_error_parts;

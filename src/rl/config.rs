@@ -192,18 +192,14 @@ impl RlConfig {
 
     /// Parse and validate TOML text; `path` names the source in errors.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self> {
-        let cfg: RlConfig = toml::from_str(text).map_err(|e| {
-            let (line, column, message) = crate::anatomy::toml_error_parts(&e, text);
-            anyhow::anyhow!("{}:{line}:{column}: {message}", path.display())
-        })?;
+        let cfg: RlConfig = crate::util::parse_toml(text, path)?;
         cfg.validate().with_context(|| format!("{}", path.display()))?;
         Ok(cfg)
     }
 
     /// Read and validate a config file.
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        Self::from_toml_str(&text, path)
+        Self::from_toml_str(&crate::util::read_text(path)?, path)
     }
 
     /// TOML text of the resolved config.
@@ -277,11 +273,11 @@ impl RlConfig {
             bail!("train.num_envs must be in 1..=1024, got {}", t.num_envs);
         }
         if let Some(b) = &t.blind_spot {
-            b.validate().map_err(|e| anyhow::anyhow!("train.blind_spot: {e}"))?;
+            b.validate().context("train.blind_spot")?;
         }
         self.train_env()
             .validate()
-            .map_err(|e| anyhow::anyhow!("train.start_max_deg / start_min_visible: {e}"))?;
+            .context("train.start_max_deg / start_min_visible")?;
         if t.phantom_like_envs > t.num_envs {
             bail!(
                 "train.phantom_like_envs ({}) exceeds num_envs ({})",

@@ -41,21 +41,21 @@ pub use srg::{pair_loop_simd_path, GlobalEncoding, LocalRelation, OffsetBias, Sr
 
 // Inference: the segmenter, post-processing (NMS, masks, class maps) and the weights files.
 pub use infer::{
-    describe_layout, parse_device, InferError, Precision, SegInstance, Segmentation, Segmenter, StageTimes,
+    describe_layout, parse_device, DeviceError, InferError, Precision, SegInstance, Segmentation, Segmenter, StageTimes,
 };
 pub use postprocess::{class_map, Letterbox, MaskMode, NmsConfig, PostprocessError};
 pub use weights::{load_model_config, read_header, save_atomic, LoadedModel, TensorInfo, WeightsError, WeightsPath};
 
 // Training: data, augmentation, targets, assigner, loss, optimizer, bf16 working copy, the loop.
 pub use assigner::{Assignment, TaskAlignedAssigner};
-pub use augment::{train_sample, AugmentConfig};
+pub use augment::{train_sample, AugmentConfig, AugmentError};
 pub use data::{
     collate, model_input, sample_rng, DataOptions, Instance, InstanceImage, SegBatch, SegDataError, SegDataset,
     TrainSample,
 };
 pub use loss::{LossParts, SegLoss, SegLossConfig, SegLossError};
 pub use mixed::{TrainPrecision, WorkingCopy};
-pub use optim::{OptimizerChoice, ParamGroup, SegOptimizer};
+pub use optim::{OptimStateError, OptimizerChoice, ParamGroup, SegOptimizer};
 pub use targets::{overlap_label_map, GtInstance, SegTargets};
 pub use train::{
     train, DataConfig, ResolvedOptimizer, SegTrainConfig, TrainHyper, TrainOptions, TrainSummary, ValConfig, ValRecord,

@@ -26,8 +26,8 @@ mod noise;
 
 pub use artifacts::{Artifacts, ARTIFACT_TAGS};
 pub use config::{
-    ArtifactsConfig, ClutterConfig, DropoutConfig, DropoutSide, GainConfig, LowContrastConfig, LungShadowConfig,
-    RenderConfig, RenderConfigError, TissueParams, TissueTable,
+    ArtifactOdds, ArtifactsConfig, ClutterConfig, DropoutConfig, DropoutSide, GainConfig, LowContrastConfig,
+    LungShadowConfig, RenderConfig, RenderConfigError, TissueParams, TissueTable,
 };
 
 use super::{ProbePose, SectorGeometry};
@@ -163,8 +163,7 @@ pub struct Renderer {
 impl Renderer {
     /// A renderer for `geom` with `cfg`; both are validated.
     pub fn new(geom: SectorGeometry, cfg: RenderConfig) -> Result<Self, RenderConfigError> {
-        geom.validate()
-            .map_err(|e| RenderConfigError(format!("sector geometry: {e}")))?;
+        geom.validate()?;
         cfg.validate()?;
         let (beams, samples) = (cfg.beams, cfg.samples);
         let half = geom.half_angle_rad();
