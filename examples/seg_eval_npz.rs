@@ -47,9 +47,9 @@ fn main() -> anyhow::Result<()> {
         "{}",
         serde_json::json!({
             "images": images,
-            "mask.mAP50": m.mask_map50, "mask.mAP50_95": m.mask_map50_95,
-            "box.mAP50": m.box_map50, "box.mAP50_95": m.box_map50_95,
-            "precision": m.precision, "recall": m.recall,
+            "mask.mAP50": m.headline.mask_map50, "mask.mAP50_95": m.headline.mask_map50_95,
+            "box.mAP50": m.headline.box_map50, "box.mAP50_95": m.headline.box_map50_95,
+            "precision": m.headline.precision, "recall": m.headline.recall,
             "box.precision": m.box_precision, "box.recall": m.box_recall,
         })
     );

@@ -1075,7 +1075,7 @@ fn image_mesh_cost_per_frame() {
             iso.rotation *= nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.01 * i as f64, 0.0);
             let mut m = vec![0u8; 256 * 256];
             slicer.slice_into(&vol, &ProbePose::new(iso), &mut m);
-            usview::acquire::to_class_map(&mut m);
+            usview::anatomy::to_class_map(&mut m);
             m
         })
         .collect();

@@ -25,5 +25,5 @@ pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, P
 pub use records::{EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
 pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
 pub use seg_perception::{find_default_seg_weights, SegPerception, DEFAULT_SEG_WEIGHTS};
-pub use source::{to_class_map, Frame, ImageSource, RenderSource};
+pub use source::{Frame, ImageSource, RenderSource};
 pub use summary::{AcquireSummary, LevelResult};

@@ -2,7 +2,7 @@
 //! pose) and [`RenderSource`], the simulator's source that renders the label volume of the
 //! episode with the B-mode renderer and also returns the ground-truth class map.
 
-use crate::anatomy::{code, NUM_CLASSES};
+use crate::anatomy::to_class_map;
 use crate::mdp::EnvVolume;
 use crate::sim::{ProbePose, RenderConfig, Renderer, SectorGeometry, Slicer};
 use anyhow::{bail, Context, Result};
@@ -32,15 +32,6 @@ pub trait ImageSource {
     /// The time of the next grab on the loop's simulated clock (s): a simulated beating heart
     /// renders the phase of that time; a real scanner has its own clock and ignores it.
     fn set_time(&mut self, _t_s: f64) {}
-}
-
-/// Class map of a label slice in place: entity codes (1 + class id) kept, everything else 0.
-pub fn to_class_map(labels: &mut [u8]) {
-    for c in labels.iter_mut() {
-        if *c as usize > NUM_CLASSES {
-            *c = code::BACKGROUND;
-        }
-    }
 }
 
 /// Renders frames of one of a set of volumes: B-mode image (speckle realisation and artifacts

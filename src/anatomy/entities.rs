@@ -87,6 +87,16 @@ impl std::fmt::Display for Entity {
     }
 }
 
+/// Class map of a label slice in place: the segmented entities' codes (1 + class id) kept,
+/// everything else (myocardium, pericardium, lung, ...) 0.
+pub fn to_class_map(labels: &mut [u8]) {
+    for c in labels.iter_mut() {
+        if *c as usize > NUM_CLASSES {
+            *c = code::BACKGROUND;
+        }
+    }
+}
+
 /// Compact `u8` label codes used inside label volumes and label slices.
 pub mod code {
     pub const BACKGROUND: u8 = 0;

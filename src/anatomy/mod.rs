@@ -6,7 +6,7 @@ mod reward;
 
 // The public surface: what other layers, tests and examples use, and the types their signatures
 // name; everything else in the module is `pub(crate)` or narrower.
-pub use entities::{a4c, class_rgb, code, Entity, NUM_CLASSES};
+pub use entities::{a4c, class_rgb, code, to_class_map, Entity, NUM_CLASSES};
 pub use features::{
     EntityFeatures, FeatureConfig, FeatureError, FeatureExtractor, MaskRef, PairFeatures, ViewFeatures,
 };

@@ -76,14 +76,14 @@ pub fn report(m: &SegMetrics) -> String {
         "all",
         m.images,
         m.instances,
-        m.mask_map50,
-        m.mask_map50_95,
-        m.box_map50,
-        m.box_map50_95,
-        m.precision,
-        m.recall,
-        opt(m.miou),
-        opt(m.mdice)
+        m.headline.mask_map50,
+        m.headline.mask_map50_95,
+        m.headline.box_map50,
+        m.headline.box_map50_95,
+        m.headline.precision,
+        m.headline.recall,
+        opt(m.headline.miou),
+        opt(m.headline.mdice)
     ));
     for c in &m.per_class {
         let name = c.name.clone().unwrap_or_else(|| c.class_id.to_string());
@@ -215,12 +215,12 @@ pub fn run(a: Args) -> Result<()> {
         m.images,
         secs,
         m.images as f64 / secs.max(1e-9),
-        m.mask_map50,
-        m.mask_map50_95,
-        m.box_map50,
-        m.box_map50_95,
-        opt(m.miou),
-        opt(m.mdice)
+        m.headline.mask_map50,
+        m.headline.mask_map50_95,
+        m.headline.box_map50,
+        m.headline.box_map50_95,
+        opt(m.headline.miou),
+        opt(m.headline.mdice)
     );
     if let Some(p) = &a.json {
         let mut v = serde_json::to_value(&m)?;

@@ -1,6 +1,6 @@
 //! `usview simulate`: render views of label volumes (generated phantoms or NIfTI files) into a
 //! dataset MCAP: B-mode image, ground-truth class map, outlines, probe pose and a sample record.
-use crate::anatomy::{a4c, code, FeatureConfig, NUM_CLASSES};
+use crate::anatomy::{a4c, to_class_map, FeatureConfig, NUM_CLASSES};
 use crate::logs::polygon::{self, PolygonOptions};
 use crate::logs::{self, topics, LogWriter, SampleRecord, Stamp, UsviewMetadata, ViewKind, WriterOptions};
 use crate::sim::{ProbePose, Renderer, SectorGeometry, Slicer};
@@ -149,15 +149,6 @@ pub fn perturbed_pose(reference: &ProbePose, max_angle_rad: f64, rng: &mut util:
     let mut iso = reference.world_from_probe;
     iso.rotation *= UnitQuaternion::from_axis_angle(&axis, angle);
     ProbePose::new(iso)
-}
-
-/// Class map of a label slice in place: entity codes (1 + class id) kept, everything else 0.
-fn to_class_map(labels: &mut [u8]) {
-    for c in labels.iter_mut() {
-        if *c as usize > NUM_CLASSES {
-            *c = code::BACKGROUND;
-        }
-    }
 }
 
 /// A pixel-count window `[min, max)` for one chamber of `c_in` (`--small-chamber-px`).

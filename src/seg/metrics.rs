@@ -709,17 +709,19 @@ impl Evaluator {
             })
             .collect();
         SegMetrics {
-            mask_map50: mask_sum.map50,
-            mask_map50_95: mask_sum.map50_95,
-            box_map50: box_sum.map50,
-            box_map50_95: box_sum.map50_95,
-            precision: mask_sum.precision,
-            recall: mask_sum.recall,
-            miou,
-            mdice,
+            headline: HeadlineMetrics {
+                mask_map50: mask_sum.map50,
+                mask_map50_95: mask_sum.map50_95,
+                box_map50: box_sum.map50,
+                box_map50_95: box_sum.map50_95,
+                precision: mask_sum.precision,
+                recall: mask_sum.recall,
+                miou,
+                mdice,
+                fitness: box_sum.fitness() + mask_sum.fitness(),
+            },
             box_precision: box_sum.precision,
             box_recall: box_sum.recall,
-            fitness: box_sum.fitness() + mask_sum.fitness(),
             images: self.images,
             instances: self.target_cls.len(),
             per_class,
@@ -781,10 +783,11 @@ pub struct ClassMetrics {
     pub dice: Option<f64>,
 }
 
-/// Dataset metrics (the JSON of `usview eval-seg`). `precision` and `recall` are the mask ones
-/// (Ultralytics `metrics/precision(M)`); means run over the classes present in GT.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SegMetrics {
+/// The headline numbers of an evaluation: what `eval-seg` reports first and what a training run
+/// records per validated epoch (`metrics.json`, `metrics.csv`). `precision` and `recall` are the
+/// mask ones (Ultralytics `metrics/precision(M)`); means run over the classes present in GT.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HeadlineMetrics {
     #[serde(rename = "mask.mAP50")]
     pub mask_map50: f64,
     #[serde(rename = "mask.mAP50_95")]
@@ -800,12 +803,20 @@ pub struct SegMetrics {
     pub miou: Option<f64>,
     #[serde(rename = "mDice")]
     pub mdice: Option<f64>,
+    /// `0.1 mAP50 + 0.9 mAP50-95` of boxes plus the same of masks (Ultralytics' model selection).
+    pub fitness: f64,
+}
+
+/// Dataset metrics (the JSON of `usview eval-seg`): the headline numbers, flattened into the same
+/// JSON object, and the rest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegMetrics {
+    #[serde(flatten)]
+    pub headline: HeadlineMetrics,
     #[serde(rename = "box.precision")]
     pub box_precision: f64,
     #[serde(rename = "box.recall")]
     pub box_recall: f64,
-    /// `0.1 mAP50 + 0.9 mAP50-95` of boxes plus the same of masks (Ultralytics' model selection).
-    pub fitness: f64,
     pub images: usize,
     pub instances: usize,
     pub per_class: Vec<ClassMetrics>,
@@ -964,11 +975,19 @@ mod tests {
         };
         ev.add_image(&pred, &gt).unwrap();
         let m = ev.finish();
-        for v in [m.mask_map50, m.mask_map50_95, m.box_map50, m.box_map50_95] {
+        for v in [
+            m.headline.mask_map50,
+            m.headline.mask_map50_95,
+            m.headline.box_map50,
+            m.headline.box_map50_95,
+        ] {
             assert!(close(v, 0.995), "{m:?}");
         }
-        assert!(close(m.precision, 1.0) && close(m.recall, 1.0), "{m:?}");
-        assert_eq!((m.miou, m.mdice), (Some(1.0), Some(1.0)));
+        assert!(
+            close(m.headline.precision, 1.0) && close(m.headline.recall, 1.0),
+            "{m:?}"
+        );
+        assert_eq!((m.headline.miou, m.headline.mdice), (Some(1.0), Some(1.0)));
         assert_eq!(m.per_class[2].box_ap50, None, "class 2 has no GT");
         assert_eq!(m.per_class[2].iou, None);
         let json = serde_json::to_value(&m).unwrap();
@@ -1010,10 +1029,13 @@ mod tests {
         )
         .unwrap();
         let m = ev.finish();
-        assert!(close(m.box_map50, 0.4975) && close(m.mask_map50, 0.4975), "{m:?}");
+        assert!(
+            close(m.headline.box_map50, 0.4975) && close(m.headline.mask_map50, 0.4975),
+            "{m:?}"
+        );
         // semantic: predicted union 16 + 64 px, GT 64 px, intersection 64 → IoU 64/80, Dice 128/144
         assert!(
-            close(m.miou.unwrap(), 0.8) && close(m.mdice.unwrap(), 128.0 / 144.0),
+            close(m.headline.miou.unwrap(), 0.8) && close(m.headline.mdice.unwrap(), 128.0 / 144.0),
             "{m:?}"
         );
         // image 2: the object is missed (no detection): recall reaches 1/2 at precision 1/2,
@@ -1030,7 +1052,7 @@ mod tests {
         .unwrap();
         let m2 = ev.finish();
         assert_eq!(m2.instances, 2);
-        assert!(close(m2.box_map50, 0.375), "{m2:?}");
+        assert!(close(m2.headline.box_map50, 0.375), "{m2:?}");
         // errors name the problem
         let bad = GroundTruth {
             boxes_xyxy: &gt_boxes,
@@ -1070,8 +1092,11 @@ mod tests {
         )
         .unwrap();
         let m = ev.finish();
-        assert_eq!((m.box_map50, m.mask_map50_95, m.precision), (0.0, 0.0, 0.0));
-        assert_eq!(m.miou, None, "no semantic data added");
+        assert_eq!(
+            (m.headline.box_map50, m.headline.mask_map50_95, m.headline.precision),
+            (0.0, 0.0, 0.0)
+        );
+        assert_eq!(m.headline.miou, None, "no semantic data added");
         assert_eq!(m.per_class[0].box_ap50, Some(0.0));
     }
 }

@@ -65,6 +65,6 @@ pub use train::{
 pub use eval::{evaluate, prepare, EvalRunError, ValItem};
 pub use failures::{FailureCounts, FAILURE_IOU};
 pub use metrics::{
-    ap_per_class, match_predictions, ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth, Predictions,
-    SegMetrics, NUM_IOU,
+    ap_per_class, match_predictions, ClassAp, ClassMetrics, EvalConfig, EvalError, Evaluator, GroundTruth,
+    HeadlineMetrics, Predictions, SegMetrics, NUM_IOU,
 };

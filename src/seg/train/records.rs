@@ -2,48 +2,15 @@
 //! the files made from them (`metrics.json`, `metrics.csv`, `curves.png`).
 use super::run_dir::RunDir;
 use super::schedule::ResolvedOptimizer;
-use crate::seg::metrics::SegMetrics;
+use crate::seg::metrics::HeadlineMetrics;
 use crate::util;
 use crate::util::plot::{save_panels, Panel, Series, PALETTE};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
-/// Validation numbers of one epoch.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ValRecord {
-    #[serde(rename = "mask.mAP50")]
-    pub mask_map50: f64,
-    #[serde(rename = "mask.mAP50_95")]
-    pub mask_map50_95: f64,
-    #[serde(rename = "box.mAP50")]
-    pub box_map50: f64,
-    #[serde(rename = "box.mAP50_95")]
-    pub box_map50_95: f64,
-    pub precision: f64,
-    pub recall: f64,
-    #[serde(rename = "mIoU")]
-    pub miou: Option<f64>,
-    #[serde(rename = "mDice")]
-    pub mdice: Option<f64>,
-    pub fitness: f64,
-}
-
-impl From<&SegMetrics> for ValRecord {
-    fn from(m: &SegMetrics) -> Self {
-        Self {
-            mask_map50: m.mask_map50,
-            mask_map50_95: m.mask_map50_95,
-            box_map50: m.box_map50,
-            box_map50_95: m.box_map50_95,
-            precision: m.precision,
-            recall: m.recall,
-            miou: m.miou,
-            mdice: m.mdice,
-            fitness: m.fitness,
-        }
-    }
-}
+/// Validation numbers of one epoch: the evaluation's headline numbers.
+pub type ValRecord = HeadlineMetrics;
 
 /// One row of `metrics.json` / `metrics.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,7 +1,7 @@
 //! The training loop: a [`Trainer`] holds the model, its optimizer, EMA and state; [`train`] runs
 //! it epoch by epoch (train, validate, record and save).
 use super::config::SegTrainConfig;
-use super::records::{epoch_line, write_metrics, EpochRecord, TrainSummary, ValRecord};
+use super::records::{epoch_line, write_metrics, EpochRecord, TrainSummary};
 use super::run_dir::{read_tensors, CheckpointState, RunDir};
 use super::schedule::{mosaic_on, schedule_at, ResolvedOptimizer};
 use crate::seg::augment::train_sample;
@@ -342,13 +342,13 @@ impl<'a> Trainer<'a> {
             train_images: pass.images,
             train_secs: pass.secs,
             images_per_sec: pass.images as f64 / pass.secs.max(1e-9),
-            val: metrics.as_ref().map(ValRecord::from),
+            val: metrics.as_ref().map(|m| m.headline),
             val_secs,
         };
         // without validation the latest epoch is the best
         let fitness = metrics
             .as_ref()
-            .map(|m| m.fitness)
+            .map(|m| m.headline.fitness)
             .unwrap_or(-(epochs as f64) + epoch as f64);
         let is_best = self.state.best_fitness.is_none_or(|b| fitness >= b);
         eprintln!("{}", epoch_line(&rec, epochs, is_best));
