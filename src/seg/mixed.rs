@@ -299,10 +299,10 @@ mod tests {
             stats.allclose(&want_stats, 1e-6, 1e-7, false),
             "running statistics not copied back"
         );
-        // channels-last changes only the convolution algorithms, and oneDNN picks them by the
-        // intra-op thread count, which parallel tests change: alone the gradients agree within
-        // 1e-3; once, under load beside other tests, they differed by 0.054 (cosine still ~1).
-        // A layout bug (a transposed or misplaced weight) is O(1) in both measures.
+        // channels-last changes only the convolution algorithms: run alone the gradients agree
+        // within 1e-3, but once, in the whole suite under load (parallel tests change the
+        // intra-op thread count), they differed by 0.054 on an AVX-512 CPU; the cause was not
+        // pinned down. A layout bug (a transposed or misplaced weight) is O(1) in both measures.
         let (got, _) = master_grads(Some((Kind::Float, true)), &inputs, &init);
         let (rel, cos) = compare(&got, &want);
         assert!(
