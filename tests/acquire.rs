@@ -96,6 +96,7 @@ fn labels_run(
     vols: &Arc<[EnvVolume]>,
     robot: SimRobotConfig,
     stop_check: StopCheck,
+    assume_lv_px: Option<f64>,
     path: &Path,
 ) -> (LoopSettings, Vec<usview::acquire::EpisodeRecord>) {
     let robot = SimRobot::new(robot, usview::util::rng(0, 0)).unwrap();
@@ -105,6 +106,7 @@ fn labels_run(
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check,
+        assume_lv_px,
     };
     let config = serde_json::json!({"weights": weights, "perception": "labels", "agent": cfg});
     let meta = UsviewMetadata::new("acquire", cfg.env.geometry(), config);
@@ -158,6 +160,7 @@ fn ideal_closed_loop_reproduces_eval_rl() {
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check: Default::default(),
+        assume_lv_px: None,
     };
     let mut lp = ClosedLoop::new(robot, source, Box::new(LabelsPerception), &agent, settings, None).unwrap();
     for (spec, want) in specs(&set, &vols).iter().zip(&expected) {
@@ -206,7 +209,17 @@ fn refused_commands_are_logged_and_the_run_rechecks() {
         ..SimRobotConfig::ideal()
     };
     let path = dir.path().join("run.mcap");
-    let (settings, records) = labels_run(&agent, &cfg, &weights, &set, &vols, robot_cfg, StopCheck::None, &path);
+    let (settings, records) = labels_run(
+        &agent,
+        &cfg,
+        &weights,
+        &set,
+        &vols,
+        robot_cfg,
+        StopCheck::None,
+        None,
+        &path,
+    );
     let refused: usize = records.iter().map(|r| r.refused).sum();
     assert!(refused > 0, "no command refused with a 0.5 deg cone");
 
@@ -276,6 +289,7 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         priors: cfg.priors.clone(),
         special_case: false,
         stop_check: Default::default(),
+        assume_lv_px: None,
     };
     let perception = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
@@ -576,6 +590,7 @@ fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
             &vols,
             SimRobotConfig::ideal(),
             check,
+            None,
             path,
         )
     };
@@ -603,4 +618,64 @@ fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
     };
     let (_, report) = check_run(&checked, &agent, &plain_settings, &mut LabelsPerception).unwrap();
     assert_eq!(report.mismatches.len(), vetoed.len());
+}
+
+#[test]
+fn an_assumed_lv_sliver_changes_the_state_where_the_rv_shows_alone_and_replay_rechecks_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let env = env_cfg(64, 16);
+    let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
+    let vols = volumes();
+    let set = EvalSet::new(
+        vols.clone(),
+        Arc::new(cfg.priors.clone()),
+        &cfg.env,
+        InitMode::PhantomLike,
+        6,
+        3,
+    )
+    .unwrap();
+    let path = dir.path().join("assumed.mcap");
+    let robot = SimRobotConfig {
+        max_tilt_deg: 180.0,
+        ..SimRobotConfig::ideal()
+    };
+    let px = 100.0;
+    let (settings, _) = labels_run(
+        &agent,
+        &cfg,
+        &weights,
+        &set,
+        &vols,
+        robot,
+        StopCheck::None,
+        Some(px),
+        &path,
+    );
+    let mut assumed = 0;
+    let area = (px * cfg.env.geometry().area_scale()).ceil() as u64;
+    scan_run(&path, |f| {
+        let features = f.features.as_ref().expect("features logged");
+        let rv_alone = features.visible.iter().any(|v| v == "RV") && features.areas["LV"] < area;
+        if features.lv_assumed {
+            assumed += 1;
+            assert!(features.visible.iter().any(|v| v == "LV"), "{features:?}");
+            assert!(!features.theta.contains_key("LV") && !features.dtheta.contains_key("LV-RV"));
+            assert!((features.alphas["LV"] - 1.0).abs() < 1e-12);
+        } else {
+            assert!(!rv_alone || features.visible.iter().any(|v| v == "LV"), "{features:?}");
+        }
+        Ok(())
+    })
+    .unwrap();
+    assert!(assumed > 0, "no frame showed the RV without the LV");
+    let (_, report) = check_run(&path, &agent, &settings, &mut LabelsPerception).unwrap();
+    assert!(report.ok(), "{:?}", report.mismatches);
+    // without the assumption the states of those frames differ
+    let plain = LoopSettings {
+        assume_lv_px: None,
+        ..settings
+    };
+    let (_, report) = check_run(&path, &agent, &plain, &mut LabelsPerception).unwrap();
+    assert!(report.max_state_diff > 0.5, "{}", report.max_state_diff);
 }

@@ -44,6 +44,21 @@ pub struct LoopSettings {
     pub special_case: bool,
     /// When a hold counts towards the stop rule.
     pub stop_check: StopCheck,
+    /// Assume an LV sliver of this many pixels (of a 256 x 256 frame) on views where the RV is
+    /// perceived without the LV (`--assume-lv-px`, [`ViewFeatures::assume_lv_sliver`]); `None`:
+    /// the paper's state as perceived.
+    pub assume_lv_px: Option<f64>,
+}
+
+impl LoopSettings {
+    /// The perceived features with the loop's assumptions applied (the loop and `replay --check`
+    /// both compute the state from these).
+    pub fn perceived_features(&self, mut features: ViewFeatures, geom: &crate::sim::SectorGeometry) -> ViewFeatures {
+        if let Some(px) = self.assume_lv_px {
+            features.assume_lv_sliver(px * geom.area_scale());
+        }
+        features
+    }
 }
 
 /// When the agent's holds may end an acquisition.
@@ -397,6 +412,7 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         times.perception_ms = ms_since(t);
         let t = Instant::now();
         let features = percept.features(&mut self.extractor)?;
+        let features = self.settings.perceived_features(features, self.extractor.geometry());
         let terms = anatomy::reward(&features, &self.settings.priors, &self.settings.env.reward);
         let state = anatomy::state_with_s_position(&features, terms.s_position);
         let ground_truth = match &frame.labels {

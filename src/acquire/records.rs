@@ -132,6 +132,10 @@ pub struct FeaturesRecord {
     /// Cardiac phase of the frame (resting cycle, 0 = end-diastole) on a beating heart.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cardiac_phase: Option<f64>,
+    /// The LV was not perceived and an LV sliver was assumed (`--assume-lv-px`): its area is
+    /// the assumed one and it has no position.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lv_assumed: bool,
 }
 
 /// A map of optional values written with its defined entries only.
@@ -164,12 +168,14 @@ impl FeaturesRecord {
             reward: *terms,
             ground_truth,
             cardiac_phase: None,
+            lv_assumed: f.lv_assumed,
         };
         for e in Entity::ALL {
             let ef = f.entity(e);
             r.areas.insert(e.name().into(), ef.area_px);
             r.alphas.insert(e.name().into(), ef.alpha);
-            if ef.visible {
+            let position_unknown = f.lv_assumed && e == Entity::LV;
+            if ef.visible && !position_unknown {
                 r.theta.insert(e.name().into(), ef.theta_rad);
                 r.r.insert(e.name().into(), ef.r_norm);
             }

@@ -109,6 +109,15 @@ impl RunLog {
             .unwrap_or_default()
     }
 
+    /// The LV sliver the run assumed (`args.assume_lv_px`, 0 = none; none in runs before it
+    /// existed).
+    pub fn assume_lv_px(&self) -> Option<f64> {
+        self.config("args")?
+            .get("assume_lv_px")?
+            .as_f64()
+            .filter(|&px| px > 0.0)
+    }
+
     /// The agent's config as logged (MDP settings and priors).
     pub fn agent_config(&self) -> Option<AgentConfig> {
         self.config("agent")
@@ -356,6 +365,7 @@ pub fn check_run(
             .perceive(&f.to_frame())
             .with_context(|| format!("frame {}", f.index))?;
         let features = percept.features(ex)?;
+        let features = settings.perceived_features(features, ex.geometry());
         let terms = anatomy::reward(&features, &settings.priors, &settings.env.reward);
         let state = anatomy::state_with_s_position(&features, terms.s_position);
         match prev_action {
@@ -402,6 +412,7 @@ pub(crate) fn logged_settings(log: &RunLog) -> Result<LoopSettings> {
         priors: cfg.priors,
         special_case: false,
         stop_check: log.stop_check(),
+        assume_lv_px: log.assume_lv_px(),
     })
 }
 
@@ -440,6 +451,7 @@ pub fn check_settings(log: &RunLog, agent: &AgentConfig) -> Result<(LoopSettings
                 priors: agent.priors.clone(),
                 special_case: false,
                 stop_check: log.stop_check(),
+                assume_lv_px: log.assume_lv_px(),
             },
             true,
         ));

@@ -133,6 +133,9 @@ pub struct ViewFeatures {
     pub phi_all_rad: f64,
     /// Visibility threshold actually used (pixels of this image, after area scaling).
     pub visible_threshold_px: f64,
+    /// The LV was not seen and is assumed ([`ViewFeatures::assume_lv_sliver`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub lv_assumed: bool,
 }
 
 impl Default for ViewFeatures {
@@ -148,6 +151,7 @@ impl Default for ViewFeatures {
             }),
             phi_all_rad: 0.0,
             visible_threshold_px: 0.0,
+            lv_assumed: false,
         }
     }
 }
@@ -182,6 +186,32 @@ impl ViewFeatures {
     /// Number of visible entities of `c_in`.
     pub fn n_visible_in(&self) -> usize {
         a4c::C_IN.iter().filter(|&&e| self.is_visible(e)).count()
+    }
+
+    /// The segmenter's blind spot for small chambers, as an anatomical prior: when the RV is
+    /// visible and the LV is not, assume an LV sliver of `area_px` pixels (of this image) beside
+    /// it and return `true`; otherwise change nothing and return `false`.
+    ///
+    /// Segmenters miss chambers under about 190 px of a 256 x 256 frame (docs/acquire.md,
+    /// "Session 20"), and a view that shows the RV but no LV is in this anatomy almost always one
+    /// with an LV sliver at the edge of the plane. With the LV missing every `alpha` of the state
+    /// is 0 and the state says "one chamber, nothing else"; with the sliver assumed, the areas
+    /// of the visible entities become relative to it, as ideal perception would give them. Only
+    /// the areas are assumed: the sliver's position is unknown, so the pairs with the LV stay
+    /// undefined and `phi_all` is that of the chambers seen.
+    pub fn assume_lv_sliver(&mut self, area_px: f64) -> bool {
+        let lv = Entity::LV.class_id();
+        if self.entities[lv].visible || !self.is_visible(Entity::RV) || area_px.is_nan() || area_px < 1.0 {
+            return false;
+        }
+        let lv_area = (self.entities[lv].area_px as f64).max(area_px.ceil());
+        self.entities[lv].area_px = lv_area as u64;
+        self.entities[lv].visible = true;
+        for ef in self.entities.iter_mut() {
+            ef.alpha = ef.area_px as f64 / lv_area;
+        }
+        self.lv_assumed = true;
+        true
     }
 }
 
@@ -670,6 +700,65 @@ mod tests {
         assert!(f.pairs[0].dtheta_rad.is_none());
         // phi_all covers only the visible c_in (RV): the AO and the invisible LV pixels are out
         assert!(close(f.phi_all_rad, f.entity(Entity::RV).theta_rad));
+    }
+
+    #[test]
+    fn an_assumed_lv_sliver_makes_the_areas_relative_to_it_and_nothing_else() {
+        let g = geom();
+        let mut map = vec![0u8; H * H];
+        paint_disc(&mut map, &g, 0.4, -0.2, 8.0, Entity::RV.code());
+        paint_disc(&mut map, &g, 0.7, 0.1, 8.0, Entity::AO.code());
+        for j in 60..66 {
+            map[40 * H + j] = Entity::LV.code();
+        }
+        let seen = ViewFeatures::from_class_map(&map, &g, &FeatureConfig::default()).unwrap();
+        let mut f = seen;
+        assert!(f.assume_lv_sliver(25.0));
+        assert!(f.lv_assumed && f.is_visible(Entity::LV));
+        assert_eq!(f.entity(Entity::LV).area_px, 25);
+        assert_eq!(f.alpha(Entity::LV), 1.0);
+        let (rv, ao) = (f.entity(Entity::RV).area_px as f64, f.entity(Entity::AO).area_px as f64);
+        assert!(close(f.alpha(Entity::RV), rv / 25.0) && close(f.alpha(Entity::AO), ao / 25.0));
+        // the position is unknown: pairs with the LV stay undefined, phi_all is the RV's
+        assert!(f.pairs.iter().all(|p| p.dtheta_rad.is_none() && p.dr_norm.is_none()));
+        assert_eq!(f.phi_all_rad, seen.phi_all_rad);
+        assert_eq!(f.entity(Entity::LV).theta_rad, seen.entity(Entity::LV).theta_rad);
+        // a second call, a view with the LV seen, a view without the RV: unchanged
+        let once = f;
+        assert!(!f.assume_lv_sliver(25.0));
+        assert_eq!(f, once);
+        let mut lv_seen = ViewFeatures::from_class_map(
+            &{
+                let mut m = map.clone();
+                paint_disc(&mut m, &g, 0.3, 0.1, 6.0, Entity::LV.code());
+                m
+            },
+            &g,
+            &FeatureConfig::default(),
+        )
+        .unwrap();
+        let before = lv_seen;
+        assert!(!lv_seen.assume_lv_sliver(25.0));
+        assert_eq!(lv_seen, before);
+        let mut no_rv = ViewFeatures::from_class_map(
+            &map.iter()
+                .map(|&c| if c == Entity::RV.code() { 0 } else { c })
+                .collect::<Vec<_>>(),
+            &g,
+            &FeatureConfig::default(),
+        )
+        .unwrap();
+        assert!(!no_rv.assume_lv_sliver(25.0) && !no_rv.is_visible(Entity::LV));
+        // the sliver is never smaller than the LV pixels seen, and 0 px assumes nothing
+        let mut big = seen;
+        assert!(big.assume_lv_sliver(1.0));
+        assert_eq!(big.entity(Entity::LV).area_px, 6);
+        let mut zero = seen;
+        assert!(!zero.assume_lv_sliver(0.0) && !zero.lv_assumed);
+        // serde keeps the flag, and views without it read as before
+        let json = serde_json::to_string(&once).unwrap();
+        assert_eq!(serde_json::from_str::<ViewFeatures>(&json).unwrap(), once);
+        assert!(!serde_json::to_string(&seen).unwrap().contains("lv_assumed"));
     }
 
     #[test]

@@ -258,9 +258,10 @@ pub fn state_with_s_position(f: &ViewFeatures, s_position: f64) -> [f32; STATE_D
     ]
 }
 
-/// Success (spec §6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`.
+/// Success (spec §6, ASE): every entity of `c_in` visible and `|phi_all| <= phi_max_rad`. An
+/// assumed LV ([`ViewFeatures::assume_lv_sliver`]) is not a seen one: such a view is no success.
 pub(super) fn is_success(f: &ViewFeatures, phi_max_rad: f64) -> bool {
-    f.n_visible_in() == a4c::C_IN.len() && f.phi_all_rad.abs() <= phi_max_rad
+    !f.lv_assumed && f.n_visible_in() == a4c::C_IN.len() && f.phi_all_rad.abs() <= phi_max_rad
 }
 
 /// Deviation level of an initial view (spec §6, paper Sec. III-B).

@@ -121,6 +121,13 @@ pub struct Args {
     /// mis-segmented partial view cannot end the episode (docs/acquire.md, "Session 20").
     #[arg(long, value_enum, default_value = "none")]
     pub stop_check: crate::acquire::StopCheck,
+    /// Where the RV is perceived without the LV, assume an LV sliver of PX pixels (of a 256 x 256
+    /// frame) beside it, so the state's areas are relative to it as ideal perception would give
+    /// them: the segmenters miss chambers under about 190 px, and such a view almost always holds
+    /// one. Only the areas are assumed, not the position, and a view with an assumed LV is never
+    /// an acquired one. 0: the paper's state as perceived (docs/acquire.md, "Session 24").
+    #[arg(long, value_name = "PX", default_value_t = 100.0)]
+    pub assume_lv_px: f64,
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
@@ -305,6 +312,12 @@ fn check_args(a: &Args) -> Result<()> {
     }
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
+    }
+    if !(a.assume_lv_px.is_finite() && (a.assume_lv_px == 0.0 || a.assume_lv_px >= 1.0)) {
+        bail!(
+            "--assume-lv-px must be 0 (off) or at least 1 pixel, got {}",
+            a.assume_lv_px
+        );
     }
     if !(a.seg_conf.is_finite() && a.seg_conf > 0.0 && a.seg_conf < 1.0) {
         bail!("--seg-conf must be in (0, 1), got {}", a.seg_conf);
@@ -575,6 +588,7 @@ pub fn run(a: Args) -> Result<()> {
         priors: agent_cfg.priors.clone(),
         special_case: render.special_case,
         stop_check: a.stop_check,
+        assume_lv_px: (a.assume_lv_px > 0.0).then_some(a.assume_lv_px),
     };
     let config = serde_json::json!({
         "args": &a,
