@@ -380,6 +380,10 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     }
     assert_eq!(j["episodes"], 2);
     assert!(j["loop_hz"].as_f64().unwrap() > 0.0);
+    // ideal perception assumes no LV by default, and the run logs the resolved value
+    let log = scan_run(&run, |_| Ok(())).unwrap();
+    assert_eq!(log.meta.config["args"]["assume_lv_px"], 0.0);
+    assert_eq!(log.assume_lv_px(), None);
     let frames: u64 = j["episode_results"]
         .as_array()
         .unwrap()

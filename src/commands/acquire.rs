@@ -123,11 +123,13 @@ pub struct Args {
     pub stop_check: crate::acquire::StopCheck,
     /// Where the RV is perceived without the LV, assume an LV sliver of PX pixels (of a 256 x 256
     /// frame) beside it, so the state's areas are relative to it as ideal perception would give
-    /// them: the segmenters miss chambers under about 190 px, and such a view almost always holds
-    /// one. Only the areas are assumed, not the position, and a view with an assumed LV is never
-    /// an acquired one. 0: the paper's state as perceived (docs/acquire.md, "Session 24").
-    #[arg(long, value_name = "PX", default_value_t = 100.0)]
-    pub assume_lv_px: f64,
+    /// them: the segmenters do not report chambers under about 190 px, and the LV lies beside the
+    /// RV, at or just past the plane's edge. Only the areas are assumed, not the position, and a
+    /// view with an assumed LV is never an acquired one. 0: the paper's state as perceived.
+    /// Default: 100 with a segmenter, 0 with --perception labels (ideal perception has no blind
+    /// spot; docs/acquire.md, "Session 24").
+    #[arg(long, value_name = "PX")]
+    pub assume_lv_px: Option<f64>,
     /// Image size H = W (pixels).
     #[arg(long, default_value_t = 256)]
     pub image_size: usize,
@@ -313,11 +315,10 @@ fn check_args(a: &Args) -> Result<()> {
     if !(a.scene_cell_mm.is_finite() && a.scene_cell_mm > 0.0) {
         bail!("--scene-cell-mm must be > 0, got {}", a.scene_cell_mm);
     }
-    if !(a.assume_lv_px.is_finite() && (a.assume_lv_px == 0.0 || a.assume_lv_px >= 1.0)) {
-        bail!(
-            "--assume-lv-px must be 0 (off) or at least 1 pixel, got {}",
-            a.assume_lv_px
-        );
+    if let Some(px) = a.assume_lv_px {
+        if !(px.is_finite() && (px == 0.0 || px >= 1.0)) {
+            bail!("--assume-lv-px must be 0 (off) or at least 1 pixel, got {px}");
+        }
     }
     if !(a.seg_conf.is_finite() && a.seg_conf > 0.0 && a.seg_conf < 1.0) {
         bail!("--seg-conf must be in (0, 1), got {}", a.seg_conf);
@@ -552,7 +553,15 @@ struct AcquireSetup<'a> {
     weights: &'a Path,
 }
 
-pub fn run(a: Args) -> Result<()> {
+/// `--assume-lv-px` when not given: the segmenters' blind spot is bridged, ideal perception has none.
+fn default_assume_lv_px(kind: PerceptionKind) -> f64 {
+    match kind {
+        PerceptionKind::Seg => 100.0,
+        PerceptionKind::Labels => 0.0,
+    }
+}
+
+pub fn run(mut a: Args) -> Result<()> {
     check_args(&a)?;
     a.threads.apply()?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
@@ -567,6 +576,11 @@ pub fn run(a: Args) -> Result<()> {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
     })?;
     let perception = make_perception(&a)?;
+    // resolved before the args are logged, so replay applies what the run did
+    a.assume_lv_px = Some(
+        a.assume_lv_px
+            .unwrap_or_else(|| default_assume_lv_px(perception.kind())),
+    );
     util::install_ctrlc();
     let t_setup = std::time::Instant::now();
     let (volumes, anatomy) = load_volumes(&a)?;
@@ -588,7 +602,7 @@ pub fn run(a: Args) -> Result<()> {
         priors: agent_cfg.priors.clone(),
         special_case: render.special_case,
         stop_check: a.stop_check,
-        assume_lv_px: (a.assume_lv_px > 0.0).then_some(a.assume_lv_px),
+        assume_lv_px: a.assume_lv_px.filter(|&px| px > 0.0),
     };
     let config = serde_json::json!({
         "args": &a,
