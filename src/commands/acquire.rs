@@ -707,8 +707,12 @@ fn print_plan(
         robot_cfg.pos_noise_mm,
         robot_cfg.max_tilt_deg
     );
+    let state = match a.assume_lv_px.filter(|&px| px > 0.0) {
+        Some(px) => format!("the paper's, with an LV of {px} px assumed where the RV shows alone"),
+        None => "the paper's".into(),
+    };
     println!(
-        "acquire: agent {} (T = {}, K = {}, delta {} deg), perception {detail}, {}x{} frames; setup {:.1} s",
+        "acquire: agent {} (T = {}, K = {}, delta {} deg), perception {detail}, state {state}, {}x{} frames; setup {:.1} s",
         a.weights.display(),
         agent_cfg.env.horizon,
         agent_cfg.env.stop_holds,
