@@ -629,6 +629,13 @@ fn an_assumed_lv_sliver_changes_the_state_where_the_rv_shows_alone_and_replay_re
     let dir = tempfile::tempdir().unwrap();
     let env = env_cfg(64, 16);
     let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
+    // An agent that always tilts +rx: the sweep takes the heart out of the view one chamber after
+    // the other, whatever the training made of the tiny network.
+    tch::no_grad(|| {
+        let mut vars = agent.vs.variables();
+        let bias = vars.get_mut("head.bias").expect("head.bias");
+        let _ = bias.narrow(0, 0, 1).fill_(100.0);
+    });
     let vols = volumes();
     let set = EvalSet::new(
         vols.clone(),
