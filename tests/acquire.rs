@@ -564,17 +564,22 @@ fn seg_forward_fp32_vs_bf16() {
     );
 }
 
+/// Make `agent` choose `action` on every state (its Q-value biased far above the others).
+fn always_choose(agent: &QAgent, action: u8) {
+    tch::no_grad(|| {
+        let mut vars = agent.vs.variables();
+        let bias = vars.get_mut("head.bias").expect("head.bias");
+        let _ = bias.narrow(0, i64::from(action), 1).fill_(100.0);
+    });
+}
+
 #[test]
 fn perceived_stop_check_refuses_holds_off_view_and_replay_rechecks_it() {
     let dir = tempfile::tempdir().unwrap();
     let env = env_cfg(64, 8);
     let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
     // An agent that always wants to hold: only the stop check can make it move.
-    tch::no_grad(|| {
-        let mut vars = agent.vs.variables();
-        let bias = vars.get_mut("head.bias").expect("head.bias");
-        let _ = bias.narrow(0, HOLD.0 as i64, 1).fill_(100.0);
-    });
+    always_choose(&agent, HOLD.0);
     let vols = volumes();
     let set = EvalSet::new(
         vols.clone(),
@@ -631,11 +636,7 @@ fn an_assumed_lv_sliver_changes_the_state_where_the_rv_shows_alone_and_replay_re
     let (weights, agent, cfg) = tiny_agent(dir.path(), &env);
     // An agent that always tilts +rx: the sweep takes the heart out of the view one chamber after
     // the other, whatever the training made of the tiny network.
-    tch::no_grad(|| {
-        let mut vars = agent.vs.variables();
-        let bias = vars.get_mut("head.bias").expect("head.bias");
-        let _ = bias.narrow(0, 0, 1).fill_(100.0);
-    });
+    always_choose(&agent, 0);
     let vols = volumes();
     let set = EvalSet::new(
         vols.clone(),

@@ -681,16 +681,21 @@ mod tests {
             .all(|p| p.dtheta_rad.is_none() && p.dr_norm.is_none()));
     }
 
-    #[test]
-    fn lv_missing_zeroes_alphas() {
-        let g = geom();
+    /// RV and AO discs and 6 LV pixels, below the visibility threshold (10 px at 128x128).
+    fn rv_ao_and_an_lv_crumb(g: &SectorGeometry) -> Vec<u8> {
         let mut map = vec![0u8; H * H];
-        paint_disc(&mut map, &g, 0.4, -0.2, 8.0, Entity::RV.code());
-        paint_disc(&mut map, &g, 0.7, 0.1, 8.0, Entity::AO.code());
-        // a few LV pixels below the threshold (10 px at 128x128)
+        paint_disc(&mut map, g, 0.4, -0.2, 8.0, Entity::RV.code());
+        paint_disc(&mut map, g, 0.7, 0.1, 8.0, Entity::AO.code());
         for j in 60..66 {
             map[40 * H + j] = Entity::LV.code();
         }
+        map
+    }
+
+    #[test]
+    fn lv_missing_zeroes_alphas() {
+        let g = geom();
+        let map = rv_ao_and_an_lv_crumb(&g);
         let f = ViewFeatures::from_class_map(&map, &g, &FeatureConfig::default()).unwrap();
         assert_eq!(f.entity(Entity::LV).area_px, 6);
         assert!(!f.is_visible(Entity::LV));
@@ -705,12 +710,7 @@ mod tests {
     #[test]
     fn an_assumed_lv_sliver_makes_the_areas_relative_to_it_and_nothing_else() {
         let g = geom();
-        let mut map = vec![0u8; H * H];
-        paint_disc(&mut map, &g, 0.4, -0.2, 8.0, Entity::RV.code());
-        paint_disc(&mut map, &g, 0.7, 0.1, 8.0, Entity::AO.code());
-        for j in 60..66 {
-            map[40 * H + j] = Entity::LV.code();
-        }
+        let map = rv_ao_and_an_lv_crumb(&g);
         let seen = ViewFeatures::from_class_map(&map, &g, &FeatureConfig::default()).unwrap();
         let mut f = seen;
         assert!(f.assume_lv_sliver(25.0));
