@@ -18,10 +18,7 @@
 //! 7. bilinear scan conversion into the sector; pixels outside the sector are 0.
 //!
 //! All buffers live in [`Renderer`]; a frame allocates nothing. Same inputs and seed give the same
-//! bytes, on any number of threads: every stage runs row by row (depth samples) on the current rayon
-//! pool, and every value depends only on its own inputs, never on how the rows were split (the one
-//! recursion, the attenuation accumulated down each beam, is a short sequential pass between two
-//! parallel ones). See `docs/renderer.md` for the parameters and what is not modelled.
+//! bytes. See `docs/renderer.md` for the parameters and what is not modelled.
 
 mod artifacts;
 mod config;
@@ -38,7 +35,6 @@ use crate::anatomy::code;
 use crate::volume::LabelVolume;
 use nalgebra::Vector3;
 use noise::{complex_value_noise, complex_white, fast_floor, mix64, smooth_noise_1d, smooth_value_noise};
-use rayon::prelude::*;
 
 /// ln(10) / 20: dB to natural-log amplitude.
 const DB_TO_NP: f32 = std::f32::consts::LN_10 / 20.0;
@@ -54,8 +50,6 @@ const MAX_SPECULAR_K: usize = 8;
 const SPECULAR_SEARCH_MM: f64 = 5.0;
 /// Gaussian kernels are cut at this many sigmas.
 const KERNEL_SIGMAS: f64 = 2.5;
-/// Smallest number of polar rows one parallel task takes (a row is a few microseconds of work).
-const MIN_ROWS_PER_TASK: usize = 8;
 
 /// One output pixel's bilinear read from the polar display buffer.
 #[derive(Debug, Clone, Copy)]
@@ -163,9 +157,6 @@ pub struct Renderer {
     beam_lung_sample: Vec<usize>,
     /// Per row: dropout patch factor in [0, 1].
     row_patch: Vec<f32>,
-    /// Per sample: transmission loss (dB, <= 0) entering it from the sample above, then the
-    /// accumulated round-trip loss (dB) at it (`propagate`).
-    loss_db: Vec<f32>,
     lut: Box<TissueLut>,
 }
 
@@ -241,7 +232,6 @@ impl Renderer {
             beam_dropout_db: vec![0.0; beams],
             beam_lung_sample: vec![usize::MAX; beams],
             row_patch: vec![1.0; samples],
-            loss_db: vec![0.0; n],
             lut,
             cfg,
         })
@@ -334,26 +324,23 @@ impl Renderer {
         let [nx, ny, nz] = vol.dims.map(|d| d as i64);
         let (sy, sz) = (vol.dims[0], vol.dims[0] * vol.dims[1]);
         let data = &vol.data[..];
-        let dirs = &self.beam_dir_vox;
-        // Row by row (one depth, every beam): neighbouring beams read neighbouring voxels.
-        self.labels
-            .par_chunks_mut(self.beams)
-            .zip(self.r_mm.par_iter())
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(row, &r)| {
-                for (px, d) in row.iter_mut().zip(dirs) {
-                    let (a, bb, c) = (
-                        fast_floor(o.x + r * d[0]) as i64,
-                        fast_floor(o.y + r * d[1]) as i64,
-                        fast_floor(o.z + r * d[2]) as i64,
-                    );
-                    *px = if (0..nx).contains(&a) && (0..ny).contains(&bb) && (0..nz).contains(&c) {
-                        data[a as usize + sy * bb as usize + sz * c as usize]
-                    } else {
-                        code::BACKGROUND
-                    };
-                }
-            });
+        let b_n = self.beams;
+        // Beam by beam: consecutive samples read neighbouring voxels (cache friendly); the writes
+        // stride through the small polar label buffer.
+        for (b, d) in self.beam_dir_vox.iter().enumerate() {
+            for (s, &r) in self.r_mm.iter().enumerate() {
+                let (a, bb, c) = (
+                    fast_floor(o.x + r * d[0]) as i64,
+                    fast_floor(o.y + r * d[1]) as i64,
+                    fast_floor(o.z + r * d[2]) as i64,
+                );
+                self.labels[s * b_n + b] = if (0..nx).contains(&a) && (0..ny).contains(&bb) && (0..nz).contains(&c) {
+                    data[a as usize + sy * bb as usize + sz * c as usize]
+                } else {
+                    code::BACKGROUND
+                };
+            }
+        }
     }
 
     /// Lung shadow: overwrite the wedge behind the pleura on the left with lung.
@@ -396,12 +383,10 @@ impl Renderer {
         let speckle_seed = mix64(seed ^ 0x5BEC_C1E0_0000_0001);
         let texture_seed = mix64(seed ^ 0x7E87_0DE0_0000_0002);
         let b_n = self.beams;
-        let (dirs, r_mm, lut) = (&self.beam_dir_cell, &self.r_mm, &*self.lut);
-        let dr_mm = self.dr_mm as f32;
         // Coarse texture on every TEXTURE_ROW_STEP-th row (plus one past the end).
-        self.texture.par_chunks_mut(b_n).enumerate().for_each(|(k, row)| {
-            let r = (k * TEXTURE_ROW_STEP) as f32 * dr_mm;
-            for (v, d) in row.iter_mut().zip(dirs) {
+        for (k, row) in self.texture.chunks_exact_mut(b_n).enumerate() {
+            let r = (k * TEXTURE_ROW_STEP) as f32 * self.dr_mm as f32;
+            for (v, d) in row.iter_mut().zip(&self.beam_dir_cell) {
                 let p = [
                     (t.x + r * d[0]) * tex_scale,
                     (t.y + r * d[1]) * tex_scale,
@@ -409,33 +394,30 @@ impl Renderer {
                 ];
                 *v = smooth_value_noise(p, texture_seed);
             }
-        });
-        let (texture, labels) = (&self.texture, &self.labels);
-        self.re
-            .par_chunks_mut(b_n)
-            .zip(self.im.par_chunks_mut(b_n))
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, (re, im))| {
-                let r = r_mm[s];
-                let (k, frac) = (
-                    s / TEXTURE_ROW_STEP,
-                    (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32,
-                );
-                let tex0 = &texture[k * b_n..(k + 1) * b_n];
-                let tex1 = &texture[(k + 1) * b_n..(k + 2) * b_n];
-                let labels = &labels[s * b_n..(s + 1) * b_n];
-                for b in 0..b_n {
-                    let c = labels[b] as usize;
-                    let d = &dirs[b];
-                    let (nr, ni) = complex_value_noise([t.x + r * d[0], t.y + r * d[1], t.z + r * d[2]], speckle_seed);
-                    // exp(x) for |x| <= texture depth (a few dB): cubic Taylor, < 1 % off at 6 dB.
-                    let x = lut.texture_np[c] * (tex0[b] + (tex1[b] - tex0[b]) * frac);
-                    let a = lut.amp[c] * (1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0))));
-                    re[b] = a * nr;
-                    im[b] = a * ni;
-                }
-            });
+        }
+        let lut = &*self.lut;
+        for s in 0..self.samples {
+            let r = self.r_mm[s];
+            let (k, frac) = (
+                s / TEXTURE_ROW_STEP,
+                (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32,
+            );
+            let tex0 = &self.texture[k * b_n..(k + 1) * b_n];
+            let tex1 = &self.texture[(k + 1) * b_n..(k + 2) * b_n];
+            let range = s * b_n..(s + 1) * b_n;
+            let labels = &self.labels[range.clone()];
+            let (re, im) = (&mut self.re[range.clone()], &mut self.im[range]);
+            for b in 0..b_n {
+                let c = labels[b] as usize;
+                let d = &self.beam_dir_cell[b];
+                let (nr, ni) = complex_value_noise([t.x + r * d[0], t.y + r * d[1], t.z + r * d[2]], speckle_seed);
+                // exp(x) for |x| <= texture depth (a few dB): cubic Taylor, < 1 % off at 6 dB.
+                let x = lut.texture_np[c] * (tex0[b] + (tex1[b] - tex0[b]) * frac);
+                let a = lut.amp[c] * (1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0))));
+                re[b] = a * nr;
+                im[b] = a * ni;
+            }
+        }
     }
 
     /// Specular boundary echoes: `gain * |r| * cos^n` at every sample where the impedance changes
@@ -467,34 +449,28 @@ impl Renderer {
             })
         };
         let miss = search as f32 + 1.0;
-        let (r_mm, dtheta) = (&self.r_mm, self.dtheta_rad as f32);
-        self.re
-            .par_chunks_mut(b_n)
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .filter(|(s, _)| (1..s_n - 1).contains(s))
-            .for_each(|(s, re)| {
-                let beam_mm = r_mm[s] * dtheta;
-                let k = ((SPECULAR_BASELINE_MM as f32 / (2.0 * beam_mm)).ceil() as usize).clamp(1, MAX_SPECULAR_K);
-                for (b, re) in re.iter_mut().enumerate() {
-                    let i = s * b_n + b;
-                    let (z_up, z_dn) = (zat(i - b_n), zat(i + b_n));
-                    if z_up == z_dn {
-                        continue;
-                    }
-                    let (bl, br) = (b.saturating_sub(k), (b + k).min(b_n - 1));
-                    let lateral_mm = (br - bl) as f32 * beam_mm;
-                    let depth_samples = match (crossing(bl, s), crossing(br, s)) {
-                        (Some(l), Some(r)) => (r - l).unsigned_abs() as f32,
-                        (Some(o), None) | (None, Some(o)) => o.unsigned_abs() as f32 + miss,
-                        (None, None) => 2.0 * miss,
-                    };
-                    let depth_mm = depth_samples * dr;
-                    let cos2 = lateral_mm * lateral_mm / (lateral_mm * lateral_mm + depth_mm * depth_mm);
-                    let refl = (z_dn - z_up).abs() / (z_up + z_dn);
-                    *re += gain * refl * cos2.powf(half_exp);
+        for s in 1..s_n - 1 {
+            let beam_mm = self.r_mm[s] * self.dtheta_rad as f32;
+            let k = ((SPECULAR_BASELINE_MM as f32 / (2.0 * beam_mm)).ceil() as usize).clamp(1, MAX_SPECULAR_K);
+            for b in 0..b_n {
+                let i = s * b_n + b;
+                let (z_up, z_dn) = (zat(i - b_n), zat(i + b_n));
+                if z_up == z_dn {
+                    continue;
                 }
-            });
+                let (bl, br) = (b.saturating_sub(k), (b + k).min(b_n - 1));
+                let lateral_mm = (br - bl) as f32 * beam_mm;
+                let depth_samples = match (crossing(bl, s), crossing(br, s)) {
+                    (Some(l), Some(r)) => (r - l).unsigned_abs() as f32,
+                    (Some(o), None) | (None, Some(o)) => o.unsigned_abs() as f32 + miss,
+                    (None, None) => 2.0 * miss,
+                };
+                let depth_mm = depth_samples * dr;
+                let cos2 = lateral_mm * lateral_mm / (lateral_mm * lateral_mm + depth_mm * depth_mm);
+                let refl = (z_dn - z_up).abs() / (z_up + z_dn);
+                self.re[i] += gain * refl * cos2.powf(half_exp);
+            }
+        }
     }
 
     /// Attenuation and transmission loss along each beam; dropout; receiver noise and clutter.
@@ -533,118 +509,81 @@ impl Renderer {
         let clutter_decay = 1.0 / self.cfg.artifacts.clutter.decay_mm as f32;
         let noise_seed = mix64(seed ^ 0x0E1E_C000_0000_0004);
         let clutter_seed = mix64(seed ^ 0xC100_0000_0000_0005);
-        let (lut, labels, r_mm) = (&*self.lut, &self.labels, &self.r_mm);
-        // 1. Transmission loss entering each sample from the one above (20 log10(1 - r^2) dB, 0
-        //    where the code does not change), row by row in parallel.
-        self.loss_db
-            .par_chunks_mut(b_n)
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, row)| {
-                if s == 0 {
-                    row.fill(0.0);
-                    return;
-                }
-                let (up, here) = (&labels[(s - 1) * b_n..s * b_n], &labels[s * b_n..(s + 1) * b_n]);
-                for ((t, &p), &c) in row.iter_mut().zip(up).zip(here) {
-                    *t = if p != c {
-                        let (z1, z2) = (lut.z_mrayl[p as usize], lut.z_mrayl[c as usize]);
+        let lut = &*self.lut;
+        for s in 0..self.samples {
+            let row = s * b_n;
+            let patch = self.row_patch[s];
+            let clutter = clutter_amp * (-self.r_mm[s] * clutter_decay).exp();
+            for b in 0..b_n {
+                let i = row + b;
+                let c = self.labels[i] as usize;
+                let mut acc = self.beam_acc_db[b] + lut.att_db_per_sample[c];
+                if s > 0 {
+                    let p = self.labels[i - b_n] as usize;
+                    if p != c {
+                        let (z1, z2) = (lut.z_mrayl[p], lut.z_mrayl[c]);
                         let r = (z2 - z1) / (z2 + z1);
-                        20.0 * (1.0 - r * r).max(1e-6).log10()
-                    } else {
-                        0.0
-                    };
+                        acc -= 20.0 * (1.0 - r * r).max(1e-6).log10();
+                    }
                 }
-            });
-        // 2. The loss accumulated down each beam (the one recursion: sequential in depth, plain
-        //    adds across the beams), replacing each sample's transmission loss by its total loss.
-        for (s, row) in self.loss_db.chunks_exact_mut(b_n).enumerate() {
-            let (patch, here) = (self.row_patch[s], &labels[s * b_n..(s + 1) * b_n]);
-            for (((t, acc), &c), &dropout) in row
-                .iter_mut()
-                .zip(&mut self.beam_acc_db)
-                .zip(here)
-                .zip(&self.beam_dropout_db)
-            {
-                *acc = *acc + lut.att_db_per_sample[c as usize] - *t;
-                *t = (*acc + dropout * patch).min(300.0);
+                self.beam_acc_db[b] = acc;
+                let loss_db = (acc + self.beam_dropout_db[b] * patch).min(300.0);
+                let k = (-loss_db * DB_TO_NP).exp();
+                let (nr, ni) = complex_white(i as u64, noise_seed);
+                let mut re = self.re[i] * k + floor_amp * nr;
+                let mut im = self.im[i] * k + floor_amp * ni;
+                if clutter > 0.0 {
+                    let (cr, ci) = complex_white(i as u64, clutter_seed);
+                    re += clutter * cr;
+                    im += clutter * ci;
+                }
+                self.re[i] = re;
+                self.im[i] = im;
             }
         }
-        // 3. Loss, receiver noise and clutter applied, row by row in parallel.
-        let loss_db = &self.loss_db;
-        self.re
-            .par_chunks_mut(b_n)
-            .zip(self.im.par_chunks_mut(b_n))
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, (re, im))| {
-                let clutter = clutter_amp * (-r_mm[s] * clutter_decay).exp();
-                for (b, (re, im)) in re.iter_mut().zip(im.iter_mut()).enumerate() {
-                    let i = s * b_n + b;
-                    let k = (-loss_db[i] * DB_TO_NP).exp();
-                    let (nr, ni) = complex_white(i as u64, noise_seed);
-                    let mut vr = *re * k + floor_amp * nr;
-                    let mut vi = *im * k + floor_amp * ni;
-                    if clutter > 0.0 {
-                        let (cr, ci) = complex_white(i as u64, clutter_seed);
-                        vr += clutter * cr;
-                        vi += clutter * ci;
-                    }
-                    *re = vr;
-                    *im = vi;
-                }
-            });
     }
 
     /// Separable PSF on the complex field: axial (re/im -> tmp), then lateral (tmp -> re/im).
     fn point_spread(&mut self) {
         let b_n = self.beams;
         let s_n = self.samples;
-        let (axial, ka) = (&self.axial_kernel, self.axial_kernel.len() / 2);
-        let (re, im) = (&self.re, &self.im);
-        self.tmp_re
-            .par_chunks_mut(b_n)
-            .zip(self.tmp_im.par_chunks_mut(b_n))
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, (dst_re, dst_im))| {
-                dst_re.fill(0.0);
-                dst_im.fill(0.0);
-                for (k, &w) in axial.iter().enumerate() {
-                    let Some(src) = (s + k).checked_sub(ka).filter(|&v| v < s_n) else {
-                        continue;
-                    };
-                    axpy(dst_re, &re[src * b_n..(src + 1) * b_n], w);
-                    axpy(dst_im, &im[src * b_n..(src + 1) * b_n], w);
+        let ka = self.axial_kernel.len() / 2;
+        self.tmp_re.fill(0.0);
+        self.tmp_im.fill(0.0);
+        for s in 0..s_n {
+            let (dst_re, dst_im) = (
+                &mut self.tmp_re[s * b_n..(s + 1) * b_n],
+                &mut self.tmp_im[s * b_n..(s + 1) * b_n],
+            );
+            for (k, &w) in self.axial_kernel.iter().enumerate() {
+                let Some(src) = (s + k).checked_sub(ka).filter(|&v| v < s_n) else {
+                    continue;
+                };
+                axpy(dst_re, &self.re[src * b_n..(src + 1) * b_n], w);
+                axpy(dst_im, &self.im[src * b_n..(src + 1) * b_n], w);
+            }
+        }
+        self.re.fill(0.0);
+        self.im.fill(0.0);
+        for s in 0..s_n {
+            let (off, radius) = self.lateral_spans[s];
+            let kernel = &self.lateral_kernels[off..off + 2 * radius + 1];
+            let range = s * b_n..(s + 1) * b_n;
+            let (src_re, src_im) = (&self.tmp_re[range.clone()], &self.tmp_im[range.clone()]);
+            let (dst_re, dst_im) = (&mut self.re[range.clone()], &mut self.im[range]);
+            for (k, &w) in kernel.iter().enumerate() {
+                // dst[b] += w * src[b + k - radius] over the beams where both exist.
+                if k >= radius {
+                    let sh = k - radius;
+                    axpy(&mut dst_re[..b_n - sh], &src_re[sh..], w);
+                    axpy(&mut dst_im[..b_n - sh], &src_im[sh..], w);
+                } else {
+                    let sh = radius - k;
+                    axpy(&mut dst_re[sh..], &src_re[..b_n - sh], w);
+                    axpy(&mut dst_im[sh..], &src_im[..b_n - sh], w);
                 }
-            });
-        let (spans, kernels) = (&self.lateral_spans, &self.lateral_kernels);
-        let (tmp_re, tmp_im) = (&self.tmp_re, &self.tmp_im);
-        self.re
-            .par_chunks_mut(b_n)
-            .zip(self.im.par_chunks_mut(b_n))
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, (dst_re, dst_im))| {
-                dst_re.fill(0.0);
-                dst_im.fill(0.0);
-                let (off, radius) = spans[s];
-                let kernel = &kernels[off..off + 2 * radius + 1];
-                let range = s * b_n..(s + 1) * b_n;
-                let (src_re, src_im) = (&tmp_re[range.clone()], &tmp_im[range]);
-                for (k, &w) in kernel.iter().enumerate() {
-                    // dst[b] += w * src[b + k - radius] over the beams where both exist.
-                    if k >= radius {
-                        let sh = k - radius;
-                        axpy(&mut dst_re[..b_n - sh], &src_re[sh..], w);
-                        axpy(&mut dst_im[..b_n - sh], &src_im[sh..], w);
-                    } else {
-                        let sh = radius - k;
-                        axpy(&mut dst_re[sh..], &src_re[..b_n - sh], w);
-                        axpy(&mut dst_im[sh..], &src_im[..b_n - sh], w);
-                    }
-                }
-            });
+            }
+        }
     }
 
     /// Envelope intensity (lightly smoothed along depth, `[1, 2, 1] / 4`, like a scanner's video
@@ -658,33 +597,28 @@ impl Renderer {
         let scale = 255.0 / dr;
         // 10 log10(x) = (10 log10 2) log2(x)
         const TEN_LOG10_2: f32 = 3.010_3;
-        self.tmp_im
-            .par_chunks_mut(b_n)
-            .zip(self.re.par_chunks(b_n).zip(self.im.par_chunks(b_n)))
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(e, (re, im))| {
-                for ((e, &a), &b) in e.iter_mut().zip(re).zip(im) {
-                    *e = a * a + b * b;
-                }
-            });
-        let (e, tgc_db, gain_db) = (&self.tmp_im, &self.tgc_db, self.cfg.gain_db as f32);
-        self.tmp_re
-            .par_chunks_mut(b_n)
-            .enumerate()
-            .with_min_len(MIN_ROWS_PER_TASK)
-            .for_each(|(s, row)| {
-                let offset = tgc_db[s] + gain_db + extra_gain_db - lo_db;
-                let (up, dn) = (s.saturating_sub(1), (s + 1).min(s_n - 1));
-                let (e_up, e_mid, e_dn) = (
-                    &e[up * b_n..(up + 1) * b_n],
-                    &e[s * b_n..(s + 1) * b_n],
-                    &e[dn * b_n..(dn + 1) * b_n],
-                );
-                for (((d, &u), &m), &n) in row.iter_mut().zip(e_up).zip(e_mid).zip(e_dn) {
-                    let db = TEN_LOG10_2 * (0.25 * (u + n) + 0.5 * m + 1e-30).log2() + offset;
-                    *d = (db * scale).clamp(0.0, 255.0);
-                }
-            });
+        for ((e, &a), &b) in self.tmp_im.iter_mut().zip(&self.re).zip(&self.im) {
+            *e = a * a + b * b;
+        }
+        for s in 0..s_n {
+            let offset = self.tgc_db[s] + self.cfg.gain_db as f32 + extra_gain_db - lo_db;
+            let (up, dn) = (s.saturating_sub(1), (s + 1).min(s_n - 1));
+            let e = &self.tmp_im;
+            let (e_up, e_mid, e_dn) = (
+                &e[up * b_n..(up + 1) * b_n],
+                &e[s * b_n..(s + 1) * b_n],
+                &e[dn * b_n..(dn + 1) * b_n],
+            );
+            for (((d, &u), &m), &n) in self.tmp_re[s * b_n..(s + 1) * b_n]
+                .iter_mut()
+                .zip(e_up)
+                .zip(e_mid)
+                .zip(e_dn)
+            {
+                let db = TEN_LOG10_2 * (0.25 * (u + n) + 0.5 * m + 1e-30).log2() + offset;
+                *d = (db * scale).clamp(0.0, 255.0);
+            }
+        }
     }
 
     /// Bilinear scan conversion of the display levels into the sector.

@@ -116,35 +116,6 @@ fn deterministic_and_seed_selects_realisation() {
 }
 
 #[test]
-fn the_bytes_do_not_depend_on_the_number_of_threads() {
-    // Every artifact on every frame, so each stage has work (lung, dropout, clutter, gain).
-    let mut cfg = RenderConfig::default();
-    let a = &mut cfg.artifacts;
-    for p in [
-        &mut a.lung_shadow.odds.probability,
-        &mut a.low_contrast.odds.probability,
-        &mut a.dropout.odds.probability,
-        &mut a.clutter.odds.probability,
-        &mut a.gain.odds.probability,
-    ] {
-        *p = 1.0;
-    }
-    let on = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("a rayon pool");
-        pool.install(|| (0..3).map(|seed| render(cfg.clone(), seed)).collect::<Vec<_>>())
-    };
-    let one = on(1);
-    assert!(one
-        .iter()
-        .all(|(_, art)| art.lung_shadow > 0.0 && art.dropout > 0.0 && art.clutter > 0.0));
-    for threads in [2, 3, 7] {
-        assert!(on(threads) == one, "{threads} threads gave other bytes than 1");
-    }
-}
-#[test]
 fn sector_mask_is_respected() {
     let g = SectorGeometry::default();
     let (img, _) = render(RenderConfig::default(), 1);
