@@ -80,6 +80,7 @@ fn specs(set: &EvalSet, vols: &[EnvVolume]) -> Vec<EpisodeSpec> {
                 reference: Some(v.reference.pose),
                 render_seed: i as u64,
                 scene: None,
+                start_level: None,
             }
         })
         .collect()
@@ -380,6 +381,19 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     }
     assert_eq!(j["episodes"], 2);
     assert!(j["loop_hz"].as_f64().unwrap() > 0.0);
+    // the paper's mix (the default): each episode reports the level its start was drawn for,
+    // even where the loop's 96-px first frame would read another one
+    let levels: Vec<&str> = j["episode_results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["deviation_level"].as_str().unwrap())
+        .collect();
+    let drawn: Vec<&str> = rl::stratified_levels(2, &rl::PAPER_TRIAL_LEVELS)
+        .iter()
+        .map(|l| l.name())
+        .collect();
+    assert_eq!(levels, drawn);
     // ideal perception assumes no LV by default, and the run logs the resolved value
     let log = scan_run(&run, |_| Ok(())).unwrap();
     assert_eq!(log.meta.config["args"]["assume_lv_px"], 0.0);

@@ -118,6 +118,11 @@ pub struct EpisodeSpec {
     pub render_seed: u64,
     /// Scene update written with the episode's first frame (heart, reference plane, probe).
     pub scene: Option<SceneUpdate>,
+    /// The start's deviation level as the start was drawn (the agent's label slice, as `eval-rl`
+    /// and the start filters classify it), reported per episode; `None`: classified on the
+    /// loop's first view. The two can differ near a level's threshold (the loop's frame has
+    /// another size), and the paper's stratified mix holds for the first.
+    pub start_level: Option<DeviationLevel>,
 }
 
 /// Wall clock of a run: UNIX time at the start plus a monotonic offset.
@@ -558,7 +563,9 @@ impl<'a, R: Robot, S: ImageSource> ClosedLoop<'a, R, S> {
         let placed = self.robot.start(&spec.initial, &workspace)?;
         let mut view = self.look(placed)?;
         let initial_features = view.ground_truth.unwrap_or(view.features);
-        let deviation_level = env.reward.deviation_level(&initial_features);
+        let deviation_level = spec
+            .start_level
+            .unwrap_or_else(|| env.reward.deviation_level(&initial_features));
         let initial_plane_error_deg = spec.reference.map(|r| placed.plane_angle_to(&r).to_degrees());
         self.policy.begin(view.state);
         let mut setpoint = placed;

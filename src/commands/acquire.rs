@@ -5,6 +5,7 @@ use crate::acquire::{
     LabelsPerception, LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception,
     SimRobot, SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
+use crate::anatomy::DeviationLevel;
 use crate::logs::{LogWriter, UsviewMetadata};
 use crate::mdp::InitMode;
 use crate::mdp::{phantom_volumes, EnvVolume};
@@ -360,8 +361,15 @@ fn describe_levels(filter: &rl::StartFilter) -> String {
 }
 
 /// Episode `i` on its volume: the initial pose, the reference, the render seed and the scene.
-fn episode_spec(a: &Args, i: usize, init: &crate::mdp::Initial, v: &EnvVolume, geom: &SectorGeometry) -> EpisodeSpec {
+fn episode_spec(
+    a: &Args,
+    i: usize,
+    (init, level): &(crate::mdp::Initial, DeviationLevel),
+    v: &EnvVolume,
+    geom: &SectorGeometry,
+) -> EpisodeSpec {
     EpisodeSpec {
+        start_level: Some(*level),
         episode: i,
         volume: v.name.clone(),
         phantom_seed: v.phantom_seed,
@@ -403,7 +411,7 @@ fn episode_clock(a: &Args, i: usize, heart: Option<HeartRate>) -> Option<crate::
 fn run_episodes(
     a: &Args,
     lp: &mut ClosedLoop<'_, SimRobot, RenderSource>,
-    initials: &[crate::mdp::Initial],
+    initials: &[(crate::mdp::Initial, DeviationLevel)],
     geom: &SectorGeometry,
     heart: Option<HeartRate>,
     out: &Path,
@@ -412,8 +420,8 @@ fn run_episodes(
     let pb = util::progress(a.episodes as u64, "acquire");
     let mut records: Vec<EpisodeRecord> = Vec::new();
     for (i, init) in initials.iter().enumerate() {
-        let spec = episode_spec(a, i, init, &volumes[init.volume], geom);
-        lp.source.select(init.volume, spec.render_seed)?;
+        let spec = episode_spec(a, i, init, &volumes[init.0.volume], geom);
+        lp.source.select(init.0.volume, spec.render_seed)?;
         lp.robot.reseed(util::rng(a.seed, (3 << 40) + i as u64));
         lp.set_sim_clock(episode_clock(a, i, heart));
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| lp.run_episode(&spec)))
@@ -586,7 +594,7 @@ pub fn run(mut a: Args) -> Result<()> {
     let (volumes, anatomy) = load_volumes(&a)?;
     let volumes: Arc<[EnvVolume]> = volumes.into();
     let priors = Arc::new(agent_cfg.priors.clone());
-    let initials = EvalSet::with_starts(
+    let mut starts = EvalSet::with_starts(
         volumes.clone(),
         priors,
         &agent_cfg.env,
@@ -594,8 +602,9 @@ pub fn run(mut a: Args) -> Result<()> {
         a.episodes,
         a.seed,
         &filter,
-    )?
-    .initials;
+    )?;
+    let levels = starts.initial_levels();
+    let initials: Vec<_> = starts.initials.into_iter().zip(levels).collect();
     let out = a.out.clone().unwrap_or_else(default_out);
     let settings = LoopSettings {
         env: agent_cfg.env,

@@ -434,6 +434,19 @@ impl EvalSet {
         Ok(Self { env, initials })
     }
 
+    /// The deviation level of every initial view, as the set classified it when drawing the
+    /// starts (the agent's own label slice; what `eval-rl` reports).
+    pub fn initial_levels(&mut self) -> Vec<DeviationLevel> {
+        let initials = self.initials.clone();
+        initials
+            .into_iter()
+            .map(|i| {
+                self.env.reset_to(i);
+                self.env.initial_level()
+            })
+            .collect()
+    }
+
     /// Run `policy` on every initial condition.
     pub fn run(&mut self, policy: &mut dyn Policy) -> Result<Vec<EpisodeOutcome>> {
         let initials = self.initials.clone();
