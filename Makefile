@@ -69,12 +69,14 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 ##     views with a chamber sliver of 40-190 px, `simulate --small-chamber-px`) (runs/*-sm);
 ##  3. fine-tune 2, severe starts: 2 epochs from stage 2 on seg-sv-train (the frames the loop visits from
 ##     severe starts on the training phantoms, the sliver views, a quarter of seg-ft-train) (runs/*-sv);
-## then copy stage 3's best weights + config and evaluate them on the test sets of phantoms 106-120.
+##  4. fine-tune 3, anatomies: 2 epochs from stage 3 on seg-an-train (the same kinds of views and loop
+##     visits drawn from 100 anatomies, phantoms 1-100, instead of 12) (runs/*-an);
+## then copy stage 4's best weights + config and evaluate them on the test sets of phantoms 106-120.
 ## (The paper's 15-epoch protocol: configs/protocol-15ep/.)
 SEG_DATA := data/generated
 SEG_TESTS := seg-test106 seg-special106 seg-random106 seg-visit106 seg-small106
 # the stages' weights are kept (make would delete a pattern chain's intermediate files)
-.PRECIOUS: runs/%-n-sm/best.safetensors runs/%-n-sv/best.safetensors
+.PRECIOUS: runs/%-n-sm/best.safetensors runs/%-n-sv/best.safetensors runs/%-n-an/best.safetensors
 runs/srg-n-conv/best.safetensors:
 	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/srg-n-conv --seed 0 --threads 2
@@ -87,20 +89,23 @@ runs/%-n-sm/best.safetensors: runs/%-n-conv/best.safetensors
 runs/%-n-sv/best.safetensors: runs/%-n-sm/best.safetensors $(SEG_DATA)/seg-sv-train.mcap
 	@$(BIN) train-seg --config configs/$*-n.toml --data $(SEG_DATA)/seg-sv-train.mcap --val $(SEG_DATA)/seg-sv-val.mcap \
 	  --out runs/$*-n-sv --epochs 2 --init-weights runs/$*-n-sm/best.safetensors --seed 0 --threads 1
+runs/%-n-an/best.safetensors: runs/%-n-sv/best.safetensors $(SEG_DATA)/seg-an-train.mcap
+	@$(BIN) train-seg --config configs/$*-n.toml --data $(SEG_DATA)/seg-an-train.mcap --val $(SEG_DATA)/seg-sv-val.mcap \
+	  --out runs/$*-n-an --epochs 2 --init-weights runs/$*-n-sv/best.safetensors --seed 0 --threads 1
 weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
 	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/srg-n-conv runs/srg-n-sm runs/srg-n-sv
-	@$(MAKE) --no-print-directory runs/srg-n-sv/best.safetensors
-	@mkdir -p weights && cp runs/srg-n-sv/best.safetensors $@ && cp runs/srg-n-sv/best.toml weights/srg-yolo11n-seg.toml
+	@rm -rf runs/srg-n-conv runs/srg-n-sm runs/srg-n-sv runs/srg-n-an $(SEG_DATA)/seg-an-train.mcap
+	@$(MAKE) --no-print-directory runs/srg-n-an/best.safetensors
+	@mkdir -p weights && cp runs/srg-n-an/best.safetensors $@ && cp runs/srg-n-an/best.toml weights/srg-yolo11n-seg.toml
 	@for d in $(SEG_TESTS); do \
-	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-sv/eval-$$d.json --threads 1; done
+	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-an/eval-$$d.json --threads 1; done
 weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/seg-n-conv runs/seg-n-sm runs/seg-n-sv $(SEG_DATA)/seg-sv-train.mcap
-	@$(MAKE) --no-print-directory runs/seg-n-sv/best.safetensors
-	@mkdir -p weights && cp runs/seg-n-sv/best.safetensors $@ && cp runs/seg-n-sv/best.toml weights/yolo11n-seg.toml
+	@rm -rf runs/seg-n-conv runs/seg-n-sm runs/seg-n-sv runs/seg-n-an $(SEG_DATA)/seg-sv-train.mcap
+	@$(MAKE) --no-print-directory runs/seg-n-an/best.safetensors
+	@mkdir -p weights && cp runs/seg-n-an/best.safetensors $@ && cp runs/seg-n-an/best.toml weights/yolo11n-seg.toml
 	@for d in $(SEG_TESTS); do \
-	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-sv/eval-$$d.json --threads 1; done
+	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/seg-n-an/eval-$$d.json --threads 1; done
 
 ## seg-data: the segmenter's converged training set and its validation and test sets (docs/seg-benchmark.md,
 ## "Converged protocol"). Training frames come from the training phantoms 1-12 only: the protocol's 415
@@ -159,3 +164,23 @@ $(SEG_DATA)/seg-sv-train.mcap: runs/seg-n-sm/best.safetensors
 	  --seg-weights runs/seg-n-sm/best.safetensors --out $(SEG_LOOP)/train-visit-severe-seg.mcap
 	@$(BIN) merge-data --data $(SEG_LOOP)/train-visit-severe-labels.mcap --data $(SEG_LOOP)/train-visit-severe-seg.mcap \
 	  --data $(SEG_LOOP)/train-small.mcap --data $(SEG_DATA)/seg-ft-train.mcap --every 4,4,1,4 --out $@
+
+## seg-an-train: the anatomy fine-tune's set (docs/seg-benchmark.md, "Session 25"). The segmenter's
+## training anatomies are phantoms 1-100 (the paper's segmenter learnt from 465 clinical images of many
+## patients, not from the 12 volumes of its simulator; the agent keeps 1-12); selection stays on 101-105 and
+## every test on 106+. Near-A4C, wide, any-orientation, sliver and special-case views, and the frames the loop
+## visits from severe starts (ideal perception and stage 3's SRG-YOLO).
+SEG_AN := $(SEG_DATA)/an
+$(SEG_DATA)/seg-an-train.mcap: runs/srg-n-sv/best.safetensors
+	@mkdir -p $(SEG_AN)
+	@$(BIN) simulate --phantom-seeds 1..100 --views near-a4c --count 500 --shift-mm 10 --seed 41 --out $(SEG_AN)/near-shift.mcap
+	@$(BIN) simulate --phantom-seeds 1..100 --views random --max-angle-deg 60 --count 400 --shift-mm 10 --seed 42 --out $(SEG_AN)/wide.mcap
+	@$(BIN) simulate --phantom-seeds 1..100 --views random --count 300 --seed 43 --out $(SEG_AN)/random.mcap
+	@$(BIN) simulate --phantom-seeds 1..100 --views random --max-angle-deg 90 --shift-mm 10 --small-chamber-px 40..190 --count 700 --seed 44 --out $(SEG_AN)/small.mcap
+	@$(BIN) simulate --phantom-seeds 1..100 --views near-a4c --count 200 --shift-mm 10 --special-case --seed 45 --out $(SEG_AN)/special.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..100 --episodes 100 --start-level severe --max-tilt-deg 80 --seed 46 --perception labels --out $(SEG_AN)/visit-severe-labels.mcap
+	@$(BIN) acquire --robot-sim --phantom-seeds 1..100 --episodes 100 --start-level severe --max-tilt-deg 80 --seed 47 \
+	  --seg-weights runs/srg-n-sv/best.safetensors --out $(SEG_AN)/visit-severe-seg.mcap
+	@$(BIN) merge-data --data $(SEG_AN)/near-shift.mcap --data $(SEG_AN)/wide.mcap --data $(SEG_AN)/random.mcap \
+	  --data $(SEG_AN)/small.mcap --data $(SEG_AN)/special.mcap --data $(SEG_AN)/visit-severe-labels.mcap \
+	  --data $(SEG_AN)/visit-severe-seg.mcap --every 3,2,1,1,1,10,6 --out $@ --json $(SEG_AN)/train.json
