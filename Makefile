@@ -169,7 +169,8 @@ $(SEG_DATA)/seg-sv-train.mcap: runs/seg-n-sm/best.safetensors
 ## training anatomies are phantoms 1-100 (the paper's segmenter learnt from 465 clinical images of many
 ## patients, not from the 12 volumes of its simulator; the agent keeps 1-12); selection stays on 101-105 and
 ## every test on 106+. Near-A4C, wide, any-orientation, sliver and special-case views, and the frames the loop
-## visits from severe starts (ideal perception and stage 3's SRG-YOLO).
+## visits from severe starts (ideal perception and stage 3's SRG-YOLO: so the plain model's stage 4 needs the
+## SRG's stage 3, as the SRG's stage 3 set needs the plain stage 2).
 SEG_AN := $(SEG_DATA)/an
 $(SEG_DATA)/seg-an-train.mcap: runs/srg-n-sv/best.safetensors
 	@mkdir -p $(SEG_AN)
