@@ -212,7 +212,8 @@ mod tests {
         let vs = nn::VarStore::new(Device::Cpu);
         let _c = Conv::new(&vs.root(), 64, 128, 3, 1);
         let w = vs.variables()["conv.weight"].shallow_clone();
-        let bound = 1.0 / ((64 * 9) as f64).sqrt();
+        // The weights are f32, drawn within the bound rounded to f32 (a hair above the f64 value).
+        let bound = (1.0 / ((64 * 9) as f64).sqrt()) as f32 as f64;
         let max = w.abs().max().double_value(&[]);
         assert!(max <= bound && max > 0.9 * bound, "max |w| {max} vs bound {bound}");
         let bn_w = vs.variables()["bn.weight"].shallow_clone();
