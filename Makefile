@@ -165,7 +165,7 @@ $(SEG_DATA)/seg-sv-train.mcap: runs/seg-n-sm/best.safetensors
 	@$(BIN) merge-data --data $(SEG_LOOP)/train-visit-severe-labels.mcap --data $(SEG_LOOP)/train-visit-severe-seg.mcap \
 	  --data $(SEG_LOOP)/train-small.mcap --data $(SEG_DATA)/seg-ft-train.mcap --every 4,4,1,4 --out $@
 
-## seg-an-train: the anatomy fine-tune's set (docs/seg-benchmark.md, "Session 25"). The segmenter's
+## seg-an-train: the anatomy fine-tune's set (docs/seg-benchmark.md, "Anatomy fine-tune"). The segmenter's
 ## training anatomies are phantoms 1-100 (the paper's segmenter learnt from 465 clinical images of many
 ## patients, not from the 12 volumes of its simulator; the agent keeps 1-12); selection stays on 101-105 and
 ## every test on 106+. Near-A4C, wide, any-orientation, sliver and special-case views, and the frames the loop

@@ -381,8 +381,8 @@ fn acquire_writes_a_run_that_python_and_replay_read() {
     }
     assert_eq!(j["episodes"], 2);
     assert!(j["loop_hz"].as_f64().unwrap() > 0.0);
-    // the paper's mix (the default): each episode reports the level its start was drawn for,
-    // even where the loop's 96-px first frame would read another one
+    // the paper's mix (the default): each episode reports the level its start was drawn for, in
+    // the stratified order
     let levels: Vec<&str> = j["episode_results"]
         .as_array()
         .unwrap()
