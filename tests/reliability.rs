@@ -141,6 +141,57 @@ fn no_detections_at_another_image_size_is_not_a_crash() {
     }
 }
 
+/// `--threads auto` (the default) times the segmenter at 1 thread and at one per core, keeps the
+/// count its rule picks and reports both timings; a count given is used as given, untimed.
+#[test]
+fn threads_auto_times_the_segmenter_and_reports_its_choice() {
+    let dir = tempfile::tempdir().unwrap();
+    let seg = untrained_segmenter(dir.path());
+    let cores = tch::get_num_threads().max(1) as usize;
+    let setup = |threads: Option<&str>, name: &str| {
+        let json = dir.path().join(format!("{name}.json"));
+        let mut extra = vec!["--perception", "seg", "--seg-weights", s(&seg), "--episodes", "1"];
+        extra.extend(["--image-size", "64", "--json", s(&json)]);
+        let out = dir.path().join(format!("{name}.mcap"));
+        extra.extend(["--out", s(&out)]);
+        if let Some(t) = threads {
+            extra.extend(["--threads", t]);
+        }
+        ok(&usview().args(acquire(&extra)).output().unwrap());
+        let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        j["setup"].clone()
+    };
+    let auto = setup(None, "auto");
+    let chosen = auto["threads"].as_u64().unwrap() as usize;
+    if cores > 1 {
+        let c = &auto["threads_auto"];
+        let (one, many) = (c["one_ms"].as_f64().unwrap(), c["many_ms"].as_f64().unwrap());
+        assert!(one > 0.0 && many > 0.0, "{c}");
+        assert_eq!(c["many"].as_u64().unwrap() as usize, cores.min(4), "{c}");
+        assert_eq!(chosen, usview::acquire::choose_threads(one, many, cores.min(4)), "{c}");
+        assert_eq!(c["chosen"].as_u64().unwrap() as usize, chosen);
+    } else {
+        assert!(auto["threads_auto"].is_null(), "one core: nothing to choose from");
+        assert_eq!(chosen, 1);
+    }
+    let fixed = setup(Some("1"), "fixed");
+    assert_eq!(fixed["threads"], 1);
+    assert!(fixed["threads_auto"].is_null(), "{fixed}");
+    let o = usview()
+        .args(acquire(&["--episodes", "1", "--threads", "many"]))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "a usage error: {}", stderr(&o));
+    assert!(stderr(&o).contains("expected `auto` or a count"), "{}", stderr(&o));
+    fails_with(
+        &usview()
+            .args(acquire(&["--episodes", "1", "--threads", "0"]))
+            .output()
+            .unwrap(),
+        "--threads must be in 1..=",
+    );
+}
+
 /// Class 2: an output path onto an input is refused before anything is written (symlinks too).
 #[test]
 fn outputs_never_overwrite_inputs() {

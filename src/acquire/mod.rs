@@ -24,6 +24,9 @@ pub use logger::{FrameLog, LogItem, LogStats, RunLogger};
 pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, PerceptionKind};
 pub use records::{EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
 pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
-pub use seg_perception::{find_default_seg_weights, SegPerception, DEFAULT_SEG_WEIGHTS};
+pub use seg_perception::{
+    choose_threads, find_default_seg_weights, SegPerception, ThreadCalibration, ThreadFallback, ThreadGuard,
+    DEFAULT_SEG_WEIGHTS,
+};
 pub use source::{Frame, ImageSource, RenderSource};
 pub use summary::{AcquireSummary, LevelResult};

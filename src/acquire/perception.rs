@@ -70,6 +70,10 @@ pub trait Perception {
     /// One line describing the perception (model and weights) for the run header.
     fn describe(&self) -> String;
     fn perceive(&mut self, frame: &Frame) -> Result<Percept>;
+    /// Where `--threads auto` had to fall back to one thread during the run.
+    fn thread_fallback(&self) -> Option<super::seg_perception::ThreadFallback> {
+        None
+    }
 }
 
 /// Ideal perception: the frame's ground-truth class map.

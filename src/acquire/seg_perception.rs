@@ -22,6 +22,8 @@ pub fn find_default_seg_weights() -> Option<PathBuf> {
 pub struct SegPerception {
     segmenter: Segmenter,
     weights: PathBuf,
+    /// With `--threads auto` at more than one thread: the watch that falls back to one.
+    guard: Option<ThreadGuard>,
 }
 
 impl SegPerception {
@@ -33,6 +35,7 @@ impl SegPerception {
         Ok(Self {
             segmenter,
             weights: weights.to_path_buf(),
+            guard: None,
         })
     }
 
@@ -50,6 +53,151 @@ impl SegPerception {
     pub fn weights(&self) -> &Path {
         &self.weights
     }
+
+    /// `--threads auto`: time the segmenter on a `size` x `size` test frame at 1 thread and at
+    /// `many`, alternately (`rounds` frames each, after one warm-up frame each), and leave libtorch
+    /// at the faster count ([`choose_threads`]). Alternating puts both counts in the same moments
+    /// of a machine whose load changes.
+    /// While the loop runs at more than one thread, a sustained slowdown (another job taking
+    /// the cores) drops it to one ([`ThreadGuard`]).
+    pub fn calibrate_threads(&mut self, many: usize, size: usize, rounds: usize) -> Result<ThreadCalibration> {
+        let frame = test_frame(size);
+        let mut times: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+        let counts = [1, many];
+        for round in 0..=rounds.max(1) {
+            for (k, &n) in counts.iter().enumerate() {
+                crate::util::set_threads(n)?;
+                let t = std::time::Instant::now();
+                self.segmenter.predict(&frame, size, size)?;
+                if round > 0 {
+                    times[k].push(1e3 * t.elapsed().as_secs_f64());
+                }
+            }
+        }
+        let [one_ms, many_ms] = times.map(crate::util::median);
+        let chosen = choose_threads(one_ms, many_ms, many);
+        crate::util::set_threads(chosen)?;
+        self.guard = (chosen > 1).then(|| ThreadGuard::new(many_ms));
+        Ok(ThreadCalibration {
+            chosen,
+            one_ms,
+            many,
+            many_ms,
+        })
+    }
+}
+
+/// What `--threads auto` measured and chose.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct ThreadCalibration {
+    /// The intra-op thread count kept.
+    pub chosen: usize,
+    /// Median segmenter time per test frame at 1 thread (ms).
+    pub one_ms: f64,
+    /// The other count tried (one per core).
+    pub many: usize,
+    /// Median segmenter time per test frame at `many` threads (ms).
+    pub many_ms: f64,
+}
+
+impl std::fmt::Display for ThreadCalibration {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} (segmenter {:.1} ms per test frame at 1 thread, {:.1} ms at {})",
+            self.chosen, self.one_ms, self.many_ms, self.many
+        )
+    }
+}
+
+/// The watch over `--threads auto` at more than one thread. A second intra-op thread that has to
+/// wait for a core taken by another job makes every layer wait (20 times slower per frame has been
+/// measured on 2 cores, docs/acquire.md), so where the segmenter takes more than twice its
+/// calibrated time on [`ThreadGuard::PATIENCE`] frames in a row, the loop goes on at one thread
+/// for the rest of the run. The count changes the speed, not the segmentation.
+#[derive(Debug, Clone)]
+pub struct ThreadGuard {
+    calibrated_ms: f64,
+    frames: u64,
+    slow_in_a_row: u32,
+    fallback: Option<ThreadFallback>,
+}
+
+/// When and why `--threads auto` fell back to one thread.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct ThreadFallback {
+    /// The frame (0-based, counted over the run) after which one thread was used.
+    pub frame: u64,
+    /// The segmenter's time on that frame (ms).
+    pub ms: f64,
+    /// Its calibrated time at the count chosen (ms).
+    pub calibrated_ms: f64,
+}
+
+impl ThreadGuard {
+    /// Slow frames in a row before falling back.
+    pub const PATIENCE: u32 = 5;
+
+    pub fn new(calibrated_ms: f64) -> Self {
+        Self {
+            calibrated_ms,
+            frames: 0,
+            slow_in_a_row: 0,
+            fallback: None,
+        }
+    }
+
+    /// One frame's segmenter time; true when the loop must fall back to one thread now.
+    pub fn observe(&mut self, ms: f64) -> bool {
+        let frame = self.frames;
+        self.frames += 1;
+        if self.fallback.is_some() {
+            return false;
+        }
+        self.slow_in_a_row = if ms > 2.0 * self.calibrated_ms {
+            self.slow_in_a_row + 1
+        } else {
+            0
+        };
+        if self.slow_in_a_row < Self::PATIENCE {
+            return false;
+        }
+        self.fallback = Some(ThreadFallback {
+            frame,
+            ms,
+            calibrated_ms: self.calibrated_ms,
+        });
+        true
+    }
+
+    pub fn fallback(&self) -> Option<ThreadFallback> {
+        self.fallback
+    }
+}
+
+/// The thread count `--threads auto` keeps: `many` only where it is at least 10 % faster than
+/// one thread. A second thread that must wait for a core busy with another job is slower, not
+/// faster, and below 10 % the gain is within the noise of a short measurement.
+pub fn choose_threads(one_ms: f64, many_ms: f64, many: usize) -> usize {
+    if many > 1 && many_ms.is_finite() && many_ms < 0.9 * one_ms {
+        many
+    } else {
+        1
+    }
+}
+
+/// A test frame for timing: fixed pseudo-random grey levels (the network's cost does not depend on
+/// the content; the same bytes every run).
+fn test_frame(size: usize) -> Vec<u8> {
+    let mut x: u32 = 0x9E37_79B9;
+    (0..size * size)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x >> 24) as u8
+        })
+        .collect()
 }
 
 impl Perception for SegPerception {
@@ -79,9 +227,19 @@ impl Perception for SegPerception {
         )
     }
 
+    fn thread_fallback(&self) -> Option<ThreadFallback> {
+        self.guard.as_ref().and_then(|g| g.fallback)
+    }
+
     fn perceive(&mut self, frame: &Frame) -> Result<Percept> {
         let g = frame.geometry;
+        let t = std::time::Instant::now();
         let s = self.segmenter.predict(&frame.image, g.width, g.height)?;
+        if let Some(guard) = &mut self.guard {
+            if guard.observe(1e3 * t.elapsed().as_secs_f64()) {
+                crate::util::set_threads(1)?;
+            }
+        }
         let instances = s
             .instances
             .into_iter()
@@ -96,5 +254,47 @@ impl Perception for SegPerception {
             class_map: s.class_map,
             instances,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_threads_keep_one_unless_the_other_count_is_clearly_faster() {
+        assert_eq!(choose_threads(36.0, 28.0, 2), 2);
+        assert_eq!(choose_threads(36.0, 33.0, 2), 1, "8 % faster is within the noise");
+        assert_eq!(choose_threads(36.0, 70.0, 2), 1, "a busy second core");
+        assert_eq!(choose_threads(36.0, 10.0, 1), 1);
+        assert_eq!(choose_threads(36.0, f64::NAN, 4), 1);
+    }
+
+    #[test]
+    fn the_guard_falls_back_once_on_a_sustained_slowdown_only() {
+        let mut g = ThreadGuard::new(30.0);
+        // isolated slow frames (a page fault, a short burst elsewhere) are tolerated
+        for ms in [31.0, 90.0, 29.0, 80.0, 85.0, 70.0, 95.0, 30.0] {
+            assert!(!g.observe(ms));
+        }
+        for _ in 1..ThreadGuard::PATIENCE {
+            assert!(!g.observe(400.0));
+        }
+        assert!(g.observe(400.0), "the fifth slow frame in a row");
+        let f = g.fallback().unwrap();
+        assert_eq!(f.frame, 8 + u64::from(ThreadGuard::PATIENCE) - 1);
+        assert_eq!((f.ms, f.calibrated_ms), (400.0, 30.0));
+        for _ in 0..10 {
+            assert!(!g.observe(400.0), "only once");
+        }
+    }
+
+    #[test]
+    fn the_test_frame_is_the_same_every_time_and_not_flat() {
+        let a = test_frame(64);
+        assert_eq!(a, test_frame(64));
+        assert_eq!(a.len(), 64 * 64);
+        let distinct: std::collections::BTreeSet<u8> = a.iter().copied().collect();
+        assert!(distinct.len() > 200, "{} grey levels", distinct.len());
     }
 }

@@ -1,9 +1,10 @@
 //! `usview acquire --robot-sim`: the closed loop on test phantoms (or a volume) with the shipped
 //! agent and segmenter, the paper's results table, the run MCAP and `--json`.
+use super::args::{ThreadChoice, AUTO_MAX_THREADS};
 use crate::acquire::{
     find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, GateWindow,
     LabelsPerception, LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception,
-    SimRobot, SimRobotConfig, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
+    SimRobot, SimRobotConfig, ThreadCalibration, ThreadFallback, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::anatomy::DeviationLevel;
 use crate::logs::{LogWriter, UsviewMetadata};
@@ -162,7 +163,7 @@ pub struct Args {
     pub scene_cell_mm: f64,
     #[command(flatten)]
     #[serde(flatten)]
-    pub threads: super::args::Threads,
+    pub threads: super::args::LoopThreads,
     #[command(flatten)]
     #[serde(flatten)]
     pub device: super::args::DeviceArg,
@@ -272,16 +273,23 @@ fn load_volumes(a: &Args) -> Result<(Vec<EnvVolume>, String)> {
     Ok((phantom_volumes(seeds, &pc, &rc)?, what))
 }
 
-/// The perception asked for, or the default (seg when weights are shipped, else labels).
-fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
+/// The perception asked for, or the default (seg when weights are shipped, else labels), and
+/// what `--threads auto` measured on it (a segmenter on the CPU only: elsewhere 1 thread is kept).
+/// `cores`: libtorch's own thread count, one per core.
+fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Option<ThreadCalibration>)> {
     let seg_weights = a.seg_weights.clone().or_else(find_default_seg_weights);
     match (a.perception, seg_weights) {
-        (Some(PerceptionKind::Labels), _) => Ok(Box::new(LabelsPerception)),
+        (Some(PerceptionKind::Labels), _) => Ok((Box::new(LabelsPerception), None)),
         (Some(PerceptionKind::Seg) | None, Some(w)) => {
             let device = a.device.resolve()?;
-            Ok(Box::new(
-                SegPerception::load(&w, device, a.precision)?.with_conf(a.seg_conf),
-            ))
+            let mut seg = SegPerception::load(&w, device, a.precision)?.with_conf(a.seg_conf);
+            let auto = a.threads.threads == ThreadChoice::Auto && device == tch::Device::Cpu;
+            let many = cores.clamp(1, AUTO_MAX_THREADS);
+            let calibration = (auto && many > 1)
+                .then(|| seg.calibrate_threads(many, a.image_size, 6))
+                .transpose()
+                .context("--threads auto: timing the segmenter")?;
+            Ok((Box::new(seg), calibration))
         }
         (Some(PerceptionKind::Seg), None) => bail!(
             "--perception seg: no segmenter weights ({} nor {}); train them with `usview train-seg`, pass \
@@ -294,7 +302,7 @@ fn make_perception(a: &Args) -> Result<Box<dyn Perception>> {
                 "acquire: note: no segmenter weights ({} nor {}): using --perception labels (ideal perception)",
                 DEFAULT_SEG_WEIGHTS[0], DEFAULT_SEG_WEIGHTS[1]
             );
-            Ok(Box::new(LabelsPerception))
+            Ok((Box::new(LabelsPerception), None))
         }
     }
 }
@@ -474,6 +482,9 @@ struct RunSetup<'s> {
     out: &'s Path,
     interrupted: bool,
     writer_ms_per_frame: Option<f64>,
+    threads: usize,
+    threads_auto: Option<ThreadCalibration>,
+    threads_fallback: Option<ThreadFallback>,
 }
 
 fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[EpisodeRecord], s: &RunSetup) -> Result<()> {
@@ -495,7 +506,9 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
         seed: a.seed,
         start_level: s.filter.level.map(|l| l.name()),
         start_mix: s.filter.level.is_none().then(|| s.filter.mix.name()),
-        threads: a.threads.threads,
+        threads: s.threads,
+        threads_auto: s.threads_auto,
+        threads_fallback: s.threads_fallback,
         weights: &a.weights,
     };
     let out = AcquireJson {
@@ -555,8 +568,12 @@ struct AcquireSetup<'a> {
     start_level: Option<&'a str>,
     /// The mix of start levels (`null` with one level).
     start_mix: Option<&'a str>,
-    /// libtorch intra-op threads.
+    /// libtorch intra-op threads the loop ran with.
     threads: usize,
+    /// What `--threads auto` measured (`null` with a count given, or without a segmenter on the CPU).
+    threads_auto: Option<ThreadCalibration>,
+    /// Where `--threads auto` fell back to one thread during the run (`null`: it did not).
+    threads_fallback: Option<ThreadFallback>,
     /// The agent's weights.
     weights: &'a Path,
 }
@@ -571,6 +588,8 @@ fn default_assume_lv_px(kind: PerceptionKind) -> f64 {
 
 pub fn run(mut a: Args) -> Result<()> {
     check_args(&a)?;
+    // libtorch's own count (one per core), read before any is set
+    let cores = usize::try_from(tch::get_num_threads()).unwrap_or(1);
     a.threads.apply()?;
     let geom = SectorGeometry::with_size(a.image_size, a.image_size);
     geom.validate().context("--image-size")?;
@@ -583,7 +602,15 @@ pub fn run(mut a: Args) -> Result<()> {
     let (agent, agent_cfg) = rl::load_agent(&a.weights).with_context(|| {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
     })?;
-    let perception = make_perception(&a)?;
+    let (perception, threads_auto) = make_perception(&a, cores)?;
+    let threads = match (a.threads.threads, threads_auto) {
+        (ThreadChoice::Fixed(n), _) => n,
+        (ThreadChoice::Auto, Some(c)) => c.chosen,
+        (ThreadChoice::Auto, None) => 1,
+    };
+    if let Some(c) = threads_auto {
+        println!("acquire: --threads auto: {c}");
+    }
     // resolved before the args are logged, so replay applies what the run did
     a.assume_lv_px = Some(
         a.assume_lv_px
@@ -618,6 +645,8 @@ pub fn run(mut a: Args) -> Result<()> {
         "weights": a.weights,
         "perception": perception.kind(),
         "perception_detail": perception.describe(),
+        "threads": threads,
+        "threads_auto": threads_auto,
         "seg_weights": a.seg_weights.clone().or_else(find_default_seg_weights),
         "agent": &agent_cfg,
         "robot": robot_cfg,
@@ -643,11 +672,33 @@ pub fn run(mut a: Args) -> Result<()> {
     );
     let (records, interrupted) = run_episodes(&a, &mut lp, &initials, &geom, heart, &out)?;
     let totals = lp.totals();
+    let threads_fallback = lp.perception().thread_fallback();
+    if let Some(f) = threads_fallback {
+        lp.log_line(
+            Level::Warning,
+            format!(
+                "--threads auto: one thread from frame {} on: the segmenter took {:.0} ms against {:.0} ms calibrated \
+                 (another job on the cores?)",
+                f.frame + 1,
+                f.ms,
+                f.calibrated_ms
+            ),
+        )?;
+    }
     let write = lp.finish_log()?;
     let frame_ms = (totals.frames > 0).then(|| totals.stages.scaled(1.0 / totals.frames as f64));
     let summary = AcquireSummary::of(&records, frame_ms);
     println!("{}", summary.table());
     let writer_ms_per_frame = write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64);
+    if let Some(f) = threads_fallback {
+        println!(
+            "acquire: --threads auto fell back to 1 thread after frame {}: the segmenter took {:.0} ms against {:.0} ms \
+             calibrated (another job on the cores?)",
+            f.frame + 1,
+            f.ms,
+            f.calibrated_ms
+        );
+    }
     if let Some(w) = &write {
         println!(
             "acquire: run log {} ({} messages, {} frames; the writer thread took {:.2} ms per frame beside the loop)",
@@ -667,6 +718,9 @@ pub fn run(mut a: Args) -> Result<()> {
             out: &out,
             interrupted,
             writer_ms_per_frame,
+            threads,
+            threads_auto,
+            threads_fallback,
         };
         write_json(&a, j, &summary, &records, &setup)?;
     }

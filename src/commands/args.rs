@@ -20,6 +20,66 @@ impl Threads {
     }
 }
 
+/// `--threads` of `acquire`: a count, or `auto`.
+#[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
+pub struct LoopThreads {
+    /// libtorch intra-op threads: a count, or `auto` (default): the segmenter is timed on a test
+    /// frame at 1 thread and at one thread per core (up to 4), alternately, before the first episode, and
+    /// the faster count is kept (1 unless the other is at least 10 % faster, so a core busy with
+    /// another job keeps the loop on one thread). The count changes the speed, not the episodes.
+    #[arg(long, default_value = "auto", value_parser = parse_thread_choice)]
+    pub threads: ThreadChoice,
+}
+
+impl LoopThreads {
+    /// Give libtorch the count asked for; `auto` starts at 1 (the segmenter's timing may raise it).
+    pub fn apply(self) -> Result<()> {
+        match self.threads {
+            ThreadChoice::Fixed(n) => crate::util::set_threads(n),
+            ThreadChoice::Auto => crate::util::set_threads(1),
+        }
+    }
+}
+
+/// The most threads `--threads auto` tries: the 256-px network gains little beyond this, and on a
+/// many-core machine a smaller team is the one that wins.
+pub const AUTO_MAX_THREADS: usize = 4;
+
+/// A thread count given on the command line, or `auto` (measured).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ThreadChoice {
+    Auto,
+    Fixed(usize),
+}
+
+impl std::fmt::Display for ThreadChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Auto => f.write_str("auto"),
+            Self::Fixed(n) => write!(f, "{n}"),
+        }
+    }
+}
+
+impl serde::Serialize for ThreadChoice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            Self::Auto => s.serialize_str("auto"),
+            Self::Fixed(n) => s.serialize_u64(*n as u64),
+        }
+    }
+}
+
+fn parse_thread_choice(s: &str) -> std::result::Result<ThreadChoice, String> {
+    if s.eq_ignore_ascii_case("auto") {
+        return Ok(ThreadChoice::Auto);
+    }
+    // the range is checked where the count is applied, with the other commands' message
+    s.parse::<usize>()
+        .map(ThreadChoice::Fixed)
+        .map_err(|_| format!("expected `auto` or a count in 1..={}", crate::util::MAX_THREADS))
+}
+
 /// `--threads` of the training and evaluation commands: libtorch's choice (one per core) unless given.
 #[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
 pub struct TorchThreads {
