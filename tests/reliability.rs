@@ -142,26 +142,26 @@ fn no_detections_at_another_image_size_is_not_a_crash() {
 }
 
 /// `--threads auto` (the default) times the segmenter at 1 thread and at one per core, keeps the
-/// count its rule picks and reports both timings; a count given is used as given, untimed.
+/// count its rule picks and reports both timings; a count given is used as given, untimed. The
+/// frames follow the segmenter's input size unless `--image-size` is given.
 #[test]
 fn threads_auto_times_the_segmenter_and_reports_its_choice() {
     let dir = tempfile::tempdir().unwrap();
     let seg = untrained_segmenter(dir.path());
     let cores = tch::get_num_threads().max(1) as usize;
-    let setup = |threads: Option<&str>, name: &str| {
+    let setup = |flags: &[&str], name: &str| {
         let json = dir.path().join(format!("{name}.json"));
         let mut extra = vec!["--perception", "seg", "--seg-weights", s(&seg), "--episodes", "1"];
-        extra.extend(["--image-size", "64", "--json", s(&json)]);
         let out = dir.path().join(format!("{name}.mcap"));
-        extra.extend(["--out", s(&out)]);
-        if let Some(t) = threads {
-            extra.extend(["--threads", t]);
-        }
+        extra.extend(["--json", s(&json), "--out", s(&out)]);
+        extra.extend(flags);
         ok(&usview().args(acquire(&extra)).output().unwrap());
         let j: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         j["setup"].clone()
     };
-    let auto = setup(None, "auto");
+    // no --image-size: the frames are rendered at the segmenter's input size
+    let auto = setup(&[], "auto");
+    assert_eq!(auto["image_size"], 64, "{auto}");
     let chosen = auto["threads"].as_u64().unwrap() as usize;
     if cores > 1 {
         let c = &auto["threads_auto"];
@@ -174,7 +174,8 @@ fn threads_auto_times_the_segmenter_and_reports_its_choice() {
         assert!(auto["threads_auto"].is_null(), "one core: nothing to choose from");
         assert_eq!(chosen, 1);
     }
-    let fixed = setup(Some("1"), "fixed");
+    let fixed = setup(&["--threads", "1", "--image-size", "96"], "fixed");
+    assert_eq!(fixed["image_size"], 96, "{fixed}");
     assert_eq!(fixed["threads"], 1);
     assert!(fixed["threads_auto"].is_null(), "{fixed}");
     let o = usview()

@@ -70,6 +70,10 @@ pub trait Perception {
     /// One line describing the perception (model and weights) for the run header.
     fn describe(&self) -> String;
     fn perceive(&mut self, frame: &Frame) -> Result<Percept>;
+    /// The frame size (H = W, pixels) the perception works at without resampling, if it has one.
+    fn input_size(&self) -> Option<usize> {
+        None
+    }
     /// Where `--threads auto` had to fall back to one thread during the run.
     fn thread_fallback(&self) -> Option<super::seg_perception::ThreadFallback> {
         None

@@ -227,6 +227,10 @@ impl Perception for SegPerception {
         )
     }
 
+    fn input_size(&self) -> Option<usize> {
+        Some(self.segmenter.config().imgsz)
+    }
+
     fn thread_fallback(&self) -> Option<ThreadFallback> {
         self.guard.as_ref().and_then(|g| g.fallback)
     }

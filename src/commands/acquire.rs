@@ -132,9 +132,10 @@ pub struct Args {
     /// spot; docs/acquire.md, "Session 24").
     #[arg(long, value_name = "PX")]
     pub assume_lv_px: Option<f64>,
-    /// Image size H = W (pixels).
-    #[arg(long, default_value_t = 256)]
-    pub image_size: usize,
+    /// Image size H = W (pixels). Default: the segmenter's input size (`model.imgsz` of its
+    /// config, so the frame reaches the network without resampling), 256 with --perception labels.
+    #[arg(long, value_name = "PX")]
+    pub image_size: Option<usize>,
     /// Simulator config (its `[render]` table); built-in defaults when the default path is absent.
     #[arg(long, default_value = "configs/sim.toml")]
     pub config: PathBuf,
@@ -286,7 +287,7 @@ fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Optio
             let auto = a.threads.threads == ThreadChoice::Auto && device == tch::Device::Cpu;
             let many = cores.clamp(1, AUTO_MAX_THREADS);
             let calibration = (auto && many > 1)
-                .then(|| seg.calibrate_threads(many, a.image_size, 6))
+                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz), 6))
                 .transpose()
                 .context("--threads auto: timing the segmenter")?;
             Ok((Box::new(seg), calibration))
@@ -494,7 +495,7 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
         gate: a.heart_rate.map(|_| a.gate),
         gate_phases: (a.heart_rate.is_some() && a.gate == Gate::Window).then_some(a.gate_phases),
         heart_rate_bpm: a.heart_rate,
-        image_size: a.image_size,
+        image_size: a.image_size.unwrap_or(DEFAULT_IMAGE_SIZE),
         init: a.init.name(),
         init_max_deg: a.start.init_max_deg.unwrap_or(s.agent_init_max_deg),
         interrupted: s.interrupted,
@@ -578,6 +579,9 @@ struct AcquireSetup<'a> {
     weights: &'a Path,
 }
 
+/// `--image-size` without a segmenter to follow.
+const DEFAULT_IMAGE_SIZE: usize = 256;
+
 /// `--assume-lv-px` when not given: the segmenters' blind spot is bridged, ideal perception has none.
 fn default_assume_lv_px(kind: PerceptionKind) -> f64 {
     match kind {
@@ -591,8 +595,9 @@ pub fn run(mut a: Args) -> Result<()> {
     // libtorch's own count (one per core), read before any is set
     let cores = usize::try_from(tch::get_num_threads()).unwrap_or(1);
     a.threads.apply()?;
-    let geom = SectorGeometry::with_size(a.image_size, a.image_size);
-    geom.validate().context("--image-size")?;
+    if let Some(px) = a.image_size {
+        SectorGeometry::with_size(px, px).validate().context("--image-size")?;
+    }
     // the live server before the work: a port in use fails at once
     let live = a.live.as_deref().map(start_live).transpose()?;
     let filter = a.start.filter(rl::StartMix::Paper)?;
@@ -603,6 +608,12 @@ pub fn run(mut a: Args) -> Result<()> {
         format!("the agent (train one with `usview train-rl` and copy its best.safetensors/.toml to {DEFAULT_WEIGHTS}, or pass --weights)")
     })?;
     let (perception, threads_auto) = make_perception(&a, cores)?;
+    // resolved before the args are logged, as --assume-lv-px below
+    let size = *a
+        .image_size
+        .get_or_insert(perception.input_size().unwrap_or(DEFAULT_IMAGE_SIZE));
+    let geom = SectorGeometry::with_size(size, size);
+    geom.validate().context("--image-size")?;
     let threads = match (a.threads.threads, threads_auto) {
         (ThreadChoice::Fixed(n), _) => n,
         (ThreadChoice::Auto, Some(c)) => c.chosen,
