@@ -174,6 +174,7 @@ fn threads_auto_times_the_segmenter_and_reports_its_choice() {
         assert!(auto["threads_auto"].is_null(), "one core: nothing to choose from");
         assert_eq!(chosen, 1);
     }
+    assert!(auto["threads_rechecks"].is_array(), "{auto}");
     let fixed = setup(&["--threads", "1", "--image-size", "96"], "fixed");
     assert_eq!(fixed["image_size"], 96, "{fixed}");
     assert_eq!(fixed["threads"], 1);

@@ -25,7 +25,7 @@ pub use perception::{LabelsPerception, PerceivedInstance, Percept, Perception, P
 pub use records::{EpisodeRecord, FeaturesRecord, GroundTruthSummary, StageTimes, StepRecord, StopReason};
 pub use robot::{Command, Refusal, Robot, RobotError, SimRobot, SimRobotConfig, Workspace};
 pub use seg_perception::{
-    choose_threads, find_default_seg_weights, SegPerception, ThreadCalibration, ThreadFallback, ThreadGuard,
+    choose_threads, find_default_seg_weights, SegPerception, ThreadCalibration, ThreadGuard, ThreadRecheck,
     DEFAULT_SEG_WEIGHTS,
 };
 pub use source::{Frame, ImageSource, RenderSource};

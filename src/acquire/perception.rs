@@ -74,9 +74,9 @@ pub trait Perception {
     fn input_size(&self) -> Option<usize> {
         None
     }
-    /// Where `--threads auto` had to fall back to one thread during the run.
-    fn thread_fallback(&self) -> Option<super::seg_perception::ThreadFallback> {
-        None
+    /// The re-checks of `--threads auto` during the run.
+    fn thread_rechecks(&self) -> &[super::seg_perception::ThreadRecheck] {
+        &[]
     }
 }
 

@@ -22,11 +22,20 @@ pub fn find_default_seg_weights() -> Option<PathBuf> {
 pub struct SegPerception {
     segmenter: Segmenter,
     weights: PathBuf,
-    /// With `--threads auto` at more than one thread: the watch that falls back to one.
+    /// With `--threads auto` at more than one thread: the watch that re-checks the count.
     guard: Option<ThreadGuard>,
+    /// The other count `--threads auto` tries (0: not calibrated).
+    many: usize,
+    /// Frames perceived so far.
+    frames: u64,
+    /// The re-checks so far.
+    rechecks: Vec<ThreadRecheck>,
 }
 
 impl SegPerception {
+    /// Timed frames per block of [`calibrate_threads`](Self::calibrate_threads).
+    pub const BLOCK: usize = 3;
+
     /// Load `weights` (a file with its config beside it, or a run folder) onto `device`, prepared
     /// for inference at `precision`.
     pub fn load(weights: &Path, device: tch::Device, precision: Precision) -> Result<Self> {
@@ -36,6 +45,9 @@ impl SegPerception {
             segmenter,
             weights: weights.to_path_buf(),
             guard: None,
+            many: 0,
+            frames: 0,
+            rechecks: Vec::new(),
         })
     }
 
@@ -55,21 +67,25 @@ impl SegPerception {
     }
 
     /// `--threads auto`: time the segmenter on a `size` x `size` test frame at 1 thread and at
-    /// `many`, alternately (`rounds` frames each, after one warm-up frame each), and leave libtorch
-    /// at the faster count ([`choose_threads`]). Alternating puts both counts in the same moments
-    /// of a machine whose load changes.
+    /// `many`, in `rounds` rounds of a block per count (the order swapped every round, so both
+    /// counts sample the same moments of a machine whose load changes); each block runs one
+    /// untimed frame after the switch, then [`Self::BLOCK`] timed ones. Frame-by-frame
+    /// alternation was tried first and measured the second thread too slow: the first frame after
+    /// a switch pays for waking the other thread and refilling its caches, which the loop, at one
+    /// count throughout, never pays. libtorch is left at the faster count ([`choose_threads`]).
     /// While the loop runs at more than one thread, a sustained slowdown (another job taking
     /// the cores) drops it to one ([`ThreadGuard`]).
     pub fn calibrate_threads(&mut self, many: usize, size: usize, rounds: usize) -> Result<ThreadCalibration> {
         let frame = test_frame(size);
         let mut times: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
-        let counts = [1, many];
-        for round in 0..=rounds.max(1) {
-            for (k, &n) in counts.iter().enumerate() {
-                crate::util::set_threads(n)?;
-                let t = std::time::Instant::now();
+        for round in 0..rounds.max(1) {
+            let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+            for k in order {
+                crate::util::set_threads([1, many][k])?;
                 self.segmenter.predict(&frame, size, size)?;
-                if round > 0 {
+                for _ in 0..Self::BLOCK {
+                    let t = std::time::Instant::now();
+                    self.segmenter.predict(&frame, size, size)?;
                     times[k].push(1e3 * t.elapsed().as_secs_f64());
                 }
             }
@@ -77,7 +93,10 @@ impl SegPerception {
         let [one_ms, many_ms] = times.map(crate::util::median);
         let chosen = choose_threads(one_ms, many_ms, many);
         crate::util::set_threads(chosen)?;
-        self.guard = (chosen > 1).then(|| ThreadGuard::new(many_ms));
+        // the first watch looks at once; after a re-check it rests
+        let rest = if self.many == 0 { 0 } else { ThreadGuard::REST };
+        self.many = many;
+        self.guard = (chosen > 1).then(|| ThreadGuard::new(many_ms, rest));
         Ok(ThreadCalibration {
             chosen,
             one_ms,
@@ -113,45 +132,49 @@ impl std::fmt::Display for ThreadCalibration {
 /// The watch over `--threads auto` at more than one thread. A second intra-op thread that has to
 /// wait for a core taken by another job makes every layer wait (20 times slower per frame has been
 /// measured on 2 cores, docs/acquire.md), so where the segmenter takes more than twice its
-/// calibrated time on [`ThreadGuard::PATIENCE`] frames in a row, the loop goes on at one thread
-/// for the rest of the run. The count changes the speed, not the segmentation.
+/// calibrated time on [`ThreadGuard::PATIENCE`] frames in a row, the counts are timed again and
+/// the faster kept ([`ThreadRecheck`]); after a re-check the watch rests [`ThreadGuard::REST`]
+/// frames, so a host that is merely noisy costs at most a few percent. The count sets the speed
+/// (the episodes came out the same at 1 and 2 threads where compared, docs/acquire.md).
 #[derive(Debug, Clone)]
 pub struct ThreadGuard {
     calibrated_ms: f64,
-    frames: u64,
+    rest: u64,
     slow_in_a_row: u32,
-    fallback: Option<ThreadFallback>,
 }
 
-/// When and why `--threads auto` fell back to one thread.
+/// A re-check of `--threads auto` during the run: what set it off and what it chose.
 #[derive(Debug, Clone, Copy, serde::Serialize)]
-pub struct ThreadFallback {
-    /// The frame (0-based, counted over the run) after which one thread was used.
+pub struct ThreadRecheck {
+    /// The frame (1-based, counted over the run) after which the counts were timed again.
     pub frame: u64,
     /// The segmenter's time on that frame (ms).
     pub ms: f64,
-    /// Its calibrated time at the count chosen (ms).
+    /// Its calibrated time at the count in use (ms).
     pub calibrated_ms: f64,
+    /// The new timing and choice.
+    pub calibration: ThreadCalibration,
 }
 
 impl ThreadGuard {
-    /// Slow frames in a row before falling back.
+    /// Slow frames in a row that set off a re-check.
     pub const PATIENCE: u32 = 5;
+    /// Frames after a re-check before the watch looks again.
+    pub const REST: u64 = 300;
 
-    pub fn new(calibrated_ms: f64) -> Self {
+    /// A watch over frames calibrated at `calibrated_ms`, looking after `rest` frames.
+    pub fn new(calibrated_ms: f64, rest: u64) -> Self {
         Self {
             calibrated_ms,
-            frames: 0,
+            rest,
             slow_in_a_row: 0,
-            fallback: None,
         }
     }
 
-    /// One frame's segmenter time; true when the loop must fall back to one thread now.
+    /// One frame's segmenter time; true when the counts must be timed again now.
     pub fn observe(&mut self, ms: f64) -> bool {
-        let frame = self.frames;
-        self.frames += 1;
-        if self.fallback.is_some() {
+        if self.rest > 0 {
+            self.rest -= 1;
             return false;
         }
         self.slow_in_a_row = if ms > 2.0 * self.calibrated_ms {
@@ -159,19 +182,11 @@ impl ThreadGuard {
         } else {
             0
         };
-        if self.slow_in_a_row < Self::PATIENCE {
-            return false;
-        }
-        self.fallback = Some(ThreadFallback {
-            frame,
-            ms,
-            calibrated_ms: self.calibrated_ms,
-        });
-        true
+        self.slow_in_a_row >= Self::PATIENCE
     }
 
-    pub fn fallback(&self) -> Option<ThreadFallback> {
-        self.fallback
+    pub fn calibrated_ms(&self) -> f64 {
+        self.calibrated_ms
     }
 }
 
@@ -231,17 +246,26 @@ impl Perception for SegPerception {
         Some(self.segmenter.config().imgsz)
     }
 
-    fn thread_fallback(&self) -> Option<ThreadFallback> {
-        self.guard.as_ref().and_then(|g| g.fallback)
+    fn thread_rechecks(&self) -> &[ThreadRecheck] {
+        &self.rechecks
     }
 
     fn perceive(&mut self, frame: &Frame) -> Result<Percept> {
         let g = frame.geometry;
         let t = std::time::Instant::now();
         let s = self.segmenter.predict(&frame.image, g.width, g.height)?;
+        let ms = 1e3 * t.elapsed().as_secs_f64();
+        self.frames += 1;
         if let Some(guard) = &mut self.guard {
-            if guard.observe(1e3 * t.elapsed().as_secs_f64()) {
-                crate::util::set_threads(1)?;
+            if guard.observe(ms) {
+                let calibrated_ms = guard.calibrated_ms();
+                let calibration = self.calibrate_threads(self.many, g.width.max(g.height), 3)?;
+                self.rechecks.push(ThreadRecheck {
+                    frame: self.frames,
+                    ms,
+                    calibrated_ms,
+                    calibration,
+                });
             }
         }
         let instances = s
@@ -275,8 +299,8 @@ mod tests {
     }
 
     #[test]
-    fn the_guard_falls_back_once_on_a_sustained_slowdown_only() {
-        let mut g = ThreadGuard::new(30.0);
+    fn the_guard_asks_for_a_recheck_on_a_sustained_slowdown_only() {
+        let mut g = ThreadGuard::new(30.0, 0);
         // isolated slow frames (a page fault, a short burst elsewhere) are tolerated
         for ms in [31.0, 90.0, 29.0, 80.0, 85.0, 70.0, 95.0, 30.0] {
             assert!(!g.observe(ms));
@@ -285,12 +309,12 @@ mod tests {
             assert!(!g.observe(400.0));
         }
         assert!(g.observe(400.0), "the fifth slow frame in a row");
-        let f = g.fallback().unwrap();
-        assert_eq!(f.frame, 8 + u64::from(ThreadGuard::PATIENCE) - 1);
-        assert_eq!((f.ms, f.calibrated_ms), (400.0, 30.0));
-        for _ in 0..10 {
-            assert!(!g.observe(400.0), "only once");
+        // a resting watch (after a re-check) looks again only after its rest
+        let mut g = ThreadGuard::new(30.0, 10);
+        for _ in 0..10 + ThreadGuard::PATIENCE - 1 {
+            assert!(!g.observe(400.0));
         }
+        assert!(g.observe(400.0));
     }
 
     #[test]

@@ -4,7 +4,7 @@ use super::args::{ThreadChoice, AUTO_MAX_THREADS};
 use crate::acquire::{
     find_default_seg_weights, scene, AcquireSummary, ClosedLoop, EpisodeRecord, EpisodeSpec, GateWindow,
     LabelsPerception, LiveServer, LoopSettings, Perception, PerceptionKind, RenderSource, RunLogger, SegPerception,
-    SimRobot, SimRobotConfig, ThreadCalibration, ThreadFallback, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
+    SimRobot, SimRobotConfig, ThreadCalibration, ThreadRecheck, DEFAULT_LIVE_ADDR, DEFAULT_SEG_WEIGHTS,
 };
 use crate::anatomy::DeviationLevel;
 use crate::logs::{LogWriter, UsviewMetadata};
@@ -287,7 +287,7 @@ fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Optio
             let auto = a.threads.threads == ThreadChoice::Auto && device == tch::Device::Cpu;
             let many = cores.clamp(1, AUTO_MAX_THREADS);
             let calibration = (auto && many > 1)
-                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz), 6))
+                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz), 3))
                 .transpose()
                 .context("--threads auto: timing the segmenter")?;
             Ok((Box::new(seg), calibration))
@@ -485,7 +485,7 @@ struct RunSetup<'s> {
     writer_ms_per_frame: Option<f64>,
     threads: usize,
     threads_auto: Option<ThreadCalibration>,
-    threads_fallback: Option<ThreadFallback>,
+    threads_rechecks: Vec<ThreadRecheck>,
 }
 
 fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[EpisodeRecord], s: &RunSetup) -> Result<()> {
@@ -509,7 +509,7 @@ fn write_json(a: &Args, path: &Path, summary: &AcquireSummary, records: &[Episod
         start_mix: s.filter.level.is_none().then(|| s.filter.mix.name()),
         threads: s.threads,
         threads_auto: s.threads_auto,
-        threads_fallback: s.threads_fallback,
+        threads_rechecks: &s.threads_rechecks,
         weights: &a.weights,
     };
     let out = AcquireJson {
@@ -569,12 +569,12 @@ struct AcquireSetup<'a> {
     start_level: Option<&'a str>,
     /// The mix of start levels (`null` with one level).
     start_mix: Option<&'a str>,
-    /// libtorch intra-op threads the loop ran with.
+    /// libtorch intra-op threads the loop started with (`threads_rechecks`: later choices).
     threads: usize,
     /// What `--threads auto` measured (`null` with a count given, or without a segmenter on the CPU).
     threads_auto: Option<ThreadCalibration>,
-    /// Where `--threads auto` fell back to one thread during the run (`null`: it did not).
-    threads_fallback: Option<ThreadFallback>,
+    /// The re-checks of `--threads auto` during the run (a sustained slowdown times the counts again).
+    threads_rechecks: &'a [ThreadRecheck],
     /// The agent's weights.
     weights: &'a Path,
 }
@@ -683,33 +683,21 @@ pub fn run(mut a: Args) -> Result<()> {
     );
     let (records, interrupted) = run_episodes(&a, &mut lp, &initials, &geom, heart, &out)?;
     let totals = lp.totals();
-    let threads_fallback = lp.perception().thread_fallback();
-    if let Some(f) = threads_fallback {
-        lp.log_line(
-            Level::Warning,
-            format!(
-                "--threads auto: one thread from frame {} on: the segmenter took {:.0} ms against {:.0} ms calibrated \
-                 (another job on the cores?)",
-                f.frame + 1,
-                f.ms,
-                f.calibrated_ms
-            ),
-        )?;
+    let threads_rechecks = lp.perception().thread_rechecks().to_vec();
+    for r in &threads_rechecks {
+        let line = format!(
+            "--threads auto: after frame {} the segmenter took {:.0} ms against {:.0} ms calibrated (another job on the \
+             cores?); timed again: {}",
+            r.frame, r.ms, r.calibrated_ms, r.calibration
+        );
+        println!("acquire: {line}");
+        lp.log_line(Level::Warning, line)?;
     }
     let write = lp.finish_log()?;
     let frame_ms = (totals.frames > 0).then(|| totals.stages.scaled(1.0 / totals.frames as f64));
     let summary = AcquireSummary::of(&records, frame_ms);
     println!("{}", summary.table());
     let writer_ms_per_frame = write.as_ref().map(|w| 1e3 * w.frame_secs / w.frames.max(1) as f64);
-    if let Some(f) = threads_fallback {
-        println!(
-            "acquire: --threads auto fell back to 1 thread after frame {}: the segmenter took {:.0} ms against {:.0} ms \
-             calibrated (another job on the cores?)",
-            f.frame + 1,
-            f.ms,
-            f.calibrated_ms
-        );
-    }
     if let Some(w) = &write {
         println!(
             "acquire: run log {} ({} messages, {} frames; the writer thread took {:.2} ms per frame beside the loop)",
@@ -731,7 +719,7 @@ pub fn run(mut a: Args) -> Result<()> {
             writer_ms_per_frame,
             threads,
             threads_auto,
-            threads_fallback,
+            threads_rechecks,
         };
         write_json(&a, j, &summary, &records, &setup)?;
     }

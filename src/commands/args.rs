@@ -24,9 +24,11 @@ impl Threads {
 #[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
 pub struct LoopThreads {
     /// libtorch intra-op threads: a count, or `auto` (default): the segmenter is timed on a test
-    /// frame at 1 thread and at one thread per core (up to 4), alternately, before the first episode, and
+    /// frame at 1 thread and at one per core (up to 4), alternately, before the first episode, and
     /// the faster count is kept (1 unless the other is at least 10 % faster, so a core busy with
-    /// another job keeps the loop on one thread). The count changes the speed, not the episodes.
+    /// another job keeps the loop on one thread); a sustained slowdown later times them again. The
+    /// count sets the speed: the episodes came out the same at 1 and 2 threads where compared
+    /// (docs/acquire.md).
     #[arg(long, default_value = "auto", value_parser = parse_thread_choice)]
     pub threads: ThreadChoice,
 }
