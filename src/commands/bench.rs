@@ -38,8 +38,9 @@ pub enum Which {
     All,
     Slice,
     Render,
-    /// Segmenter end to end (letterbox → model → NMS → masks → class map) per precision, against
-    /// Ultralytics `predict` on the same frames and the same weights.
+    /// Segmenter end to end (letterbox → model → NMS → masks → class map) per precision, on frames
+    /// at each model's input size, against Ultralytics `predict` of the plain model's weights on
+    /// its frames, timed before and after ours.
     Seg,
 }
 
@@ -246,13 +247,15 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
 
 /// Test-like B-mode frames: phantom 106 (a test seed) around its reference view, rotated by up to
 /// 20 deg (a mix of complete and partial views, as the closed loop sees).
-fn seg_bench_frames(n: usize) -> Result<Vec<u8>> {
+/// `n` frames of test phantom 106 within 20 deg of its A4C view, rendered at `size` x `size` (the
+/// same views at every size: the same seeds, the sector scaled with the frame).
+fn seg_bench_frames(n: usize, size: usize) -> Result<Vec<u8>> {
     use crate::sim::{RenderConfig, Renderer};
     use nalgebra::UnitQuaternion;
     use rand::RngExt;
     let vol = generate(106, &PhantomConfig::default());
     let pose0 = reference_a4c(&vol, &ReferenceConfig::default())?.pose;
-    let g = SectorGeometry::default();
+    let g = SectorGeometry::with_size(size, size);
     let mut r = Renderer::new(g, RenderConfig::default())?;
     let mut rng = crate::util::rng(5, 0);
     let mut frames = vec![0u8; n * g.height * g.width];
@@ -347,21 +350,20 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         bail!("bench seg: no segmenter weights (pass --seg-weights)");
     }
     let n = a.repeats.clamp(10, 100);
-    let size = 256;
     println!(
         "seg: CPU {}; --precision auto runs {} here; SRG pair loop: {}",
         crate::util::cpu_summary(),
         crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
         crate::seg::pair_loop_simd_path()
     );
-    let frames = seg_bench_frames(n)?;
     let dir = tempfile_dir()?;
-    let frames_path = dir.join("frames.u8");
-    std::fs::write(&frames_path, &frames)?;
     let mut rows = Vec::new();
-    // Baseline first, in the same run: Ultralytics `predict` on the first plain model's weights
-    // (only a plain model loads into Ultralytics' graph). SRG models are compared with it too:
-    // the target is "SRG for free", i.e. no slower than Ultralytics' plain model.
+    // The baseline in the same run: Ultralytics `predict` on the first plain model's weights (only
+    // a plain model loads into Ultralytics' graph), on frames at that model's size, timed before
+    // and again after ours; ratios are to the mean of the two, so a VM whose speed drifts during
+    // the run moves the baseline with it. SRG models are compared with it too (issue 13: SRG at
+    // half of Ultralytics' plain model). Each of our models gets frames at its own input size,
+    // as `acquire` renders them: a model trained at 224 px is timed on 224-px frames.
     let configs: Vec<_> = weights
         .iter()
         .map(|w| {
@@ -371,17 +373,37 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             ))
         })
         .collect::<Result<_, crate::seg::WeightsError>>()?;
-    let baseline = configs.iter().find(|(_, c)| c.srg.is_none()).and_then(|(w, c)| {
+    let mut frames_at: std::collections::BTreeMap<usize, (Vec<u8>, PathBuf)> = Default::default();
+    let mut frames_for = |size: usize| -> Result<(Vec<u8>, PathBuf)> {
+        if let Some(f) = frames_at.get(&size) {
+            return Ok(f.clone());
+        }
+        let frames = seg_bench_frames(n, size)?;
+        let path = dir.join(format!("frames-{size}.u8"));
+        std::fs::write(&path, &frames)?;
+        frames_at.insert(size, (frames.clone(), path.clone()));
+        Ok((frames, path))
+    };
+    let plain = configs.iter().find(|(_, c)| c.srg.is_none()).cloned();
+    let plain_frames = plain.as_ref().map(|(_, c)| frames_for(c.imgsz)).transpose()?;
+    let run_baseline = |when: &str| -> Option<f64> {
+        let (w, c) = plain.as_ref()?;
+        let (_, path) = plain_frames.as_ref()?;
         let scale = format!("{:?}", c.scale).to_lowercase();
-        let ms = ultralytics_predict_ms(a, w, &frames_path, &scale, c.num_classes)?;
+        let ms = ultralytics_predict_ms(a, w, path, &scale, c.num_classes)?;
         println!(
-            "seg: Ultralytics predict of {} (same frames): {ms:.2} ms/frame",
-            w.display()
+            "seg: Ultralytics predict of {} ({} px frames, {when}): {ms:.2} ms/frame",
+            w.display(),
+            c.imgsz
         );
         Some(ms)
-    });
-    for (w, cfg) in configs {
-        let mut per = serde_json::Map::new();
+    };
+    let before = run_baseline("before ours");
+    let mut timed = Vec::new();
+    for (w, cfg) in &configs {
+        let size = cfg.imgsz;
+        let (frames, _) = frames_for(size)?;
+        let mut per = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let seg = Segmenter::load_with(w, tch::Device::Cpu, p)?;
             let frame = |k: usize| &frames[k * size * size..(k + 1) * size * size];
@@ -406,31 +428,48 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             }
             let stages = stages.per_call(n);
             println!(
-                "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({} threads; {}; {:.1} instances/frame){}",
+                "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
                 w.display(),
                 p.name(),
                 a.threads.threads,
                 seg.layout_description(),
                 instances as f64 / n as f64,
-                baseline
-                    .map(|b| format!(", {:.2}x Ultralytics predict", ms / b))
-                    .unwrap_or_default()
             );
             println!(
                 "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
                 stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
             );
-            per.insert(
-                p.name().into(),
-                json!({"ms": ms, "instances_per_frame": instances as f64 / n as f64,
+            per.push((p.name(), ms, instances as f64 / n as f64, stages));
+        }
+        timed.push((w, cfg, per));
+    }
+    let after = run_baseline("after ours");
+    let baseline = match (before, after) {
+        (Some(b), Some(a)) => Some(0.5 * (b + a)),
+        (b, a) => b.or(a),
+    };
+    if let Some(b) = baseline {
+        println!("seg: ratios to Ultralytics predict ({b:.2} ms/frame, the mean of the two runs):");
+    }
+    for (w, cfg, per) in timed {
+        let mut by_precision = serde_json::Map::new();
+        for (name, ms, instances, stages) in per {
+            if let Some(b) = baseline {
+                println!("    {} {name:>5} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
+            }
+            by_precision.insert(
+                name.into(),
+                json!({"ms": ms, "instances_per_frame": instances,
                        "ratio_to_ultralytics": baseline.map(|b| ms / b), "mean_stage_ms": stages}),
             );
         }
         rows.push(
-            json!({"weights": w, "srg": cfg.srg.is_some(), "threads": a.threads.threads, "frames": n,
-                         "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
+            json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
+                         "frames": n, "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
                          "auto": crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
-                         "ultralytics_predict_ms": baseline, "usview": per}),
+                         "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
+                         "ultralytics_predict_ms_after": after,
+                         "ultralytics_imgsz": plain.as_ref().map(|(_, c)| c.imgsz), "usview": by_precision}),
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
