@@ -60,7 +60,7 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 
 ## weights/srg-yolo11n-seg.safetensors and weights/yolo11n-seg.safetensors: the shipped segmenters
 ## (configs/srg-n.toml = the baseline configs/seg-n.toml plus the paper's SRG module; everything else is
-## identical, seed 0). Three stages (docs/seg-benchmark.md, docs/acquire.md "Session 21"):
+## identical, seed 0). Stages (docs/seg-benchmark.md, docs/acquire.md "Session 21"):
 ##  1. converged protocol: 8 epochs, batch 8, on seg-loop-train (3215 frames of phantoms 1-12, the
 ##     loop's views included), model selection on phantoms 101-105 (runs/*-conv; SRG on 2 threads,
 ##     ~1.5 h on 2 cores; the shipped SRG run did its first 3 epochs on 1 thread, so its bytes differ
@@ -71,12 +71,15 @@ weights/dqn-a4c.safetensors: configs/rl.toml configs/priors-a4c.toml
 ##     severe starts on the training phantoms, the sliver views, a quarter of seg-ft-train) (runs/*-sv);
 ##  4. fine-tune 3, anatomies: 2 epochs from stage 3 on seg-an-train (the same kinds of views and loop
 ##     visits drawn from 100 anatomies, phantoms 1-100, instead of 12) (runs/*-an);
-## then copy stage 4's best weights + config and evaluate them on the test sets of phantoms 106-120.
+##  5. SRG-YOLO only, 224 px: 2 epochs from stage 4 on seg-an-train at `imgsz = 224` (configs/srg-n-224.toml,
+##     runs/srg-n-224; the loop renders at the segmenter's size: issue 13's rate on AVX2-only CPUs);
+## then copy the last stage's best weights + config (SRG: stage 5, YOLO11n: stage 4, at 256 px) and
+## evaluate them on the test sets of phantoms 106-120.
 ## (The paper's 15-epoch protocol: configs/protocol-15ep/.)
 SEG_DATA := data/generated
 SEG_TESTS := seg-test106 seg-special106 seg-random106 seg-visit106 seg-small106
 # the stages' weights are kept (make would delete a pattern chain's intermediate files)
-.PRECIOUS: runs/%-n-sm/best.safetensors runs/%-n-sv/best.safetensors runs/%-n-an/best.safetensors
+.PRECIOUS: runs/%-n-sm/best.safetensors runs/%-n-sv/best.safetensors runs/%-n-an/best.safetensors runs/srg-n-224/best.safetensors
 runs/srg-n-conv/best.safetensors:
 	@$(BIN) train-seg --config configs/srg-n.toml --data $(SEG_DATA)/seg-loop-train.mcap --val $(SEG_DATA)/seg-loop-val.mcap \
 	  --out runs/srg-n-conv --seed 0 --threads 2
@@ -92,13 +95,16 @@ runs/%-n-sv/best.safetensors: runs/%-n-sm/best.safetensors $(SEG_DATA)/seg-sv-tr
 runs/%-n-an/best.safetensors: runs/%-n-sv/best.safetensors $(SEG_DATA)/seg-an-train.mcap
 	@$(BIN) train-seg --config configs/$*-n.toml --data $(SEG_DATA)/seg-an-train.mcap --val $(SEG_DATA)/seg-sv-val.mcap \
 	  --out runs/$*-n-an --epochs 2 --init-weights runs/$*-n-sv/best.safetensors --seed 0 --threads 1
-weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml
+runs/srg-n-224/best.safetensors: runs/srg-n-an/best.safetensors $(SEG_DATA)/seg-an-train.mcap
+	@$(BIN) train-seg --config configs/srg-n-224.toml --data $(SEG_DATA)/seg-an-train.mcap --val $(SEG_DATA)/seg-sv-val.mcap \
+	  --out runs/srg-n-224 --epochs 2 --init-weights runs/srg-n-an/best.safetensors --seed 0 --threads 1
+weights/srg-yolo11n-seg.safetensors: configs/srg-n.toml configs/srg-n-224.toml
 	@$(MAKE) --no-print-directory seg-data
-	@rm -rf runs/srg-n-conv runs/srg-n-sm runs/srg-n-sv runs/srg-n-an $(SEG_DATA)/seg-an-train.mcap
-	@$(MAKE) --no-print-directory runs/srg-n-an/best.safetensors
-	@mkdir -p weights && cp runs/srg-n-an/best.safetensors $@ && cp runs/srg-n-an/best.toml weights/srg-yolo11n-seg.toml
+	@rm -rf runs/srg-n-conv runs/srg-n-sm runs/srg-n-sv runs/srg-n-an runs/srg-n-224 $(SEG_DATA)/seg-an-train.mcap
+	@$(MAKE) --no-print-directory runs/srg-n-224/best.safetensors
+	@mkdir -p weights && cp runs/srg-n-224/best.safetensors $@ && cp runs/srg-n-224/best.toml weights/srg-yolo11n-seg.toml
 	@for d in $(SEG_TESTS); do \
-	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-an/eval-$$d.json --threads 1; done
+	  $(BIN) eval-seg --weights $@ --data $(SEG_DATA)/$$d.mcap --json runs/srg-n-224/eval-$$d.json --threads 1; done
 weights/yolo11n-seg.safetensors: configs/seg-n.toml
 	@$(MAKE) --no-print-directory seg-data
 	@rm -rf runs/seg-n-conv runs/seg-n-sm runs/seg-n-sv runs/seg-n-an $(SEG_DATA)/seg-sv-train.mcap
