@@ -190,11 +190,12 @@ impl ThreadGuard {
     }
 }
 
-/// The thread count `--threads auto` keeps: `many` only where it is at least 10 % faster than
-/// one thread. A second thread that must wait for a core busy with another job is slower, not
-/// faster, and below 10 % the gain is within the noise of a short measurement.
+/// The thread count `--threads auto` keeps: `many` only where it is at least 5 % faster than one
+/// thread. A second thread that must wait for a core busy with another job is slower, not faster
+/// (and a re-check catches one that becomes so); below 5 % the gain is within the noise of a
+/// short measurement. Idle, 2 threads measured 9-28 % faster on 2 cores (docs/acquire.md).
 pub fn choose_threads(one_ms: f64, many_ms: f64, many: usize) -> usize {
-    if many > 1 && many_ms.is_finite() && many_ms < 0.9 * one_ms {
+    if many > 1 && many_ms.is_finite() && many_ms < 0.95 * one_ms {
         many
     } else {
         1
@@ -292,7 +293,8 @@ mod tests {
     #[test]
     fn auto_threads_keep_one_unless_the_other_count_is_clearly_faster() {
         assert_eq!(choose_threads(36.0, 28.0, 2), 2);
-        assert_eq!(choose_threads(36.0, 33.0, 2), 1, "8 % faster is within the noise");
+        assert_eq!(choose_threads(36.0, 33.0, 2), 2, "8 % faster");
+        assert_eq!(choose_threads(36.0, 35.0, 2), 1, "3 % faster is within the noise");
         assert_eq!(choose_threads(36.0, 70.0, 2), 1, "a busy second core");
         assert_eq!(choose_threads(36.0, 10.0, 1), 1);
         assert_eq!(choose_threads(36.0, f64::NAN, 4), 1);

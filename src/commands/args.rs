@@ -25,7 +25,7 @@ impl Threads {
 pub struct LoopThreads {
     /// libtorch intra-op threads: a count, or `auto` (default): the segmenter is timed on a test
     /// frame at 1 thread and at one per core (up to 4), alternately, before the first episode, and
-    /// the faster count is kept (1 unless the other is at least 10 % faster, so a core busy with
+    /// the faster count is kept (1 unless the other is at least 5 % faster, so a core busy with
     /// another job keeps the loop on one thread); a sustained slowdown later times them again. The
     /// count sets the speed: the episodes came out the same at 1 and 2 threads where compared
     /// (docs/acquire.md).
