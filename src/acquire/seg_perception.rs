@@ -24,7 +24,7 @@ pub struct SegPerception {
     weights: PathBuf,
     /// With `--threads auto` at more than one thread: the watch that re-checks the count.
     guard: Option<ThreadGuard>,
-    /// The other count `--threads auto` tries (0: not calibrated).
+    /// The other count `--threads auto` tries (set by the calibration).
     many: usize,
     /// Frames perceived so far.
     frames: u64,
@@ -35,6 +35,8 @@ pub struct SegPerception {
 impl SegPerception {
     /// Timed frames per block of [`calibrate_threads`](Self::calibrate_threads).
     pub const BLOCK: usize = 3;
+    /// Rounds of [`calibrate_threads`](Self::calibrate_threads) (a block per count each; ~0.7 s in all).
+    pub const ROUNDS: usize = 3;
 
     /// Load `weights` (a file with its config beside it, or a run folder) onto `device`, prepared
     /// for inference at `precision`.
@@ -67,18 +69,18 @@ impl SegPerception {
     }
 
     /// `--threads auto`: time the segmenter on a `size` x `size` test frame at 1 thread and at
-    /// `many`, in `rounds` rounds of a block per count (the order swapped every round, so both
+    /// `many`, in [`Self::ROUNDS`] rounds of a block per count (the order swapped every round, so both
     /// counts sample the same moments of a machine whose load changes); each block runs one
     /// untimed frame after the switch, then [`Self::BLOCK`] timed ones. Frame-by-frame
     /// alternation was tried first and measured the second thread too slow: the first frame after
     /// a switch pays for waking the other thread and refilling its caches, which the loop, at one
     /// count throughout, never pays. libtorch is left at the faster count ([`choose_threads`]).
     /// While the loop runs at more than one thread, a sustained slowdown (another job taking
-    /// the cores) drops it to one ([`ThreadGuard`]).
-    pub fn calibrate_threads(&mut self, many: usize, size: usize, rounds: usize) -> Result<ThreadCalibration> {
+    /// the cores) times the counts again ([`ThreadGuard`]).
+    pub fn calibrate_threads(&mut self, many: usize, size: usize) -> Result<ThreadCalibration> {
         let frame = test_frame(size);
         let mut times: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
-        for round in 0..rounds.max(1) {
+        for round in 0..Self::ROUNDS {
             let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
             for k in order {
                 crate::util::set_threads([1, many][k])?;
@@ -93,8 +95,8 @@ impl SegPerception {
         let [one_ms, many_ms] = times.map(crate::util::median);
         let chosen = choose_threads(one_ms, many_ms, many);
         crate::util::set_threads(chosen)?;
-        // the first watch looks at once; after a re-check it rests
-        let rest = if self.many == 0 { 0 } else { ThreadGuard::REST };
+        // the first watch (before any frame) looks at once; after a re-check it rests
+        let rest = if self.frames == 0 { 0 } else { ThreadGuard::REST };
         self.many = many;
         self.guard = (chosen > 1).then(|| ThreadGuard::new(many_ms, rest));
         Ok(ThreadCalibration {
@@ -202,18 +204,12 @@ pub fn choose_threads(one_ms: f64, many_ms: f64, many: usize) -> usize {
     }
 }
 
-/// A test frame for timing: fixed pseudo-random grey levels (the network's cost does not depend on
-/// the content; the same bytes every run).
+/// A test frame for timing: seeded pseudo-random grey levels (the network's cost does not depend
+/// on the content; the same bytes every run).
 fn test_frame(size: usize) -> Vec<u8> {
-    let mut x: u32 = 0x9E37_79B9;
-    (0..size * size)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 17;
-            x ^= x << 5;
-            (x >> 24) as u8
-        })
-        .collect()
+    use rand::RngExt;
+    let mut rng = crate::util::rng(0x7E57, 0);
+    (0..size * size).map(|_| rng.random::<u8>()).collect()
 }
 
 impl Perception for SegPerception {
@@ -260,7 +256,7 @@ impl Perception for SegPerception {
         if let Some(guard) = &mut self.guard {
             if guard.observe(ms) {
                 let calibrated_ms = guard.calibrated_ms();
-                let calibration = self.calibrate_threads(self.many, g.width.max(g.height), 3)?;
+                let calibration = self.calibrate_threads(self.many, g.width.max(g.height))?;
                 self.rechecks.push(ThreadRecheck {
                     frame: self.frames,
                     ms,

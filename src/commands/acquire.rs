@@ -287,7 +287,7 @@ fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Optio
             let auto = a.threads.threads == ThreadChoice::Auto && device == tch::Device::Cpu;
             let many = cores.clamp(1, AUTO_MAX_THREADS);
             let calibration = (auto && many > 1)
-                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz), 3))
+                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz)))
                 .transpose()
                 .context("--threads auto: timing the segmenter")?;
             Ok((Box::new(seg), calibration))

@@ -24,7 +24,7 @@ impl Threads {
 #[derive(clap::Args, Debug, Clone, Copy, serde::Serialize)]
 pub struct LoopThreads {
     /// libtorch intra-op threads: a count, or `auto` (default): the segmenter is timed on a test
-    /// frame at 1 thread and at one per core (up to 4), alternately, before the first episode, and
+    /// frame at 1 thread and at one per core (up to 4), in alternating blocks, before the first episode, and
     /// the faster count is kept (1 unless the other is at least 5 % faster, so a core busy with
     /// another job keeps the loop on one thread); a sustained slowdown later times them again. The
     /// count sets the speed: the episodes came out the same at 1 and 2 threads where compared
@@ -52,15 +52,6 @@ pub const AUTO_MAX_THREADS: usize = 4;
 pub enum ThreadChoice {
     Auto,
     Fixed(usize),
-}
-
-impl std::fmt::Display for ThreadChoice {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Auto => f.write_str("auto"),
-            Self::Fixed(n) => write!(f, "{n}"),
-        }
-    }
 }
 
 impl serde::Serialize for ThreadChoice {
