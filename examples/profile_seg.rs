@@ -1,6 +1,6 @@
 //! Where a prepared model's forward time goes: backbone + neck, the neck modules (SRG), the head.
-//! Batch 1, 256 x 256, one thread, median of 40 after 5 warm-up calls.
-//! `cargo run --release --example profile_seg -- weights/yolo11n-seg.safetensors weights/srg-yolo11n-seg.safetensors`
+//! Batch 1, 256 x 256 (or `SZ` x `SZ` from the environment), one thread, median of 40 after 5 warm-up calls.
+//! `SZ=160 cargo run --release --example profile_seg -- weights/yolo11n-seg.safetensors weights/srg-yolo11n-seg.safetensors`
 use std::path::PathBuf;
 use tch::{Device, Kind, Tensor};
 use usview::seg::{Precision, Segmenter};
@@ -11,13 +11,17 @@ fn time(f: &dyn Fn()) -> f64 {
 
 fn main() -> anyhow::Result<()> {
     tch::set_num_threads(1);
+    let sz: i64 = match std::env::var("SZ") {
+        Ok(s) => s.parse().map_err(|_| anyhow::anyhow!("SZ={s}: not a size in pixels"))?,
+        Err(_) => 256,
+    };
     let _g = tch::no_grad_guard();
     for w in std::env::args().skip(1).map(PathBuf::from) {
         for p in [Precision::Fp32, Precision::Bf16] {
             let seg = Segmenter::load_with(&w, Device::Cpu, p)?;
             let m = seg.model();
             let layout = m.inference_layout().expect("prepared");
-            let x = layout.apply(&Tensor::rand([1, 3, 256, 256], (Kind::Float, Device::Cpu)));
+            let x = layout.apply(&Tensor::rand([1, 3, sz, sz], (Kind::Float, Device::Cpu)));
             let feats = m.neck_t(&x, false);
             let refined = m.refine_t(
                 [

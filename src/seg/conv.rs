@@ -125,12 +125,14 @@ impl Conv {
 impl nn::ModuleT for Conv {
     /// `(B, c1, H, W) → (B, c2, H/s, W/s)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        let ys = if self.folded {
+        if self.folded {
             debug_assert!(!train, "a BN-folded Conv is for inference only");
-            xs.apply(&self.conv)
-        } else {
-            xs.apply(&self.conv).apply_t(&self.bn, train)
-        };
+            let ys = xs.apply(&self.conv);
+            // the prepared model's own SiLU (in place, same maths to rounding: super::act);
+            // the unfolded model keeps libtorch's, so `--precision exact` stays PyTorch's numerics
+            return if self.act { super::act::silu_owned(ys) } else { ys };
+        }
+        let ys = xs.apply(&self.conv).apply_t(&self.bn, train);
         if self.act {
             ys.silu()
         } else {

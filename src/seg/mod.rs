@@ -1,6 +1,7 @@
 //! SRG-YOLO segmentation: YOLO11-seg blocks, the model graph and its config, output decoding,
 //! the training loss (assigner, targets), post-processing (NMS, masks, class maps) and metrics.
 //! (The SRG module plugs into [`YoloSeg::with_neck_modules`] between neck and head.)
+mod act;
 mod assigner;
 mod attention;
 mod augment;

@@ -1,0 +1,248 @@
+//! SiLU for inference, in place on the host: `silu(x) = x / (1 + exp(-x))`.
+//!
+//! libtorch's CPU SiLU calls Sleef's 1-ulp `expf` and writes a new tensor: on one AVX2 core that is
+//! about 1 ns per element (measured: 95 us for a 64 x 40 x 40 map, 6x a ReLU of the same map), and
+//! at 160 px the activations after YOLO11n-seg's convolutions are 6 % of SRG-YOLO's forward pass
+//! (`perf`, docs/benchmarks.md, session 27). This loop: 0.6 ns per element there. Here `exp` is a range reduction to `2^n exp(r)`,
+//! `|r| <= ln 2 / 2`, with a degree-7 Taylor/Cephes polynomial (relative error below 2e-7 over the
+//! range used), and the loop runs in place over the conv output, which no one else holds.
+//!
+//! Only IEEE-exact operations (add, multiply, divide, integer shifts) and no fused multiply-adds, so
+//! the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in how
+//! many lanes the compiler packs. Inputs below `-88` give `-0` (the true value is below 5e-37 in
+//! size), NaN stays NaN.
+use tch::{Device, Kind, Tensor};
+
+/// `log2(e)`.
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// `ln 2` split in a part exact in 9 bits and the rest (Cody-Waite), so `t - n ln2` loses no bits.
+const LN2_HI: f32 = 0.693_359_4; // = 355 / 512 exactly
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// `1.5 * 2^23`: adding and subtracting it rounds an f32 of magnitude below `2^22` to an integer
+/// (to nearest, ties to even), and the sum's low mantissa bits hold that integer.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// Cephes' `expf` polynomial: `exp(r) ~ 1 + r + r^2 (P0 + P1 r + ... + P5 r^5)`.
+const P: [f32; 6] = [
+    0.5, // 5.0000001201e-1 rounds to 0.5 in f32
+    1.666_666_5e-1,
+    4.166_579_6e-2,
+    8.333_452e-3,
+    1.398_2e-3,
+    1.987_569_1e-4,
+];
+
+/// Elements per block of [`silu_block`]: eight AVX2 (four AVX-512) registers side by side; on one
+/// Zen 3 core 16, 32 and 64 ran at 0.90, 0.65 and 0.59 ns per element (libtorch: 0.93-1.05).
+const BLOCK: usize = 64;
+
+/// `silu(x)` for one block, written step by step over the whole block: each step compiles to a few
+/// independent vector operations, so the ~30-deep dependency chain of one element's `exp` and divide
+/// overlaps with the others' (element by element, the loop waited on that chain: 0.9 ns per element
+/// on one Zen 3 core, no faster than libtorch). The arrays stay in L1.
+#[inline(always)]
+fn silu_block(x: &mut [f32; BLOCK]) {
+    // exp(t) for t = -x clamped so 2^n stays a normal float (n in -126..=127); plain loops, not
+    // `array::from_fn`, whose closures are not compiled for the caller's target features
+    let (mut t, mut y, mut r) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
+    for i in 0..BLOCK {
+        t[i] = (-x[i]).clamp(-87.0, 88.0);
+    }
+    for i in 0..BLOCK {
+        y[i] = t[i] * LOG2E + ROUND_MAGIC;
+    }
+    for i in 0..BLOCK {
+        let n = y[i] - ROUND_MAGIC;
+        r[i] = (t[i] - n * LN2_HI) - n * LN2_LO;
+    }
+    let mut p = [P[5]; BLOCK];
+    for c in [P[4], P[3], P[2], P[1], P[0]] {
+        for i in 0..BLOCK {
+            p[i] = p[i] * r[i] + c;
+        }
+    }
+    for i in 0..BLOCK {
+        let scale = f32::from_bits(((y[i].to_bits() as i32 - ROUND_MAGIC.to_bits() as i32 + 127) << 23) as u32);
+        let e = (p[i] * (r[i] * r[i]) + r[i] + 1.0) * scale;
+        // -x clamped to 88 keeps `e` finite; below -88 the true value is under 5e-37 in size, and
+        // x / (1 + e(88)) would not be (-2 for f32::MIN), so those give -0 (libtorch: -0 to -1e-36).
+        // NaN stays NaN.
+        x[i] = if x[i] < -88.0 { -0.0 } else { x[i] / (1.0 + e) };
+    }
+}
+
+#[inline(always)]
+fn silu_loop(xs: &mut [f32]) {
+    let mut blocks = xs.chunks_exact_mut(BLOCK);
+    for b in &mut blocks {
+        silu_block(b.try_into().expect("chunks_exact_mut yields BLOCK elements"));
+    }
+    let rest = blocks.into_remainder();
+    if !rest.is_empty() {
+        let mut tail = [0f32; BLOCK];
+        tail[..rest.len()].copy_from_slice(rest);
+        silu_block(&mut tail);
+        rest.copy_from_slice(&tail[..rest.len()]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn silu_avx512(xs: &mut [f32]) {
+    silu_loop(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn silu_avx2(xs: &mut [f32]) {
+    silu_loop(xs)
+}
+
+fn silu_portable(xs: &mut [f32]) {
+    silu_loop(xs)
+}
+
+/// `xs[i] = silu(xs[i])` on the widest vector unit the CPU has.
+pub(crate) fn silu_slice(xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { silu_avx512(xs) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { silu_avx2(xs) };
+        }
+    }
+    silu_portable(xs)
+}
+
+/// Whether `t`'s elements fill its storage span exactly once (contiguous in some dimension order,
+/// as NCHW and channels-last tensors are), so it can be walked as one flat slice.
+fn dense(t: &Tensor) -> bool {
+    let (size, stride) = (t.size(), t.stride());
+    let mut dims: Vec<(i64, i64)> = size.into_iter().zip(stride).filter(|&(s, _)| s != 1).collect();
+    dims.sort_by_key(|&(_, st)| st);
+    let mut expect = 1;
+    for (s, st) in dims {
+        if st != expect {
+            return false;
+        }
+        expect *= s;
+    }
+    true
+}
+
+/// `silu(t)`, taking `t`: in place through [`silu_slice`] when `t` is a dense fp32 host tensor
+/// outside autograd (inference), else libtorch's `silu`.
+pub(super) fn silu_owned(t: Tensor) -> Tensor {
+    let fast = t.device() == Device::Cpu && t.kind() == Kind::Float && !t.requires_grad() && dense(&t);
+    if !fast {
+        return t.silu();
+    }
+    let n = t.numel();
+    if n > 0 {
+        // SAFETY: `t` is a dense fp32 CPU tensor of `n` elements starting at `data_ptr` (checked
+        // above), and the caller hands it over, so no other view reads it while it is rewritten.
+        let xs = unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) };
+        silu_slice(xs);
+    }
+    t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(x: f32) -> f64 {
+        let x = x as f64;
+        x / (1.0 + (-x).exp())
+    }
+
+    /// Inputs over the whole range the activations take and beyond: a dense grid of [-100, 100],
+    /// tiny values, the clamp edges, and specials.
+    fn inputs() -> Vec<f32> {
+        let mut xs: Vec<f32> = (-200_000..=200_000).map(|i| i as f32 * 5e-4).collect();
+        xs.extend([
+            0.0, -0.0, 1e-30, -1e-30, 87.0, -87.0, 88.0, -88.0, 88.5, -88.5, 1e30, -1e30,
+        ]);
+        xs.extend([f32::MAX, f32::MIN, f32::INFINITY, f32::MIN_POSITIVE, -f32::MIN_POSITIVE]);
+        xs.extend([-88.0 - 1e-5, -87.99, -1000.0, 1000.0]);
+        xs
+    }
+
+    fn check(name: &str, f: fn(&mut [f32])) -> Vec<f32> {
+        let xs = inputs();
+        let mut ys = xs.clone();
+        f(&mut ys);
+        for (&x, &y) in xs.iter().zip(&ys) {
+            let r = reference(x);
+            let tol = 4e-7 * r.abs() + 1e-36;
+            let ok = if r.is_infinite() {
+                y as f64 == r
+            } else {
+                (y as f64 - r).abs() <= tol
+            };
+            assert!(ok, "{name}: silu({x}) = {y}, reference {r}");
+        }
+        let mut nan = [f32::NAN];
+        f(&mut nan);
+        assert!(nan[0].is_nan(), "{name}: NaN in, NaN out");
+        ys
+    }
+
+    #[test]
+    fn every_path_matches_the_f64_reference_and_the_others_bit_for_bit() {
+        let portable = check("portable", silu_portable);
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 present (checked).
+                let avx2 = check("avx2", |xs| unsafe { silu_avx2(xs) });
+                assert_eq!(avx2, portable, "avx2 and portable bits differ");
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: AVX-512F present (checked).
+                let avx512 = check("avx512", |xs| unsafe { silu_avx512(xs) });
+                assert_eq!(avx512, portable, "avx512 and portable bits differ");
+            }
+        }
+        let dispatched = check("dispatched", silu_slice);
+        assert_eq!(dispatched, portable);
+    }
+
+    #[test]
+    fn tensors_in_place_when_dense_fp32_else_libtorch() {
+        let _g = tch::no_grad_guard();
+        let x = Tensor::randn([2, 5, 7, 3], (Kind::Float, Device::Cpu)) * 6.0;
+        let want = x.silu();
+        let close = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) < 1e-5;
+        // NCHW, channels-last, and a strided (non-dense) view: same values as libtorch's silu
+        let nchw = silu_owned(x.copy());
+        assert!(close(&nchw, &want));
+        let cl = silu_owned(crate::seg::to_channels_last(&x));
+        assert!(close(&cl, &want));
+        assert_eq!(cl.stride(), crate::seg::to_channels_last(&x).stride(), "layout kept");
+        let strided = x.copy();
+        let view = strided.narrow(1, 1, 3);
+        assert!(!dense(&view));
+        assert!(close(&silu_owned(view), &want.narrow(1, 1, 3)));
+        assert!(close(&strided, &x), "a non-dense view is not rewritten in place");
+        // in place: the dense path returns the same storage
+        let y = x.copy();
+        let ptr = y.data_ptr();
+        assert_eq!(silu_owned(y).data_ptr(), ptr);
+        // bf16 and empty tensors go through libtorch / do nothing
+        let b = silu_owned(x.to_kind(Kind::BFloat16));
+        assert_eq!(b.kind(), Kind::BFloat16);
+        assert_eq!(silu_owned(Tensor::zeros([0, 3], (Kind::Float, Device::Cpu))).numel(), 0);
+    }
+
+    #[test]
+    fn autograd_inputs_keep_libtorch_silu() {
+        let x = Tensor::randn([4, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let y = silu_owned(&x * 1.0);
+        y.sum(Kind::Float).backward();
+        assert!(x.grad().defined(), "the gradient reaches the input");
+    }
+}
