@@ -2,6 +2,7 @@
 //! source image's frame, for the closed loop (`FeatureExtractor::from_class_map`) and tools.
 use super::config::SegModelConfig;
 use super::conv::{host_f32, InferLayout};
+use super::host_post::{applies, postprocess_host};
 use super::model::YoloSeg;
 use super::postprocess::{
     class_map_host, detection_class_ids, postprocess, Letterbox, MaskMode, NmsConfig, PostprocessError,
@@ -280,20 +281,46 @@ impl Segmenter {
         } else {
             self.mask_mode
         };
-        let det = postprocess(&out, &self.nms, mode)?
-            .into_iter()
-            .next()
-            .expect("one image in, one out");
-        lap(|t| &mut t.nms_masks_ms);
-        let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu); // [N, h, w] Bool
-        let dets = det.detections.to_device(Device::Cpu);
-        let n = dets.size()[0] as usize;
-        let class_ids = detection_class_ids(&dets, 255)?;
-        let scores = host_f32(&dets.select(1, 4));
-        let boxes = host_f32(&lb.boxes_to_source(&dets)); // [N, 4]
         let hw = width * height;
-        let mask_bytes: Vec<u8> =
-            Vec::try_from(masks.to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 masks");
+        let (class_ids, scores, boxes, mask_bytes) = if mode == MaskMode::CropThenUpsample && applies(&out, &self.nms) {
+            // the same maths in plain loops on the host (super::host_post): a tenth of the frame at 160 px
+            let det = postprocess_host(&out, &self.nms)?;
+            lap(|t| &mut t.nms_masks_ms);
+            let n = det.detections.len();
+            let class_ids: Vec<i64> = det.detections.iter().map(|d| d.class_id as i64).collect();
+            let scores: Vec<f32> = det.detections.iter().map(|d| d.score).collect();
+            let boxes: Vec<f32> = det
+                .detections
+                .iter()
+                .flat_map(|d| lb.box_to_source(d.box_xyxy))
+                .collect();
+            let masks = if lb.is_identity() {
+                det.masks
+            } else {
+                let (ih, iw) = det.input_hw;
+                let t = Tensor::from_slice(&det.masks)
+                    .view([n as i64, ih as i64, iw as i64])
+                    .to_kind(Kind::Bool);
+                Vec::try_from(lb.masks_to_source(&t)?.to_kind(Kind::Uint8).contiguous().view([-1]))
+                    .expect("uint8 masks")
+            };
+            (class_ids, scores, boxes, masks)
+        } else {
+            let det = postprocess(&out, &self.nms, mode)?
+                .into_iter()
+                .next()
+                .expect("one image in, one out");
+            lap(|t| &mut t.nms_masks_ms);
+            let masks = lb.masks_to_source(&det.masks)?.to_device(Device::Cpu); // [N, h, w] Bool
+            let dets = det.detections.to_device(Device::Cpu);
+            let class_ids = detection_class_ids(&dets, 255)?;
+            let scores = host_f32(&dets.select(1, 4));
+            let boxes = host_f32(&lb.boxes_to_source(&dets)); // [N, 4]
+            let mask_bytes: Vec<u8> =
+                Vec::try_from(masks.to_kind(Kind::Uint8).contiguous().view([-1])).expect("uint8 masks");
+            (class_ids, scores, boxes, mask_bytes)
+        };
+        let n = class_ids.len();
         let class_map = class_map_host(&scores, &class_ids, &mask_bytes, hw);
         let instances = (0..n)
             .map(|i| SegInstance {

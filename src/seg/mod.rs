@@ -14,6 +14,7 @@ mod ema;
 mod eval;
 mod failures;
 mod head;
+mod host_post;
 mod infer;
 mod loss;
 mod metrics;

@@ -550,6 +550,24 @@ impl Letterbox {
         Tensor::stack(&[x.select(1, 0), y.select(1, 0), x.select(1, 1), y.select(1, 1)], 1)
     }
 
+    /// One box xyxy in input pixels → source pixels, clipped: [`Letterbox::boxes_to_source`] on
+    /// the host (the same f32 steps).
+    pub fn box_to_source(&self, b: [f32; 4]) -> [f32; 4] {
+        let (l, t, scale) = (self.pad_left as f32, self.pad_top as f32, self.scale as f32);
+        let (h, w) = (self.src_hw.0 as f32, self.src_hw.1 as f32);
+        [
+            ((b[0] - l) / scale).clamp(0.0, w),
+            ((b[1] - t) / scale).clamp(0.0, h),
+            ((b[2] - l) / scale).clamp(0.0, w),
+            ((b[3] - t) / scale).clamp(0.0, h),
+        ]
+    }
+
+    /// Whether source and input are the same frame (no resize, no padding).
+    pub fn is_identity(&self) -> bool {
+        self.src_hw == self.dst_hw && self.resized_hw == self.src_hw && self.pad_top == 0 && self.pad_left == 0
+    }
+
     /// Boxes `(N, 4)` xyxy in source pixels → input pixels.
     pub fn boxes_to_input(&self, boxes: &Tensor) -> Tensor {
         let pad = self.pad_xyxy(boxes.device());

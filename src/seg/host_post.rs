@@ -1,0 +1,311 @@
+//! The predict path's decode, NMS and mask decoding for one image on the host, in plain loops.
+//!
+//! The tensor form ([`super::decode_predictions`], [`super::postprocess::nms`],
+//! [`super::postprocess::decode_masks`]) is about forty small libtorch operations on a frame's
+//! few hundred anchors: 1.3 ms at 160 px and 1.7-2.3 ms at 224-256 px on one Zen 3 core
+//! (`bench seg`'s "NMS + masks", session 27), a tenth of the whole segmenter at 160 px. Here the
+//! class scores are read once, only anchors above the threshold are decoded, and each kept mask is
+//! formed, cropped and upsampled in one pass. The maths and the order of its steps are the tensor
+//! form's (Ultralytics 8.3.0 predict: best class only, crop at prototype resolution, bilinear to
+//! the input, `> 0`), so the detections agree to float rounding (tests below).
+use super::head::{SegOutput, REG_MAX};
+use super::postprocess::{nms_indices, NmsConfig, PostprocessError};
+use super::NUM_MASKS;
+use tch::Device;
+
+/// One detection in network-input pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct HostDetection {
+    pub box_xyxy: [f32; 4],
+    pub score: f32,
+    pub class_id: usize,
+}
+
+/// Detections by score descending and their masks, `(N, H, W)` row-major, 1 inside.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct HostDetections {
+    pub detections: Vec<HostDetection>,
+    pub masks: Vec<u8>,
+    pub input_hw: (usize, usize),
+}
+
+/// Whether [`postprocess_host`] computes what the tensor path would for `out` and `cfg`: one image
+/// on the CPU, best class only (multi-label with one class is the same thing).
+pub(super) fn applies(out: &SegOutput, cfg: &NmsConfig) -> bool {
+    let nc = out.cls_logits.size().get(1).copied().unwrap_or(0);
+    out.box_dist.device() == Device::Cpu && out.box_dist.size().first() == Some(&1) && (!cfg.multi_label || nc == 1)
+}
+
+fn host(t: &tch::Tensor) -> Vec<f32> {
+    super::conv::host_f32(t)
+}
+
+/// `1 / (1 + exp(-x))` in f32, as libtorch's sigmoid to rounding.
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Expected DFL distance of one side: `sum_bin softmax(logits)_bin * bin`.
+fn dfl_side(logits: impl Iterator<Item = f32> + Clone) -> f32 {
+    let max = logits.clone().fold(f32::NEG_INFINITY, f32::max);
+    let (mut sum, mut weighted) = (0f32, 0f32);
+    for (bin, l) in logits.enumerate() {
+        let e = (l - max).exp();
+        sum += e;
+        weighted += e * bin as f32;
+    }
+    weighted / sum
+}
+
+/// Bilinear source taps of one output index (PyTorch `upsample_bilinear2d`, `align_corners =
+/// false`, no explicit scale): `(i0, i1, w0, w1)`.
+fn taps(dst: usize, in_size: usize, out_size: usize) -> (usize, usize, f32, f32) {
+    let scale = in_size as f32 / out_size as f32;
+    let src = (scale * (dst as f32 + 0.5) - 0.5).max(0.0);
+    let i0 = src as usize;
+    let i1 = i0 + usize::from(i0 + 1 < in_size);
+    let l1 = src - i0 as f32;
+    (i0, i1, 1.0 - l1, l1)
+}
+
+/// Decode, NMS and masks of image 0 of `out` (call when [`applies`] holds).
+pub(super) fn postprocess_host(out: &SegOutput, cfg: &NmsConfig) -> Result<HostDetections, PostprocessError> {
+    let nc = out.cls_logits.size()[1] as usize;
+    let a = out.num_anchors() as usize;
+    let nm = NUM_MASKS as usize;
+    let (proto_c, mh, mw) = out
+        .proto
+        .get(0)
+        .size3()
+        .map_err(|_| PostprocessError::ProtoShape { got: out.proto.size() })?;
+    let (mh, mw) = (mh as usize, mw as usize);
+    let (p3h, p3w) = out.feature_sizes[0];
+    let (ih, iw) = ((p3h * out.strides[0]) as usize, (p3w * out.strides[0]) as usize);
+    let cls = host(&out.cls_logits.get(0)); // [nc, A]
+    let conf = cfg.conf_threshold as f32;
+
+    // candidates: best class score above the threshold (anchor order, as the tensor path keeps)
+    let mut cands: Vec<(usize, f32, usize)> = Vec::new(); // (anchor, score, class)
+    for i in 0..a {
+        let (mut best, mut best_c) = (f32::NEG_INFINITY, 0);
+        for c in 0..nc {
+            let s = sigmoid(cls[c * a + i]);
+            if s > best {
+                (best, best_c) = (s, c);
+            }
+        }
+        if best > conf {
+            cands.push((i, best, best_c));
+        }
+    }
+    if cands.len() > cfg.max_candidates {
+        cands.sort_by(|x, y| y.1.total_cmp(&x.1));
+        cands.truncate(cfg.max_candidates);
+    }
+    let box_dist = host(&out.box_dist.get(0)); // [4 REG_MAX, A]
+    let coeffs_all = host(&out.mask_coeffs.get(0)); // [nm, A]
+    let reg = REG_MAX as usize;
+    let mut level_start = 0usize;
+    let levels: Vec<(usize, usize, usize, f32)> = out
+        .feature_sizes
+        .iter()
+        .zip(out.strides)
+        .map(|(&(h, w), s)| {
+            let l = (level_start, h as usize, w as usize, s as f32);
+            level_start += (h * w) as usize;
+            l
+        })
+        .collect();
+    let boxes: Vec<[f32; 4]> = cands
+        .iter()
+        .map(|&(i, _, _)| {
+            let &(start, _, w, stride) = levels.iter().rev().find(|l| l.0 <= i).expect("anchor in a level");
+            let cell = i - start;
+            let (ax, ay) = ((cell % w) as f32 + 0.5, (cell / w) as f32 + 0.5);
+            let d: [f32; 4] =
+                std::array::from_fn(|side| dfl_side((0..reg).map(|bin| box_dist[(side * reg + bin) * a + i])));
+            let (x1, y1, x2, y2) = (ax - d[0], ay - d[1], ax + d[2], ay + d[3]);
+            // xyxy -> xywh in pixels -> xyxy, the tensor path's steps
+            let (cx, cy) = ((x1 + x2) / 2.0 * stride, (y1 + y2) / 2.0 * stride);
+            let (bw, bh) = ((x2 - x1) * stride, (y2 - y1) * stride);
+            [cx - bw / 2.0, cy - bh / 2.0, cx + bw / 2.0, cy + bh / 2.0]
+        })
+        .collect();
+    let offset = if cfg.agnostic { 0.0 } else { cfg.class_offset_px as f32 };
+    let shifted: Vec<[f32; 4]> = boxes
+        .iter()
+        .zip(&cands)
+        .map(|(b, &(_, _, c))| b.map(|v| v + c as f32 * offset))
+        .collect();
+    let scores: Vec<f32> = cands.iter().map(|c| c.1).collect();
+    let keep = nms_indices(&shifted, &scores, cfg.iou_threshold, cfg.max_det);
+
+    // masks: coeffs . proto at prototype resolution, cropped to the box there, bilinear to the input
+    let proto = host(&out.proto.get(0)); // [nm, mh mw]
+    assert_eq!(proto_c as usize, nm, "{nm} prototypes");
+    let (rw, rh) = (mw as f32 / iw as f32, mh as f32 / ih as f32);
+    let xs: Vec<_> = (0..iw).map(|x| taps(x, mw, iw)).collect();
+    let ys: Vec<_> = (0..ih).map(|y| taps(y, mh, ih)).collect();
+    let mut masks = vec![0u8; keep.len() * ih * iw];
+    let mut logits = vec![0f32; mh * mw];
+    let mut detections = Vec::with_capacity(keep.len());
+    for (k, &j) in keep.iter().enumerate() {
+        let (anchor, score, class_id) = cands[j];
+        let b = boxes[j];
+        logits.fill(0.0);
+        for m in 0..nm {
+            let c = coeffs_all[m * a + anchor];
+            for (l, &p) in logits.iter_mut().zip(&proto[m * mh * mw..(m + 1) * mh * mw]) {
+                *l += c * p;
+            }
+        }
+        let (bx1, by1, bx2, by2) = (b[0] * rw, b[1] * rh, b[2] * rw, b[3] * rh);
+        for (r, row) in logits.chunks_exact_mut(mw).enumerate() {
+            let ry = r as f32;
+            let row_in = ry >= by1 && ry < by2;
+            for (col, v) in row.iter_mut().enumerate() {
+                let cx = col as f32;
+                if !(row_in && cx >= bx1 && cx < bx2) {
+                    *v *= 0.0;
+                }
+            }
+        }
+        let mask = &mut masks[k * ih * iw..(k + 1) * ih * iw];
+        for (y, &(y0, y1, wy0, wy1)) in ys.iter().enumerate() {
+            let (r0, r1) = (&logits[y0 * mw..(y0 + 1) * mw], &logits[y1 * mw..(y1 + 1) * mw]);
+            for (x, &(x0, x1, wx0, wx1)) in xs.iter().enumerate() {
+                let v = (r0[x0] * wx0 + r0[x1] * wx1) * wy0 + (r1[x0] * wx0 + r1[x1] * wx1) * wy1;
+                mask[y * iw + x] = u8::from(v > 0.0);
+            }
+        }
+        detections.push(HostDetection {
+            box_xyxy: b,
+            score,
+            class_id,
+        });
+    }
+    Ok(HostDetections {
+        detections,
+        masks,
+        input_hw: (ih, iw),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::postprocess::{postprocess, MaskMode};
+    use super::*;
+    use crate::seg::STRIDES;
+    use tch::{Kind, Tensor};
+
+    /// A random head output with a few confident, overlapping instances.
+    fn output(seed: i64, nc: i64, h: i64, w: i64) -> SegOutput {
+        tch::manual_seed(seed);
+        let sizes = [(h / 8, w / 8), (h / 16, w / 16), (h / 32, w / 32)];
+        let a: i64 = sizes.iter().map(|(h, w)| h * w).sum();
+        let opts = (Kind::Float, Device::Cpu);
+        SegOutput {
+            box_dist: Tensor::randn([1, 4 * REG_MAX, a], opts) * 2.0,
+            cls_logits: Tensor::randn([1, nc, a], opts) * 2.0 - 2.5,
+            mask_coeffs: Tensor::randn([1, NUM_MASKS, a], opts),
+            proto: Tensor::randn([1, NUM_MASKS, h / 4, w / 4], opts),
+            feature_sizes: sizes,
+            strides: STRIDES,
+        }
+    }
+
+    fn check(out: &SegOutput, cfg: &NmsConfig) -> usize {
+        assert!(applies(out, cfg));
+        let want = postprocess(out, cfg, MaskMode::CropThenUpsample).unwrap().remove(0);
+        let got = postprocess_host(out, cfg).unwrap();
+        let n = want.detections.size()[0] as usize;
+        assert_eq!(got.detections.len(), n, "same number of detections");
+        let rows = host(&want.detections);
+        let cols = (6 + NUM_MASKS) as usize;
+        for (k, d) in got.detections.iter().enumerate() {
+            let r = &rows[k * cols..(k + 1) * cols];
+            for (g, w) in d.box_xyxy.iter().zip(r) {
+                assert!(
+                    (g - w).abs() <= 1e-3 * w.abs().max(1.0),
+                    "box {k}: {:?} vs {:?}",
+                    d.box_xyxy,
+                    &r[..4]
+                );
+            }
+            assert!((d.score - r[4]).abs() < 1e-6, "score {k}");
+            assert_eq!(d.class_id as f32, r[5], "class {k}");
+        }
+        let (ih, iw) = got.input_hw;
+        let want_masks: Vec<u8> = Vec::try_from(want.masks.to_kind(Kind::Uint8).view([-1])).unwrap();
+        assert_eq!(want_masks.len(), n * ih * iw);
+        let differ = want_masks.iter().zip(&got.masks).filter(|(a, b)| a != b).count();
+        assert!(
+            differ * 10_000 <= want_masks.len().max(1),
+            "{differ} of {} mask pixels differ",
+            want_masks.len()
+        );
+        n
+    }
+
+    #[test]
+    fn host_path_matches_the_tensor_path() {
+        let mut total = 0;
+        for (seed, nc, h, w) in [(0, 7, 160, 160), (1, 7, 224, 224), (2, 3, 256, 192), (3, 1, 64, 96)] {
+            let out = output(seed, nc, h, w);
+            total += check(&out, &NmsConfig::predict());
+            // low threshold: many candidates, NMS at work; class-agnostic; few kept
+            let many = NmsConfig {
+                conf_threshold: 0.05,
+                ..NmsConfig::predict()
+            };
+            total += check(&out, &many);
+            total += check(&out, &NmsConfig { agnostic: true, ..many });
+            total += check(
+                &out,
+                &NmsConfig {
+                    max_det: 3,
+                    max_candidates: 20,
+                    ..many
+                },
+            );
+        }
+        assert!(total > 50, "the cases exercise detections ({total})");
+    }
+
+    #[test]
+    fn no_candidates_no_detections() {
+        let mut out = output(5, 7, 64, 64);
+        out.cls_logits = out.cls_logits.zeros_like() - 20.0;
+        let got = postprocess_host(&out, &NmsConfig::predict()).unwrap();
+        assert!(got.detections.is_empty() && got.masks.is_empty());
+        assert_eq!(got.input_hw, (64, 64));
+    }
+
+    #[test]
+    fn multi_label_and_batches_stay_on_the_tensor_path() {
+        let out = output(6, 7, 64, 64);
+        assert!(!applies(&out, &NmsConfig::val()));
+        let mut two = output(7, 7, 64, 64);
+        two.cls_logits = Tensor::cat(&[&two.cls_logits, &two.cls_logits], 0);
+        two.box_dist = Tensor::cat(&[&two.box_dist, &two.box_dist], 0);
+        assert!(!applies(&two, &NmsConfig::predict()));
+    }
+
+    #[test]
+    fn bilinear_taps_follow_pytorch() {
+        // 4 -> 16: scale 0.25, src = 0.25 (dst + 0.5) - 0.5, clamped at 0, last tap repeats
+        assert_eq!(taps(0, 4, 16), (0, 1, 1.0, 0.0));
+        let (i0, i1, w0, w1) = taps(5, 4, 16);
+        assert_eq!((i0, i1), (0, 1));
+        assert!((w1 - 0.875).abs() < 1e-6 && (w0 - 0.125).abs() < 1e-6);
+        assert_eq!(taps(15, 4, 16).0, 3);
+        assert_eq!(taps(15, 4, 16).1, 3);
+        let x = Tensor::from_slice(&[0f32, 1.0, 4.0, 9.0]).view([1, 1, 1, 4]);
+        let up: Vec<f32> = Vec::try_from(x.upsample_bilinear2d([1, 16], false, None, None).view([-1])).unwrap();
+        let v = [0f32, 1.0, 4.0, 9.0];
+        for (dst, want) in up.iter().enumerate() {
+            let (i0, i1, w0, w1) = taps(dst, 4, 16);
+            assert!((v[i0] * w0 + v[i1] * w1 - want).abs() < 1e-5, "dst {dst}");
+        }
+    }
+}
