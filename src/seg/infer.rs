@@ -269,10 +269,21 @@ impl Segmenter {
         }
         let s = self.loaded.config.imgsz as i64;
         let lb = Letterbox::new((height as i64, width as i64), (s, s), true)?;
-        let img = Tensor::from_slice(frame).view([1, 1, height as i64, width as i64]);
-        let x = lb.apply(&img)?; // [1, 1, s, s] in [0, 1]
-        let c = self.loaded.config.in_channels as i64;
-        let input = if c == 1 { x } else { x.repeat([1, c, 1, 1]) }.to_device(self.device);
+        let c = self.loaded.config.in_channels;
+        let input = match self.loaded.model.inference_layout() {
+            // a frame at the input size: the model's input in its own layout, built in one pass
+            Some(layout) if lb.is_identity() && layout.channels_last => input_channels_last(frame, height, width, c),
+            _ => {
+                let img = Tensor::from_slice(frame).view([1, 1, height as i64, width as i64]);
+                let x = lb.apply(&img)?; // [1, 1, s, s] in [0, 1]
+                if c == 1 {
+                    x
+                } else {
+                    x.repeat([1, c as i64, 1, 1])
+                }
+            }
+        }
+        .to_device(self.device);
         lap(|t| &mut t.letterbox_ms);
         let out = self.loaded.model.infer(&input);
         lap(|t| &mut t.forward_ms);
@@ -340,9 +351,40 @@ impl Segmenter {
     }
 }
 
+/// `(1, c, h, w)` fp32 in channels-last memory order: `frame / 255` in each of the `c` channels,
+/// what [`Letterbox::apply`] (when it is the identity), the grey-to-`c` repeat and the model's
+/// layout conversion give, in one allocation instead of five tensors.
+fn input_channels_last(frame: &[u8], h: usize, w: usize, c: usize) -> Tensor {
+    let mut x = Vec::with_capacity(frame.len() * c);
+    for &v in frame {
+        let v = f32::from(v) / 255.0;
+        x.extend(std::iter::repeat_n(v, c));
+    }
+    Tensor::from_slice(&x)
+        .view([1, h as i64, w as i64, c as i64])
+        .permute([0, 3, 1, 2])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn channels_last_input_equals_the_letterbox_path() {
+        let (h, w) = (8usize, 6usize);
+        let frame: Vec<u8> = (0..h * w).map(|i| (i * 37 % 256) as u8).collect();
+        let lb = Letterbox::new((h as i64, w as i64), (h as i64, w as i64), true).unwrap();
+        assert!(lb.is_identity());
+        let img = Tensor::from_slice(&frame).view([1, 1, h as i64, w as i64]);
+        let want = super::super::to_channels_last(&lb.apply(&img).unwrap().repeat([1, 3, 1, 1]));
+        let got = input_channels_last(&frame, h, w, 3);
+        assert_eq!(got.size(), want.size());
+        assert_eq!(got.stride(), want.stride(), "channels-last strides");
+        assert!(got.equal(&want), "bit-identical values");
+        assert!(!Letterbox::new((h as i64, w as i64), (8, 8), true)
+            .unwrap()
+            .is_identity());
+    }
 
     #[test]
     fn device_parsing() {
