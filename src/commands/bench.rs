@@ -245,10 +245,9 @@ fn bench_render(frames: usize) -> Result<serde_json::Value> {
     Ok(json!({"size": 256, "render_ms": ms, "label_slice_ms": slice_ms, "frames": frames}))
 }
 
-/// Test-like B-mode frames: phantom 106 (a test seed) around its reference view, rotated by up to
-/// 20 deg (a mix of complete and partial views, as the closed loop sees).
-/// `n` frames of test phantom 106 within 20 deg of its A4C view, rendered at `size` x `size` (the
-/// same views at every size: the same seeds, the sector scaled with the frame).
+/// `n` test-like B-mode frames at `size` x `size`: phantom 106 (a test seed) around its reference
+/// view, rotated by up to 20 deg (a mix of complete and partial views, as the closed loop sees);
+/// the same views at every size (the same seeds, the sector scaled with the frame).
 fn seg_bench_frames(n: usize, size: usize) -> Result<Vec<u8>> {
     use crate::sim::{RenderConfig, Renderer};
     use nalgebra::UnitQuaternion;
@@ -373,22 +372,20 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             ))
         })
         .collect::<Result<_, crate::seg::WeightsError>>()?;
+    // each input size's frames rendered once (and written for the Ultralytics baseline)
     let mut frames_at: std::collections::BTreeMap<usize, (Vec<u8>, PathBuf)> = Default::default();
-    let mut frames_for = |size: usize| -> Result<(Vec<u8>, PathBuf)> {
-        if let Some(f) = frames_at.get(&size) {
-            return Ok(f.clone());
+    for (_, c) in &configs {
+        if let std::collections::btree_map::Entry::Vacant(e) = frames_at.entry(c.imgsz) {
+            let frames = seg_bench_frames(n, c.imgsz)?;
+            let path = dir.join(format!("frames-{}.u8", c.imgsz));
+            std::fs::write(&path, &frames)?;
+            e.insert((frames, path));
         }
-        let frames = seg_bench_frames(n, size)?;
-        let path = dir.join(format!("frames-{size}.u8"));
-        std::fs::write(&path, &frames)?;
-        frames_at.insert(size, (frames.clone(), path.clone()));
-        Ok((frames, path))
-    };
-    let plain = configs.iter().find(|(_, c)| c.srg.is_none()).cloned();
-    let plain_frames = plain.as_ref().map(|(_, c)| frames_for(c.imgsz)).transpose()?;
+    }
+    let plain = configs.iter().find(|(_, c)| c.srg.is_none());
     let run_baseline = |when: &str| -> Option<f64> {
-        let (w, c) = plain.as_ref()?;
-        let (_, path) = plain_frames.as_ref()?;
+        let (w, c) = plain?;
+        let (_, path) = &frames_at[&c.imgsz];
         let scale = format!("{:?}", c.scale).to_lowercase();
         let ms = ultralytics_predict_ms(a, w, path, &scale, c.num_classes)?;
         println!(
@@ -402,7 +399,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     let mut timed = Vec::new();
     for (w, cfg) in &configs {
         let size = cfg.imgsz;
-        let (frames, _) = frames_for(size)?;
+        let (frames, _) = &frames_at[&size];
         let mut per = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let seg = Segmenter::load_with(w, tch::Device::Cpu, p)?;

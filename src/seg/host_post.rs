@@ -78,6 +78,9 @@ pub(super) fn postprocess_host(out: &SegOutput, cfg: &NmsConfig) -> Result<HostD
         .get(0)
         .size3()
         .map_err(|_| PostprocessError::ProtoShape { got: out.proto.size() })?;
+    if proto_c != NUM_MASKS {
+        return Err(PostprocessError::ProtoShape { got: out.proto.size() });
+    }
     let (mh, mw) = (mh as usize, mw as usize);
     let (p3h, p3w) = out.feature_sizes[0];
     let (ih, iw) = ((p3h * out.strides[0]) as usize, (p3w * out.strides[0]) as usize);
@@ -142,7 +145,6 @@ pub(super) fn postprocess_host(out: &SegOutput, cfg: &NmsConfig) -> Result<HostD
 
     // masks: coeffs . proto at prototype resolution, cropped to the box there, bilinear to the input
     let proto = host(&out.proto.get(0)); // [nm, mh mw]
-    assert_eq!(proto_c as usize, nm, "{nm} prototypes");
     let (rw, rh) = (mw as f32 / iw as f32, mh as f32 / ih as f32);
     let xs: Vec<_> = (0..iw).map(|x| taps(x, mw, iw)).collect();
     let ys: Vec<_> = (0..ih).map(|y| taps(y, mh, ih)).collect();

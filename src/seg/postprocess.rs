@@ -708,6 +708,23 @@ mod tests {
     }
 
     #[test]
+    fn host_box_to_source_equals_the_tensor_form() {
+        // a letterbox that scales and pads (a 100 x 60 frame into 64 x 64), boxes in and beyond it
+        let lb = Letterbox::new((100, 60), (64, 64), true).unwrap();
+        assert!(!lb.is_identity());
+        let boxes = [
+            [0.0f32, 0.0, 64.0, 64.0],
+            [10.3, 5.7, 40.2, 33.9],
+            [-5.0, 20.0, 70.0, 63.5],
+        ];
+        let flat: Vec<f32> = boxes.iter().flatten().copied().collect();
+        let want = values(&lb.boxes_to_source(&Tensor::from_slice(&flat).view([3, 4])));
+        let got: Vec<f32> = boxes.iter().flat_map(|&b| lb.box_to_source(b)).collect();
+        assert_eq!(got, want);
+        assert!(Letterbox::new((64, 64), (64, 64), true).unwrap().is_identity());
+    }
+
+    #[test]
     fn masks_are_cropped_to_their_box() {
         // one prototype equal to 1 everywhere; coefficient 1 → logit 1 inside the box
         let proto = Tensor::ones([1, 4, 4], (Kind::Float, Device::Cpu));
