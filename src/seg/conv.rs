@@ -1,5 +1,5 @@
 //! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
-//! PyTorch-default initialisers (tch's defaults differ: see `reference/yolo11-seg.md` Sec. 8).
+//! PyTorch-default initialisers (tch's defaults differ: docs/seg.md, "Training").
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
