@@ -20,3 +20,10 @@ pub mod seg;
 pub mod sim;
 pub mod util;
 pub mod volume;
+
+/// The process allocator: mimalloc, also for libtorch's C++ (the `override` feature exports
+/// `malloc`/`free`/`posix_memalign` from the binary, so every shared library resolves to it).
+/// A forward pass allocates and frees a few hundred tensors and oneDNN scratchpads; glibc's
+/// heap spent about a sixth of a 224-px bf16 frame on that (docs/benchmarks.md, session 29).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
