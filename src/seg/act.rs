@@ -3,14 +3,12 @@
 //! libtorch's CPU SiLU calls Sleef's 1-ulp `expf` and writes a new tensor: on one AVX2 core that is
 //! about 1 ns per element (measured: 95 us for a 64 x 40 x 40 map, 6x a ReLU of the same map), and
 //! at 160 px the activations after YOLO11n-seg's convolutions are 6 % of SRG-YOLO's forward pass
-//! (`perf`, docs/benchmarks.md, session 27). This loop: 0.6 ns per element there. On CPUs with
-//! AVX-512 libtorch's kernel is the faster one and is kept ([`silu_owned`]). Here `exp` is a range
-//! reduction to `2^n exp(r)`,
+//! (`perf`, docs/benchmarks.md, session 27). This loop: 0.6 ns per element there. Here `exp` is a range reduction to `2^n exp(r)`,
 //! `|r| <= ln 2 / 2`, with a degree-7 Taylor/Cephes polynomial (relative error below 2e-7 over the
 //! range used), and the loop runs in place over the conv output, which no one else holds.
 //!
 //! Only IEEE-exact operations (add, multiply, divide, integer shifts) and no fused multiply-adds, so
-//! the AVX2 and portable builds of the loop return the same bits; they differ only in how
+//! the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in how
 //! many lanes the compiler packs. Inputs below `-88` give `-0` (the true value is below 5e-37 in
 //! size), NaN stays NaN.
 use tch::{Device, Kind, Tensor};
@@ -33,7 +31,7 @@ const P: [f32; 6] = [
     1.987_569_1e-4,
 ];
 
-/// Elements per block of [`silu_block`]: eight AVX2 registers side by side; on one
+/// Elements per block of [`silu_block`]: eight AVX2 (four AVX-512) registers side by side; on one
 /// Zen 3 core 16, 32 and 64 ran at 0.90, 0.65 and 0.59 ns per element (libtorch: 0.93-1.05).
 const BLOCK: usize = 64;
 
@@ -88,6 +86,12 @@ fn silu_loop(xs: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn silu_avx512(xs: &mut [f32]) {
+    silu_loop(xs)
+}
+
+#[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn silu_avx2(xs: &mut [f32]) {
     silu_loop(xs)
@@ -97,10 +101,14 @@ fn silu_portable(xs: &mut [f32]) {
     silu_loop(xs)
 }
 
-/// `xs[i] = silu(xs[i])`, on AVX2 where the CPU has it.
+/// `xs[i] = silu(xs[i])` on the widest vector unit the CPU has.
 pub(crate) fn silu_slice(xs: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { silu_avx512(xs) };
+        }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
             return unsafe { silu_avx2(xs) };
@@ -125,29 +133,10 @@ fn dense(t: &Tensor) -> bool {
     true
 }
 
-/// Whether this loop is the faster SiLU on this CPU: where AVX-512 is absent. With AVX-512,
-/// libtorch's Sleef kernel runs 16 lanes without our portable-bits constraint (no fused
-/// multiply-adds) and wins: one Zen 5 core, 200 000-element maps, 0.22-0.34 ns per element
-/// against 0.37-0.39 for this loop built for AVX-512 (docs/benchmarks.md, session 29).
-fn loop_beats_libtorch() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        !std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        true
-    }
-}
-
 /// `silu(t)`, taking `t`: in place through [`silu_slice`] when `t` is a dense fp32 host tensor
-/// outside autograd (inference) and [`loop_beats_libtorch`], else libtorch's `silu`.
+/// outside autograd (inference), else libtorch's `silu`.
 pub(super) fn silu_owned(t: Tensor) -> Tensor {
-    let fast = loop_beats_libtorch()
-        && t.device() == Device::Cpu
-        && t.kind() == Kind::Float
-        && !t.requires_grad()
-        && dense(&t);
+    let fast = t.device() == Device::Cpu && t.kind() == Kind::Float && !t.requires_grad() && dense(&t);
     if !fast {
         return t.silu();
     }
@@ -212,6 +201,11 @@ mod tests {
                 let avx2 = check("avx2", |xs| unsafe { silu_avx2(xs) });
                 assert_eq!(avx2, portable, "avx2 and portable bits differ");
             }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: AVX-512F present (checked).
+                let avx512 = check("avx512", |xs| unsafe { silu_avx512(xs) });
+                assert_eq!(avx512, portable, "avx512 and portable bits differ");
+            }
         }
         let dispatched = check("dispatched", silu_slice);
         assert_eq!(dispatched, portable);
@@ -234,10 +228,10 @@ mod tests {
         assert!(!dense(&view));
         assert!(close(&silu_owned(view), &want.narrow(1, 1, 3)));
         assert!(close(&strided, &x), "a non-dense view is not rewritten in place");
-        // in place where the loop is used: the dense path returns the same storage
+        // in place: the dense path returns the same storage
         let y = x.copy();
         let ptr = y.data_ptr();
-        assert_eq!(silu_owned(y).data_ptr() == ptr, loop_beats_libtorch());
+        assert_eq!(silu_owned(y).data_ptr(), ptr);
         // bf16 and empty tensors go through libtorch / do nothing
         let b = silu_owned(x.to_kind(Kind::BFloat16));
         assert_eq!(b.kind(), Kind::BFloat16);
