@@ -4,9 +4,6 @@
 //! (about a sixth of a bf16 frame on Zen 5, docs/benchmarks.md, session 29).
 use tch::{Device, Kind, Tensor};
 
-// the library crate installs the global allocator; naming it links it into this test
-use usview as _;
-
 fn in_mimalloc_heap(p: *const std::ffi::c_void) -> bool {
     // SAFETY: a query on an address; it reads mimalloc's segment map, not the memory
     unsafe { libmimalloc_sys::mi_is_in_heap_region(p) }
@@ -35,4 +32,6 @@ fn rust_and_libtorch_allocations_come_from_mimalloc() {
         assert!(in_mimalloc_heap(p), "libc::malloc does not resolve to mimalloc");
         libc::free(p);
     }
+    // what `bench seg` records
+    assert_eq!(usview::util::libtorch_allocator(), "mimalloc");
 }

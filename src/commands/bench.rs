@@ -350,10 +350,11 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     let n = a.repeats.clamp(10, 100);
     println!(
-        "seg: CPU {}; --precision auto runs {} here; SRG pair loop: {}",
+        "seg: CPU {}; --precision auto runs {} here; SRG pair loop: {}; libtorch's allocator: {}",
         crate::util::cpu_summary(),
         crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
-        crate::seg::pair_loop_simd_path()
+        crate::seg::pair_loop_simd_path(),
+        crate::util::libtorch_allocator()
     );
     let dir = tempfile_dir()?;
     let mut rows = Vec::new();
@@ -463,6 +464,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
                          "frames": n, "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
+                         "allocator": crate::util::libtorch_allocator(),
                          "auto": crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,

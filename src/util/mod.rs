@@ -147,8 +147,9 @@ pub fn with_sidecars(path: &Path) -> Vec<PathBuf> {
     v
 }
 
-/// This CPU for benchmark records: the `model name` of /proc/cpuinfo and which of the SIMD
-/// extensions that matter here it has (`avx2`, `fma`, `avx512f`, `avx512_bf16`, `amx_tile`).
+/// This CPU for benchmark records: the `model name` of /proc/cpuinfo, its `cpu family` and `model`
+/// (which tell, e.g., AMD's Zen 3, 4 and 5 apart under one name) and which of the SIMD extensions
+/// that matter here it has (`avx2`, `fma`, `avx512f`, `avx512_bf16`, `amx_tile`).
 pub fn cpu_summary() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |name: &str| {
@@ -164,14 +165,32 @@ pub fn cpu_summary() -> String {
         .filter(|f| flags.split_whitespace().any(|x| x == *f))
         .collect();
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let family = match (field("cpu family"), field("model\t")) {
+        (Some(f), Some(m)) => format!("family {f} model {m}, "),
+        _ => String::new(),
+    };
     format!(
-        "{model} ({cores} cores; {})",
+        "{model} ({family}{cores} cores; {})",
         if have.is_empty() {
             "no AVX2".into()
         } else {
             have.join(" ")
         }
     )
+}
+
+/// Which allocator serves libtorch's memory: `"mimalloc"` when a fresh tensor's storage lies in
+/// mimalloc's heap (the binary's `override`, src/lib.rs), else `"system"` (a build where the
+/// override did not take), so a benchmark record says what it ran on. An `LD_PRELOAD`ed allocator
+/// does not displace it: the executable's own `malloc` comes first in the dynamic linker's scope.
+pub fn libtorch_allocator() -> &'static str {
+    let t = tch::Tensor::zeros([256], (tch::Kind::Float, tch::Device::Cpu));
+    // SAFETY: a query on an address; mimalloc reads its own segment map, not the memory
+    if unsafe { libmimalloc_sys::mi_is_in_heap_region(t.data_ptr()) } {
+        "mimalloc"
+    } else {
+        "system"
+    }
 }
 
 /// The most libtorch intra-op threads a command accepts (beyond this, thread stacks alone exhaust
