@@ -48,7 +48,7 @@ for t in "${threads[@]}"; do
 done
 
 python3 - "$out" "${threads[@]}" <<'EOF'
-import json, pathlib, platform, sys
+import json, pathlib, sys
 out = pathlib.Path(sys.argv[1])
 cpu = {}
 for line in open("/proc/cpuinfo"):

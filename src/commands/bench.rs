@@ -349,12 +349,14 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         bail!("bench seg: no segmenter weights (pass --seg-weights)");
     }
     let n = a.repeats.clamp(10, 100);
-    println!(
-        "seg: CPU {}; --precision auto runs {} here; SRG pair loop: {}; libtorch's allocator: {}",
+    // the machine's facts, read once: printed here and recorded in every row
+    let (cpu, auto) = (
         crate::util::cpu_summary(),
         crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
-        crate::seg::pair_loop_simd_path(),
-        crate::util::libtorch_allocator()
+    );
+    let (pair_loop, allocator) = (crate::seg::pair_loop_simd_path(), crate::util::libtorch_allocator());
+    println!(
+        "seg: CPU {cpu}; --precision auto runs {auto} here; SRG pair loop: {pair_loop}; libtorch's allocator: {allocator}"
     );
     let dir = tempfile_dir()?;
     let mut rows = Vec::new();
@@ -463,9 +465,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         }
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
-                         "frames": n, "cpu": crate::util::cpu_summary(), "pair_loop": crate::seg::pair_loop_simd_path(),
-                         "allocator": crate::util::libtorch_allocator(),
-                         "auto": crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
+                         "frames": n, "cpu": cpu, "pair_loop": pair_loop, "allocator": allocator, "auto": auto,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,
                          "ultralytics_imgsz": plain.as_ref().map(|(_, c)| c.imgsz), "usview": by_precision}),
