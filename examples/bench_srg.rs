@@ -20,6 +20,7 @@ fn main() {
             let layout = InferLayout {
                 kind,
                 channels_last: false,
+                prepacked: false,
             };
             m.prepare_inference(&layout);
             let x = Tensor::randn([1, c, hw, hw], (kind, Device::Cpu));

@@ -20,14 +20,16 @@ fn main() -> anyhow::Result<()> {
             InferLayout {
                 kind: Kind::Float,
                 channels_last: false,
+                prepacked: false,
             },
         ),
         (
             "fp32 channels-last",
-            InferLayout {
-                kind: Kind::Float,
-                channels_last: true,
-            },
+            InferLayout::channels_last(Kind::Float, Device::Cpu).without_prepacking(),
+        ),
+        (
+            "fp32 channels-last, prepacked",
+            InferLayout::channels_last(Kind::Float, Device::Cpu),
         ),
     ];
     for w in std::env::args().skip(1).map(PathBuf::from) {

@@ -1,4 +1,5 @@
-//! Where a prepared model's forward time goes: backbone + neck, the neck modules (SRG), the head.
+//! Where a prepared model's forward time goes: backbone + neck, the neck modules (SRG), the head;
+//! with ATen's convolutions and with the prepacked oneDNN path where this libtorch has it.
 //! Batch 1, 256 x 256 (or `SZ` x `SZ` from the environment), one thread, median of 40 after 5 warm-up calls.
 //! `SZ=160 cargo run --release --example profile_seg -- weights/yolo11n-seg.safetensors weights/srg-yolo11n-seg.safetensors`
 use std::path::PathBuf;
@@ -17,8 +18,17 @@ fn main() -> anyhow::Result<()> {
     };
     let _g = tch::no_grad_guard();
     for w in std::env::args().skip(1).map(PathBuf::from) {
-        for p in [Precision::Fp32, Precision::Bf16] {
-            let seg = Segmenter::load_with(&w, Device::Cpu, p)?;
+        for (p, aten) in [Precision::Fp32, Precision::Bf16]
+            .into_iter()
+            .flat_map(|p| [(p, true), (p, false)])
+        {
+            let layout = p
+                .layout(Device::Cpu)
+                .map(|l| if aten { l.without_prepacking() } else { l });
+            if aten && layout == p.layout(Device::Cpu) {
+                continue; // no prepacked path here: the row below is ATen's
+            }
+            let seg = Segmenter::load_in_layout(&w, Device::Cpu, layout)?;
             let m = seg.model();
             let layout = m.inference_layout().expect("prepared");
             let x = layout.apply(&Tensor::rand([1, 3, sz, sz], (Kind::Float, Device::Cpu)));
@@ -46,9 +56,10 @@ fn main() -> anyhow::Result<()> {
             let t_head = time(&|| drop(m.head_t(&refined, false)));
             let t_head_plain = time(&|| drop(m.head_t(&feats, false)));
             println!(
-                "{} {:>5}: infer {t_all:.2} ms = backbone + neck {t_neck:.2} + neck modules {t_mods:.2} + head {t_head:.2} (head on the unrefined features {t_head_plain:.2})",
+                "{} {:>5}{}: infer {t_all:.2} ms = backbone + neck {t_neck:.2} + neck modules {t_mods:.2} + head {t_head:.2} (head on the unrefined features {t_head_plain:.2})",
                 w.display(),
-                p.name()
+                p.name(),
+                if aten { " (ATen convs)" } else { "" }
             );
         }
     }

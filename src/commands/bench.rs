@@ -404,8 +404,18 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let size = cfg.imgsz;
         let (frames, _) = &frames_at[&size];
         let mut per = Vec::new();
+        // each precision as `--precision` runs it, and, where its convolutions take oneDNN's
+        // prepacked path, also with ATen's convolutions ("-aten"): the path's gain in this run
+        let mut variants: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
-            let seg = Segmenter::load_with(w, tch::Device::Cpu, p)?;
+            let layout = p.layout(tch::Device::Cpu);
+            if let Some(l) = layout.filter(|l| l.prepacked) {
+                variants.push((format!("{}-aten", p.name()), Some(l.without_prepacking())));
+            }
+            variants.push((p.name().to_string(), layout));
+        }
+        for (name, layout) in variants {
+            let seg = Segmenter::load_in_layout(w, tch::Device::Cpu, layout)?;
             let frame = |k: usize| &frames[k * size * size..(k + 1) * size * size];
             let mut instances = 0usize;
             for k in 0..5.min(n) {
@@ -428,9 +438,8 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             }
             let stages = stages.per_call(n);
             println!(
-                "seg {} {:>5}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
+                "seg {} {name:>9}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
                 w.display(),
-                p.name(),
                 a.threads.threads,
                 seg.layout_description(),
                 instances as f64 / n as f64,
@@ -439,7 +448,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
                 stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
             );
-            per.push((p.name(), ms, instances as f64 / n as f64, stages));
+            per.push((name, ms, instances as f64 / n as f64, stages));
         }
         timed.push((w, cfg, per));
     }
@@ -455,10 +464,10 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let mut by_precision = serde_json::Map::new();
         for (name, ms, instances, stages) in per {
             if let Some(b) = baseline {
-                println!("    {} {name:>5} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
+                println!("    {} {name:>9} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
             }
             by_precision.insert(
-                name.into(),
+                name,
                 json!({"ms": ms, "instances_per_frame": instances,
                        "ratio_to_ultralytics": baseline.map(|b| ms / b), "mean_stage_ms": stages}),
             );

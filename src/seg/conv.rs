@@ -1,23 +1,44 @@
 //! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
 //! PyTorch-default initialisers (tch's defaults differ: docs/seg.md, "Training").
+use super::onednn::PackedConv;
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
 /// Numeric layout of an inference model after `FoldBn::fold_bn`: the dtype of every weight and
-/// activation, and whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
-/// convolutions run faster in (bf16 especially).
+/// activation, whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
+/// convolutions run faster in (bf16 especially), and whether the convolutions take oneDNN's
+/// prepacked path with the SiLU fused ([`super::onednn`]; CPU only, channels-last only).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InferLayout {
     pub kind: Kind,
     pub channels_last: bool,
+    pub prepacked: bool,
 }
 
 impl InferLayout {
     pub const FP32: InferLayout = InferLayout {
         kind: Kind::Float,
         channels_last: false,
+        prepacked: false,
     };
+
+    /// Channels-last in `kind`, prepacked where this libtorch offers the path on the CPU.
+    pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
+        InferLayout {
+            kind,
+            channels_last: true,
+            prepacked: device == tch::Device::Cpu && super::onednn::available(),
+        }
+    }
+
+    /// The same layout with the prepacked path off (ATen's `conv2d`, our SiLU).
+    pub fn without_prepacking(self) -> InferLayout {
+        InferLayout {
+            prepacked: false,
+            ..self
+        }
+    }
 
     /// `t` converted to this layout (4-d tensors to channels-last when asked; others as they are).
     pub fn apply(&self, t: &Tensor) -> Tensor {
@@ -71,8 +92,8 @@ pub(super) fn yolo_batch_norm_config() -> nn::BatchNormConfig {
 
 /// A plain biased `nn.Conv2d(c1, c2, 1)` (the heads' prediction convs) with PyTorch's default
 /// init; `bias` replaces the default bias init.
-pub(super) fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> nn::Conv2D {
-    nn::conv2d(
+pub(super) fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init>) -> Conv1x1 {
+    Conv1x1::new(nn::conv2d(
         p,
         c1,
         c2,
@@ -82,7 +103,44 @@ pub(super) fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init
             bs_init: bias.unwrap_or_else(|| torch_conv_bias_init(c1)),
             ..Default::default()
         },
-    )
+    ))
+}
+
+/// A plain biased 1x1 `nn.Conv2d` (stride 1, no activation: the heads' prediction convs, the SRG's
+/// fuse and residual convs) that takes the prepacked path once prepared for inference.
+#[derive(Debug)]
+pub(super) struct Conv1x1 {
+    pub(super) conv: nn::Conv2D,
+    packed: Option<PackedConv>,
+}
+
+impl Conv1x1 {
+    pub(super) fn new(conv: nn::Conv2D) -> Self {
+        debug_assert_eq!(conv.ws.size()[2..], [1, 1], "Conv1x1 wraps 1x1 convolutions");
+        Self { conv, packed: None }
+    }
+
+    /// Packs the weights as `layout` converts them, where it asks for the prepacked path. The
+    /// packed copy is the module's from then on: prepare after the weights are final.
+    pub(super) fn prepare_inference(&mut self, layout: &InferLayout) {
+        self.packed = if layout.prepacked {
+            let _guard = tch::no_grad_guard();
+            let w = self.conv.ws.to_kind(layout.kind);
+            let b = self.conv.bs.as_ref().map(|b| b.to_kind(layout.kind));
+            PackedConv::new(&w, b.as_ref(), [1, 1], [0, 0], 1, false)
+        } else {
+            None
+        };
+    }
+}
+
+impl nn::Module for Conv1x1 {
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        match &self.packed {
+            Some(p) => p.forward(xs),
+            None => xs.apply(&self.conv),
+        }
+    }
 }
 
 /// Ultralytics `Conv`: Conv2d(k, stride s, padding k/2, groups g, no bias) → BN → SiLU (or identity).
@@ -93,8 +151,13 @@ pub(super) struct Conv {
     conv: nn::Conv2D,
     bn: nn::BatchNorm,
     act: bool,
+    /// `(stride, padding, groups)`, for the prepacked path (tch keeps its config private).
+    geometry: (i64, i64, i64),
     /// The batch norm lives in `conv`'s weight and bias ([`FoldBn`]).
     folded: bool,
+    /// The folded convolution (+ SiLU) through oneDNN with packed weights
+    /// ([`InferLayout::prepacked`]).
+    packed: Option<PackedConv>,
 }
 
 impl Conv {
@@ -117,7 +180,9 @@ impl Conv {
             conv: nn::conv2d(p / "conv", c1, c2, k, cfg),
             bn: nn::batch_norm2d(p / "bn", c2, yolo_batch_norm_config()),
             act,
+            geometry: (s, k / 2, g),
             folded: false,
+            packed: None,
         }
     }
 }
@@ -127,6 +192,9 @@ impl nn::ModuleT for Conv {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         if self.folded {
             debug_assert!(!train, "a BN-folded Conv is for inference only");
+            if let Some(p) = &self.packed {
+                return p.forward(xs);
+            }
             let ys = xs.apply(&self.conv);
             // the prepared model's own SiLU (in place, same maths to rounding: super::act);
             // the unfolded model keeps libtorch's, so `--precision exact` stays PyTorch's numerics
@@ -159,6 +227,10 @@ impl FoldBn for Conv {
         self.conv.ws = layout.apply(&w);
         self.conv.bs = Some(b.to_kind(layout.kind));
         self.folded = true;
+        if layout.prepacked {
+            let (s, p, g) = self.geometry;
+            self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), [s, s], [p, p], g, self.act);
+        }
     }
 }
 

@@ -1,5 +1,7 @@
 //! The YOLO11 Segment head: Detect (box + class branches, DFL), mask coefficients, and Proto.
-use super::conv::{torch_conv2d_1x1, torch_conv_bias_init, Conv, DwConv, FoldBn, InferLayout, TORCH_CONV_WEIGHT_INIT};
+use super::conv::{
+    torch_conv2d_1x1, torch_conv_bias_init, Conv, Conv1x1, DwConv, FoldBn, InferLayout, TORCH_CONV_WEIGHT_INIT,
+};
 use tch::nn::Init;
 use tch::nn::{self, Module, ModuleT};
 use tch::{Kind, Tensor};
@@ -98,7 +100,7 @@ impl ModuleT for Proto {
 struct ConvBranch {
     c0: Conv,
     c1: Conv,
-    pred: nn::Conv2D,
+    pred: Conv1x1,
 }
 
 impl ConvBranch {
@@ -119,6 +121,7 @@ impl FoldBn for ConvBranch {
     fn fold_bn(&mut self, l: &InferLayout) {
         self.c0.fold_bn(l);
         self.c1.fold_bn(l);
+        self.pred.prepare_inference(l);
     }
 }
 
@@ -128,6 +131,7 @@ impl FoldBn for ClassBranch {
         self.pw0.fold_bn(l);
         self.dw1.fold_bn(l);
         self.pw1.fold_bn(l);
+        self.pred.prepare_inference(l);
     }
 }
 
@@ -139,7 +143,7 @@ struct ClassBranch {
     pw0: Conv,
     dw1: DwConv,
     pw1: Conv,
-    pred: nn::Conv2D,
+    pred: Conv1x1,
 }
 
 impl ClassBranch {

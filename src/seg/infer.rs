@@ -69,14 +69,8 @@ pub enum Precision {
 impl Precision {
     /// The layout to prepare a model in on `device` (`None`: leave it exactly as trained).
     pub fn layout(self, device: Device) -> Option<InferLayout> {
-        let bf16 = InferLayout {
-            kind: Kind::BFloat16,
-            channels_last: true,
-        };
-        let fp32 = InferLayout {
-            kind: Kind::Float,
-            channels_last: true,
-        };
+        let bf16 = InferLayout::channels_last(Kind::BFloat16, device);
+        let fp32 = InferLayout::channels_last(Kind::Float, device);
         match self {
             Precision::Exact => None,
             Precision::Fp32 => Some(fp32),
@@ -114,9 +108,14 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
     match layout {
         None => "fp32 exact (batch norm unfolded, NCHW)".into(),
         Some(l) => format!(
-            "{}, batch norm folded, {}",
+            "{}, batch norm folded, {}{}",
             if l.kind == Kind::BFloat16 { "bf16" } else { "fp32" },
-            if l.channels_last { "channels-last" } else { "NCHW" }
+            if l.channels_last { "channels-last" } else { "NCHW" },
+            if l.prepacked {
+                ", oneDNN prepacked conv+SiLU"
+            } else {
+                ""
+            }
         ),
     }
 }
@@ -206,8 +205,15 @@ impl Segmenter {
 
     /// Loads weights and prepares the model for fast inference at `precision`.
     pub fn load_with(weights: &Path, device: Device, precision: Precision) -> Result<Self, WeightsError> {
+        Self::load_in_layout(weights, device, precision.layout(device))
+    }
+
+    /// Loads weights and prepares the model in `layout` (`None`: exactly as trained); what
+    /// [`Segmenter::load_with`] does with the layout a precision picks, open for benchmarks that
+    /// compare layouts (the prepacked convolutions against ATen's, say).
+    pub fn load_in_layout(weights: &Path, device: Device, layout: Option<InferLayout>) -> Result<Self, WeightsError> {
         let mut loaded = LoadedModel::load(weights, device)?;
-        if let Some(layout) = precision.layout(device) {
+        if let Some(layout) = layout {
             loaded.model.prepare_inference(&loaded.vs, layout);
         }
         Ok(Self {

@@ -21,6 +21,7 @@ mod metrics;
 mod mixed;
 mod model;
 mod neck;
+mod onednn;
 mod optim;
 mod postprocess;
 mod srg;

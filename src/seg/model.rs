@@ -478,18 +478,14 @@ mod tests {
             let exact = model.infer(&x);
             for (layout, tol) in [
                 (InferLayout::FP32, 1e-4),
+                (InferLayout::channels_last(Kind::Float, Device::Cpu), 1e-4),
                 (
-                    InferLayout {
-                        kind: Kind::Float,
-                        channels_last: true,
-                    },
+                    InferLayout::channels_last(Kind::Float, Device::Cpu).without_prepacking(),
                     1e-4,
                 ),
+                (InferLayout::channels_last(Kind::BFloat16, Device::Cpu), 0.1),
                 (
-                    InferLayout {
-                        kind: Kind::BFloat16,
-                        channels_last: true,
-                    },
+                    InferLayout::channels_last(Kind::BFloat16, Device::Cpu).without_prepacking(),
                     0.1,
                 ),
             ] {

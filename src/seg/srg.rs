@@ -44,7 +44,7 @@ use cost::{srg_cost, srg_params};
 use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
 
 use super::conv::TORCH_CONV_WEIGHT_INIT;
-use super::conv::{host_f32, InferLayout};
+use super::conv::{host_f32, Conv1x1, InferLayout};
 use super::neck::{NeckLevel, NeckModule, NeckOp};
 use pairs::PairWeights;
 use std::sync::Mutex;
@@ -241,8 +241,8 @@ pub struct Srg {
     /// `(H C, C)`: the heads' `W_h^T` stacked.
     w_v: nn::Linear,
     w_o: nn::Linear,
-    fuse: nn::Conv2D,
-    res: nn::Conv2D,
+    fuse: Conv1x1,
+    res: Conv1x1,
     /// Node geometry of the last few (size, dtype, device) seen, most recent last.
     geometry: Mutex<Vec<(GeometryKey, NodeGeometry)>>,
     /// Set by [`NeckOp::prepare_inference`]: the weights are final, so the scorer's weight-only
@@ -312,8 +312,8 @@ impl Srg {
             scorer,
             w_v: linear_no_bias(p / "w_v", c, cfg.heads as i64 * c),
             w_o: linear_no_bias(p / "w_o", c, c),
-            fuse: nn::conv2d(p / "fuse", 2 * c, c, 1, fuse_cfg),
-            res,
+            fuse: Conv1x1::new(nn::conv2d(p / "fuse", 2 * c, c, 1, fuse_cfg)),
+            res: Conv1x1::new(res),
             geometry: Mutex::new(Vec::new()),
             frozen: false,
             frozen_pairs: Mutex::new(Vec::new()),
@@ -509,7 +509,9 @@ impl ModuleT for Srg {
 }
 
 impl NeckOp for Srg {
-    fn prepare_inference(&mut self, _layout: &InferLayout) {
+    fn prepare_inference(&mut self, layout: &InferLayout) {
+        self.fuse.prepare_inference(layout);
+        self.res.prepare_inference(layout);
         self.frozen = true;
         self.frozen_pairs.lock().unwrap_or_else(|p| p.into_inner()).clear();
     }

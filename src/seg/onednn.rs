@@ -1,0 +1,250 @@
+//! Inference convolutions through oneDNN with their weights packed once, and the SiLU fused.
+//!
+//! `conv2d` in ATen re-packs the weights into oneDNN's blocked layout on every call (106 reorders
+//! per 224-px bf16 frame of SRG-YOLO, 1.9 ms of about 9.5 ms on one Zen 5 core; `ONEDNN_VERBOSE`,
+//! docs/benchmarks.md), and for fp32 on one thread it sends 1x1 and small convolutions to slower
+//! non-oneDNN kernels. libtorch also has the operator PyTorch's compiler uses instead,
+//! `mkldnn::_convolution_pointwise`: it takes weights packed ahead of time
+//! (`mkldnn_reorder_conv2d_weight`), keeps channels-last activations, and applies the activation as
+//! a oneDNN post-op inside the convolution. tch does not bind that operator, but libtorch exports
+//! it with a C ABI for ahead-of-time compiled models (`aoti_torch_cpu_mkldnn__convolution_pointwise`,
+//! torch/csrc/inductor/aoti_torch/c/shim_cpu.h). We look the symbol up at run time, so a libtorch
+//! without it (or without oneDNN) loses only this path, and check once, on a small convolution,
+//! that it gives ATen's answer before any model uses it.
+//!
+//! The shim's tensor handles are `at::Tensor*`, the same as tch's `C_tensor` pointers (the shim
+//! allocates its result with `new at::Tensor`, which tch's `Tensor` frees with `delete`). That is
+//! true of the pinned libtorch (2.13.0, docs/setup.md); the start-up check is what would catch a
+//! libtorch that changed it.
+use std::ffi::{c_char, CStr};
+use std::sync::OnceLock;
+use tch::{Device, Kind, Tensor};
+use torch_sys::C_tensor;
+
+/// `aoti_torch_cpu_mkldnn__convolution_pointwise`: X, W, optional bias (a pointer to a handle, or
+/// null), padding, stride and dilation (each a pointer and a length), groups, the post-op's name,
+/// its scalars (pointer and length), its algorithm (a pointer to a C string, or null), and the
+/// result handle it writes. Returns 0 on success (an exception is printed and gives 1).
+type ConvPointwise = unsafe extern "C" fn(
+    x: *mut C_tensor,
+    w: *mut C_tensor,
+    b: *mut *mut C_tensor,
+    padding: *const i64,
+    padding_len: i64,
+    stride: *const i64,
+    stride_len: i64,
+    dilation: *const i64,
+    dilation_len: i64,
+    groups: i64,
+    attr: *const c_char,
+    scalars: *const *const f64,
+    scalars_len: i64,
+    algorithm: *const *const c_char,
+    ret0: *mut *mut C_tensor,
+) -> i32;
+
+const SYMBOL: &CStr = c"aoti_torch_cpu_mkldnn__convolution_pointwise";
+
+/// The shim, if this libtorch exports it and it passed the start-up check.
+fn shim() -> Option<ConvPointwise> {
+    static SHIM: OnceLock<Option<ConvPointwise>> = OnceLock::new();
+    *SHIM.get_or_init(|| {
+        // SAFETY: dlsym with RTLD_DEFAULT searches the objects already loaded (libtorch_cpu is a
+        // dependency of this executable); the symbol, when present, has the signature above.
+        let f = unsafe {
+            let p = libc::dlsym(libc::RTLD_DEFAULT, SYMBOL.as_ptr());
+            if p.is_null() {
+                return None;
+            }
+            std::mem::transmute::<*mut libc::c_void, ConvPointwise>(p)
+        };
+        self_check(f).then_some(f)
+    })
+}
+
+/// Whether convolutions can take the prepacked path in this process (CPU only).
+pub(super) fn available() -> bool {
+    shim().is_some()
+}
+
+/// A 3x3, 2-group convolution with bias and SiLU on a small non-square channels-last input, in
+/// fp32 and bf16: the packed path must agree with ATen's `conv2d` + `silu`.
+fn self_check(f: ConvPointwise) -> bool {
+    let _guard = tch::no_grad_guard();
+    // fixed, varied values in [-1, 1] (no random generator: this must not move the caller's seed)
+    let values = |n: i64, shape: &[i64], kind: Kind| {
+        (Tensor::arange(n, (Kind::Float, Device::Cpu)) * 0.7)
+            .sin()
+            .view(shape)
+            .to_kind(kind)
+    };
+    [(Kind::Float, 1e-4), (Kind::BFloat16, 5e-2)]
+        .into_iter()
+        .all(|(kind, tol)| {
+            let x = super::to_channels_last(&values(4 * 9 * 7, &[1, 4, 9, 7], kind));
+            let w = values(6 * 2 * 3 * 3, &[6, 2, 3, 3], kind) * 0.3;
+            let b = values(6, &[6], kind);
+            let want = x.conv2d(&w, Some(&b), [2, 1], [1, 1], [1, 1], 2).silu();
+            let Some(conv) = PackedConv::with_shim(f, &w, Some(&b), [2, 1], [1, 1], 2, true) else {
+                return false;
+            };
+            let Some(got) = conv.try_forward(&x) else {
+                return false;
+            };
+            got.size() == want.size() && {
+                let err = (got.to_kind(Kind::Float) - want.to_kind(Kind::Float))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                err < tol
+            }
+        })
+}
+
+/// A convolution ready for the prepacked path: weights in oneDNN's blocked layout, the bias, the
+/// geometry, and whether SiLU follows (fused as oneDNN's `swish` post-op).
+#[derive(Debug)]
+pub(super) struct PackedConv {
+    shim: ConvPointwise,
+    weight: Tensor,
+    bias: Option<Tensor>,
+    stride: [i64; 2],
+    padding: [i64; 2],
+    groups: i64,
+    silu: bool,
+}
+
+impl PackedConv {
+    /// Packs `weight` (`[c2, c1/groups, kh, kw]`, fp32 or bf16, on the CPU) for inputs of the
+    /// same dtype; `None` where this path is not available or libtorch refuses the reorder.
+    pub(super) fn new(
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        stride: [i64; 2],
+        padding: [i64; 2],
+        groups: i64,
+        silu: bool,
+    ) -> Option<Self> {
+        if weight.device() != Device::Cpu {
+            return None;
+        }
+        Self::with_shim(shim()?, weight, bias, stride, padding, groups, silu)
+    }
+
+    fn with_shim(
+        shim: ConvPointwise,
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        stride: [i64; 2],
+        padding: [i64; 2],
+        groups: i64,
+        silu: bool,
+    ) -> Option<Self> {
+        // the packed layout does not depend on the input size enough to matter (same times with
+        // and without it, per layer, bf16 and fp32 on Zen 5), so one packing serves every size
+        // (ATen's reorder takes a oneDNN tensor, not a dense one)
+        let packed = weight
+            .contiguous()
+            .f_to_mkldnn(None)
+            .and_then(|w| w.f_mkldnn_reorder_conv2d_weight(padding, stride, [1, 1], groups, None::<&[i64]>))
+            .ok()?;
+        Some(Self {
+            shim,
+            weight: packed,
+            bias: bias.map(|b| b.contiguous()),
+            stride,
+            padding,
+            groups,
+            silu,
+        })
+    }
+
+    /// `conv2d` (+ SiLU) of `x` (4-d, the weights' dtype; the result is channels-last).
+    ///
+    /// # Panics
+    /// If libtorch rejects the call (what tch's own operators do on bad input; the shim has printed
+    /// the reason).
+    pub(super) fn forward(&self, x: &Tensor) -> Tensor {
+        self.try_forward(x)
+            .expect("oneDNN prepacked convolution failed (libtorch printed why above)")
+    }
+
+    fn try_forward(&self, x: &Tensor) -> Option<Tensor> {
+        let dilation = [1i64, 1];
+        let attr = if self.silu { c"swish" } else { c"none" };
+        let mut bias = self.bias.as_ref().map(|b| b.as_ptr() as *mut C_tensor);
+        let bias_ptr = bias.as_mut().map_or(std::ptr::null_mut(), |b| b as *mut *mut C_tensor);
+        let mut out: *mut C_tensor = std::ptr::null_mut();
+        // SAFETY: every handle is a live tensor borrowed for the call (the shim copies what it
+        // keeps); the arrays outlive the call; `out` receives a new tensor that we then own.
+        let rc = unsafe {
+            (self.shim)(
+                x.as_ptr() as *mut C_tensor,
+                self.weight.as_ptr() as *mut C_tensor,
+                bias_ptr,
+                self.padding.as_ptr(),
+                2,
+                self.stride.as_ptr(),
+                2,
+                dilation.as_ptr(),
+                2,
+                self.groups,
+                attr.as_ptr(),
+                std::ptr::null(),
+                0,
+                std::ptr::null(),
+                &mut out,
+            )
+        };
+        // SAFETY: on success `out` is an owned `at::Tensor*` (see the module docs)
+        (rc == 0 && !out.is_null()).then(|| unsafe { Tensor::from_ptr(out) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn packed_path_matches_aten_where_available() {
+        // pip libtorch on x86-64 has oneDNN and the shim: this test must not skip there
+        #[cfg(target_arch = "x86_64")]
+        assert!(
+            available(),
+            "libtorch's oneDNN pointwise convolution was not found or failed its check"
+        );
+        if !available() {
+            return;
+        }
+        let _guard = tch::no_grad_guard();
+        for (kind, tol) in [(Kind::Float, 1e-4), (Kind::BFloat16, 5e-2)] {
+            for (c1, c2, k, s, g, silu) in [(8, 16, 3, 2, 1, true), (16, 16, 3, 1, 16, false), (8, 4, 1, 1, 1, true)] {
+                let x = crate::seg::to_channels_last(&Tensor::randn([1, c1, 13, 10], (kind, Device::Cpu)));
+                let w = Tensor::randn([c2, c1 / g, k, k], (kind, Device::Cpu)) * 0.2;
+                let b = Tensor::randn([c2], (kind, Device::Cpu));
+                let p = k / 2;
+                let want = x.conv2d(&w, Some(&b), [s, s], [p, p], [1, 1], g);
+                let want = if silu { want.silu() } else { want };
+                let got = PackedConv::new(&w, Some(&b), [s, s], [p, p], g, silu)
+                    .unwrap()
+                    .forward(&x);
+                assert_eq!(got.size(), want.size());
+                assert_eq!(got.kind(), kind);
+                let err = (got.to_kind(Kind::Float) - want.to_kind(Kind::Float))
+                    .abs()
+                    .max()
+                    .double_value(&[]);
+                assert!(err < tol, "{kind:?} {c1}->{c2} k{k} s{s} g{g}: max err {err}");
+            }
+        }
+        // no bias
+        let x = Tensor::randn([1, 3, 8, 8], (Kind::Float, Device::Cpu));
+        let w = Tensor::randn([5, 3, 3, 3], (Kind::Float, Device::Cpu));
+        let got = PackedConv::new(&w, None, [1, 1], [1, 1], 1, false).unwrap().forward(&x);
+        let err = (got - x.conv2d(&w, None::<Tensor>, [1, 1], [1, 1], [1, 1], 1))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(err < 1e-4, "no bias: {err}");
+    }
+}
