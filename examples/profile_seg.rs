@@ -22,13 +22,16 @@ fn main() -> anyhow::Result<()> {
             .into_iter()
             .flat_map(|p| [(p, true), (p, false)])
         {
-            let layout = p
-                .layout(Device::Cpu)
-                .map(|l| if aten { l.without_prepacking() } else { l });
-            if aten && layout == p.layout(Device::Cpu) {
-                continue; // no prepacked path here: the row below is ATen's
+            let chosen = p.layout(Device::Cpu).expect("fp32 and bf16 prepare a layout");
+            let layout = if aten {
+                chosen.without_prepacking()
+            } else {
+                chosen.with_prepacking()
+            };
+            if !aten && !layout.prepacked {
+                continue; // this libtorch has no prepacked path: the row above is all there is
             }
-            let seg = Segmenter::load_in_layout(&w, Device::Cpu, layout)?;
+            let seg = Segmenter::load_in_layout(&w, Device::Cpu, Some(layout))?;
             let m = seg.model();
             let layout = m.inference_layout().expect("prepared");
             let x = layout.apply(&Tensor::rand([1, 3, sz, sz], (Kind::Float, Device::Cpu)));
@@ -59,7 +62,7 @@ fn main() -> anyhow::Result<()> {
                 "{} {:>5}{}: infer {t_all:.2} ms = backbone + neck {t_neck:.2} + neck modules {t_mods:.2} + head {t_head:.2} (head on the unrefined features {t_head_plain:.2})",
                 w.display(),
                 p.name(),
-                if aten { " (ATen convs)" } else { "" }
+                if aten { " (ATen convs)" } else { " (prepacked)" }
             );
         }
     }

@@ -404,13 +404,22 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let size = cfg.imgsz;
         let (frames, _) = &frames_at[&size];
         let mut per = Vec::new();
-        // each precision as `--precision` runs it, and, where its convolutions take oneDNN's
-        // prepacked path, also with ATen's convolutions ("-aten"): the path's gain in this run
+        // each precision as `--precision` runs it, and with the other convolution path where this
+        // libtorch has both: "-aten" (ATen's conv2d) where it picks oneDNN's prepacked path,
+        // "-prepacked" where it does not (AVX2-only CPUs): the choice checked in every run
         let mut variants: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let layout = p.layout(tch::Device::Cpu);
-            if let Some(l) = layout.filter(|l| l.prepacked) {
-                variants.push((format!("{}-aten", p.name()), Some(l.without_prepacking())));
+            if let Some(l) = layout {
+                let other = if l.prepacked {
+                    l.without_prepacking()
+                } else {
+                    l.with_prepacking()
+                };
+                if other != l {
+                    let suffix = if l.prepacked { "aten" } else { "prepacked" };
+                    variants.push((format!("{}-{suffix}", p.name()), Some(other)));
+                }
             }
             variants.push((p.name().to_string(), layout));
         }
@@ -438,7 +447,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             }
             let stages = stages.per_call(n);
             println!(
-                "seg {} {name:>9}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
+                "seg {} {name:>14}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
                 w.display(),
                 a.threads.threads,
                 seg.layout_description(),
@@ -464,7 +473,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let mut by_precision = serde_json::Map::new();
         for (name, ms, instances, stages) in per {
             if let Some(b) = baseline {
-                println!("    {} {name:>9} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
+                println!("    {} {name:>14} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
             }
             by_precision.insert(
                 name,

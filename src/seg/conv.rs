@@ -23,12 +23,22 @@ impl InferLayout {
         prepacked: false,
     };
 
-    /// Channels-last in `kind`, prepacked where this libtorch offers the path on the CPU.
+    /// Channels-last in `kind`, prepacked on the CPU where that is faster and this libtorch
+    /// offers the path ([`super::onednn`]).
     pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
         InferLayout {
             kind,
             channels_last: true,
-            prepacked: device == tch::Device::Cpu && super::onednn::available(),
+            prepacked: device == tch::Device::Cpu && super::onednn::profitable() && super::onednn::available(kind),
+        }
+    }
+
+    /// The same layout with the prepacked path on where this libtorch offers it, faster or not
+    /// (benchmarks compare the two on every CPU).
+    pub fn with_prepacking(self) -> InferLayout {
+        InferLayout {
+            prepacked: super::onednn::available(self.kind),
+            ..self
         }
     }
 

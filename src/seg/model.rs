@@ -478,12 +478,19 @@ mod tests {
             let exact = model.infer(&x);
             for (layout, tol) in [
                 (InferLayout::FP32, 1e-4),
-                (InferLayout::channels_last(Kind::Float, Device::Cpu), 1e-4),
+                // ATen's convolutions and the prepacked oneDNN path, whichever this CPU defaults to
+                (
+                    InferLayout::channels_last(Kind::Float, Device::Cpu).with_prepacking(),
+                    1e-4,
+                ),
                 (
                     InferLayout::channels_last(Kind::Float, Device::Cpu).without_prepacking(),
                     1e-4,
                 ),
-                (InferLayout::channels_last(Kind::BFloat16, Device::Cpu), 0.1),
+                (
+                    InferLayout::channels_last(Kind::BFloat16, Device::Cpu).with_prepacking(),
+                    0.1,
+                ),
                 (
                     InferLayout::channels_last(Kind::BFloat16, Device::Cpu).without_prepacking(),
                     0.1,

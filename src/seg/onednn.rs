@@ -17,7 +17,7 @@
 //! true of the pinned libtorch (2.13.0, docs/setup.md); the start-up check is what would catch a
 //! libtorch that changed it.
 use std::ffi::{c_char, CStr};
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 use tch::{Device, Kind, Tensor};
 use torch_sys::C_tensor;
 
@@ -45,60 +45,96 @@ type ConvPointwise = unsafe extern "C" fn(
 
 const SYMBOL: &CStr = c"aoti_torch_cpu_mkldnn__convolution_pointwise";
 
-/// The shim, if this libtorch exports it and it passed the start-up check.
+/// The shim, if this libtorch exports it.
 fn shim() -> Option<ConvPointwise> {
     static SHIM: OnceLock<Option<ConvPointwise>> = OnceLock::new();
     *SHIM.get_or_init(|| {
         // SAFETY: dlsym with RTLD_DEFAULT searches the objects already loaded (libtorch_cpu is a
         // dependency of this executable); the symbol, when present, has the signature above.
-        let f = unsafe {
+        unsafe {
             let p = libc::dlsym(libc::RTLD_DEFAULT, SYMBOL.as_ptr());
-            if p.is_null() {
-                return None;
-            }
-            std::mem::transmute::<*mut libc::c_void, ConvPointwise>(p)
-        };
-        self_check(f).then_some(f)
+            (!p.is_null()).then(|| std::mem::transmute::<*mut libc::c_void, ConvPointwise>(p))
+        }
     })
 }
 
-/// Whether convolutions can take the prepacked path in this process (CPU only).
-pub(super) fn available() -> bool {
-    shim().is_some()
+/// The shim for `kind` (fp32 or bf16), if this libtorch exports it and it passed the start-up check
+/// in that dtype. Checked per dtype: oneDNN runs bf16 convolutions only on CPUs with AVX-512 (or
+/// AVX2 with VNNI and bf16 conversions), and a CPU without them must keep the fp32 path.
+fn checked_shim(kind: Kind) -> Option<ConvPointwise> {
+    static FP32: OnceLock<Option<ConvPointwise>> = OnceLock::new();
+    static BF16: OnceLock<Option<ConvPointwise>> = OnceLock::new();
+    let cell = match kind {
+        Kind::Float => &FP32,
+        Kind::BFloat16 => &BF16,
+        _ => return None,
+    };
+    *cell.get_or_init(|| shim().filter(|&f| self_check(f, kind)))
 }
 
-/// A 3x3, 2-group convolution with bias and SiLU on a small non-square channels-last input, in
-/// fp32 and bf16: the packed path must agree with ATen's `conv2d` + `silu`.
-fn self_check(f: ConvPointwise) -> bool {
+/// Whether convolutions in `kind` can take the prepacked path in this process (CPU only).
+pub(super) fn available(kind: Kind) -> bool {
+    checked_shim(kind).is_some()
+}
+
+/// Whether the prepacked path is faster here than ATen's `conv2d`, so inference layouts take it
+/// ([`super::InferLayout::channels_last`]): where oneDNN runs its AVX-512 kernels. There it won on
+/// every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32, docs/benchmarks.md).
+/// With oneDNN held to AVX2 (`ONEDNN_MAX_CPU_ISA=AVX2` on the same Zen 5, standing in for an
+/// AVX2-only CPU) the forward was 5 % slower: oneDNN's AVX2 1x1 kernels carry about 20 us more
+/// per call than ATen's at 7x7 and 14x14, which outweighs the saved reorders. So AVX2-only CPUs
+/// keep ATen's path until a real one is timed.
+pub(super) fn profitable() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let avx512_core = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512dq");
+        // a cap below AVX-512 (SSE41, AVX, AVX2, AVX2_VNNI...) makes oneDNN run AVX2 kernels or less
+        let capped = std::env::var("ONEDNN_MAX_CPU_ISA")
+            .map(|isa| {
+                let isa = isa.to_ascii_uppercase();
+                !(isa.starts_with("AVX512") || isa.starts_with("AVX10") || isa == "ALL")
+            })
+            .unwrap_or(false);
+        avx512_core && !capped
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// A 3x3, 2-group, stride-(2, 1) convolution with bias and SiLU on a small non-square
+/// channels-last input in `kind`: the packed path must agree with ATen's `conv2d` + `silu`.
+fn self_check(f: ConvPointwise, kind: Kind) -> bool {
     let _guard = tch::no_grad_guard();
+    let tol = if kind == Kind::Float { 1e-4 } else { 5e-2 };
     // fixed, varied values in [-1, 1] (no random generator: this must not move the caller's seed)
-    let values = |n: i64, shape: &[i64], kind: Kind| {
+    let values = |n: i64, shape: &[i64]| {
         (Tensor::arange(n, (Kind::Float, Device::Cpu)) * 0.7)
             .sin()
             .view(shape)
             .to_kind(kind)
     };
-    [(Kind::Float, 1e-4), (Kind::BFloat16, 5e-2)]
-        .into_iter()
-        .all(|(kind, tol)| {
-            let x = super::to_channels_last(&values(4 * 9 * 7, &[1, 4, 9, 7], kind));
-            let w = values(6 * 2 * 3 * 3, &[6, 2, 3, 3], kind) * 0.3;
-            let b = values(6, &[6], kind);
-            let want = x.conv2d(&w, Some(&b), [2, 1], [1, 1], [1, 1], 2).silu();
-            let Some(conv) = PackedConv::with_shim(f, &w, Some(&b), [2, 1], [1, 1], 2, true) else {
-                return false;
-            };
-            let Some(got) = conv.try_forward(&x) else {
-                return false;
-            };
-            got.size() == want.size() && {
-                let err = (got.to_kind(Kind::Float) - want.to_kind(Kind::Float))
-                    .abs()
-                    .max()
-                    .double_value(&[]);
-                err < tol
-            }
-        })
+    let x = super::to_channels_last(&values(4 * 9 * 7, &[1, 4, 9, 7]));
+    let w = values(6 * 2 * 3 * 3, &[6, 2, 3, 3]) * 0.3;
+    let b = values(6, &[6]);
+    let want = x.conv2d(&w, Some(&b), [2, 1], [1, 1], [1, 1], 2).silu();
+    let Some(conv) = PackedConv::with_shim(f, &w, Some(&b), [2, 1], [1, 1], 2, true) else {
+        return false;
+    };
+    let Some(got) = conv.try_forward(&x) else {
+        return false;
+    };
+    got.size() == want.size() && {
+        let err = (got.to_kind(Kind::Float) - want.to_kind(Kind::Float))
+            .abs()
+            .max()
+            .double_value(&[]);
+        err < tol
+    }
 }
 
 /// A convolution ready for the prepacked path: weights in oneDNN's blocked layout, the bias, the
@@ -106,13 +142,27 @@ fn self_check(f: ConvPointwise) -> bool {
 #[derive(Debug)]
 pub(super) struct PackedConv {
     shim: ConvPointwise,
-    weight: Tensor,
+    /// The weights as a oneDNN tensor in plain layout: what each packing starts from.
+    plain: Tensor,
+    /// Packed for no input size in particular: the fallback, and the proof at construction that
+    /// libtorch packs these weights.
+    generic: Tensor,
+    /// Packed for the input sizes seen last (most recent last, at most [`SIZES_KEPT`]): oneDNN
+    /// picks its kernel, and the weight layout it wants, from the input's size. On AVX-512 the
+    /// generic packing is as fast; with oneDNN capped to AVX2, a 64 -> 64 3x3 stride-2
+    /// convolution at 56 px took 2.2 ms with it against 0.74 ms packed for its size (Zen 5,
+    /// `ONEDNN_MAX_CPU_ISA=AVX2`), so each size gets its own.
+    sized: Mutex<Vec<(Vec<i64>, Tensor)>>,
     bias: Option<Tensor>,
     stride: [i64; 2],
     padding: [i64; 2],
     groups: i64,
     silu: bool,
 }
+
+/// Input sizes a [`PackedConv`] keeps weights packed for (a model runs at one size; a few more
+/// cover tools that alternate).
+const SIZES_KEPT: usize = 4;
 
 impl PackedConv {
     /// Packs `weight` (`[c2, c1/groups, kh, kw]`, fp32 or bf16, on the CPU) for inputs of the
@@ -128,7 +178,15 @@ impl PackedConv {
         if weight.device() != Device::Cpu {
             return None;
         }
-        Self::with_shim(shim()?, weight, bias, stride, padding, groups, silu)
+        Self::with_shim(
+            checked_shim(weight.kind())?,
+            weight,
+            bias,
+            stride,
+            padding,
+            groups,
+            silu,
+        )
     }
 
     fn with_shim(
@@ -140,23 +198,40 @@ impl PackedConv {
         groups: i64,
         silu: bool,
     ) -> Option<Self> {
-        // the packed layout does not depend on the input size enough to matter (same times with
-        // and without it, per layer, bf16 and fp32 on Zen 5), so one packing serves every size
         // (ATen's reorder takes a oneDNN tensor, not a dense one)
-        let packed = weight
-            .contiguous()
-            .f_to_mkldnn(None)
-            .and_then(|w| w.f_mkldnn_reorder_conv2d_weight(padding, stride, [1, 1], groups, None::<&[i64]>))
+        let plain = weight.contiguous().f_to_mkldnn(None).ok()?;
+        let generic = plain
+            .f_mkldnn_reorder_conv2d_weight(padding, stride, [1, 1], groups, None::<&[i64]>)
             .ok()?;
         Some(Self {
             shim,
-            weight: packed,
+            plain,
+            generic,
+            sized: Mutex::new(Vec::new()),
             bias: bias.map(|b| b.contiguous()),
             stride,
             padding,
             groups,
             silu,
         })
+    }
+
+    /// The weights packed for an input of `size` (packed on first sight; the generic packing if
+    /// libtorch refuses).
+    fn weights_for(&self, size: &[i64]) -> Tensor {
+        let mut sized = self.sized.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, w)) = sized.iter().find(|(s, _)| s == size) {
+            return w.shallow_clone();
+        }
+        let packed = self
+            .plain
+            .f_mkldnn_reorder_conv2d_weight(self.padding, self.stride, [1, 1], self.groups, Some(size))
+            .unwrap_or_else(|_| self.generic.shallow_clone());
+        if sized.len() >= SIZES_KEPT {
+            drop(sized.remove(0));
+        }
+        sized.push((size.to_vec(), packed.shallow_clone()));
+        packed
     }
 
     /// `conv2d` (+ SiLU) of `x` (4-d, the weights' dtype; the result is channels-last).
@@ -170,6 +245,7 @@ impl PackedConv {
     }
 
     fn try_forward(&self, x: &Tensor) -> Option<Tensor> {
+        let weight = self.weights_for(&x.size());
         let dilation = [1i64, 1];
         let attr = if self.silu { c"swish" } else { c"none" };
         let mut bias = self.bias.as_ref().map(|b| b.as_ptr() as *mut C_tensor);
@@ -180,7 +256,7 @@ impl PackedConv {
         let rc = unsafe {
             (self.shim)(
                 x.as_ptr() as *mut C_tensor,
-                self.weight.as_ptr() as *mut C_tensor,
+                weight.as_ptr() as *mut C_tensor,
                 bias_ptr,
                 self.padding.as_ptr(),
                 2,
@@ -207,17 +283,22 @@ mod tests {
 
     #[test]
     fn packed_path_matches_aten_where_available() {
-        // pip libtorch on x86-64 has oneDNN and the shim: this test must not skip there
+        // pip libtorch on x86-64 has oneDNN and the shim: fp32 must not skip there, nor bf16 on a
+        // CPU with native bf16 (where `--precision auto` runs bf16)
         #[cfg(target_arch = "x86_64")]
         assert!(
-            available(),
-            "libtorch's oneDNN pointwise convolution was not found or failed its check"
+            available(Kind::Float),
+            "libtorch's oneDNN pointwise convolution was not found or failed its fp32 check"
         );
-        if !available() {
-            return;
+        // (ONEDNN_MAX_CPU_ISA can cap oneDNN below what the CPU has: then bf16 may not pass)
+        if crate::seg::infer::cpu_has_native_bf16() && std::env::var_os("ONEDNN_MAX_CPU_ISA").is_none() {
+            assert!(available(Kind::BFloat16), "the prepacked path failed its bf16 check");
         }
         let _guard = tch::no_grad_guard();
         for (kind, tol) in [(Kind::Float, 1e-4), (Kind::BFloat16, 5e-2)] {
+            if !available(kind) {
+                continue;
+            }
             for (c1, c2, k, s, g, silu) in [(8, 16, 3, 2, 1, true), (16, 16, 3, 1, 16, false), (8, 4, 1, 1, 1, true)] {
                 let x = crate::seg::to_channels_last(&Tensor::randn([1, c1, 13, 10], (kind, Device::Cpu)));
                 let w = Tensor::randn([c2, c1 / g, k, k], (kind, Device::Cpu)) * 0.2;
@@ -236,6 +317,9 @@ mod tests {
                     .double_value(&[]);
                 assert!(err < tol, "{kind:?} {c1}->{c2} k{k} s{s} g{g}: max err {err}");
             }
+        }
+        if !available(Kind::Float) {
+            return;
         }
         // no bias
         let x = Tensor::randn([1, 3, 8, 8], (Kind::Float, Device::Cpu));
