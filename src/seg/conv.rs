@@ -1,6 +1,6 @@
 //! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
 //! PyTorch-default initialisers (tch's defaults differ: docs/seg.md, "Training").
-use super::onednn::PackedConv;
+use super::onednn::{ConvSpec, PackedConv};
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
@@ -137,7 +137,7 @@ impl Conv1x1 {
             let _guard = tch::no_grad_guard();
             let w = self.conv.ws.to_kind(layout.kind);
             let b = self.conv.bs.as_ref().map(|b| b.to_kind(layout.kind));
-            PackedConv::new(&w, b.as_ref(), [1, 1], [0, 0], 1, false)
+            PackedConv::new(&w, b.as_ref(), ConvSpec::POINTWISE)
         } else {
             None
         };
@@ -239,7 +239,13 @@ impl FoldBn for Conv {
         self.folded = true;
         if layout.prepacked {
             let (s, p, g) = self.geometry;
-            self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), [s, s], [p, p], g, self.act);
+            let spec = ConvSpec {
+                stride: [s, s],
+                padding: [p, p],
+                groups: g,
+                silu: self.act,
+            };
+            self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), spec);
         }
     }
 }

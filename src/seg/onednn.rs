@@ -122,7 +122,17 @@ fn self_check(f: ConvPointwise, kind: Kind) -> bool {
     let w = values(6 * 2 * 3 * 3, &[6, 2, 3, 3]) * 0.3;
     let b = values(6, &[6]);
     let want = x.conv2d(&w, Some(&b), [2, 1], [1, 1], [1, 1], 2).silu();
-    let Some(conv) = PackedConv::with_shim(f, &w, Some(&b), [2, 1], [1, 1], 2, true) else {
+    let Some(conv) = PackedConv::with_shim(
+        f,
+        &w,
+        Some(&b),
+        ConvSpec {
+            stride: [2, 1],
+            padding: [1, 1],
+            groups: 2,
+            silu: true,
+        },
+    ) else {
         return false;
     };
     let Some(got) = conv.try_forward(&x) else {
@@ -154,10 +164,26 @@ pub(super) struct PackedConv {
     /// `ONEDNN_MAX_CPU_ISA=AVX2`), so each size gets its own.
     sized: Mutex<Vec<(Vec<i64>, Tensor)>>,
     bias: Option<Tensor>,
-    stride: [i64; 2],
-    padding: [i64; 2],
-    groups: i64,
-    silu: bool,
+    spec: ConvSpec,
+}
+
+/// A convolution's geometry (dilation 1) and whether SiLU follows it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) struct ConvSpec {
+    pub(super) stride: [i64; 2],
+    pub(super) padding: [i64; 2],
+    pub(super) groups: i64,
+    pub(super) silu: bool,
+}
+
+impl ConvSpec {
+    /// A 1x1 convolution, stride 1, no activation (the heads' and the SRG's biased convs).
+    pub(super) const POINTWISE: ConvSpec = ConvSpec {
+        stride: [1, 1],
+        padding: [0, 0],
+        groups: 1,
+        silu: false,
+    };
 }
 
 /// Input sizes a [`PackedConv`] keeps weights packed for (a model runs at one size; a few more
@@ -167,41 +193,18 @@ const SIZES_KEPT: usize = 4;
 impl PackedConv {
     /// Packs `weight` (`[c2, c1/groups, kh, kw]`, fp32 or bf16, on the CPU) for inputs of the
     /// same dtype; `None` where this path is not available or libtorch refuses the reorder.
-    pub(super) fn new(
-        weight: &Tensor,
-        bias: Option<&Tensor>,
-        stride: [i64; 2],
-        padding: [i64; 2],
-        groups: i64,
-        silu: bool,
-    ) -> Option<Self> {
+    pub(super) fn new(weight: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Option<Self> {
         if weight.device() != Device::Cpu {
             return None;
         }
-        Self::with_shim(
-            checked_shim(weight.kind())?,
-            weight,
-            bias,
-            stride,
-            padding,
-            groups,
-            silu,
-        )
+        Self::with_shim(checked_shim(weight.kind())?, weight, bias, spec)
     }
 
-    fn with_shim(
-        shim: ConvPointwise,
-        weight: &Tensor,
-        bias: Option<&Tensor>,
-        stride: [i64; 2],
-        padding: [i64; 2],
-        groups: i64,
-        silu: bool,
-    ) -> Option<Self> {
+    fn with_shim(shim: ConvPointwise, weight: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Option<Self> {
         // (ATen's reorder takes a oneDNN tensor, not a dense one)
         let plain = weight.contiguous().f_to_mkldnn(None).ok()?;
         let generic = plain
-            .f_mkldnn_reorder_conv2d_weight(padding, stride, [1, 1], groups, None::<&[i64]>)
+            .f_mkldnn_reorder_conv2d_weight(spec.padding, spec.stride, [1, 1], spec.groups, None::<&[i64]>)
             .ok()?;
         Some(Self {
             shim,
@@ -209,10 +212,7 @@ impl PackedConv {
             generic,
             sized: Mutex::new(Vec::new()),
             bias: bias.map(|b| b.contiguous()),
-            stride,
-            padding,
-            groups,
-            silu,
+            spec,
         })
     }
 
@@ -225,7 +225,13 @@ impl PackedConv {
         }
         let packed = self
             .plain
-            .f_mkldnn_reorder_conv2d_weight(self.padding, self.stride, [1, 1], self.groups, Some(size))
+            .f_mkldnn_reorder_conv2d_weight(
+                self.spec.padding,
+                self.spec.stride,
+                [1, 1],
+                self.spec.groups,
+                Some(size),
+            )
             .unwrap_or_else(|_| self.generic.shallow_clone());
         if sized.len() >= SIZES_KEPT {
             drop(sized.remove(0));
@@ -247,7 +253,7 @@ impl PackedConv {
     fn try_forward(&self, x: &Tensor) -> Option<Tensor> {
         let weight = self.weights_for(&x.size());
         let dilation = [1i64, 1];
-        let attr = if self.silu { c"swish" } else { c"none" };
+        let attr = if self.spec.silu { c"swish" } else { c"none" };
         let mut bias = self.bias.as_ref().map(|b| b.as_ptr() as *mut C_tensor);
         let bias_ptr = bias.as_mut().map_or(std::ptr::null_mut(), |b| b as *mut *mut C_tensor);
         let mut out: *mut C_tensor = std::ptr::null_mut();
@@ -258,13 +264,13 @@ impl PackedConv {
                 x.as_ptr() as *mut C_tensor,
                 weight.as_ptr() as *mut C_tensor,
                 bias_ptr,
-                self.padding.as_ptr(),
+                self.spec.padding.as_ptr(),
                 2,
-                self.stride.as_ptr(),
+                self.spec.stride.as_ptr(),
                 2,
                 dilation.as_ptr(),
                 2,
-                self.groups,
+                self.spec.groups,
                 attr.as_ptr(),
                 std::ptr::null(),
                 0,
@@ -306,9 +312,18 @@ mod tests {
                 let p = k / 2;
                 let want = x.conv2d(&w, Some(&b), [s, s], [p, p], [1, 1], g);
                 let want = if silu { want.silu() } else { want };
-                let got = PackedConv::new(&w, Some(&b), [s, s], [p, p], g, silu)
-                    .unwrap()
-                    .forward(&x);
+                let got = PackedConv::new(
+                    &w,
+                    Some(&b),
+                    ConvSpec {
+                        stride: [s, s],
+                        padding: [p, p],
+                        groups: g,
+                        silu,
+                    },
+                )
+                .unwrap()
+                .forward(&x);
                 assert_eq!(got.size(), want.size());
                 assert_eq!(got.kind(), kind);
                 let err = (got.to_kind(Kind::Float) - want.to_kind(Kind::Float))
@@ -324,7 +339,16 @@ mod tests {
         // no bias
         let x = Tensor::randn([1, 3, 8, 8], (Kind::Float, Device::Cpu));
         let w = Tensor::randn([5, 3, 3, 3], (Kind::Float, Device::Cpu));
-        let got = PackedConv::new(&w, None, [1, 1], [1, 1], 1, false).unwrap().forward(&x);
+        let got = PackedConv::new(
+            &w,
+            None,
+            ConvSpec {
+                padding: [1, 1],
+                ..ConvSpec::POINTWISE
+            },
+        )
+        .unwrap()
+        .forward(&x);
         let err = (got - x.conv2d(&w, None::<Tensor>, [1, 1], [1, 1], [1, 1], 1))
             .abs()
             .max()
