@@ -8,7 +8,7 @@ use tch::{Kind, Tensor};
 /// Numeric layout of an inference model after `FoldBn::fold_bn`: the dtype of every weight and
 /// activation, whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
 /// convolutions run faster in (bf16 especially), and whether the convolutions take oneDNN's
-/// prepacked path with the SiLU fused ([`super::onednn`]; CPU only, channels-last only).
+/// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InferLayout {
     pub kind: Kind,
@@ -24,7 +24,7 @@ impl InferLayout {
     };
 
     /// Channels-last in `kind`, prepacked on the CPU where that is faster and this libtorch
-    /// offers the path ([`super::onednn`]).
+    /// offers the path (`src/seg/onednn.rs`).
     pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
         InferLayout {
             kind,
