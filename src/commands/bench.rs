@@ -457,7 +457,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
                 stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
             );
-            per.push((name, ms, instances as f64 / n as f64, stages));
+            per.push((name, seg.layout_description(), ms, instances as f64 / n as f64, stages));
         }
         timed.push((w, cfg, per));
     }
@@ -471,13 +471,13 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     for (w, cfg, per) in timed {
         let mut by_precision = serde_json::Map::new();
-        for (name, ms, instances, stages) in per {
+        for (name, layout, ms, instances, stages) in per {
             if let Some(b) = baseline {
                 println!("    {} {name:>14} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
             }
             by_precision.insert(
                 name,
-                json!({"ms": ms, "instances_per_frame": instances,
+                json!({"ms": ms, "layout": layout, "instances_per_frame": instances,
                        "ratio_to_ultralytics": baseline.map(|b| ms / b), "mean_stage_ms": stages}),
             );
         }

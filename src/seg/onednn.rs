@@ -77,6 +77,17 @@ pub(super) fn available(kind: Kind) -> bool {
     checked_shim(kind).is_some()
 }
 
+/// Whether an `ONEDNN_MAX_CPU_ISA` value holds oneDNN below its AVX-512 kernels (`SSE41`, `AVX`,
+/// `AVX2`, `AVX2_VNNI`, ...; unset, `ALL`, `AVX512_*` and `AVX10_*` do not; case as oneDNN reads it,
+/// either).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn caps_below_avx512(value: Option<&str>) -> bool {
+    value.is_some_and(|isa| {
+        let isa = isa.to_ascii_uppercase();
+        !(isa.starts_with("AVX512") || isa.starts_with("AVX10") || isa == "ALL")
+    })
+}
+
 /// Whether the prepacked path is faster here than ATen's `conv2d`, so inference layouts take it
 /// ([`super::InferLayout::channels_last`]): where oneDNN runs its AVX-512 kernels. There it won on
 /// every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32, docs/benchmarks.md).
@@ -91,13 +102,7 @@ pub(super) fn profitable() -> bool {
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vl")
             && std::arch::is_x86_feature_detected!("avx512dq");
-        // a cap below AVX-512 (SSE41, AVX, AVX2, AVX2_VNNI...) makes oneDNN run AVX2 kernels or less
-        let capped = std::env::var("ONEDNN_MAX_CPU_ISA")
-            .map(|isa| {
-                let isa = isa.to_ascii_uppercase();
-                !(isa.starts_with("AVX512") || isa.starts_with("AVX10") || isa == "ALL")
-            })
-            .unwrap_or(false);
+        let capped = caps_below_avx512(std::env::var("ONEDNN_MAX_CPU_ISA").ok().as_deref());
         avx512_core && !capped
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -286,6 +291,22 @@ impl PackedConv {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_isa_cap_below_avx512_is_recognised() {
+        for v in ["AVX2", "avx2", "AVX2_VNNI", "AVX2_VNNI_2", "SSE41", "AVX"] {
+            assert!(caps_below_avx512(Some(v)), "{v}");
+        }
+        for v in [
+            None,
+            Some("ALL"),
+            Some("AVX512_CORE"),
+            Some("avx512_core_amx"),
+            Some("AVX10_1_512"),
+        ] {
+            assert!(!caps_below_avx512(v), "{v:?}");
+        }
+    }
 
     #[test]
     fn packed_path_matches_aten_where_available() {
