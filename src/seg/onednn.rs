@@ -1,4 +1,4 @@
-//! Inference convolutions through oneDNN with their weights packed once, and the SiLU fused.
+//! Inference convolutions through oneDNN, weights packed ahead of time and the SiLU fused.
 //!
 //! `conv2d` in ATen re-packs the weights into oneDNN's blocked layout on every call (106 reorders
 //! per 224-px bf16 frame of SRG-YOLO, 1.9 ms of about 9.5 ms on one Zen 5 core; `ONEDNN_VERBOSE`,
@@ -14,7 +14,7 @@
 //!
 //! The shim's tensor handles are `at::Tensor*`, the same as tch's `C_tensor` pointers (the shim
 //! allocates its result with `new at::Tensor`, which tch's `Tensor` frees with `delete`). That is
-//! true of the pinned libtorch (2.13.0, docs/setup.md); the start-up check is what would catch a
+//! true of the pinned libtorch (2.13.0, README.md); the start-up check is what would catch a
 //! libtorch that changed it.
 use std::ffi::{c_char, CStr};
 use std::sync::{Mutex, OnceLock};
@@ -92,7 +92,7 @@ fn caps_below_avx512(value: Option<&str>) -> bool {
 /// ([`super::InferLayout::channels_last`]): where oneDNN runs its AVX-512 kernels. There it won on
 /// every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32, docs/benchmarks.md).
 /// With oneDNN held to AVX2 (`ONEDNN_MAX_CPU_ISA=AVX2` on the same Zen 5, standing in for an
-/// AVX2-only CPU) the forward was 5 % slower: oneDNN's AVX2 1x1 kernels carry about 20 us more
+/// AVX2-only CPU) the forward was 5-8 % slower: oneDNN's AVX2 1x1 kernels carry about 20 us more
 /// per call than ATen's at 7x7 and 14x14, which outweighs the saved reorders. So AVX2-only CPUs
 /// keep ATen's path until a real one is timed.
 pub(super) fn profitable() -> bool {
@@ -162,7 +162,7 @@ pub(super) struct PackedConv {
     /// Packed for no input size in particular: the fallback, and the proof at construction that
     /// libtorch packs these weights.
     generic: Tensor,
-    /// Packed for the input sizes seen last (most recent last, at most [`SIZES_KEPT`]): oneDNN
+    /// Packed per input size seen (at most [`SIZES_KEPT`], the oldest dropped first): oneDNN
     /// picks its kernel, and the weight layout it wants, from the input's size. On AVX-512 the
     /// generic packing is as fast; with oneDNN capped to AVX2, a 64 -> 64 3x3 stride-2
     /// convolution at 56 px took 2.2 ms with it against 0.74 ms packed for its size (Zen 5,
