@@ -160,9 +160,9 @@ impl nn::Module for Conv1x1 {
 pub(super) struct Conv {
     conv: nn::Conv2D,
     bn: nn::BatchNorm,
-    act: bool,
-    /// `(stride, padding, groups)`, for the prepacked path (tch keeps its config private).
-    geometry: (i64, i64, i64),
+    /// Stride, padding, groups and whether SiLU follows (tch keeps its conv config private; the
+    /// prepacked path needs it).
+    spec: ConvSpec,
     /// The batch norm lives in `conv`'s weight and bias ([`FoldBn`]).
     folded: bool,
     /// The folded convolution (+ SiLU) through oneDNN with packed weights
@@ -189,8 +189,12 @@ impl Conv {
         Self {
             conv: nn::conv2d(p / "conv", c1, c2, k, cfg),
             bn: nn::batch_norm2d(p / "bn", c2, yolo_batch_norm_config()),
-            act,
-            geometry: (s, k / 2, g),
+            spec: ConvSpec {
+                stride: [s, s],
+                padding: [k / 2, k / 2],
+                groups: g,
+                silu: act,
+            },
             folded: false,
             packed: None,
         }
@@ -208,10 +212,10 @@ impl nn::ModuleT for Conv {
             let ys = xs.apply(&self.conv);
             // the prepared model's own SiLU (in place, same maths to rounding: super::act);
             // the unfolded model keeps libtorch's, so `--precision exact` stays PyTorch's numerics
-            return if self.act { super::act::silu_owned(ys) } else { ys };
+            return if self.spec.silu { super::act::silu_owned(ys) } else { ys };
         }
         let ys = xs.apply(&self.conv).apply_t(&self.bn, train);
-        if self.act {
+        if self.spec.silu {
             ys.silu()
         } else {
             ys
@@ -238,14 +242,7 @@ impl FoldBn for Conv {
         self.conv.bs = Some(b.to_kind(layout.kind));
         self.folded = true;
         if layout.prepacked {
-            let (s, p, g) = self.geometry;
-            let spec = ConvSpec {
-                stride: [s, s],
-                padding: [p, p],
-                groups: g,
-                silu: self.act,
-            };
-            self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), spec);
+            self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec);
         }
     }
 }

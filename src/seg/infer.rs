@@ -69,15 +69,15 @@ pub enum Precision {
 impl Precision {
     /// The layout to prepare a model in on `device` (`None`: leave it exactly as trained).
     pub fn layout(self, device: Device) -> Option<InferLayout> {
-        let bf16 = InferLayout::channels_last(Kind::BFloat16, device);
-        let fp32 = InferLayout::channels_last(Kind::Float, device);
-        match self {
-            Precision::Exact => None,
-            Precision::Fp32 => Some(fp32),
-            Precision::Bf16 => Some(bf16),
-            Precision::Auto if device != Device::Cpu || cpu_has_native_bf16() => Some(bf16),
-            Precision::Auto => Some(fp32),
-        }
+        // only the chosen dtype's layout is built: each checks its dtype's prepacked path once
+        let kind = match self {
+            Precision::Exact => return None,
+            Precision::Fp32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+            Precision::Auto if device != Device::Cpu || cpu_has_native_bf16() => Kind::BFloat16,
+            Precision::Auto => Kind::Float,
+        };
+        Some(InferLayout::channels_last(kind, device))
     }
 
     pub fn name(self) -> &'static str {

@@ -8,7 +8,7 @@
 //! (`mkldnn_reorder_conv2d_weight`), keeps channels-last activations, and applies the activation as
 //! a oneDNN post-op inside the convolution. tch does not bind that operator, but libtorch exports
 //! it with a C ABI for ahead-of-time compiled models (`aoti_torch_cpu_mkldnn__convolution_pointwise`,
-//! torch/csrc/inductor/aoti_torch/c/shim_cpu.h). We look the symbol up at run time, so a libtorch
+//! in the CPU part of libtorch's AOTInductor C shim). We look the symbol up at run time, so a libtorch
 //! without it (or without oneDNN) loses only this path, and check once, on a small convolution,
 //! that it gives ATen's answer before any model uses it.
 //!
