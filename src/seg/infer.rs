@@ -111,10 +111,10 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
             "{}, batch norm folded, {}{}",
             if l.kind == Kind::BFloat16 { "bf16" } else { "fp32" },
             if l.channels_last { "channels-last" } else { "NCHW" },
-            if l.prepacked {
-                ", oneDNN prepacked conv+SiLU"
-            } else {
-                ""
+            match (l.prepacked, super::onednn::primitives(l.kind)) {
+                (true, true) => ", oneDNN prepacked conv+SiLU (kept primitives)",
+                (true, false) => ", oneDNN prepacked conv+SiLU",
+                (false, _) => "",
             }
         ),
     }

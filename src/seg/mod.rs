@@ -10,6 +10,7 @@ mod config;
 mod conv;
 mod data;
 mod decode;
+mod dnnl;
 mod ema;
 mod eval;
 mod failures;

@@ -17,9 +17,11 @@
 //! true of the pinned libtorch (2.13.0, README.md); the start-up check is what would catch a
 //! libtorch that changed it.
 use std::ffi::{c_char, CStr};
-use std::sync::{Mutex, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use tch::{Device, Kind, Tensor};
 use torch_sys::C_tensor;
+
+use super::dnnl::DirectConv;
 
 /// `aoti_torch_cpu_mkldnn__convolution_pointwise`: X, W, optional bias (a pointer to a handle, or
 /// null), padding, stride and dilation (each a pointer and a length), groups, the post-op's name,
@@ -43,7 +45,7 @@ type ConvPointwise = unsafe extern "C" fn(
     ret0: *mut *mut C_tensor,
 ) -> i32;
 
-const SYMBOL: &CStr = c"aoti_torch_cpu_mkldnn__convolution_pointwise";
+pub(super) const SYMBOL: &CStr = c"aoti_torch_cpu_mkldnn__convolution_pointwise";
 
 /// The shim, if this libtorch exports it.
 fn shim() -> Option<ConvPointwise> {
@@ -69,7 +71,13 @@ fn checked_shim(kind: Kind) -> Option<ConvPointwise> {
         Kind::BFloat16 => &BF16,
         _ => return None,
     };
-    *cell.get_or_init(|| shim().filter(|&f| self_check(f, kind)))
+    *cell.get_or_init(|| {
+        shim().filter(|&f| {
+            self_check(kind, |x, w, b, spec| {
+                PackedConv::with_shim(f, w, Some(b), spec)?.try_forward(x)
+            })
+        })
+    })
 }
 
 /// Whether convolutions in `kind` can take the prepacked path in this process (CPU only).
@@ -86,6 +94,12 @@ fn caps_below_avx512(value: Option<&str>) -> bool {
         let isa = isa.to_ascii_uppercase();
         !(isa.starts_with("AVX512") || isa.starts_with("AVX10") || isa == "ALL")
     })
+}
+
+/// Whether prepacked convolutions in `kind` run as oneDNN primitives kept per layer and input
+/// size (else through libtorch's operator).
+pub(super) fn primitives(kind: Kind) -> bool {
+    available(kind) && direct_ok(kind)
 }
 
 /// Whether the prepacked path is faster here than ATen's `conv2d`, so inference layouts take it
@@ -112,8 +126,9 @@ pub(super) fn profitable() -> bool {
 }
 
 /// A 3x3, 2-group, stride-(2, 1) convolution with bias and SiLU on a small non-square
-/// channels-last input in `kind`: the packed path must agree with ATen's `conv2d` + `silu`.
-fn self_check(f: ConvPointwise, kind: Kind) -> bool {
+/// channels-last input in `kind`: `conv` (weights, bias, geometry, input) must agree with ATen's
+/// `conv2d` + `silu`.
+fn self_check(kind: Kind, conv: impl Fn(&Tensor, &Tensor, &Tensor, ConvSpec) -> Option<Tensor>) -> bool {
     let _guard = tch::no_grad_guard();
     let tol = if kind == Kind::Float { 1e-4 } else { 5e-2 };
     // fixed, varied values in [-1, 1] (no random generator: this must not move the caller's seed)
@@ -127,20 +142,13 @@ fn self_check(f: ConvPointwise, kind: Kind) -> bool {
     let w = values(6 * 2 * 3 * 3, &[6, 2, 3, 3]) * 0.3;
     let b = values(6, &[6]);
     let want = x.conv2d(&w, Some(&b), [2, 1], [1, 1], [1, 1], 2).silu();
-    let Some(conv) = PackedConv::with_shim(
-        f,
-        &w,
-        Some(&b),
-        ConvSpec {
-            stride: [2, 1],
-            padding: [1, 1],
-            groups: 2,
-            silu: true,
-        },
-    ) else {
-        return false;
+    let spec = ConvSpec {
+        stride: [2, 1],
+        padding: [1, 1],
+        groups: 2,
+        silu: true,
     };
-    let Some(got) = conv.try_forward(&x) else {
+    let Some(got) = conv(&x, &w, &b, spec) else {
         return false;
     };
     got.size() == want.size() && {
@@ -150,6 +158,28 @@ fn self_check(f: ConvPointwise, kind: Kind) -> bool {
             .double_value(&[]);
         err < tol
     }
+}
+
+/// Whether convolutions in `kind` run as oneDNN primitives kept per layer and input size
+/// ([`super::dnnl`]): oneDNN's API was found in libtorch, it passed the start-up check in `kind`,
+/// and `USVIEW_ONEDNN_PRIMITIVES` is not `0` (a switch for measuring the two prepacked paths
+/// against each other, docs/seg.md).
+fn direct_ok(kind: Kind) -> bool {
+    static FP32: OnceLock<bool> = OnceLock::new();
+    static BF16: OnceLock<bool> = OnceLock::new();
+    let cell = match kind {
+        Kind::Float => &FP32,
+        Kind::BFloat16 => &BF16,
+        _ => return false,
+    };
+    *cell.get_or_init(|| {
+        std::env::var("USVIEW_ONEDNN_PRIMITIVES").map_or(true, |v| v != "0")
+            && super::dnnl::found()
+            && self_check(kind, |x, w, b, spec| {
+                let size: [i64; 4] = x.size().try_into().ok()?;
+                super::dnnl::DirectConv::new(size, w, Some(b), spec)?.forward(x)
+            })
+    })
 }
 
 /// A convolution ready for the prepacked path: weights in oneDNN's blocked layout, the bias, the
@@ -167,9 +197,29 @@ pub(super) struct PackedConv {
     /// generic packing is as fast; with oneDNN capped to AVX2, a 64 -> 64 3x3 stride-2
     /// convolution at 56 px took 2.2 ms with it against 0.74 ms packed for its size (Zen 5,
     /// `ONEDNN_MAX_CPU_ISA=AVX2`), so each size gets its own.
-    sized: Mutex<Vec<(Vec<i64>, Tensor)>>,
+    sized: Mutex<Vec<(Vec<i64>, Sized)>>,
+    /// The weights as a dense tensor (what a oneDNN primitive's packing starts from).
+    dense: Tensor,
     bias: Option<Tensor>,
     spec: ConvSpec,
+}
+
+/// What a [`PackedConv`] keeps for one input size.
+#[derive(Debug)]
+enum Sized {
+    /// A oneDNN primitive with its own packed weights ([`super::dnnl`]).
+    Primitive(Arc<DirectConv>),
+    /// Weights packed for libtorch's pointwise-convolution operator.
+    Shim(Tensor),
+}
+
+impl Clone for Sized {
+    fn clone(&self) -> Self {
+        match self {
+            Sized::Primitive(p) => Sized::Primitive(Arc::clone(p)),
+            Sized::Shim(w) => Sized::Shim(w.shallow_clone()),
+        }
+    }
 }
 
 /// A convolution's geometry (dilation 1) and whether SiLU follows it.
@@ -207,7 +257,8 @@ impl PackedConv {
 
     fn with_shim(shim: ConvPointwise, weight: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Option<Self> {
         // (ATen's reorder takes a oneDNN tensor, not a dense one)
-        let plain = weight.contiguous().f_to_mkldnn(None).ok()?;
+        let dense = weight.contiguous();
+        let plain = dense.f_to_mkldnn(None).ok()?;
         let generic = plain
             .f_mkldnn_reorder_conv2d_weight(spec.padding, spec.stride, [1, 1], spec.groups, None::<&[i64]>)
             .ok()?;
@@ -216,33 +267,44 @@ impl PackedConv {
             plain,
             generic,
             sized: Mutex::new(Vec::new()),
+            dense,
             bias: bias.map(|b| b.contiguous()),
             spec,
         })
     }
 
-    /// The weights packed for an input of `size` (packed on first sight; the generic packing if
-    /// libtorch refuses).
-    fn weights_for(&self, size: &[i64]) -> Tensor {
+    /// What runs inputs of `size`, made on first sight: a oneDNN primitive where [`direct_ok`],
+    /// else the weights packed for the shim (the generic packing if libtorch refuses).
+    fn prepared_for(&self, size: &[i64]) -> Sized {
         let mut sized = self.sized.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, w)) = sized.iter().find(|(s, _)| s == size) {
-            return w.shallow_clone();
+        if let Some((_, prepared)) = sized.iter().find(|(s, _)| s == size) {
+            return prepared.clone();
         }
-        let packed = self
-            .plain
-            .f_mkldnn_reorder_conv2d_weight(
-                self.spec.padding,
-                self.spec.stride,
-                [1, 1],
-                self.spec.groups,
-                Some(size),
-            )
-            .unwrap_or_else(|_| self.generic.shallow_clone());
+        let primitive = match <[i64; 4]>::try_from(size) {
+            Ok(size4) if direct_ok(self.dense.kind()) => {
+                DirectConv::new(size4, &self.dense, self.bias.as_ref(), self.spec)
+            }
+            _ => None,
+        };
+        let prepared = match primitive {
+            Some(p) => Sized::Primitive(Arc::new(p)),
+            None => Sized::Shim(
+                self.plain
+                    .f_mkldnn_reorder_conv2d_weight(
+                        self.spec.padding,
+                        self.spec.stride,
+                        [1, 1],
+                        self.spec.groups,
+                        Some(size),
+                    )
+                    .unwrap_or_else(|_| self.generic.shallow_clone()),
+            ),
+        };
         if sized.len() >= SIZES_KEPT {
             drop(sized.remove(0));
         }
-        sized.push((size.to_vec(), packed.shallow_clone()));
-        packed
+        sized.push((size.to_vec(), prepared.clone()));
+        prepared
     }
 
     /// `conv2d` (+ SiLU) of `x` (4-d, the weights' dtype; the result is channels-last).
@@ -256,7 +318,26 @@ impl PackedConv {
     }
 
     fn try_forward(&self, x: &Tensor) -> Option<Tensor> {
-        let weight = self.weights_for(&x.size());
+        let size = x.size();
+        match self.prepared_for(&size) {
+            Sized::Primitive(p) => {
+                let size4: [i64; 4] = size.as_slice().try_into().ok()?;
+                // (a primitive takes dense channels-last input only; a channel slice, such as
+                // the half of a C3k2's split its bottlenecks read, is copied first)
+                let y = if super::dnnl::is_dense_nhwc(x, size4) {
+                    p.forward(x)
+                } else {
+                    p.forward(&super::to_channels_last(x))
+                };
+                // (a primitive that fails at run time leaves the call to the shim)
+                y.or_else(|| self.shim_forward(x, &self.generic))
+            }
+            Sized::Shim(w) => self.shim_forward(x, &w),
+        }
+    }
+
+    /// The convolution through libtorch's pointwise-convolution operator, with `weight` packed for it.
+    fn shim_forward(&self, x: &Tensor, weight: &Tensor) -> Option<Tensor> {
         let dilation = [1i64, 1];
         let attr = if self.spec.silu { c"swish" } else { c"none" };
         let mut bias = self.bias.as_ref().map(|b| b.as_ptr() as *mut C_tensor);
@@ -356,6 +437,26 @@ mod tests {
         }
         if !available(Kind::Float) {
             return;
+        }
+        // the pinned libtorch reaches oneDNN's own API: layers run as kept primitives there
+        #[cfg(target_arch = "x86_64")]
+        if std::env::var("USVIEW_ONEDNN_PRIMITIVES").map_or(true, |v| v != "0") {
+            assert!(direct_ok(Kind::Float), "oneDNN primitives failed their fp32 check");
+        }
+        // a channel slice (what a C3k2's bottleneck reads) is no dense input: same answer
+        let wide = crate::seg::to_channels_last(&Tensor::randn([1, 16, 9, 7], (Kind::Float, Device::Cpu)));
+        let half = wide.narrow(1, 8, 8);
+        let w = Tensor::randn([6, 8, 3, 3], (Kind::Float, Device::Cpu)) * 0.2;
+        let spec = ConvSpec {
+            padding: [1, 1],
+            silu: true,
+            ..ConvSpec::POINTWISE
+        };
+        let conv = PackedConv::new(&w, None, spec).unwrap();
+        let want = half.conv2d(&w, None::<Tensor>, [1, 1], [1, 1], [1, 1], 1).silu();
+        for _ in 0..2 {
+            let err = (conv.forward(&half) - &want).abs().max().double_value(&[]);
+            assert!(err < 1e-4, "channel slice: {err}");
         }
         // no bias
         let x = Tensor::randn([1, 3, 8, 8], (Kind::Float, Device::Cpu));
