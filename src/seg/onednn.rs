@@ -107,8 +107,10 @@ pub(super) fn primitives(kind: Kind) -> bool {
 /// every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32, docs/benchmarks.md).
 /// With oneDNN held to AVX2 (`ONEDNN_MAX_CPU_ISA=AVX2` on the same Zen 5, standing in for an
 /// AVX2-only CPU) the forward was 5-8 % slower: oneDNN's AVX2 1x1 kernels carry about 20 us more
-/// per call than ATen's at 7x7 and 14x14, which outweighs the saved reorders. So AVX2-only CPUs
-/// keep ATen's path until a real one is timed.
+/// per call than ATen's at 7x7 and 14x14, which outweighs the saved reorders. With the primitives
+/// kept ([`super::dnnl`]) the stand-in's forward was 3-7 % faster than ATen's, but per layer the two
+/// were even (oneDNN's AVX2 kernels lose on channels-last 3x3 convolutions of large maps). So
+/// AVX2-only CPUs keep ATen's path until a real one is timed.
 pub(super) fn profitable() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
