@@ -892,6 +892,39 @@ mod tests {
     }
 
     #[test]
+    fn one_primitive_serves_several_threads() {
+        if !found() {
+            return;
+        }
+        let _guard = tch::no_grad_guard();
+        let w = Tensor::randn([16, 8, 3, 3], (Kind::Float, Device::Cpu)) * 0.2;
+        let spec = ConvSpec {
+            padding: [1, 1],
+            silu: true,
+            ..ConvSpec::POINTWISE
+        };
+        let conv = DirectConv::new([1, 8, 12, 10], &w, None, spec).unwrap();
+        let inputs: Vec<Tensor> = (0..4)
+            .map(|_| crate::seg::to_channels_last(&Tensor::randn([1, 8, 12, 10], (Kind::Float, Device::Cpu))))
+            .collect();
+        let alone: Vec<Tensor> = inputs.iter().map(|x| conv.forward(x).unwrap()).collect();
+        // four threads at once on the one primitive: each call keeps its own memory objects and
+        // scratchpad, so every answer is the one it gives alone, to the bit
+        std::thread::scope(|scope| {
+            for (x, want) in inputs.iter().zip(&alone) {
+                let conv = &conv;
+                let (x, want) = (x.shallow_clone(), want.shallow_clone()); // (a tensor is Send, not Sync)
+                scope.spawn(move || {
+                    let _guard = tch::no_grad_guard();
+                    for _ in 0..25 {
+                        assert!(conv.forward(&x).unwrap().equal(&want));
+                    }
+                });
+            }
+        });
+    }
+
+    #[test]
     fn density_is_read_from_strides() {
         let x = crate::seg::to_channels_last(&Tensor::zeros([1, 8, 5, 4], (Kind::Float, Device::Cpu)));
         assert!(is_dense_nhwc(&x, [1, 8, 5, 4]));
