@@ -1,6 +1,8 @@
 //! Where a prepared model's forward time goes: backbone + neck, the neck modules (SRG), the head;
 //! with ATen's convolutions and with the prepacked oneDNN path where this libtorch has it.
 //! Batch 1, 256 x 256 (or `SZ` x `SZ` from the environment), one thread, median of 40 after 5 warm-up calls.
+//! The prepacked rows run oneDNN primitives kept per layer where they passed their check; with
+//! `USVIEW_ONEDNN_PRIMITIVES=0` they run through libtorch's pointwise-convolution operator instead.
 //! `SZ=160 cargo run --release --example profile_seg -- weights/yolo11n-seg.safetensors weights/srg-yolo11n-seg.safetensors`
 use std::path::PathBuf;
 use tch::{Device, Kind, Tensor};

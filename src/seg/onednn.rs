@@ -198,13 +198,18 @@ pub(super) struct PackedConv {
     /// picks its kernel, and the weight layout it wants, from the input's size. On AVX-512 the
     /// generic packing is as fast; with oneDNN capped to AVX2, a 64 -> 64 3x3 stride-2
     /// convolution at 56 px took 2.2 ms with it against 0.74 ms packed for its size (Zen 5,
-    /// `ONEDNN_MAX_CPU_ISA=AVX2`), so each size gets its own.
-    sized: Mutex<Vec<(Vec<i64>, Sized)>>,
+    /// `ONEDNN_MAX_CPU_ISA=AVX2`), so each size gets its own. Keyed by the intra-op thread count
+    /// too: a oneDNN primitive splits its work for the thread count it was created under and
+    /// keeps that split, so one made at 1 thread would run on 1 thread after a switch to 2.
+    sized: Mutex<Vec<(SizedKey, Sized)>>,
     /// The weights as a dense tensor (what a oneDNN primitive's packing starts from).
     dense: Tensor,
     bias: Option<Tensor>,
     spec: ConvSpec,
 }
+
+/// An input size and the intra-op thread count a [`Sized`] was made for.
+type SizedKey = (Vec<i64>, i32);
 
 /// What a [`PackedConv`] keeps for one input size.
 #[derive(Debug)]
@@ -243,9 +248,9 @@ impl ConvSpec {
     };
 }
 
-/// Input sizes a [`PackedConv`] keeps weights packed for (a model runs at one size; a few more
-/// cover tools that alternate).
-const SIZES_KEPT: usize = 4;
+/// Input sizes (and thread counts) a [`PackedConv`] keeps weights packed for (a model runs at one
+/// size; a few more cover tools that alternate, and `--threads auto` tries two counts).
+const SIZES_KEPT: usize = 8;
 
 impl PackedConv {
     /// Packs `weight` (`[c2, c1/groups, kh, kw]`, fp32 or bf16, on the CPU) for inputs of the
@@ -275,11 +280,13 @@ impl PackedConv {
         })
     }
 
-    /// What runs inputs of `size`, made on first sight: a oneDNN primitive where [`direct_ok`],
-    /// else the weights packed for the shim (the generic packing if libtorch refuses).
+    /// What runs inputs of `size` at the current intra-op thread count, made on first sight: a
+    /// oneDNN primitive where [`direct_ok`], else the weights packed for the shim (the generic
+    /// packing if libtorch refuses).
     fn prepared_for(&self, size: &[i64]) -> Sized {
+        let threads = tch::get_num_threads();
         let mut sized = self.sized.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, prepared)) = sized.iter().find(|(s, _)| s == size) {
+        if let Some((_, prepared)) = sized.iter().find(|((s, t), _)| s == size && *t == threads) {
             return prepared.clone();
         }
         let primitive = match <[i64; 4]>::try_from(size) {
@@ -305,7 +312,7 @@ impl PackedConv {
         if sized.len() >= SIZES_KEPT {
             drop(sized.remove(0));
         }
-        sized.push((size.to_vec(), prepared.clone()));
+        sized.push(((size.to_vec(), threads), prepared.clone()));
         prepared
     }
 
@@ -389,6 +396,30 @@ mod tests {
         ] {
             assert!(!caps_below_avx512(v), "{v:?}");
         }
+    }
+
+    #[test]
+    fn each_thread_count_gets_its_own_primitive() {
+        if !primitives(Kind::Float) {
+            return;
+        }
+        let _guard = tch::no_grad_guard();
+        let before = tch::get_num_threads();
+        let x = crate::seg::to_channels_last(&Tensor::randn([1, 8, 9, 7], (Kind::Float, Device::Cpu)));
+        let w = Tensor::randn([4, 8, 1, 1], (Kind::Float, Device::Cpu));
+        let conv = PackedConv::new(&w, None, ConvSpec::POINTWISE).unwrap();
+        let kept = || conv.sized.lock().unwrap().len();
+        tch::set_num_threads(1);
+        let one = conv.forward(&x);
+        tch::set_num_threads(2);
+        let two = conv.forward(&x);
+        assert_eq!(kept(), 2, "a primitive made at 1 thread would keep running on 1");
+        tch::set_num_threads(1);
+        drop(conv.forward(&x));
+        assert_eq!(kept(), 2, "back at 1 thread: the first one again");
+        tch::set_num_threads(before);
+        let err = (one - two).abs().max().double_value(&[]);
+        assert!(err < 1e-5, "{err}");
     }
 
     #[test]
