@@ -67,6 +67,8 @@ pub(super) struct DirectConv {
     spare: Mutex<Option<CallMemory>>,
     /// The output's NCHW size.
     out: [i64; 4],
+    /// The input's NCHW size.
+    input: [i64; 4],
     kind: Kind,
     /// oneDNN's name for the kernel it picked.
     pub(super) implementation: String,
@@ -131,6 +133,7 @@ impl DirectConv {
             scratch,
             spare: Mutex::new(None),
             out,
+            input: size,
             kind,
             implementation,
         })
@@ -150,10 +153,14 @@ impl DirectConv {
     }
 
     /// The convolution of `x` (dense channels-last, the size and dtype this was built for) into a
-    /// new channels-last tensor; `None` if oneDNN reports a failure.
+    /// new channels-last tensor; `None` if `x` is not that, or oneDNN reports a failure.
     pub(super) fn forward(&self, x: &Tensor) -> Option<Tensor> {
         let api = api::get()?;
-        debug_assert_eq!(x.kind(), self.kind);
+        // (oneDNN reads raw memory: another dtype, size or layout would be read as garbage)
+        let size: [i64; 4] = x.size().try_into().ok()?;
+        if x.kind() != self.kind || x.device() != tch::Device::Cpu || size != self.input || !is_dense_nhwc(x, size) {
+            return None;
+        }
         let y = Tensor::empty_strided(self.out, nhwc_strides(self.out), (self.kind, x.device()));
         let spare = self.spare.lock().unwrap_or_else(|p| p.into_inner()).take();
         let mems = match spare {
@@ -449,6 +456,14 @@ mod tests {
                 }
             }
         }
+        // an input the primitive was not made for is refused, never read as raw memory
+        let w = Tensor::randn([4, 8, 1, 1], (Kind::Float, Device::Cpu));
+        let conv = DirectConv::new([1, 8, 6, 5], &w, None, ConvSpec::POINTWISE).unwrap();
+        let x = crate::seg::to_channels_last(&Tensor::randn([1, 8, 6, 5], (Kind::Float, Device::Cpu)));
+        assert!(conv.forward(&x).is_some());
+        assert!(conv.forward(&x.to_kind(Kind::BFloat16)).is_none(), "another dtype");
+        assert!(conv.forward(&x.contiguous()).is_none(), "channels-first");
+        assert!(conv.forward(&x.narrow(2, 0, 5)).is_none(), "another size");
         // shapes oneDNN cannot convolve are refused, not run
         let w = Tensor::randn([4, 3, 5, 5], (Kind::Float, Device::Cpu));
         assert!(
