@@ -412,7 +412,9 @@ mod tests {
             return;
         }
         let _guard = tch::no_grad_guard();
-        let kinds: &[(Kind, f64)] = if crate::seg::infer::cpu_has_native_bf16() {
+        // (held to AVX2 by the test below, oneDNN has no bf16 convolutions on this CPU)
+        let held_to = std::env::var("ONEDNN_MAX_CPU_ISA").ok();
+        let kinds: &[(Kind, f64)] = if crate::seg::infer::cpu_has_native_bf16() && held_to.is_none() {
             &[(Kind::Float, 1e-4), (Kind::BFloat16, 5e-2)]
         } else {
             &[(Kind::Float, 1e-4)]
@@ -440,6 +442,15 @@ mod tests {
                 let size: [i64; 4] = x.size().try_into().unwrap();
                 let conv = DirectConv::new(size, &w, b.as_ref(), spec).expect("oneDNN builds the primitive");
                 assert!(!conv.implementation.is_empty());
+                if let Some(isa) = &held_to {
+                    // the cap took: the kernel is of that ISA, not AVX-512
+                    assert!(
+                        conv.implementation.contains(&isa.to_ascii_lowercase())
+                            && !conv.implementation.contains("avx512"),
+                        "held to {isa}, oneDNN picked {}",
+                        conv.implementation
+                    );
+                }
                 // twice: the second call reuses the first one's memory objects
                 for _ in 0..2 {
                     let got = conv.forward(&x).unwrap();
@@ -473,6 +484,29 @@ mod tests {
         assert!(
             DirectConv::new([1, 4, 8, 8], &w, None, ConvSpec::POINTWISE).is_none(),
             "channel mismatch"
+        );
+    }
+
+    /// The same check with oneDNN held to its AVX2 kernels, in a child process (oneDNN reads the cap
+    /// once per process): AVX-512 machines test the kernels AVX2-only CPUs will run.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn primitives_match_aten_held_to_avx2() {
+        let child = "USVIEW_DNNL_ISA_CHILD";
+        if std::env::var_os(child).is_some() || !found() || !std::arch::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "seg::dnnl::tests::primitives_match_aten", "--test-threads=1"])
+            .env("ONEDNN_MAX_CPU_ISA", "AVX2")
+            .env(child, "1")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains("1 passed"),
+            "held to AVX2: {stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
         );
     }
 
