@@ -16,6 +16,10 @@
 //! allocates its result with `new at::Tensor`, which tch's `Tensor` frees with `delete`). That is
 //! true of the pinned libtorch (2.13.0, README.md); the start-up check is what would catch a
 //! libtorch that changed it.
+//!
+//! Where oneDNN's own API can be reached inside libtorch ([`super::dnnl`]), each layer runs as a
+//! oneDNN primitive kept per input size and thread count instead, with the same kernels and the
+//! same results, and without the operator's per-call set-up; the shim stays the fallback.
 use std::ffi::{c_char, CStr};
 use std::sync::{Arc, Mutex, OnceLock};
 use tch::{Device, Kind, Tensor};
@@ -96,8 +100,8 @@ fn caps_below_avx512(value: Option<&str>) -> bool {
     })
 }
 
-/// Whether prepacked convolutions in `kind` run as oneDNN primitives kept per layer and input
-/// size (else through libtorch's operator).
+/// Whether prepacked convolutions in `kind` run as oneDNN primitives kept per layer, input size
+/// and thread count (else through libtorch's operator).
 pub(super) fn primitives(kind: Kind) -> bool {
     available(kind) && direct_ok(kind)
 }
@@ -162,8 +166,8 @@ fn self_check(kind: Kind, conv: impl Fn(&Tensor, &Tensor, &Tensor, ConvSpec) -> 
     }
 }
 
-/// Whether convolutions in `kind` run as oneDNN primitives kept per layer and input size
-/// ([`super::dnnl`]): oneDNN's API was found in libtorch, it passed the start-up check in `kind`,
+/// Whether convolutions in `kind` run as oneDNN primitives kept per layer, input size and thread
+/// count ([`super::dnnl`]): oneDNN's API was found in libtorch, it passed the start-up check in `kind`,
 /// and `USVIEW_ONEDNN_PRIMITIVES` is not `0` (a switch for measuring the two prepacked paths
 /// against each other, docs/seg.md).
 fn direct_ok(kind: Kind) -> bool {
