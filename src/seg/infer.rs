@@ -91,11 +91,14 @@ impl Precision {
 }
 
 /// Whether this CPU computes bf16 dot products natively (AVX-512 BF16; AMX-capable CPUs have it
-/// too). Without it libtorch emulates bf16 and is slower than fp32.
+/// too) and `ONEDNN_MAX_CPU_ISA` does not hold oneDNN below those kernels. Without them libtorch
+/// emulates bf16 and is slower than fp32 (5-9x on a Zen 3; 130 against 19 ms a frame on a Zen 5
+/// held to AVX2).
 pub(super) fn cpu_has_native_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512bf16")
+            && !super::onednn::caps_below_bf16(std::env::var("ONEDNN_MAX_CPU_ISA").ok().as_deref())
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

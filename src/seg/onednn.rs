@@ -100,6 +100,24 @@ fn caps_below_avx512(value: Option<&str>) -> bool {
     })
 }
 
+/// Whether an `ONEDNN_MAX_CPU_ISA` value holds oneDNN below its bf16 kernels (anything under
+/// `AVX512_CORE_BF16`: `AVX512_CORE`, `AVX2`, ...; unset, `ALL`, the bf16, fp16 and AMX levels and
+/// `AVX10_*` do not). Held there, libtorch emulates bf16 and is several times slower than fp32.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+pub(super) fn caps_below_bf16(value: Option<&str>) -> bool {
+    value.is_some_and(|isa| {
+        let isa = isa.to_ascii_uppercase();
+        let keeps_bf16 = [
+            "ALL",
+            "AVX512_CORE_BF16",
+            "AVX512_CORE_FP16",
+            "AVX512_CORE_AMX",
+            "AVX10",
+        ];
+        !keeps_bf16.iter().any(|k| isa.starts_with(k))
+    })
+}
+
 /// Whether prepacked convolutions in `kind` run as oneDNN primitives kept per layer, input size
 /// and thread count (else through libtorch's operator).
 pub(super) fn primitives(kind: Kind) -> bool {
@@ -399,6 +417,23 @@ mod tests {
             Some("AVX10_1_512"),
         ] {
             assert!(!caps_below_avx512(v), "{v:?}");
+        }
+    }
+
+    #[test]
+    fn an_isa_cap_below_bf16_is_recognised() {
+        for v in ["AVX2", "avx512_core", "AVX512_CORE_VNNI", "AVX2_VNNI_2", "SSE41"] {
+            assert!(caps_below_bf16(Some(v)), "{v}");
+        }
+        for v in [
+            None,
+            Some("ALL"),
+            Some("AVX512_CORE_BF16"),
+            Some("avx512_core_amx"),
+            Some("AVX512_CORE_FP16"),
+            Some("AVX10_1_512"),
+        ] {
+            assert!(!caps_below_bf16(v), "{v:?}");
         }
     }
 
