@@ -89,15 +89,20 @@ pub(super) fn available(kind: Kind) -> bool {
     checked_shim(kind).is_some()
 }
 
-/// Whether an `ONEDNN_MAX_CPU_ISA` value holds oneDNN below its AVX-512 kernels (`SSE41`, `AVX`,
-/// `AVX2`, `AVX2_VNNI`, ...; unset, `ALL`, `AVX512_*` and `AVX10_*` do not; case as oneDNN reads it,
-/// either).
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-fn caps_below_avx512(value: Option<&str>) -> bool {
+/// Whether an `ONEDNN_MAX_CPU_ISA` value is set and names none of the `kept` levels (prefixes;
+/// case as oneDNN reads it, either): oneDNN is then held below them.
+fn isa_cap_below(value: Option<&str>, kept: &[&str]) -> bool {
     value.is_some_and(|isa| {
         let isa = isa.to_ascii_uppercase();
-        !(isa.starts_with("AVX512") || isa.starts_with("AVX10") || isa == "ALL")
+        !kept.iter().any(|k| isa.starts_with(k))
     })
+}
+
+/// Whether an `ONEDNN_MAX_CPU_ISA` value holds oneDNN below its AVX-512 kernels (`SSE41`, `AVX`,
+/// `AVX2`, `AVX2_VNNI`, ...; unset, `ALL`, `AVX512_*` and `AVX10_*` do not).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+fn caps_below_avx512(value: Option<&str>) -> bool {
+    isa_cap_below(value, &["ALL", "AVX512", "AVX10"])
 }
 
 /// Whether an `ONEDNN_MAX_CPU_ISA` value holds oneDNN below its bf16 kernels (anything under
@@ -105,17 +110,16 @@ fn caps_below_avx512(value: Option<&str>) -> bool {
 /// `AVX10_*` do not). Held there, libtorch emulates bf16 and is several times slower than fp32.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(super) fn caps_below_bf16(value: Option<&str>) -> bool {
-    value.is_some_and(|isa| {
-        let isa = isa.to_ascii_uppercase();
-        let keeps_bf16 = [
+    isa_cap_below(
+        value,
+        &[
             "ALL",
             "AVX512_CORE_BF16",
             "AVX512_CORE_FP16",
             "AVX512_CORE_AMX",
             "AVX10",
-        ];
-        !keeps_bf16.iter().any(|k| isa.starts_with(k))
-    })
+        ],
+    )
 }
 
 /// Whether prepacked convolutions in `kind` run as oneDNN primitives kept per layer, input size
@@ -351,18 +355,8 @@ impl PackedConv {
     fn try_forward(&self, x: &Tensor) -> Option<Tensor> {
         let size = x.size();
         match self.prepared_for(&size) {
-            Sized::Primitive(p) => {
-                let size4: [i64; 4] = size.as_slice().try_into().ok()?;
-                // (a primitive takes dense channels-last input only; a channel slice, such as
-                // the half of a C3k2's split its bottlenecks read, is copied first)
-                let y = if super::dnnl::is_dense_nhwc(x, size4) {
-                    p.forward(x)
-                } else {
-                    p.forward(&super::to_channels_last(x))
-                };
-                // (a primitive that fails at run time leaves the call to the shim)
-                y.or_else(|| self.shim_forward(x, &self.generic))
-            }
+            // (a primitive that fails at run time leaves the call to the shim)
+            Sized::Primitive(p) => p.forward(x).or_else(|| self.shim_forward(x, &self.generic)),
             Sized::Shim(w) => self.shim_forward(x, &w),
         }
     }
@@ -405,35 +399,25 @@ mod tests {
     use super::*;
 
     #[test]
-    fn an_isa_cap_below_avx512_is_recognised() {
-        for v in ["AVX2", "avx2", "AVX2_VNNI", "AVX2_VNNI_2", "SSE41", "AVX"] {
-            assert!(caps_below_avx512(Some(v)), "{v}");
-        }
-        for v in [
-            None,
-            Some("ALL"),
-            Some("AVX512_CORE"),
-            Some("avx512_core_amx"),
-            Some("AVX10_1_512"),
+    fn isa_caps_are_recognised() {
+        // (value, below AVX-512, below bf16)
+        for (v, avx512, bf16) in [
+            (None, false, false),
+            (Some("ALL"), false, false),
+            (Some("avx2"), true, true),
+            (Some("AVX2_VNNI"), true, true),
+            (Some("AVX2_VNNI_2"), true, true),
+            (Some("SSE41"), true, true),
+            (Some("AVX"), true, true),
+            (Some("AVX512_CORE"), false, true),
+            (Some("AVX512_CORE_VNNI"), false, true),
+            (Some("AVX512_CORE_BF16"), false, false),
+            (Some("AVX512_CORE_FP16"), false, false),
+            (Some("avx512_core_amx"), false, false),
+            (Some("AVX10_1_512"), false, false),
         ] {
-            assert!(!caps_below_avx512(v), "{v:?}");
-        }
-    }
-
-    #[test]
-    fn an_isa_cap_below_bf16_is_recognised() {
-        for v in ["AVX2", "avx512_core", "AVX512_CORE_VNNI", "AVX2_VNNI_2", "SSE41"] {
-            assert!(caps_below_bf16(Some(v)), "{v}");
-        }
-        for v in [
-            None,
-            Some("ALL"),
-            Some("AVX512_CORE_BF16"),
-            Some("avx512_core_amx"),
-            Some("AVX512_CORE_FP16"),
-            Some("AVX10_1_512"),
-        ] {
-            assert!(!caps_below_bf16(v), "{v:?}");
+            assert_eq!(caps_below_avx512(v), avx512, "{v:?} against AVX-512");
+            assert_eq!(caps_below_bf16(v), bf16, "{v:?} against bf16");
         }
     }
 

@@ -31,6 +31,7 @@ pub(super) const CPU_ENGINE: c_int = 1; // dnnl_cpu
 pub(super) const STREAM_IN_ORDER: u32 = 1; // dnnl_stream_in_order
 pub(super) const F32: c_int = 3; // dnnl_f32
 pub(super) const BF16: c_int = 2; // dnnl_bf16
+pub(super) const U8: c_int = 6; // dnnl_u8
 pub(super) const TAG_ANY: c_int = 1; // dnnl_format_tag_any
 pub(super) const FORWARD_INFERENCE: c_int = 96; // dnnl_forward_inference
 pub(super) const CONVOLUTION_DIRECT: c_int = 1; // dnnl_convolution_direct
@@ -223,33 +224,21 @@ unsafe extern "C" fn no_destroy(_: Handle) -> Status {
     0
 }
 
-/// A memory descriptor, destroyed on drop.
-pub(super) struct Md(pub(super) Handle);
-
-impl Md {
-    pub(super) fn strided(api: &Api, dims: &[i64], dt: c_int, strides: &[i64]) -> Option<Self> {
-        let mut md = std::ptr::null_mut();
-        // SAFETY: dims and strides have `dims.len()` entries
-        ok(unsafe { (api.md_create_with_strides)(&mut md, dims.len() as c_int, dims.as_ptr(), dt, strides.as_ptr()) })?;
-        Some(Md(md))
-    }
-
-    pub(super) fn dense(api: &Api, dims: &[i64], dt: c_int) -> Option<Self> {
-        let mut strides = vec![1i64; dims.len()];
-        for d in (0..dims.len().saturating_sub(1)).rev() {
-            strides[d] = strides[d + 1] * dims[d + 1];
-        }
-        Self::strided(api, dims, dt, &strides)
-    }
+/// A memory descriptor of `dims` (`dt` elements) laid out with `strides`.
+pub(super) fn md_strided(api: &Api, dims: &[i64], dt: c_int, strides: &[i64]) -> Option<Owned> {
+    let mut md = std::ptr::null_mut();
+    // SAFETY: dims and strides have `dims.len()` entries
+    ok(unsafe { (api.md_create_with_strides)(&mut md, dims.len() as c_int, dims.as_ptr(), dt, strides.as_ptr()) })?;
+    Some(Owned(md, api.md_destroy))
 }
 
-impl Drop for Md {
-    fn drop(&mut self) {
-        if let Some(api) = get() {
-            // SAFETY: created by us, destroyed once
-            unsafe { (api.md_destroy)(self.0) };
-        }
+/// A memory descriptor of `dims`, dense and row-major.
+pub(super) fn md_dense(api: &Api, dims: &[i64], dt: c_int) -> Option<Owned> {
+    let mut strides = vec![1i64; dims.len()];
+    for d in (0..dims.len().saturating_sub(1)).rev() {
+        strides[d] = strides[d + 1] * dims[d + 1];
     }
+    md_strided(api, dims, dt, &strides)
 }
 
 /// An owned oneDNN object with its destroy function.
@@ -289,5 +278,3 @@ pub(super) fn execute(api: &Api, prim: Handle, args: &[ExecArg]) -> Option<()> {
         ok((api.stream_wait)(stream))
     }
 }
-
-pub(super) const U8: c_int = 6; // dnnl_u8

@@ -44,7 +44,7 @@ fn nhwc_strides([_, c, h, w]: [i64; 4]) -> [i64; 4] {
 
 /// Whether `x` is a dense channels-last 4-d tensor of `size` (strides of unit dimensions ignored,
 /// as libtorch itself does).
-pub(super) fn is_dense_nhwc(x: &Tensor, size: [i64; 4]) -> bool {
+fn is_dense_nhwc(x: &Tensor, size: [i64; 4]) -> bool {
     let want = nhwc_strides(size);
     let stride = x.stride();
     stride.len() == 4 && (0..4).all(|d| size[d] == 1 || stride[d] == want[d])
@@ -56,12 +56,13 @@ pub(super) struct DirectConv {
     prim: Owned,
     /// The weights in the primitive's own layout (allocated by oneDNN).
     weights: Owned,
-    /// A memory object over `bias_data`'s storage.
+    /// A memory object over the bias tensor's storage, and the tensor (kept alive with it).
     bias: Option<(Owned, Tensor)>,
-    src_md: Md,
-    dst_md: Md,
+    /// The descriptors of the input and the output (dense channels-last).
+    src_md: Owned,
+    dst_md: Owned,
     /// Scratchpad bytes per call (user-managed, so concurrent calls never share one).
-    scratch: Option<(Md, usize)>,
+    scratch: Option<(Owned, usize)>,
     /// The per-call memory objects of the last call, kept for the next (a call that finds them
     /// taken, on another thread, makes its own).
     spare: Mutex<Option<CallMemory>>,
@@ -100,12 +101,12 @@ impl DirectConv {
         let (out, wdims) = geometry(size, &weight.size(), spec)?;
         // (dense channels-last only: oneDNN 3.12 offers only its reference kernels for strided
         // views such as a channel slice, measured)
-        let src_md = Md::strided(api, &size, dt, &nhwc_strides(size))?;
-        let dst_md = Md::strided(api, &out, dt, &nhwc_strides(out))?;
+        let src_md = md_strided(api, &size, dt, &nhwc_strides(size))?;
+        let dst_md = md_strided(api, &out, dt, &nhwc_strides(out))?;
         let bias = match bias {
             Some(b) => {
                 let b = b.contiguous();
-                let md = Md::strided(api, &[out[1]], data_type(b.kind())?, &[1])?;
+                let md = md_strided(api, &[out[1]], data_type(b.kind())?, &[1])?;
                 Some((b, md))
             }
             None => None,
@@ -152,21 +153,37 @@ impl DirectConv {
         })
     }
 
-    /// The convolution of `x` (dense channels-last, the size and dtype this was built for) into a
-    /// new channels-last tensor; `None` if `x` is not that, or oneDNN reports a failure.
+    /// The convolution of `x` (the size and dtype this was built for; a strided view, such as a
+    /// channel slice, is first copied to dense channels-last) into a new channels-last tensor;
+    /// `None` if `x` is not of that size, dtype and device, or oneDNN reports a failure.
     pub(super) fn forward(&self, x: &Tensor) -> Option<Tensor> {
         let api = api::get()?;
         // (oneDNN reads raw memory: another dtype, size or layout would be read as garbage)
-        let size: [i64; 4] = x.size().try_into().ok()?;
-        if x.kind() != self.kind || x.device() != tch::Device::Cpu || size != self.input || !is_dense_nhwc(x, size) {
+        if x.kind() != self.kind || x.device() != tch::Device::Cpu || x.size() != self.input {
             return None;
         }
+        let dense;
+        let x = if is_dense_nhwc(x, self.input) {
+            x
+        } else {
+            dense = super::to_channels_last(x);
+            &dense
+        };
         let y = Tensor::empty_strided(self.out, nhwc_strides(self.out), (self.kind, x.device()));
         let spare = self.spare.lock().unwrap_or_else(|p| p.into_inner()).take();
         let mems = match spare {
             Some(m) => m,
             None => self.call_memory(api)?,
         };
+        let arg = |arg, memory| ExecArg { arg, memory };
+        let mut args = vec![
+            arg(ARG_SRC, mems.src.0),
+            arg(ARG_WEIGHTS, self.weights.0),
+            arg(ARG_DST, mems.dst.0),
+        ];
+        if let Some((b, _)) = &self.bias {
+            args.push(arg(ARG_BIAS, b.0));
+        }
         let ran = SCRATCH.with(|buffer| {
             let mut buffer = buffer.borrow_mut();
             // SAFETY: the tensors and the scratch buffer outlive the call, and are as large as
@@ -174,42 +191,11 @@ impl DirectConv {
             unsafe {
                 ok((api.memory_set_data_handle)(mems.src.0, x.data_ptr()))?;
                 ok((api.memory_set_data_handle)(mems.dst.0, y.data_ptr()))?;
-                let mut args = [
-                    ExecArg {
-                        arg: ARG_SRC,
-                        memory: mems.src.0,
-                    },
-                    ExecArg {
-                        arg: ARG_WEIGHTS,
-                        memory: self.weights.0,
-                    },
-                    ExecArg {
-                        arg: ARG_DST,
-                        memory: mems.dst.0,
-                    },
-                    ExecArg {
-                        arg: ARG_BIAS,
-                        memory: std::ptr::null_mut(),
-                    },
-                    ExecArg {
-                        arg: ARG_SCRATCHPAD,
-                        memory: std::ptr::null_mut(),
-                    },
-                ];
-                let mut n = 3;
-                if let Some((b, _)) = &self.bias {
-                    args[n].memory = b.0;
-                    n += 1;
-                }
                 if let (Some(m), Some((_, bytes))) = (&mems.scratch, &self.scratch) {
                     ok((api.memory_set_data_handle)(m.0, aligned(&mut buffer, *bytes)))?;
-                    args[n] = ExecArg {
-                        arg: ARG_SCRATCHPAD,
-                        memory: m.0,
-                    };
-                    n += 1;
+                    args.push(arg(ARG_SCRATCHPAD, m.0));
                 }
-                execute(api, self.prim.0, &args[..n])
+                execute(api, self.prim.0, &args)
             }
         });
         *self.spare.lock().unwrap_or_else(|p| p.into_inner()) = Some(mems);
@@ -246,11 +232,11 @@ fn geometry(size: [i64; 4], wsize: &[i64], spec: ConvSpec) -> Option<([i64; 4], 
 /// SiLU (if any) as a `swish` post-op, a user-managed scratchpad.
 fn primitive_desc(
     api: &Api,
-    src: &Md,
+    src: &Owned,
     wdims: &[i64],
     dt: c_int,
-    bias: Option<&Md>,
-    dst: &Md,
+    bias: Option<&Owned>,
+    dst: &Owned,
     spec: ConvSpec,
 ) -> Option<Owned> {
     // SAFETY: every descriptor is live for the calls; the attribute and post-ops are destroyed
@@ -264,7 +250,7 @@ fn primitive_desc(
             dt,
             TAG_ANY,
         ))?;
-        let any_w = Md(any_w);
+        let any_w = Owned(any_w, api.md_destroy);
         let mut attr = std::ptr::null_mut();
         ok((api.attr_create)(&mut attr))?;
         let attr = Owned(attr, api.attr_destroy);
@@ -327,7 +313,7 @@ fn packed_weights(api: &Api, pd: &Owned, weight: &Tensor, wdims: &[i64], dt: c_i
             return None;
         }
         let weights = memory(api, packed_md, MEMORY_ALLOCATE)?;
-        let plain_md = Md::dense(api, wdims, dt)?;
+        let plain_md = md_dense(api, wdims, dt)?;
         let plain = memory(api, plain_md.0, weight.data_ptr())?;
         let mut rpd = std::ptr::null_mut();
         ok((api.reorder_pd_create)(
@@ -359,7 +345,7 @@ fn packed_weights(api: &Api, pd: &Owned, weight: &Tensor, wdims: &[i64], dt: c_i
 
 /// The scratchpad a primitive descriptor asks for: its descriptor and size in bytes (`None`
 /// inside when it needs none).
-fn scratchpad(api: &Api, pd: &Owned) -> Option<Option<(Md, usize)>> {
+fn scratchpad(api: &Api, pd: &Owned) -> Option<Option<(Owned, usize)>> {
     // SAFETY: a query of a live descriptor; the returned descriptor belongs to `pd`
     let bytes = unsafe {
         let md = (api.pd_query_md)(pd.0, QUERY_SCRATCHPAD_MD, 0);
@@ -372,7 +358,7 @@ fn scratchpad(api: &Api, pd: &Owned) -> Option<Option<(Md, usize)>> {
     if bytes == 0 {
         return Some(None);
     }
-    Some(Some((Md::dense(api, &[bytes as i64], U8)?, bytes)))
+    Some(Some((md_dense(api, &[bytes as i64], U8)?, bytes)))
 }
 
 /// The memory objects of one call: source, destination, scratchpad.
@@ -473,7 +459,10 @@ mod tests {
         let x = crate::seg::to_channels_last(&Tensor::randn([1, 8, 6, 5], (Kind::Float, Device::Cpu)));
         assert!(conv.forward(&x).is_some());
         assert!(conv.forward(&x.to_kind(Kind::BFloat16)).is_none(), "another dtype");
-        assert!(conv.forward(&x.contiguous()).is_none(), "channels-first");
+        let copied = conv
+            .forward(&x.contiguous())
+            .expect("a channels-first input is copied first");
+        assert!(copied.equal(&conv.forward(&x).unwrap()), "channels-first");
         assert!(conv.forward(&x.narrow(2, 0, 5)).is_none(), "another size");
         // shapes oneDNN cannot convolve are refused, not run
         let w = Tensor::randn([4, 3, 5, 5], (Kind::Float, Device::Cpu));
