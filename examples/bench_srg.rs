@@ -21,6 +21,7 @@ fn main() {
                 kind,
                 channels_last: false,
                 prepacked: false,
+                winograd: false,
             };
             m.prepare_inference(&layout);
             let x = Tensor::randn([1, c, hw, hw], (kind, Device::Cpu));

@@ -21,6 +21,7 @@ fn main() -> anyhow::Result<()> {
                 kind: Kind::Float,
                 channels_last: false,
                 prepacked: false,
+                winograd: false,
             },
         ),
         (

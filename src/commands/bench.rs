@@ -406,7 +406,8 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let mut per = Vec::new();
         // each precision as `--precision` runs it, and with the other convolution path where this
         // libtorch has both: "-aten" (ATen's conv2d) where it picks oneDNN's prepacked path,
-        // "-prepacked" where it does not (AVX2-only CPUs): the choice checked in every run
+        // "-prepacked" where it does not (AVX2-only CPUs), and "-direct" (no Winograd) where it
+        // runs the 3x3 convolutions in Winograd form: the choice checked in every run
         let mut variants: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let layout = p.layout(tch::Device::Cpu);
@@ -419,6 +420,9 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 if other != l {
                     let suffix = if l.prepacked { "aten" } else { "prepacked" };
                     variants.push((format!("{}-{suffix}", p.name()), Some(other)));
+                }
+                if l.winograd {
+                    variants.push((format!("{}-direct", p.name()), Some(l.without_winograd())));
                 }
             }
             variants.push((p.name().to_string(), layout));

@@ -1,19 +1,23 @@
 //! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
 //! PyTorch-default initialisers (tch's defaults differ: docs/seg.md, "Training").
 use super::onednn::{ConvSpec, PackedConv};
+use super::winograd::Winograd;
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
 use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
 /// Numeric layout of an inference model after `FoldBn::fold_bn`: the dtype of every weight and
 /// activation, whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
-/// convolutions run faster in (bf16 especially), and whether the convolutions take oneDNN's
-/// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only).
+/// convolutions run faster in (bf16 especially), whether the convolutions take oneDNN's
+/// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only), and
+/// whether the 3x3 stride-1 ones run in Winograd form instead (`src/seg/winograd.rs`; fp32 on
+/// the CPU, channels-last only).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InferLayout {
     pub kind: Kind,
     pub channels_last: bool,
     pub prepacked: bool,
+    pub winograd: bool,
 }
 
 impl InferLayout {
@@ -21,31 +25,48 @@ impl InferLayout {
         kind: Kind::Float,
         channels_last: false,
         prepacked: false,
+        winograd: false,
     };
 
-    /// Channels-last in `kind`, prepacked on the CPU where that is faster and this libtorch
-    /// offers the path (`src/seg/onednn.rs`).
+    /// Channels-last in `kind` on `device`, with the fastest convolutions measured for this CPU
+    /// kind: oneDNN's prepacked path where oneDNN runs AVX-512 and this libtorch offers the path
+    /// (`src/seg/onednn.rs`), else ATen's convolutions with the fp32 3x3 stride-1 ones in
+    /// Winograd form (`src/seg/winograd.rs`; docs/benchmarks.md).
     pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
+        let cpu = device == tch::Device::Cpu;
+        let prepacked = cpu && super::onednn::profitable() && super::onednn::available(kind);
         InferLayout {
             kind,
             channels_last: true,
-            prepacked: device == tch::Device::Cpu && super::onednn::profitable() && super::onednn::available(kind),
+            prepacked,
+            winograd: cpu && !prepacked && super::winograd::available(kind),
         }
     }
 
-    /// The same layout with the prepacked path on where this libtorch offers it, faster or not
-    /// (benchmarks compare the two on every CPU).
+    /// The same layout with the prepacked path on where this libtorch offers it, faster or not,
+    /// and no Winograd (benchmarks compare the paths on every CPU).
     pub fn with_prepacking(self) -> InferLayout {
         InferLayout {
             prepacked: super::onednn::available(self.kind),
+            winograd: false,
             ..self
         }
     }
 
-    /// The same layout with the prepacked path off (ATen's `conv2d`, our SiLU).
+    /// The same layout with the prepacked path off: ATen's `conv2d` and our SiLU, the fp32 3x3
+    /// stride-1 convolutions in Winograd form where this CPU has the vector units for it.
     pub fn without_prepacking(self) -> InferLayout {
         InferLayout {
             prepacked: false,
+            winograd: super::winograd::available(self.kind),
+            ..self
+        }
+    }
+
+    /// The same layout with every convolution direct (no Winograd).
+    pub fn without_winograd(self) -> InferLayout {
+        InferLayout {
+            winograd: false,
             ..self
         }
     }
@@ -168,6 +189,9 @@ pub(super) struct Conv {
     /// The folded convolution (+ SiLU) through oneDNN with packed weights
     /// ([`InferLayout::prepacked`]).
     packed: Option<PackedConv>,
+    /// The folded fp32 3x3 stride-1 convolution (+ SiLU) in Winograd form, which takes precedence
+    /// over `packed` (`src/seg/winograd.rs`).
+    winograd: Option<Winograd>,
 }
 
 impl Conv {
@@ -197,6 +221,7 @@ impl Conv {
             },
             folded: false,
             packed: None,
+            winograd: None,
         }
     }
 }
@@ -206,6 +231,9 @@ impl nn::ModuleT for Conv {
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
         if self.folded {
             debug_assert!(!train, "a BN-folded Conv is for inference only");
+            if let Some(ys) = self.winograd.as_ref().and_then(|w| w.forward(xs)) {
+                return ys;
+            }
             if let Some(p) = &self.packed {
                 return p.forward(xs);
             }
@@ -241,6 +269,9 @@ impl FoldBn for Conv {
         self.conv.ws = layout.apply(&w);
         self.conv.bs = Some(b.to_kind(layout.kind));
         self.folded = true;
+        if layout.winograd && layout.channels_last && super::winograd::applies(&self.conv.ws, &self.spec) {
+            self.winograd = Winograd::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec.silu);
+        }
         if layout.prepacked {
             self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec);
         }

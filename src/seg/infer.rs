@@ -111,13 +111,21 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
     match layout {
         None => "fp32 exact (batch norm unfolded, NCHW)".into(),
         Some(l) => format!(
-            "{}, batch norm folded, {}{}",
+            "{}, batch norm folded, {}{}{}",
             if l.kind == Kind::BFloat16 { "bf16" } else { "fp32" },
             if l.channels_last { "channels-last" } else { "NCHW" },
             match (l.prepacked, super::onednn::primitives(l.kind)) {
                 (true, true) => ", oneDNN prepacked conv+SiLU (kept primitives)",
                 (true, false) => ", oneDNN prepacked conv+SiLU",
                 (false, _) => "",
+            },
+            if l.winograd {
+                format!(
+                    ", Winograd F(4x4,3x3) for 3x3 stride-1 convs ({} transforms)",
+                    super::winograd::simd_path()
+                )
+            } else {
+                String::new()
             }
         ),
     }

@@ -29,6 +29,7 @@ mod srg;
 mod targets;
 mod train;
 mod weights;
+mod winograd;
 
 // The public surface: what other layers, tests and examples use, and the types their signatures
 // name; everything else in the module is `pub(crate)` or narrower.

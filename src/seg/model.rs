@@ -483,8 +483,15 @@ mod tests {
                     InferLayout::channels_last(Kind::Float, Device::Cpu).with_prepacking(),
                     1e-4,
                 ),
+                // ATen's convolutions, the 3x3 stride-1 ones in Winograd form where available
                 (
                     InferLayout::channels_last(Kind::Float, Device::Cpu).without_prepacking(),
+                    1e-4,
+                ),
+                (
+                    InferLayout::channels_last(Kind::Float, Device::Cpu)
+                        .without_prepacking()
+                        .without_winograd(),
                     1e-4,
                 ),
                 (
