@@ -354,9 +354,9 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         crate::util::cpu_summary(),
         crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
     );
-    let (pair_loop, allocator) = (crate::seg::pair_loop_simd_path(), crate::util::libtorch_allocator());
+    let (simd, allocator) = (crate::util::simd::level().name(), crate::util::libtorch_allocator());
     println!(
-        "seg: CPU {cpu}; --precision auto runs {auto} here; SRG pair loop: {pair_loop}; libtorch's allocator: {allocator}"
+        "seg: CPU {cpu}; --precision auto runs {auto} here; our kernels (SiLU, SRG pair loop, Winograd transforms): {simd}; libtorch's allocator: {allocator}"
     );
     let dir = tempfile_dir()?;
     let mut rows = Vec::new();
@@ -487,7 +487,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         }
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
-                         "frames": n, "cpu": cpu, "pair_loop": pair_loop, "allocator": allocator, "auto": auto,
+                         "frames": n, "cpu": cpu, "pair_loop": simd, "simd": simd, "allocator": allocator, "auto": auto,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,
                          "ultralytics_imgsz": plain.as_ref().map(|(_, c)| c.imgsz), "usview": by_precision}),

@@ -101,20 +101,18 @@ fn silu_portable(xs: &mut [f32]) {
     silu_loop(xs)
 }
 
-/// `xs[i] = silu(xs[i])` on the widest vector unit the CPU has.
+/// `xs[i] = silu(xs[i])` on the widest vector unit [`crate::util::simd::level`] allows.
 pub(crate) fn silu_slice(xs: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { silu_avx512(xs) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { silu_avx2(xs) };
-        }
+    use crate::util::simd::{level, Simd};
+    match level() {
+        // SAFETY: `level` reports only instruction sets this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { silu_avx512(xs) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { silu_avx2(xs) },
+        _ => silu_portable(xs),
     }
-    silu_portable(xs)
 }
 
 /// Whether `t`'s elements fill its storage span exactly once (contiguous in some dimension order,

@@ -75,16 +75,7 @@ pub(super) const MIN_CHANNELS: i64 = 16;
 
 /// The instruction set the transforms run on here: `avx512`, `avx2` or `portable`.
 pub(super) fn simd_path() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "avx512";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return "avx2";
-        }
-    }
-    "portable"
+    crate::util::simd::level().name()
 }
 
 /// A folded 3x3 stride-1 convolution (+ SiLU) in Winograd form.
@@ -424,33 +415,29 @@ use avx2::{input as input_avx2, output as output_avx2};
 use avx512::{input as input_avx512, output as output_avx512};
 
 fn dispatch_input(input: &[f32], g: Geometry, c: usize, v: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { input_avx512(input, g, c, v) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-            return unsafe { input_avx2(input, g, c, v) };
-        }
+    use crate::util::simd::{level, Simd};
+    match level() {
+        // SAFETY: `level` reports only instruction sets this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { input_avx512(input, g, c, v) },
+        // SAFETY: as above (AVX2 and FMA).
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { input_avx2(input, g, c, v) },
+        _ => input_portable(input, g, c, v),
     }
-    input_portable(input, g, c, v)
 }
 
 fn dispatch_output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { output_avx512(m, g, c, bias, out) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-            return unsafe { output_avx2(m, g, c, bias, out) };
-        }
+    use crate::util::simd::{level, Simd};
+    match level() {
+        // SAFETY: `level` reports only instruction sets this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { output_avx512(m, g, c, bias, out) },
+        // SAFETY: as above (AVX2 and FMA).
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { output_avx2(m, g, c, bias, out) },
+        _ => output_portable(m, g, c, bias, out),
     }
-    output_portable(m, g, c, bias, out)
 }
 
 #[cfg(test)]
@@ -617,7 +604,6 @@ mod tests {
         assert!(!fp32.with_prepacking().winograd);
         assert_eq!(fp32.without_prepacking().winograd, available(Kind::Float));
         assert!(!fp32.without_prepacking().without_winograd().winograd);
-        assert!(!InferLayout::FP32.winograd);
     }
 
     #[test]

@@ -106,8 +106,8 @@ impl Slicer {
 fn gather_row(out: &mut [u8], data: &[u8], v: [i32; 3], step: [i32; 3], sx: i32, sxy: i32) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
+        if crate::util::simd::level() >= crate::util::simd::Simd::Avx2 {
+            // SAFETY: `level` reports only instruction sets this CPU has (AVX2 here).
             unsafe { gather_row_avx2(out, data, v, step, sx, sxy) };
             return;
         }

@@ -2,6 +2,7 @@
 pub mod checkpoint;
 pub mod imaging;
 pub mod plot;
+pub mod simd;
 pub mod toml_file;
 
 use anyhow::{bail, Context, Result};

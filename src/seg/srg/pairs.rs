@@ -59,34 +59,22 @@ pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize
 /// The instruction set the fused loop runs on here: `avx512`, `avx2` or `portable` (printed by
 /// `bench seg` and in the segmenter's description).
 pub fn simd_path() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return "avx512";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            return "avx2";
-        }
-    }
-    "portable"
+    crate::util::simd::level().name()
 }
 
-/// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the best ISA.
+/// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the widest ISA
+/// [`crate::util::simd::level`] allows.
 fn rows_dispatch(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            unsafe { rows_avx512(u, v_t, w, first, out) };
-            return;
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
-            unsafe { rows_avx2(u, v_t, w, first, out) };
-            return;
-        }
+    use crate::util::simd::{level, Simd};
+    match level() {
+        // SAFETY: `level` reports only instruction sets this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { rows_avx512(u, v_t, w, first, out) },
+        // SAFETY: as above (AVX2 and FMA).
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { rows_avx2(u, v_t, w, first, out) },
+        _ => rows_generic(u, v_t, w, first, out),
     }
-    rows_generic(u, v_t, w, first, out)
 }
 
 #[cfg(target_arch = "x86_64")]
