@@ -29,17 +29,27 @@ impl InferLayout {
     };
 
     /// Channels-last in `kind` on `device`, with the fastest convolutions measured for this CPU
-    /// kind: oneDNN's prepacked path where oneDNN runs AVX-512 and this libtorch offers the path
-    /// (`src/seg/onednn.rs`), else ATen's convolutions with the fp32 3x3 stride-1 ones in
-    /// Winograd form (`src/seg/winograd.rs`; docs/benchmarks.md).
+    /// kind (docs/benchmarks.md):
+    /// - where oneDNN runs AVX-512, oneDNN's prepacked path wherever this libtorch offers it
+    ///   (`src/seg/onednn.rs`);
+    /// - elsewhere (AVX2-only CPUs) in fp32, the 3x3 stride-1 convolutions in Winograd form
+    ///   (`src/seg/winograd.rs`) and the others through the kept oneDNN primitives where they
+    ///   passed their check, else ATen's `conv2d`.
     pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
         let cpu = device == tch::Device::Cpu;
-        let prepacked = cpu && super::onednn::profitable() && super::onednn::available(kind);
+        let avx512 = super::onednn::profitable();
+        let winograd = cpu && !avx512 && super::winograd::available(kind);
+        let prepacked = cpu
+            && if avx512 {
+                super::onednn::available(kind)
+            } else {
+                winograd && super::onednn::primitives(kind)
+            };
         InferLayout {
             kind,
             channels_last: true,
             prepacked,
-            winograd: cpu && !prepacked && super::winograd::available(kind),
+            winograd,
         }
     }
 

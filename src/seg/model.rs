@@ -483,6 +483,8 @@ mod tests {
                     InferLayout::channels_last(Kind::Float, Device::Cpu).with_prepacking(),
                     1e-4,
                 ),
+                // what this CPU kind takes (held to AVX2: Winograd beside the kept primitives)
+                (InferLayout::channels_last(Kind::Float, Device::Cpu), 1e-4),
                 // ATen's convolutions, the 3x3 stride-1 ones in Winograd form where available
                 (
                     InferLayout::channels_last(Kind::Float, Device::Cpu).without_prepacking(),

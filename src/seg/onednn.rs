@@ -128,15 +128,15 @@ pub(super) fn primitives(kind: Kind) -> bool {
     available(kind) && direct_ok(kind)
 }
 
-/// Whether the prepacked path is faster here than ATen's `conv2d`, so inference layouts take it
-/// ([`super::InferLayout::channels_last`]): where oneDNN runs its AVX-512 kernels. There it won on
-/// every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32, docs/benchmarks.md).
-/// With oneDNN held to AVX2 (`ONEDNN_MAX_CPU_ISA=AVX2` on the same Zen 5, standing in for an
-/// AVX2-only CPU) the forward was 5-8 % slower: oneDNN's AVX2 1x1 kernels carry about 20 us more
-/// per call than ATen's at 7x7 and 14x14, which outweighs the saved reorders. With the primitives
-/// kept ([`super::dnnl`]) the stand-in's forward was 3-7 % faster than ATen's, but per layer the two
-/// were even (oneDNN's AVX2 kernels lose on channels-last 3x3 convolutions of large maps). So
-/// AVX2-only CPUs keep ATen's path until a real one is timed.
+/// Whether oneDNN runs its AVX-512 kernels here, where the prepacked path is faster than ATen's
+/// `conv2d` on every layer timed (Zen 5: SRG-YOLO's 224-px forward -17 % in bf16 and fp32,
+/// docs/benchmarks.md), so inference layouts take it for every convolution
+/// ([`super::InferLayout::channels_last`]). Below AVX-512 (an AVX2-only CPU, or oneDNN held to
+/// AVX2 by `ONEDNN_MAX_CPU_ISA` on an AVX-512 one, the stand-in measured) the 3x3 stride-1
+/// convolutions go to Winograd instead and only the kept primitives ([`super::dnnl`]) take the
+/// rest: libtorch's operator was 5-8 % slower than ATen's there (oneDNN's AVX2 1x1 kernels carry
+/// about 20 us more per call at 7x7 and 14x14 through it), the kept primitives with Winograd 7 %
+/// faster than ATen's convolutions with Winograd (session 32).
 pub(super) fn profitable() -> bool {
     #[cfg(target_arch = "x86_64")]
     {

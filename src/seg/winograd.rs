@@ -592,11 +592,29 @@ mod tests {
         assert!(Winograd::new(&Tensor::zeros([4, 4, 1, 1], (Kind::Float, Device::Cpu)), None, false).is_none());
     }
 
+    /// Set in the child process of [`held_to_avx2_layouts_and_model_take_winograd`].
+    const CHILD: &str = "USVIEW_WINOGRAD_AVX2_CHILD";
+
     #[test]
-    fn layouts_take_winograd_where_the_prepacked_path_is_not_chosen() {
+    fn layouts_take_winograd_where_onednn_runs_below_avx512() {
         use super::super::conv::InferLayout;
+        use super::super::onednn;
         let fp32 = InferLayout::channels_last(Kind::Float, Device::Cpu);
-        assert_eq!(fp32.winograd, !fp32.prepacked && available(Kind::Float));
+        let avx512 = onednn::profitable();
+        assert_eq!(fp32.winograd, !avx512 && available(Kind::Float));
+        if fp32.winograd {
+            assert_eq!(
+                fp32.prepacked,
+                onednn::primitives(Kind::Float),
+                "kept primitives beside Winograd"
+            );
+        }
+        if avx512 {
+            assert_eq!(fp32.prepacked, onednn::available(Kind::Float));
+        }
+        if std::env::var_os(CHILD).is_some() {
+            assert!(!avx512 && fp32.winograd, "held to AVX2, fp32 takes Winograd");
+        }
         assert!(
             !InferLayout::channels_last(Kind::BFloat16, Device::Cpu).winograd,
             "fp32 only"
@@ -604,6 +622,37 @@ mod tests {
         assert!(!fp32.with_prepacking().winograd);
         assert_eq!(fp32.without_prepacking().winograd, available(Kind::Float));
         assert!(!fp32.without_prepacking().without_winograd().winograd);
+    }
+
+    /// With oneDNN, ATen and our kernels held to AVX2 (child processes: the caps are read once per
+    /// process), an AVX-512 machine takes the layout an AVX2-only CPU takes, and the prepared
+    /// model in it (Winograd beside the kept primitives) still matches the unfolded one.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn held_to_avx2_layouts_and_model_take_winograd() {
+        if std::env::var_os(CHILD).is_some() || crate::util::simd::detected() < crate::util::simd::Simd::Avx2 {
+            return;
+        }
+        for test in [
+            "seg::winograd::tests::layouts_take_winograd_where_onednn_runs_below_avx512",
+            "seg::model::tests::folded_inference_matches_the_trained_model_plain_and_srg",
+        ] {
+            let out = std::process::Command::new(std::env::current_exe().unwrap())
+                .args(["--exact", test, "--test-threads=1"])
+                .env("ONEDNN_MAX_CPU_ISA", "AVX2")
+                .env("ATEN_CPU_CAPABILITY", "avx2")
+                .env("USVIEW_MAX_SIMD", "avx2")
+                .env_remove("USVIEW_WINOGRAD")
+                .env(CHILD, "1")
+                .output()
+                .unwrap();
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(
+                out.status.success() && stdout.contains("1 passed"),
+                "{test} held to AVX2: {stdout}\n{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
     }
 
     #[test]
