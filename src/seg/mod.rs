@@ -22,6 +22,7 @@ mod metrics;
 mod mixed;
 mod model;
 mod neck;
+mod omp;
 mod onednn;
 mod optim;
 mod postprocess;

@@ -22,6 +22,7 @@
 //! one way left to take arithmetic out of the frame (docs/benchmarks.md, "Winograd"). It is used
 //! by folded fp32 models on the CPU ([`applies`]); bf16, training and `--precision exact` keep
 //! their own convolutions.
+use std::ops::Range;
 use tch::{Device, Kind, Tensor};
 
 /// Output tile edge (`m` of F(m x m, 3 x 3)).
@@ -72,6 +73,13 @@ pub(super) fn applies(weight: &Tensor, spec: &super::onednn::ConvSpec) -> bool {
 
 /// Fewest input and output channels [`applies`] takes.
 pub(super) const MIN_CHANNELS: i64 = 16;
+
+/// Least work (tiles x c1 x c2) for which a call on more than one thread takes the Winograd form;
+/// below it [`Winograd::forward`] declines and the layer's direct convolution runs. On two threads
+/// the direct convolutions of small maps scale better than the product and the transforms
+/// (AVX2 stand-in, session 32: Winograd 0.70 against 1.07 ms for 64 channels at 56x56 and 0.15
+/// against 0.27 ms at 28x28, but even or slower at 14x14 and 7x7 and for 32 channels).
+const PARALLEL_MIN_WORK: usize = 196 * 1024;
 
 /// The instruction set the transforms run on here: `avx512`, `avx2` or `portable`.
 pub(super) fn simd_path() -> &'static str {
@@ -130,22 +138,33 @@ impl Winograd {
     }
 
     /// `conv(x) (+ SiLU)` for an fp32 CPU input `(B, c1, H, W)` in any memory format, the result
-    /// channels-last; `None` for another dtype, device or channel count.
+    /// channels-last, on libtorch's intra-op threads; `None` for another dtype, device or channel
+    /// count, and for work under [`PARALLEL_MIN_WORK`] on more than one thread.
     pub(super) fn forward(&self, x: &Tensor) -> Option<Tensor> {
+        self.forward_on(x, tch::get_num_threads().max(1) as usize)
+    }
+
+    /// [`Self::forward`] on `threads` threads.
+    fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
         let size = x.size();
         if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != self.c1 {
             return None;
         }
         let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
+        let geom = Geometry { n, h, w };
+        if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
+            return None; // the caller's direct convolution is faster here (see the constant)
+        }
         let nhwc = x.permute([0, 2, 3, 1]).contiguous();
         // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
         let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * self.c1) };
-        let geom = Geometry { n, h, w };
         let tiles = geom.tiles();
         let v = Tensor::empty([P as i64, tiles as i64, self.c1 as i64], (Kind::Float, Device::Cpu));
         // SAFETY: `v` was just allocated, contiguous, 36 tiles c1 floats; nothing else sees it.
         let v_host = unsafe { std::slice::from_raw_parts_mut(v.data_ptr() as *mut f32, P * tiles * self.c1) };
-        dispatch_input(input, geom, self.c1, v_host);
+        let (input_kernel, output_kernel) = kernels();
+        // SAFETY: the kernels are the level this CPU runs (`kernels`).
+        unsafe { run_input(input_kernel, input, geom, self.c1, v_host, threads) };
         let m = v.bmm(&self.u);
         drop(v);
         let out = Tensor::empty(
@@ -160,7 +179,8 @@ impl Winograd {
                 std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, n * h * w * self.c2),
             )
         };
-        dispatch_output(m_host, geom, self.c2, &self.bias, out_host);
+        // SAFETY: as above.
+        unsafe { run_output(output_kernel, m_host, geom, self.c2, &self.bias, out_host, threads) };
         if self.silu {
             super::act::silu_slice(out_host);
         }
@@ -196,10 +216,10 @@ struct TileAt {
     x0: usize,
 }
 
-/// Every tile of the batch in `V`'s and `M`'s order, with its image.
-fn tiles_of(g: Geometry) -> impl Iterator<Item = (usize, TileAt)> {
+/// The tiles `tiles` of the batch (in `V`'s and `M`'s order), each with its image.
+fn tiles_of(g: Geometry, tiles: Range<usize>) -> impl Iterator<Item = (usize, TileAt)> {
     let (ty, tx) = (g.tiles_y(), g.tiles_x());
-    (0..g.n * ty * tx).map(move |t| {
+    tiles.map(move |t| {
         let (b, r) = (t / (ty * tx), t % (ty * tx));
         (
             b,
@@ -223,6 +243,7 @@ macro_rules! transforms {
         mod $name {
             #[allow(unused_imports)]
             use super::{tiles_of, Geometry, TileAt, M, P, T};
+            use std::ops::Range;
             #[cfg(target_arch = "x86_64")]
             #[allow(unused_imports)]
             use std::arch::x86_64::*;
@@ -316,37 +337,38 @@ macro_rules! transforms {
                 }
             }
 
-            /// `V[p][t][c] = (B^T d_t B)[p]` for every tile `t` of the NHWC `input`.
+            /// `V[p][t][c] = (B^T d_t B)[p]` for the tiles `part` of the NHWC `input`.
             ///
             /// # Safety
-            /// The CPU runs this module's instruction set.
+            /// The CPU runs this module's instruction set; `input` holds `g.n g.h g.w c` floats
+            /// and `v` `36 g.tiles() c`, of which this call writes only the tiles `part`.
             $(#[$attr])*
-            pub(super) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: &mut [f32]) {
+            pub(super) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: *mut f32, part: Range<usize>) {
                 let (tiles, plane) = (g.tiles(), g.h * g.w * c);
-                assert!(input.len() == g.n * plane && v.len() == P * tiles * c, "buffer sizes");
-                for (b, at_) in tiles_of(g) {
+                for (b, at_) in tiles_of(g, part) {
                     let image = input.as_ptr().add(b * plane);
                     let (mut c0, full) = (0, c - c % $l);
                     while c0 < full {
-                        block_in(image, g, c, c0, at_, tiles, v.as_mut_ptr());
+                        block_in(image, g, c, c0, at_, tiles, v);
                         c0 += $l;
                     }
                     for c0 in c0..c {
-                        super::portable::block_in(image, g, c, c0, at_, tiles, v.as_mut_ptr());
+                        super::portable::block_in(image, g, c, c0, at_, tiles, v);
                     }
                 }
             }
 
-            /// `out = A^T M_t A + bias` for every tile `t`, cropped to the image (NHWC).
+            /// `out = A^T M_t A + bias` for the tiles `part`, cropped to the image (NHWC).
             ///
             /// # Safety
-            /// The CPU runs this module's instruction set.
+            /// The CPU runs this module's instruction set; `m` holds `36 g.tiles() c` floats,
+            /// `bias` `c` and `out` `g.n g.h g.w c`, of which this call writes only the pixels of
+            /// the tiles `part`.
             $(#[$attr])*
-            pub(super) unsafe fn output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: &mut [f32]) {
+            pub(super) unsafe fn output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: *mut f32, part: Range<usize>) {
                 let (tiles, plane) = (g.tiles(), g.h * g.w * c);
-                assert!(m.len() == P * tiles * c && bias.len() == c && out.len() == g.n * plane, "buffer sizes");
-                for (b, at_) in tiles_of(g) {
-                    let image = out.as_mut_ptr().add(b * plane);
+                for (b, at_) in tiles_of(g, part) {
+                    let image = out.add(b * plane);
                     let (mut c0, full) = (0, c - c % $l);
                     while c0 < full {
                         block_out(m.as_ptr(), g, c, c0, at_, tiles, bias.as_ptr(), image);
@@ -399,45 +421,77 @@ transforms!(avx2, #[target_feature(enable = "avx2,fma")], __m256, 8, _mm256_load
 #[cfg(target_arch = "x86_64")]
 transforms!(avx512, #[target_feature(enable = "avx512f")], __m512, 16, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps);
 
-fn input_portable(input: &[f32], g: Geometry, c: usize, v: &mut [f32]) {
-    // SAFETY: plain scalar code, no instruction-set requirement.
-    unsafe { portable::input(input, g, c, v) }
-}
+/// One instruction set's input transform over a part of the tiles.
+type InputFn = unsafe fn(&[f32], Geometry, usize, *mut f32, Range<usize>);
+/// One instruction set's output transform over a part of the tiles.
+type OutputFn = unsafe fn(&[f32], Geometry, usize, &[f32], *mut f32, Range<usize>);
 
-fn output_portable(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: &mut [f32]) {
-    // SAFETY: plain scalar code, no instruction-set requirement.
-    unsafe { portable::output(m, g, c, bias, out) }
-}
-
-#[cfg(target_arch = "x86_64")]
-use avx2::{input as input_avx2, output as output_avx2};
-#[cfg(target_arch = "x86_64")]
-use avx512::{input as input_avx512, output as output_avx512};
-
-fn dispatch_input(input: &[f32], g: Geometry, c: usize, v: &mut [f32]) {
+/// The transforms for the level [`crate::util::simd::level`] allows. Calling them is sound only
+/// on that level, which `level` guarantees the CPU has.
+fn kernels() -> (InputFn, OutputFn) {
     use crate::util::simd::{level, Simd};
     match level() {
-        // SAFETY: `level` reports only instruction sets this CPU has.
         #[cfg(target_arch = "x86_64")]
-        Simd::Avx512 => unsafe { input_avx512(input, g, c, v) },
-        // SAFETY: as above (AVX2 and FMA).
+        Simd::Avx512 => (avx512::input, avx512::output),
         #[cfg(target_arch = "x86_64")]
-        Simd::Avx2 => unsafe { input_avx2(input, g, c, v) },
-        _ => input_portable(input, g, c, v),
+        Simd::Avx2 => (avx2::input, avx2::output),
+        _ => (portable::input, portable::output),
     }
 }
 
-fn dispatch_output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: &mut [f32]) {
-    use crate::util::simd::{level, Simd};
-    match level() {
-        // SAFETY: `level` reports only instruction sets this CPU has.
-        #[cfg(target_arch = "x86_64")]
-        Simd::Avx512 => unsafe { output_avx512(m, g, c, bias, out) },
-        // SAFETY: as above (AVX2 and FMA).
-        #[cfg(target_arch = "x86_64")]
-        Simd::Avx2 => unsafe { output_avx2(m, g, c, bias, out) },
-        _ => output_portable(m, g, c, bias, out),
+/// A raw pointer the parts of a parallel loop share; each part writes a disjoint region.
+#[derive(Clone, Copy)]
+struct Shared(*mut f32);
+// SAFETY: the parts write disjoint tiles (see `input` and `output`) and the loop joins them all
+// before the buffer is read.
+unsafe impl Send for Shared {}
+// SAFETY: as above.
+unsafe impl Sync for Shared {}
+
+impl Shared {
+    fn get(self) -> *mut f32 {
+        self.0
     }
+}
+
+/// The input transform of every tile, split over `threads` of libtorch's OpenMP team.
+///
+/// # Safety
+/// `kernel` runs on this CPU (from [`kernels`], or a level the caller checked).
+unsafe fn run_input(kernel: InputFn, input: &[f32], g: Geometry, c: usize, v: &mut [f32], threads: usize) {
+    assert!(
+        input.len() == g.n * g.h * g.w * c && v.len() == P * g.tiles() * c,
+        "buffer sizes"
+    );
+    let v = Shared(v.as_mut_ptr());
+    // SAFETY: sizes checked above; the parts write disjoint tiles of `v`.
+    super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
+        kernel(input, g, c, v.get(), part)
+    });
+}
+
+/// The output transform of every tile, split over `threads` of libtorch's OpenMP team.
+///
+/// # Safety
+/// As [`run_input`].
+unsafe fn run_output(
+    kernel: OutputFn,
+    m: &[f32],
+    g: Geometry,
+    c: usize,
+    bias: &[f32],
+    out: &mut [f32],
+    threads: usize,
+) {
+    assert!(
+        m.len() == P * g.tiles() * c && bias.len() == c && out.len() == g.n * g.h * g.w * c,
+        "buffer sizes"
+    );
+    let out = Shared(out.as_mut_ptr());
+    // SAFETY: sizes checked above; the parts write the pixels of disjoint tiles of `out`.
+    super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
+        kernel(m, g, c, bias, out.get(), part)
+    });
 }
 
 #[cfg(test)]
@@ -484,11 +538,10 @@ mod tests {
 
     /// The transforms on one instruction set, against the f64 reference, for odd sizes and
     /// channel counts (tails of every vector width) and batch 2.
-    fn check_path(
-        name: &str,
-        input: fn(&[f32], Geometry, usize, &mut [f32]),
-        output: fn(&[f32], Geometry, usize, &[f32], &mut [f32]),
-    ) -> Vec<Vec<f32>> {
+    ///
+    /// # Safety
+    /// The kernels run on this CPU.
+    unsafe fn check_path(name: &str, input: InputFn, output: OutputFn, threads: usize) -> Vec<Vec<f32>> {
         let _g = tch::no_grad_guard();
         let mut results = Vec::new();
         for &(n, c1, c2, h, w) in &[
@@ -513,11 +566,11 @@ mod tests {
             let nhwc = super::super::conv::host_f32(&x.permute([0, 2, 3, 1]).contiguous());
             let g = Geometry { n, h, w };
             let mut v = vec![0f32; P * g.tiles() * c1];
-            input(&nhwc, g, c1, &mut v);
+            run_input(input, &nhwc, g, c1, &mut v, threads);
             let vt = Tensor::from_slice(&v).view([P as i64, g.tiles() as i64, c1 as i64]);
             let m = super::super::conv::host_f32(&vt.bmm(&win.u));
             let mut out = vec![0f32; n * h * w * c2];
-            output(&m, g, c2, &win.bias, &mut out);
+            run_output(output, &m, g, c2, &win.bias, &mut out, threads);
             let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
             for b_ in 0..n {
                 for o in 0..c2 {
@@ -540,26 +593,26 @@ mod tests {
 
     #[test]
     fn every_path_matches_the_f64_reference_and_the_others_bit_for_bit() {
-        let portable = check_path("portable", input_portable, output_portable);
+        // SAFETY: plain scalar code.
+        let portable = unsafe { check_path("portable", portable::input, portable::output, 1) };
+        let mut paths: Vec<(&str, InputFn, OutputFn)> = Vec::new();
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-                // SAFETY: AVX2 and FMA present (checked).
-                let avx2 = check_path(
-                    "avx2",
-                    |a, g, c, v| unsafe { input_avx2(a, g, c, v) },
-                    |m, g, c, b, o| unsafe { output_avx2(m, g, c, b, o) },
-                );
-                assert_eq!(avx2, portable, "avx2 and portable bits differ");
+            use crate::util::simd::{detected, Simd};
+            if detected() >= Simd::Avx2 {
+                paths.push(("avx2", avx2::input, avx2::output));
             }
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: AVX-512F present (checked).
-                let avx512 = check_path(
-                    "avx512",
-                    |a, g, c, v| unsafe { input_avx512(a, g, c, v) },
-                    |m, g, c, b, o| unsafe { output_avx512(m, g, c, b, o) },
-                );
-                assert_eq!(avx512, portable, "avx512 and portable bits differ");
+            if detected() >= Simd::Avx512 {
+                paths.push(("avx512", avx512::input, avx512::output));
+            }
+        }
+        paths.push(("portable", portable::input, portable::output));
+        for (name, input, output) in paths {
+            // one thread and a team of three (parts that split batches and rows of tiles)
+            for threads in [1, 3] {
+                // SAFETY: the CPU has the level (checked above).
+                let got = unsafe { check_path(name, input, output, threads) };
+                assert_eq!(got, portable, "{name} on {threads} thread(s) and portable bits differ");
             }
         }
     }
@@ -578,15 +631,27 @@ mod tests {
             super::super::conv::to_channels_last(&x),
             x.slice(1, 0, 24, 1),
         ] {
-            let got = win.forward(&input).expect("fp32 CPU input");
+            let got = win.forward_on(&input, 1).expect("fp32 CPU input");
             assert_eq!(got.size(), want.size());
             let err = (&got - &want).abs().max().double_value(&[]);
             assert!(err < 1e-4, "max error {err}");
             assert_eq!(got.stride()[1], 1, "channels-last out");
         }
-        assert!(win.forward(&x.to_kind(Kind::BFloat16)).is_none(), "bf16 is refused");
         assert!(
-            win.forward(&x.slice(1, 0, 20, 1)).is_none(),
+            win.forward_on(&x.to_kind(Kind::BFloat16), 1).is_none(),
+            "bf16 is refused"
+        );
+        assert!(
+            win.forward_on(&x, 2).is_none(),
+            "small work on two threads goes to the direct form"
+        );
+        // enough work for two threads: the transforms split over libtorch's team
+        let big = Tensor::randn([1, 24, 100, 120], (Kind::Float, Device::Cpu));
+        let want = big.conv2d(&wt, Some(&b), [1, 1], [1, 1], [1, 1], 1).silu();
+        let got = win.forward_on(&big, 2).expect("above the parallel threshold");
+        assert!((&got - &want).abs().max().double_value(&[]) < 1e-4);
+        assert!(
+            win.forward_on(&x.slice(1, 0, 20, 1), 1).is_none(),
             "the wrong channel count is refused"
         );
         assert!(Winograd::new(&Tensor::zeros([4, 4, 1, 1], (Kind::Float, Device::Cpu)), None, false).is_none());
