@@ -702,20 +702,15 @@ mod tests {
             "seg::winograd::tests::layouts_take_winograd_where_onednn_runs_below_avx512",
             "seg::model::tests::folded_inference_matches_the_trained_model_plain_and_srg",
         ] {
-            let out = std::process::Command::new(std::env::current_exe().unwrap())
-                .args(["--exact", test, "--test-threads=1"])
-                .env("ONEDNN_MAX_CPU_ISA", "AVX2")
-                .env("ATEN_CPU_CAPABILITY", "avx2")
-                .env("USVIEW_MAX_SIMD", "avx2")
-                .env_remove("USVIEW_WINOGRAD")
-                .env(CHILD, "1")
-                .output()
-                .unwrap();
-            let stdout = String::from_utf8_lossy(&out.stdout);
-            assert!(
-                out.status.success() && stdout.contains("1 passed"),
-                "{test} held to AVX2: {stdout}\n{}",
-                String::from_utf8_lossy(&out.stderr)
+            crate::util::run_test_in_child(
+                test,
+                &[
+                    ("ONEDNN_MAX_CPU_ISA", "AVX2"),
+                    ("ATEN_CPU_CAPABILITY", "avx2"),
+                    ("USVIEW_MAX_SIMD", "avx2"),
+                    (CHILD, "1"),
+                ],
+                &["USVIEW_WINOGRAD"],
             );
         }
     }

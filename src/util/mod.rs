@@ -376,6 +376,28 @@ pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// Runs the unit test `test` (its full path) alone in a child process of this test binary with
+/// `env` set and `remove` unset, and asserts that it ran and passed: for settings a library reads
+/// once per process (oneDNN's ISA cap, `USVIEW_MAX_SIMD`).
+#[cfg(test)]
+pub(crate) fn run_test_in_child(test: &str, env: &[(&str, &str)], remove: &[&str]) {
+    let mut cmd = std::process::Command::new(std::env::current_exe().expect("the test binary"));
+    cmd.args(["--exact", test, "--test-threads=1"]);
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    for k in remove {
+        cmd.env_remove(k);
+    }
+    let out = cmd.output().expect("the test binary runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("1 passed"),
+        "{test} with {env:?}: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -485,17 +485,10 @@ mod tests {
         if std::env::var_os(child).is_some() || !found() || !std::arch::is_x86_feature_detected!("avx2") {
             return;
         }
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "seg::dnnl::tests::primitives_match_aten", "--test-threads=1"])
-            .env("ONEDNN_MAX_CPU_ISA", "AVX2")
-            .env(child, "1")
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success() && stdout.contains("1 passed"),
-            "held to AVX2: {stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
+        crate::util::run_test_in_child(
+            "seg::dnnl::tests::primitives_match_aten",
+            &[("ONEDNN_MAX_CPU_ISA", "AVX2"), (child, "1")],
+            &[],
         );
     }
 
