@@ -49,6 +49,23 @@ fn gomp() -> Option<&'static Gomp> {
     .as_ref()
 }
 
+/// A buffer's raw pointer that the parts of a [`parallel_for`] share; each part must write a
+/// region of its own, and the buffer is read only after the loop has joined.
+#[derive(Clone, Copy)]
+pub(super) struct SharedMut(pub(super) *mut f32);
+// SAFETY: the parts write disjoint regions (the contract above) and `parallel_for` joins them all
+// before it returns.
+unsafe impl Send for SharedMut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
+    pub(super) fn get(self) -> *mut f32 {
+        self.0
+    }
+}
+
 /// Whether loops can run on libtorch's OpenMP team here.
 #[cfg(test)]
 fn available() -> bool {

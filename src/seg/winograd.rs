@@ -439,21 +439,6 @@ fn kernels() -> (InputFn, OutputFn) {
     }
 }
 
-/// A raw pointer the parts of a parallel loop share; each part writes a disjoint region.
-#[derive(Clone, Copy)]
-struct Shared(*mut f32);
-// SAFETY: the parts write disjoint tiles (see `input` and `output`) and the loop joins them all
-// before the buffer is read.
-unsafe impl Send for Shared {}
-// SAFETY: as above.
-unsafe impl Sync for Shared {}
-
-impl Shared {
-    fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-
 /// The input transform of every tile, split over `threads` of libtorch's OpenMP team.
 ///
 /// # Safety
@@ -463,7 +448,7 @@ unsafe fn run_input(kernel: InputFn, input: &[f32], g: Geometry, c: usize, v: &m
         input.len() == g.n * g.h * g.w * c && v.len() == P * g.tiles() * c,
         "buffer sizes"
     );
-    let v = Shared(v.as_mut_ptr());
+    let v = super::omp::SharedMut(v.as_mut_ptr());
     // SAFETY: sizes checked above; the parts write disjoint tiles of `v`.
     super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
         kernel(input, g, c, v.get(), part)
@@ -487,7 +472,7 @@ unsafe fn run_output(
         m.len() == P * g.tiles() * c && bias.len() == c && out.len() == g.n * g.h * g.w * c,
         "buffer sizes"
     );
-    let out = Shared(out.as_mut_ptr());
+    let out = super::omp::SharedMut(out.as_mut_ptr());
     // SAFETY: sizes checked above; the parts write the pixels of disjoint tiles of `out`.
     super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
         kernel(m, g, c, bias, out.get(), part)

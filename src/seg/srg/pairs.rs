@@ -39,19 +39,34 @@ pub(super) struct PairWeights {
 }
 
 /// `out[b, p, q] = s_pq + b_pq` for `u` `(B, N, d)` and `v_t` `(B, d, N)` (`v` transposed),
-/// row-major; `out` is `(B, N, N)`. On the calling thread: spawning threads next to libtorch's
-/// spinning OpenMP workers made a 2-thread frame slower, not faster (measured, docs/srg.md).
+/// row-major; `out` is `(B, N, N)`. The rows are split over libtorch's intra-op threads, on its
+/// own OpenMP team (`super::super::omp`): threads of our own, spawned next to its spinning
+/// workers, made a 2-thread frame slower (docs/srg.md). Each row is computed alone, so the split
+/// gives the same bits as one thread.
 ///
 /// # Panics
 /// If the slice lengths do not match `batch`, `n` and `d`.
 pub(super) fn fused_scores(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, out: &mut [f32]) {
+    fused_scores_on(u, v_t, w, batch, out, tch::get_num_threads().max(1) as usize)
+}
+
+/// [`fused_scores`] on `threads` threads.
+fn fused_scores_on(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, out: &mut [f32], threads: usize) {
     let (n, d) = (w.n, w.d);
     assert_eq!(u.len(), batch * n * d, "u must be (B, N, d)");
     assert_eq!(v_t.len(), batch * n * d, "v_t must be (B, d, N)");
     assert_eq!(out.len(), batch * n * n, "out must be (B, N, N)");
     assert!(w.w_theta.len() == d && w.w_r.len() == d && w.w_b.len() == d);
     assert!(w.dtheta.len() == n * n && w.dr.len() == n * n && w.bias.len() == n * n);
-    if batch * n > 0 {
+    let rows = batch * n;
+    if threads > 1 && rows >= 2 {
+        let shared = super::super::omp::SharedMut(out.as_mut_ptr());
+        super::super::omp::parallel_for(rows, threads, &|part| {
+            // SAFETY: the parts' row ranges are disjoint, inside `out` (length checked above).
+            let out = unsafe { std::slice::from_raw_parts_mut(shared.get().add(part.start * n), part.len() * n) };
+            rows_dispatch(u, v_t, w, part.start, out);
+        });
+    } else if rows > 0 {
         rows_dispatch(u, v_t, w, 0, out);
     }
 }
@@ -327,9 +342,16 @@ mod tests {
                     / scale
             };
             let mut dispatched = vec![0f32; batch * n * n];
-            fused_scores(&u, &v, &w, batch, &mut dispatched);
+            fused_scores_on(&u, &v, &w, batch, &mut dispatched, 1);
             let err = rel_err(&dispatched);
             assert!(err < 1e-5, "B {batch} N {n} d {d}: relative error {err}");
+            // rows split over a team of three: the same bits
+            let mut split = vec![0f32; batch * n * n];
+            fused_scores_on(&u, &v, &w, batch, &mut split, 3);
+            assert_eq!(
+                split, dispatched,
+                "B {batch} N {n} d {d}: three threads differ from one"
+            );
             let mut generic = vec![0f32; batch * n * n];
             rows_generic(&u, &v, &w, 0, &mut generic);
             let err = rel_err(&generic);
