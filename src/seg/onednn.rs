@@ -135,8 +135,8 @@ pub(super) fn primitives(kind: Kind) -> bool {
 /// AVX2 by `ONEDNN_MAX_CPU_ISA` on an AVX-512 one, the stand-in measured) the 3x3 stride-1
 /// convolutions go to Winograd instead and only the kept primitives ([`super::dnnl`]) take the
 /// rest: libtorch's operator was 5-8 % slower than ATen's there (oneDNN's AVX2 1x1 kernels carry
-/// about 20 us more per call at 7x7 and 14x14 through it), the kept primitives with Winograd 7 %
-/// faster than ATen's convolutions with Winograd (session 32).
+/// about 20 us more per call at 7x7 and 14x14 through it), the kept primitives with Winograd 4-7 %
+/// (one thread) and 17 % (two) faster than ATen's convolutions with Winograd (session 32).
 pub(super) fn profitable() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
