@@ -220,7 +220,7 @@ impl Perception for SegPerception {
     fn describe(&self) -> String {
         let c = self.segmenter.config();
         let srg = if c.srg.is_some() {
-            format!(", SRG pair loop {}", crate::seg::pair_loop_simd_path())
+            format!(", SRG pair loop {}", crate::util::simd::level().name())
         } else {
             String::new()
         };

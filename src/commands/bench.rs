@@ -487,7 +487,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         }
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
-                         "frames": n, "cpu": cpu, "pair_loop": simd, "simd": simd, "allocator": allocator, "auto": auto,
+                         "frames": n, "cpu": cpu, "simd": simd, "allocator": allocator, "auto": auto,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,
                          "ultralytics_imgsz": plain.as_ref().map(|(_, c)| c.imgsz), "usview": by_precision}),

@@ -122,7 +122,7 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
             if l.winograd {
                 format!(
                     ", Winograd F(4x4,3x3) for 3x3 stride-1 convs ({} transforms)",
-                    super::winograd::simd_path()
+                    crate::util::simd::level().name()
                 )
             } else {
                 String::new()

@@ -43,7 +43,7 @@ pub use conv::{to_channels_last, InferLayout};
 pub use decode::{decode_predictions, dfl_expectation};
 pub use head::{Detect, DetectOutput, Dfl, SegOutput, Segment, NUM_MASKS, STRIDES};
 pub use model::{count_parameters, NeckLevel, NeckOp, YoloSeg};
-pub use srg::{pair_loop_simd_path, GlobalEncoding, LocalRelation, OffsetBias, Srg, SrgConfig, SrgConfigError};
+pub use srg::{GlobalEncoding, LocalRelation, OffsetBias, Srg, SrgConfig, SrgConfigError};
 
 // Inference: the segmenter, post-processing (NMS, masks, class maps) and the weights files.
 pub use infer::{

@@ -34,7 +34,6 @@ mod config;
 mod cost;
 mod geometry;
 mod pairs;
-pub use pairs::simd_path as pair_loop_simd_path;
 
 pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError};
 

@@ -51,7 +51,7 @@ pub(super) fn enabled() -> bool {
 /// Whether layouts of `kind` can take the Winograd path here: fp32, switched on ([`enabled`]),
 /// on a CPU with AVX2 + FMA or AVX-512 for the transforms.
 pub(super) fn available(kind: Kind) -> bool {
-    kind == Kind::Float && enabled() && simd_path() != "portable"
+    kind == Kind::Float && enabled() && crate::util::simd::level() > crate::util::simd::Simd::Portable
 }
 
 /// Whether a convolution of this geometry and dtype takes the Winograd path: 3x3, stride 1,
@@ -80,11 +80,6 @@ pub(super) const MIN_CHANNELS: i64 = 16;
 /// (AVX2 stand-in, session 32: Winograd 0.70 against 1.07 ms for 64 channels at 56x56 and 0.15
 /// against 0.27 ms at 28x28, but even or slower at 14x14 and 7x7 and for 32 channels).
 const PARALLEL_MIN_WORK: usize = 196 * 1024;
-
-/// The instruction set the transforms run on here: `avx512`, `avx2` or `portable`.
-pub(super) fn simd_path() -> &'static str {
-    crate::util::simd::level().name()
-}
 
 /// A folded 3x3 stride-1 convolution (+ SiLU) in Winograd form.
 #[derive(Debug)]

@@ -71,12 +71,6 @@ fn fused_scores_on(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, out: &
     }
 }
 
-/// The instruction set the fused loop runs on here: `avx512`, `avx2` or `portable` (printed by
-/// `bench seg` and in the segmenter's description).
-pub fn simd_path() -> &'static str {
-    crate::util::simd::level().name()
-}
-
 /// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, on the widest ISA
 /// [`crate::util::simd::level`] allows.
 fn rows_dispatch(u: &[f32], v_t: &[f32], w: &PairWeights, first: usize, out: &mut [f32]) {
