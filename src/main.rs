@@ -2,6 +2,8 @@
 use clap::Parser;
 
 fn main() {
+    // before the first large allocation: a frame loop keeps its pages (src/util/alloc.rs)
+    usview::util::alloc::keep_freed_pages();
     // A bug must still end in one readable line, not a backtrace dump (RUST_BACKTRACE=1 keeps
     // the full report for developers).
     if std::env::var_os("RUST_BACKTRACE").is_none() {

@@ -1,4 +1,5 @@
 //! Small shared utilities: seeded RNGs, seed ranges, atomic writes, Ctrl-C flag.
+pub mod alloc;
 pub mod checkpoint;
 pub mod imaging;
 pub mod plot;

@@ -1,0 +1,66 @@
+//! Tuning of the process allocator (mimalloc, `src/lib.rs`).
+//!
+//! mimalloc v2 returns freed pages to the OS ("purges" them) 10 ms after they fall empty. A
+//! segmentation frame frees its activations at the end and allocates them again at the start of
+//! the next, 10 to 70 ms later, so every frame faulted its working set back in and the kernel
+//! zeroed it again: about 1900 page faults per 224-px fp32 frame, and 19-22 ms against 15 ms per
+//! frame with purging held back (AVX2 stand-in, session 33, docs/benchmarks.md). [`keep_freed_pages`]
+//! sets the delay to 1000 ms, mimalloc v3's own default, so a loop that runs faster than once a
+//! second keeps its pages; memory still goes back after a second of quiet.
+use libmimalloc_sys as mi;
+
+/// mimalloc v2's index of `mi_option_purge_delay` (`mimalloc.h`, `mi_option_e`; the crate exports
+/// no constant for it). Checked by the test below against the environment variable it reads.
+const PURGE_DELAY: mi::mi_option_t = 15;
+
+/// The purge delay set unless `MIMALLOC_PURGE_DELAY` says otherwise, in milliseconds.
+const DELAY_MS: std::os::raw::c_long = 1000;
+
+/// Holds freed pages for [`DELAY_MS`] before mimalloc returns them to the OS, unless the user
+/// set `MIMALLOC_PURGE_DELAY` (which wins). Call once, early in `main`.
+pub fn keep_freed_pages() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one of mimalloc's options; any value is valid for this one.
+        unsafe { mi::mi_option_set(PURGE_DELAY, DELAY_MS) };
+    }
+}
+
+/// The purge delay mimalloc uses now, in milliseconds (-1: never).
+pub fn purge_delay_ms() -> std::os::raw::c_long {
+    // SAFETY: reads one of mimalloc's options.
+    unsafe { mi::mi_option_get(PURGE_DELAY) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Set in the child process of [`the_option_index_is_the_purge_delay`].
+    const CHILD: &str = "USVIEW_ALLOC_CHILD";
+
+    #[test]
+    fn keeps_the_users_setting_or_sets_a_second() {
+        match std::env::var(CHILD).as_deref() {
+            // the child runs with MIMALLOC_PURGE_DELAY=1234: mimalloc read it from index 15
+            Ok("user") => {
+                keep_freed_pages();
+                assert_eq!(purge_delay_ms(), 1234, "the user's MIMALLOC_PURGE_DELAY wins");
+            }
+            Ok("unset") => {
+                keep_freed_pages();
+                assert_eq!(purge_delay_ms(), DELAY_MS);
+            }
+            _ => {}
+        }
+    }
+
+    #[test]
+    fn the_option_index_is_the_purge_delay() {
+        if std::env::var_os(CHILD).is_some() {
+            return;
+        }
+        let test = "util::alloc::tests::keeps_the_users_setting_or_sets_a_second";
+        crate::util::run_test_in_child(test, &[(CHILD, "user"), ("MIMALLOC_PURGE_DELAY", "1234")], &[]);
+        crate::util::run_test_in_child(test, &[(CHILD, "unset")], &["MIMALLOC_PURGE_DELAY"]);
+    }
+}
