@@ -22,6 +22,7 @@ fn main() {
                 channels_last: false,
                 prepacked: false,
                 winograd: false,
+                nhwc: false,
             };
             m.prepare_inference(&layout);
             let x = Tensor::randn([1, c, hw, hw], (kind, Device::Cpu));

@@ -22,6 +22,7 @@ fn main() -> anyhow::Result<()> {
                 channels_last: false,
                 prepacked: false,
                 winograd: false,
+                nhwc: false,
             },
         ),
         (

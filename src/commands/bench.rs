@@ -355,8 +355,9 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
     );
     let (simd, allocator) = (crate::util::simd::level().name(), crate::util::libtorch_allocator());
+    let purge_ms = crate::util::alloc::purge_delay_ms();
     println!(
-        "seg: CPU {cpu}; --precision auto runs {auto} here; our kernels (SiLU, SRG pair loop, Winograd transforms): {simd}; libtorch's allocator: {allocator}"
+        "seg: CPU {cpu}; --precision auto runs {auto} here; our kernels (SiLU, SRG pair loop, Winograd, NHWC convolutions): {simd}; libtorch's allocator: {allocator} (purge delay {purge_ms} ms)"
     );
     let dir = tempfile_dir()?;
     let mut rows = Vec::new();
@@ -406,8 +407,9 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let mut per = Vec::new();
         // each precision as `--precision` runs it, and with the other convolution path where this
         // libtorch has both: "-aten" (ATen's conv2d) where it picks oneDNN's prepacked path,
-        // "-prepacked" where it does not (AVX2-only CPUs), and "-direct" (no Winograd) where it
-        // runs the 3x3 convolutions in Winograd form: the choice checked in every run
+        // "-prepacked" where it does not, "-direct" (no Winograd) where it runs the 3x3
+        // convolutions in Winograd form, and "-kept" (oneDNN's kept primitives where our NHWC
+        // kernels run): the choice checked in every run
         let mut variants: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let layout = p.layout(tch::Device::Cpu);
@@ -423,6 +425,9 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 }
                 if l.winograd {
                     variants.push((format!("{}-direct", p.name()), Some(l.without_winograd())));
+                }
+                if l.nhwc {
+                    variants.push((format!("{}-kept", p.name()), Some(l.without_nhwc())));
                 }
             }
             variants.push((p.name().to_string(), layout));
@@ -488,6 +493,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
                          "frames": n, "cpu": cpu, "simd": simd, "allocator": allocator, "auto": auto,
+                         "allocator_purge_delay_ms": purge_ms,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,
                          "ultralytics_imgsz": plain.as_ref().map(|(_, c)| c.imgsz), "usview": by_precision}),

@@ -1,5 +1,6 @@
 //! The YOLO11 convolution unit (Conv2d without bias → BatchNorm → SiLU), its depthwise form, and
 //! PyTorch-default initialisers (tch's defaults differ: docs/seg.md, "Training").
+use super::nhwc::NhwcConv;
 use super::onednn::{ConvSpec, PackedConv};
 use super::winograd::Winograd;
 use tch::nn::init::{FanInOut, NonLinearity, NormalOrUniform};
@@ -9,15 +10,18 @@ use tch::{Kind, Tensor};
 /// Numeric layout of an inference model after `FoldBn::fold_bn`: the dtype of every weight and
 /// activation, whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
 /// convolutions run faster in (bf16 especially), whether the convolutions take oneDNN's
-/// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only), and
-/// whether the 3x3 stride-1 ones run in Winograd form instead (`src/seg/winograd.rs`; fp32 on
-/// the CPU, channels-last only).
+/// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only),
+/// whether the 3x3 stride-1 ones run in Winograd form instead (`src/seg/winograd/`; fp32 on the
+/// CPU, channels-last only), and whether the other dense 1x1 and 3x3 ones run on our own NHWC
+/// kernels (`src/seg/nhwc.rs`; the same conditions). Where more than one applies to a layer,
+/// Winograd comes first, then our kernels, then oneDNN's prepacked path, then ATen's `conv2d`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InferLayout {
     pub kind: Kind,
     pub channels_last: bool,
     pub prepacked: bool,
     pub winograd: bool,
+    pub nhwc: bool,
 }
 
 impl InferLayout {
@@ -26,6 +30,7 @@ impl InferLayout {
         channels_last: false,
         prepacked: false,
         winograd: false,
+        nhwc: false,
     };
 
     /// Channels-last in `kind` on `device`, with the fastest convolutions measured for this CPU
@@ -33,12 +38,14 @@ impl InferLayout {
     /// - where oneDNN runs AVX-512, oneDNN's prepacked path wherever this libtorch offers it
     ///   (`src/seg/onednn.rs`);
     /// - elsewhere (AVX2-only CPUs) in fp32, the 3x3 stride-1 convolutions in Winograd form
-    ///   (`src/seg/winograd.rs`) and the others through the kept oneDNN primitives where they
-    ///   passed their check, else ATen's `conv2d`.
+    ///   (`src/seg/winograd/`), the other dense 1x1 and 3x3 ones on our NHWC kernels
+    ///   (`src/seg/nhwc.rs`), and the rest (depthwise, narrow) through the kept oneDNN
+    ///   primitives where they passed their check, else ATen's `conv2d`.
     pub fn channels_last(kind: Kind, device: tch::Device) -> InferLayout {
         let cpu = device == tch::Device::Cpu;
         let avx512 = super::onednn::profitable();
         let winograd = cpu && !avx512 && super::winograd::available(kind);
+        let nhwc = winograd && super::nhwc::enabled();
         let prepacked = cpu
             && if avx512 {
                 super::onednn::available(kind)
@@ -50,27 +57,37 @@ impl InferLayout {
             channels_last: true,
             prepacked,
             winograd,
+            nhwc,
         }
     }
 
     /// The same layout with the prepacked path on where this libtorch offers it, faster or not,
-    /// and no Winograd (benchmarks compare the paths on every CPU).
+    /// and neither Winograd nor our NHWC kernels (benchmarks compare the paths on every CPU).
     pub fn with_prepacking(self) -> InferLayout {
         InferLayout {
             prepacked: super::onednn::available(self.kind),
             winograd: false,
+            nhwc: false,
             ..self
         }
     }
 
-    /// The same layout with the prepacked path off: ATen's `conv2d` and our SiLU, the fp32 3x3
-    /// stride-1 convolutions in Winograd form where this CPU has the vector units for it.
+    /// The same layout with the prepacked path and our NHWC kernels off: ATen's `conv2d` and our
+    /// SiLU, the fp32 3x3 stride-1 convolutions in Winograd form where this CPU has the vector
+    /// units for it.
     pub fn without_prepacking(self) -> InferLayout {
         InferLayout {
             prepacked: false,
             winograd: super::winograd::available(self.kind),
+            nhwc: false,
             ..self
         }
+    }
+
+    /// The same layout without our NHWC kernels: the convolutions they took go to the prepacked
+    /// path or ATen's `conv2d`.
+    pub fn without_nhwc(self) -> InferLayout {
+        InferLayout { nhwc: false, ..self }
     }
 
     /// The same layout with every convolution direct (no Winograd).
@@ -153,12 +170,17 @@ pub(super) fn torch_conv2d_1x1(p: &nn::Path, c1: i64, c2: i64, bias: Option<Init
 pub(super) struct Conv1x1 {
     pub(super) conv: nn::Conv2D,
     packed: Option<PackedConv>,
+    nhwc: Option<NhwcConv>,
 }
 
 impl Conv1x1 {
     pub(super) fn new(conv: nn::Conv2D) -> Self {
         debug_assert_eq!(conv.ws.size()[2..], [1, 1], "Conv1x1 wraps 1x1 convolutions");
-        Self { conv, packed: None }
+        Self {
+            conv,
+            packed: None,
+            nhwc: None,
+        }
     }
 
     /// Packs the weights as `layout` converts them, where it asks for the prepacked path. The
@@ -172,11 +194,22 @@ impl Conv1x1 {
         } else {
             None
         };
+        self.nhwc = if layout.nhwc && layout.channels_last {
+            let _guard = tch::no_grad_guard();
+            let w = self.conv.ws.to_kind(layout.kind);
+            let b = self.conv.bs.as_ref().map(|b| b.to_kind(layout.kind));
+            NhwcConv::new(&w, b.as_ref(), &ConvSpec::POINTWISE)
+        } else {
+            None
+        };
     }
 }
 
 impl nn::Module for Conv1x1 {
     fn forward(&self, xs: &Tensor) -> Tensor {
+        if let Some(ys) = self.nhwc.as_ref().and_then(|c| c.forward(xs)) {
+            return ys;
+        }
         match &self.packed {
             Some(p) => p.forward(xs),
             None => xs.apply(&self.conv),
@@ -200,8 +233,11 @@ pub(super) struct Conv {
     /// ([`InferLayout::prepacked`]).
     packed: Option<PackedConv>,
     /// The folded fp32 3x3 stride-1 convolution (+ SiLU) in Winograd form, which takes precedence
-    /// over `packed` (`src/seg/winograd.rs`).
+    /// over `nhwc` and `packed` (`src/seg/winograd/`).
     winograd: Option<Winograd>,
+    /// The folded fp32 convolution (+ SiLU) on our NHWC kernels, which takes precedence over
+    /// `packed` (`src/seg/nhwc.rs`).
+    nhwc: Option<NhwcConv>,
 }
 
 impl Conv {
@@ -232,6 +268,7 @@ impl Conv {
             folded: false,
             packed: None,
             winograd: None,
+            nhwc: None,
         }
     }
 }
@@ -242,6 +279,9 @@ impl nn::ModuleT for Conv {
         if self.folded {
             debug_assert!(!train, "a BN-folded Conv is for inference only");
             if let Some(ys) = self.winograd.as_ref().and_then(|w| w.forward(xs)) {
+                return ys;
+            }
+            if let Some(ys) = self.nhwc.as_ref().and_then(|c| c.forward(xs)) {
                 return ys;
             }
             if let Some(p) = &self.packed {
@@ -281,6 +321,9 @@ impl FoldBn for Conv {
         self.folded = true;
         if layout.winograd && layout.channels_last && super::winograd::applies(&self.conv.ws, &self.spec) {
             self.winograd = Winograd::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec.silu);
+        }
+        if layout.nhwc && layout.channels_last {
+            self.nhwc = NhwcConv::new(&self.conv.ws, self.conv.bs.as_ref(), &self.spec);
         }
         if layout.prepacked {
             self.packed = PackedConv::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec);

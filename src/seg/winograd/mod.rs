@@ -26,7 +26,8 @@ use std::ops::Range;
 use tch::{Device, Kind, Tensor};
 use transforms::{InputFn, OutputFn};
 
-mod gemm;
+use super::gemm;
+
 mod transforms;
 
 /// Output tile edge (`m` of F(m x m, 3 x 3)).
@@ -133,7 +134,7 @@ impl Winograd {
             return None;
         }
         Some(Self {
-            u: gemm::Packed::new(&u, c1, c2),
+            u: gemm::Packed::new(&u, P, c1, c2, None),
             bias,
             c1,
             c2,
@@ -172,8 +173,8 @@ impl Winograd {
         let m = Tensor::empty([P as i64, tiles as i64, self.c2 as i64], (Kind::Float, Device::Cpu));
         // SAFETY: `m` was just allocated, contiguous, 36 tiles c2 floats; nothing else sees it.
         let m_host = unsafe { std::slice::from_raw_parts_mut(m.data_ptr() as *mut f32, P * tiles * self.c2) };
-        // SAFETY: the kernel is the level this CPU runs (`gemm::kernel`).
-        unsafe { gemm::run(gemm::kernel(), v_host, &self.u, m_host, tiles, threads) };
+        // SAFETY: the kernel is the level this CPU runs (`Kernel::for_this_cpu`).
+        unsafe { run_products(gemm::Kernel::for_this_cpu(), v_host, &self.u, m_host, tiles, threads) };
         drop(v);
         let out = Tensor::empty(
             [n as i64, h as i64, w as i64, self.c2 as i64],
@@ -272,6 +273,32 @@ unsafe fn run_output(
     // SAFETY: sizes checked above; the parts write the pixels of disjoint tiles of `out`.
     super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
         kernel(m, g, c, bias, out.get(), part)
+    });
+}
+
+/// `m[p] = v[p] u[p]` for every position `p` (`v` `(36, tiles, c1)`, `m` `(36, tiles, c2)`), split
+/// over `threads` of libtorch's OpenMP team by position and block of tiles.
+///
+/// # Safety
+/// `kernel` runs on this CPU.
+unsafe fn run_products(kernel: gemm::Kernel, v: &[f32], u: &gemm::Packed, m: &mut [f32], tiles: usize, threads: usize) {
+    let (c1, c2) = (u.k(), u.c2());
+    assert!(v.len() == P * tiles * c1 && m.len() == P * tiles * c2, "buffer sizes");
+    let tb = gemm::block_rows(c1);
+    let blocks = tiles.div_ceil(tb);
+    let (v, m) = (v.as_ptr() as usize, super::omp::SharedMut(m.as_mut_ptr()));
+    // SAFETY: sizes checked above; each item reads its position's rows of `v` and writes its own
+    // position's rows of its own block of `m`.
+    super::omp::parallel_for(P * blocks, threads, &|items| {
+        for item in items {
+            let (p, b) = (item / blocks, item % blocks);
+            let (t0, t1) = (b * tb, ((b + 1) * tb).min(tiles));
+            unsafe {
+                let a = (v as *const f32).add((p * tiles + t0) * c1);
+                let c = m.get().add((p * tiles + t0) * c2);
+                gemm::sweep(kernel, u, p, |r| a.add(r * c1), &[0], t1 - t0, c, c2, false);
+            }
+        }
     });
 }
 

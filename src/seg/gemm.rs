@@ -1,0 +1,364 @@
+//! Our register-blocked fp32 product kernel, shared by the Winograd layers' 36 products
+//! (`src/seg/winograd/`) and the NHWC direct convolutions (`src/seg/nhwc.rs`).
+//!
+//! One call of the kernel computes a block of up to [`MR`] output rows by [`NR`] output channels,
+//!
+//! ```text
+//! c[r][o] = bias[o] + sum over taps t, input channels i of a[r][tap[t] + i] * w[t c1 + i][o]
+//! ```
+//!
+//! with the twelve accumulators in AVX2 registers and one rank-one update per tap and input
+//! channel. A "row" is a tile of a Winograd layer, or an output pixel of a convolution, whose
+//! inputs for tap `t` start `tap[t]` floats after its own start `a[r]`. So a 1x1 convolution is
+//! one tap and a padded 3x3 convolution nine, with no im2col copy, and a block of rows may span
+//! output rows of the image.
+//!
+//! The weights are packed once per layer ([`Packed`]): per group (a Winograd position, or the one
+//! group of a convolution), panels of [`NR`] output channels, each panel `k = taps c1` rows of
+//! [`NR`] floats on their own 64-byte cache line, zero past `c2`. Callers sweep one panel over a
+//! block of rows that fits L1 ([`sweep`], [`block_rows`]) so the panel stays there too.
+//!
+//! Why our own: libtorch's `bmm` (MKL) packs both operands on every call although the weights
+//! never change, and oneDNN's AVX2 fp32 kernels ran YOLO11n-seg's 1x1 and stride-2 convolutions at
+//! 45-86 GFLOP/s where this kernel runs at 116-132 (AVX2 stand-in, session 33, docs/benchmarks.md).
+//!
+//! Every path sums in the same order (taps, then input channels) with one rounding per step (a
+//! fused multiply-add: in hardware on AVX2, `f32::mul_add` on the portable path), starting from the
+//! bias, so every path gives the same bits.
+
+/// Output channels per panel: two AVX2 vectors.
+pub(super) const NR: usize = 16;
+/// Rows per register block.
+pub(super) const MR: usize = 6;
+
+/// One panel row: [`NR`] output channels of one tap and input channel, on its own cache line.
+#[repr(C, align(64))]
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Row([f32; NR]);
+
+/// Weights (and a bias) packed for the kernel.
+#[derive(Debug)]
+pub(super) struct Packed {
+    /// `[group][panel][k]` rows.
+    rows: Vec<Row>,
+    /// One row per panel; `None` for no bias.
+    bias: Option<Vec<Row>>,
+    k: usize,
+    c2: usize,
+}
+
+impl Packed {
+    /// `w` laid out `(groups, k, c2)` row-major; `bias` of `c2`.
+    pub(super) fn new(w: &[f32], groups: usize, k: usize, c2: usize, bias: Option<&[f32]>) -> Self {
+        assert_eq!(w.len(), groups * k * c2, "weights are groups x k x c2");
+        let panels = c2.div_ceil(NR);
+        let width = |j: usize| NR.min(c2 - j * NR);
+        let mut rows = vec![Row([0.0; NR]); groups * panels * k];
+        for g in 0..groups {
+            for j in 0..panels {
+                for kk in 0..k {
+                    let from = (g * k + kk) * c2 + j * NR;
+                    rows[(g * panels + j) * k + kk].0[..width(j)].copy_from_slice(&w[from..from + width(j)]);
+                }
+            }
+        }
+        let bias = bias.map(|b| {
+            assert_eq!(b.len(), c2, "a bias per output channel");
+            (0..panels)
+                .map(|j| {
+                    let mut row = Row([0.0; NR]);
+                    row.0[..width(j)].copy_from_slice(&b[j * NR..j * NR + width(j)]);
+                    row
+                })
+                .collect()
+        });
+        Self { rows, bias, k, c2 }
+    }
+
+    /// Rows per panel (`taps c1`).
+    pub(super) fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Output channels.
+    pub(super) fn c2(&self) -> usize {
+        self.c2
+    }
+
+    fn panels(&self) -> usize {
+        self.c2.div_ceil(NR)
+    }
+}
+
+/// Rows per block for `c1` input channels per tap: a block's input rows of one tap (about 16 KiB)
+/// stay in L1 while every panel sweeps them. A multiple of [`MR`].
+pub(super) fn block_rows(c1: usize) -> usize {
+    ((4096 / c1.max(1)).max(MR) / MR) * MR
+}
+
+/// One instruction set's kernel: a block of `rows <= MR` whose row `r` reads its inputs from
+/// `a[r]` on (see the module docs). `bias` is null or [`NR`] floats.
+type BlockFn = unsafe fn(
+    rows: usize,
+    a: &[*const f32; MR],
+    taps: &[usize],
+    c1: usize,
+    panel: *const Row,
+    bias: *const Row,
+    c: *mut f32,
+    ldc: usize,
+    cols: usize,
+);
+
+/// The kernel for the level [`crate::util::simd::level`] allows. AVX-512 CPUs run the AVX2 one:
+/// they take these kernels only where a caller asks for them (tests and benchmarks), since oneDNN
+/// runs their convolutions in AVX-512 (`InferLayout::channels_last`).
+#[derive(Clone, Copy)]
+pub(super) struct Kernel(BlockFn);
+
+impl Kernel {
+    pub(super) fn for_this_cpu() -> Self {
+        use crate::util::simd::{level, Simd};
+        match level() {
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 | Simd::Avx512 => Self(avx2::block),
+            _ => Self::portable(),
+        }
+    }
+
+    /// The one-lane kernel (every path's reference).
+    pub(super) fn portable() -> Self {
+        Self(portable::block)
+    }
+
+    /// The AVX2 kernel, where the CPU has AVX2 and FMA.
+    #[cfg(test)]
+    pub(super) fn avx2() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if crate::util::simd::detected() >= crate::util::simd::Simd::Avx2 {
+            return Some(Self(avx2::block));
+        }
+        None
+    }
+}
+
+/// `rows` output rows of group `group` of `u`: row `r` reads its inputs at `a_of(r) + taps[t]`
+/// and is written at `c + r ldc`, channels `0..c2`, plus the bias where `with_bias`. Panel by
+/// panel, so keep `rows` to about [`block_rows`].
+///
+/// # Safety
+/// Every input read (`a_of(r) + taps[t] + i` for `i < k / taps.len()`) and output written lies
+/// in live buffers the caller owns for the call; `taps.len()` divides `u.k()`.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn sweep(
+    kernel: Kernel,
+    u: &Packed,
+    group: usize,
+    a_of: impl Fn(usize) -> *const f32,
+    taps: &[usize],
+    rows: usize,
+    c: *mut f32,
+    ldc: usize,
+    with_bias: bool,
+) {
+    debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
+    let c1 = u.k / taps.len();
+    let mut r = 0;
+    while r < rows {
+        let n = MR.min(rows - r);
+        let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
+        for j in 0..u.panels() {
+            let panel = u.rows.as_ptr().add((group * u.panels() + j) * u.k);
+            let bias = match (&u.bias, with_bias) {
+                (Some(b), true) => &b[j] as *const Row,
+                _ => std::ptr::null(),
+            };
+            let cols = NR.min(u.c2 - j * NR);
+            (kernel.0)(n, &a, taps, c1, panel, bias, c.add(r * ldc + j * NR), ldc, cols);
+        }
+        r += n;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{Row, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// [`super::BlockFn`] on AVX2 + FMA.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; the pointers as [`super::sweep`] requires.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn block(
+        rows: usize,
+        a: &[*const f32; MR],
+        taps: &[usize],
+        c1: usize,
+        panel: *const Row,
+        bias: *const Row,
+        c: *mut f32,
+        ldc: usize,
+        cols: usize,
+    ) {
+        match rows {
+            1 => rows_of::<1>(a, taps, c1, panel, bias, c, ldc, cols),
+            2 => rows_of::<2>(a, taps, c1, panel, bias, c, ldc, cols),
+            3 => rows_of::<3>(a, taps, c1, panel, bias, c, ldc, cols),
+            4 => rows_of::<4>(a, taps, c1, panel, bias, c, ldc, cols),
+            5 => rows_of::<5>(a, taps, c1, panel, bias, c, ldc, cols),
+            _ => rows_of::<MR>(a, taps, c1, panel, bias, c, ldc, cols),
+        }
+    }
+
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn rows_of<const R: usize>(
+        a: &[*const f32; MR],
+        taps: &[usize],
+        c1: usize,
+        panel: *const Row,
+        bias: *const Row,
+        c: *mut f32,
+        ldc: usize,
+        cols: usize,
+    ) {
+        let init = if bias.is_null() {
+            [_mm256_setzero_ps(); 2]
+        } else {
+            let b = bias as *const f32;
+            [_mm256_load_ps(b), _mm256_load_ps(b.add(8))]
+        };
+        let mut acc = [init; R];
+        for (t, &off) in taps.iter().enumerate() {
+            let at: [*const f32; R] = std::array::from_fn(|r| a[r].add(off));
+            let panel = panel.add(t * c1);
+            for i in 0..c1 {
+                let w = panel.add(i) as *const f32;
+                let (w0, w1) = (_mm256_load_ps(w), _mm256_load_ps(w.add(8)));
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = _mm256_broadcast_ss(&*at[r].add(i));
+                    acc[0] = _mm256_fmadd_ps(x, w0, acc[0]);
+                    acc[1] = _mm256_fmadd_ps(x, w1, acc[1]);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            let out = c.add(r * ldc);
+            if cols == NR {
+                _mm256_storeu_ps(out, acc[0]);
+                _mm256_storeu_ps(out.add(8), acc[1]);
+            } else {
+                let mut tmp = [0f32; NR];
+                _mm256_storeu_ps(tmp.as_mut_ptr(), acc[0]);
+                _mm256_storeu_ps(tmp.as_mut_ptr().add(8), acc[1]);
+                std::ptr::copy_nonoverlapping(tmp.as_ptr(), out, cols);
+            }
+        }
+    }
+}
+
+mod portable {
+    use super::{Row, MR, NR};
+
+    /// [`super::BlockFn`] one lane at a time: the same steps as the AVX2 kernel, `mul_add`
+    /// rounding once as the fused instruction does.
+    ///
+    /// # Safety
+    /// The pointers as [`super::sweep`] requires.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn block(
+        rows: usize,
+        a: &[*const f32; MR],
+        taps: &[usize],
+        c1: usize,
+        panel: *const Row,
+        bias: *const Row,
+        c: *mut f32,
+        ldc: usize,
+        cols: usize,
+    ) {
+        let init = if bias.is_null() { [0f32; NR] } else { (*bias).0 };
+        let mut acc = [init; MR];
+        let acc = &mut acc[..rows];
+        for (t, &off) in taps.iter().enumerate() {
+            for i in 0..c1 {
+                let w = &(*panel.add(t * c1 + i)).0;
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = *a[r].add(off + i);
+                    for (s, w) in acc.iter_mut().zip(w) {
+                        *s = x.mul_add(*w, *s);
+                    }
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            std::ptr::copy_nonoverlapping(acc.as_ptr(), c.add(r * ldc), cols);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::RngExt;
+
+    /// Every kernel against an f64 sum, and bit for bit against the portable one: row counts
+    /// that leave every remainder of a register block, a partial panel, one and three taps, a
+    /// row stride wider than the channels, with and without the bias.
+    #[test]
+    fn kernels_match_an_f64_sum_and_each_other() {
+        let mut kernels = vec![("portable", Kernel::portable())];
+        kernels.extend(Kernel::avx2().map(|k| ("avx2", k)));
+        for &(rows, c1, c2, taps, lda) in &[
+            (1, 16, 16, &[0usize][..], 16),
+            (7, 19, 33, &[0, 40, 97][..], 38),
+            (13, 300, 5, &[0][..], 300),
+            (200, 3, 48, &[0, 3, 6][..], 6),
+        ] {
+            let mut rng = crate::util::rng(rows as u64, c1 as u64);
+            let span = (rows - 1) * lda + taps.iter().max().unwrap() + c1;
+            let a: Vec<f32> = (0..span).map(|_| rng.random_range(-1f32..1.0)).collect();
+            let w: Vec<f32> = (0..2 * taps.len() * c1 * c2)
+                .map(|_| rng.random_range(-1f32..1.0))
+                .collect();
+            let bias: Vec<f32> = (0..c2).map(|_| rng.random_range(-1f32..1.0)).collect();
+            let u = Packed::new(&w, 2, taps.len() * c1, c2, Some(&bias));
+            let mut first: Option<Vec<f32>> = None;
+            for &(name, kernel) in &kernels {
+                for (group, with_bias) in [(0, true), (1, false)] {
+                    let mut c = vec![f32::NAN; rows * c2];
+                    // SAFETY: the CPU has the level (`Kernel::avx2`); `a` spans every read.
+                    let a_of = |r: usize| a.as_ptr().wrapping_add(r * lda);
+                    unsafe { sweep(kernel, &u, group, a_of, taps, rows, c.as_mut_ptr(), c2, with_bias) };
+                    for r in 0..rows {
+                        for o in 0..c2 {
+                            let mut want = if with_bias { bias[o] as f64 } else { 0.0 };
+                            for (t, off) in taps.iter().enumerate() {
+                                for i in 0..c1 {
+                                    let wv = w[((group * taps.len() + t) * c1 + i) * c2 + o];
+                                    want += a[r * lda + off + i] as f64 * wv as f64;
+                                }
+                            }
+                            let got = c[r * c2 + o] as f64;
+                            assert!(
+                                (got - want).abs() <= 1e-5 * (taps.len() * c1) as f64,
+                                "{name} {rows}x{c1}x{c2} at ({r},{o}): {got} vs {want}"
+                            );
+                        }
+                    }
+                    if group == 0 {
+                        match &first {
+                            None => first = Some(c),
+                            Some(f) => assert!(
+                                f.iter().zip(&c).all(|(x, y)| x.to_bits() == y.to_bits()),
+                                "{name}: bits differ from portable"
+                            ),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
