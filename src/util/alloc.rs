@@ -16,7 +16,7 @@ const PURGE_DELAY: mi::mi_option_t = 15;
 /// The purge delay set unless `MIMALLOC_PURGE_DELAY` says otherwise, in milliseconds.
 const DELAY_MS: std::os::raw::c_long = 1000;
 
-/// Holds freed pages for [`DELAY_MS`] before mimalloc returns them to the OS, unless the user
+/// Holds freed pages for 1000 ms before mimalloc returns them to the OS, unless the user
 /// set `MIMALLOC_PURGE_DELAY` (which wins). Call once, early in `main`.
 pub fn keep_freed_pages() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
