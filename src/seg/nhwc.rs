@@ -96,6 +96,9 @@ impl NhwcConv {
             return None;
         }
         let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
+        if n == 0 || h == 0 || w == 0 {
+            return None; // nothing to compute: the caller's convolution gives the empty result
+        }
         let (c1, c2) = (self.c1, self.u.c2());
         let nhwc = x.permute([0, 2, 3, 1]).contiguous();
         // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
@@ -105,9 +108,6 @@ impl NhwcConv {
         } else {
             ((h - 1) / self.stride + 1, (w - 1) / self.stride + 1)
         };
-        if ho == 0 || wo == 0 || n == 0 {
-            return None;
-        }
         let out = Tensor::empty([n as i64, ho as i64, wo as i64, c2 as i64], (Kind::Float, Device::Cpu));
         // SAFETY: `out` was just allocated, contiguous, n ho wo c2 floats; nothing else sees it.
         let out_host = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, n * ho * wo * c2) };
@@ -260,6 +260,8 @@ mod tests {
                     let err = (&got - &want).abs().max().double_value(&[]);
                     assert!(err < 1e-4, "{c1}->{c2} k{k} s{s} {h}x{w}: max error {err}");
                 }
+                let empty = Tensor::zeros([0, c1, h, w], (Kind::Float, Device::Cpu));
+                assert!(conv.forward_on(&empty, 1).is_none(), "an empty batch goes to ATen");
             }
         }
     }

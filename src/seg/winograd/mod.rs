@@ -156,6 +156,9 @@ impl Winograd {
             return None;
         }
         let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
+        if n == 0 || h == 0 || w == 0 {
+            return None; // nothing to compute: the caller's convolution gives the empty result
+        }
         let geom = Geometry { n, h, w };
         if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
             return None; // the caller's direct convolution is faster here (see the constant)

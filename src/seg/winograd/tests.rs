@@ -148,6 +148,11 @@ fn forward_matches_aten_in_every_memory_format_with_silu() {
         "bf16 is refused"
     );
     assert!(
+        win.forward_on(&Tensor::zeros([0, 24, 11, 10], (Kind::Float, Device::Cpu)), 1)
+            .is_none(),
+        "an empty batch goes to the direct form"
+    );
+    assert!(
         win.forward_on(&x, 2).is_none(),
         "small work on two threads goes to the direct form"
     );
