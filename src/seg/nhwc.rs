@@ -91,16 +91,8 @@ impl NhwcConv {
 
     /// [`Self::forward`] on `threads` threads.
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
-        let size = x.size();
-        if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != self.c1 {
-            return None;
-        }
-        let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
-        if n == 0 || h == 0 || w == 0 {
-            return None; // nothing to compute: the caller's convolution gives the empty result
-        }
+        let (nhwc, [n, h, w]) = nhwc_input(x, self.c1)?;
         let (c1, c2) = (self.c1, self.u.c2());
-        let nhwc = x.permute([0, 2, 3, 1]).contiguous();
         // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
         let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * c1) };
         let (ho, wo) = if self.k == 1 {
@@ -198,6 +190,22 @@ impl NhwcConv {
             }
         });
     }
+}
+
+/// `x` `(B, c1, H, W)` as a contiguous NHWC fp32 CPU tensor (a view where it is channels-last
+/// already) and its `[B, H, W]`; `None` for another device, dtype, rank or channel count, and for
+/// an empty tensor (nothing to compute: the caller's convolution gives the empty result). The one
+/// check of what our kernels accept, here and in the Winograd layers.
+pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<(Tensor, [usize; 3])> {
+    let size = x.size();
+    if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != c1 {
+        return None;
+    }
+    let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
+    if n == 0 || h == 0 || w == 0 {
+        return None;
+    }
+    Some((x.permute([0, 2, 3, 1]).contiguous(), [n, h, w]))
 }
 
 /// The NHWC `input` `(n, h, w, c)` with a border of one zero pixel: `(n, h + 2, w + 2, c)`.

@@ -152,18 +152,18 @@ impl Winograd {
     /// [`Self::forward`] on `threads` threads.
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
         let size = x.size();
-        if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != self.c1 {
-            return None;
+        if size.len() == 4 && size.iter().all(|&d| d > 0) {
+            let geom = Geometry {
+                n: size[0] as usize,
+                h: size[2] as usize,
+                w: size[3] as usize,
+            };
+            if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
+                return None; // the caller's direct convolution is faster here (see the constant)
+            }
         }
-        let (n, h, w) = (size[0] as usize, size[2] as usize, size[3] as usize);
-        if n == 0 || h == 0 || w == 0 {
-            return None; // nothing to compute: the caller's convolution gives the empty result
-        }
+        let (nhwc, [n, h, w]) = super::nhwc::nhwc_input(x, self.c1)?;
         let geom = Geometry { n, h, w };
-        if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
-            return None; // the caller's direct convolution is faster here (see the constant)
-        }
-        let nhwc = x.permute([0, 2, 3, 1]).contiguous();
         // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
         let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * self.c1) };
         let tiles = geom.tiles();
