@@ -188,14 +188,21 @@ fn layouts_take_winograd_where_onednn_runs_below_avx512() {
     if avx512 {
         assert_eq!(fp32.prepacked, onednn::available(Kind::Float));
     }
+    assert_eq!(
+        fp32.nhwc,
+        fp32.winograd && super::super::nhwc::enabled(),
+        "our NHWC kernels go with Winograd"
+    );
     if std::env::var_os(CHILD).is_some() {
         assert!(!avx512 && fp32.winograd, "held to AVX2, fp32 takes Winograd");
+        assert!(fp32.nhwc, "and our NHWC kernels (unless USVIEW_NHWC=0)");
     }
     assert!(
         !InferLayout::channels_last(Kind::BFloat16, Device::Cpu).winograd,
         "fp32 only"
     );
-    assert!(!fp32.with_prepacking().winograd);
+    assert!(!fp32.with_prepacking().winograd && !fp32.with_prepacking().nhwc);
+    assert!(!fp32.without_prepacking().nhwc && !fp32.without_nhwc().nhwc);
     assert_eq!(fp32.without_prepacking().winograd, available(Kind::Float));
     assert!(!fp32.without_prepacking().without_winograd().winograd);
 }
@@ -221,7 +228,7 @@ fn held_to_avx2_layouts_and_model_take_winograd() {
                 ("USVIEW_MAX_SIMD", "avx2"),
                 (CHILD, "1"),
             ],
-            &["USVIEW_WINOGRAD"],
+            &["USVIEW_WINOGRAD", "USVIEW_NHWC"],
         );
     }
 }
