@@ -9,8 +9,10 @@
 //! taps, so nothing is unrolled (no im2col). The bias starts the sums and the SiLU runs on each
 //! block of outputs while it is still in cache.
 //!
-//! Why: on AVX2 oneDNN's fp32 convolutions ran YOLO11n-seg's 1x1 and stride-2 layers at 45-86
-//! GFLOP/s (per layer, AVX2 stand-in, session 33), the product kernel at 116-132 (docs/benchmarks.md).
+//! Why: the kernel was already there for the Winograd products, and per layer it ran these
+//! convolutions in 0.83-1.07x the time of oneDNN's kept AVX2 primitives, which also run near the
+//! FMA peak; the whole fp32 frame was 5-7 % faster at one thread (an AMD EPYC Zen 5 held to AVX2,
+//! session 33, docs/benchmarks.md).
 use super::gemm::{self, Packed};
 use super::onednn::ConvSpec;
 use tch::{Device, Kind, Tensor};
@@ -25,8 +27,8 @@ pub(super) fn enabled() -> bool {
 const MIN_OUT_CHANNELS: i64 = gemm::NR as i64;
 
 /// Fewest input channels of a 3x3 convolution taken. Below it each tap's run of inputs is too
-/// short for the kernel's loop: the 3-channel stem ran 1.2-1.3x slower than oneDNN's (AVX2
-/// stand-in, session 33).
+/// short for the kernel's loop: the 3-channel stem ran 1.2-1.3x slower than oneDNN's (an AMD EPYC
+/// Zen 5 held to AVX2, session 33).
 const MIN_IN_CHANNELS_3X3: i64 = 16;
 
 /// Whether a convolution of this weight and geometry takes this path: fp32 on the CPU, no

@@ -4,7 +4,7 @@
 //! segmentation frame frees its activations at the end and allocates them again at the start of
 //! the next, 10 to 70 ms later, so every frame faulted its working set back in and the kernel
 //! zeroed it again: about 1900 page faults per 224-px fp32 frame, and 19-22 ms against 15 ms per
-//! frame with purging held back (AVX2 stand-in, session 33, docs/benchmarks.md). [`keep_freed_pages`]
+//! frame with purging held back (AMD EPYC Zen 5 held to AVX2, the AVX2 stand-in, session 33, docs/benchmarks.md). [`keep_freed_pages`]
 //! sets the delay to 1000 ms, mimalloc v3's own default, so a loop that runs faster than once a
 //! second keeps its pages; memory still goes back after a second of quiet.
 use libmimalloc_sys as mi;
