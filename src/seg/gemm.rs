@@ -19,8 +19,9 @@
 //! block of rows that fits L1 ([`sweep`], [`block_rows`]) so the panel stays there too.
 //!
 //! Why our own: libtorch's `bmm` (MKL) packs both operands on every call although the weights
-//! never change, and oneDNN's AVX2 fp32 kernels ran YOLO11n-seg's 1x1 and stride-2 convolutions at
-//! 45-86 GFLOP/s where this kernel runs at 116-132 (AVX2 stand-in, session 33, docs/benchmarks.md).
+//! never change, and its small-matrix paths are slow: on the Winograd product shapes it ran at
+//! 57-101 GFLOP/s where this kernel runs at 116-132 (an AMD EPYC Zen 5 held to AVX2, session 33,
+//! docs/benchmarks.md).
 //!
 //! Every path sums in the same order (taps, then input channels) with one rounding per step (a
 //! fused multiply-add: in hardware on AVX2, `f32::mul_add` on the portable path), starting from the
@@ -96,19 +97,25 @@ pub(super) fn block_rows(c1: usize) -> usize {
     ((4096 / c1.max(1)).max(MR) / MR) * MR
 }
 
-/// One instruction set's kernel: a block of `rows <= MR` whose row `r` reads its inputs from
-/// `a[r]` on (see the module docs). `bias` is null or [`NR`] floats.
-type BlockFn = unsafe fn(
+/// One call of the kernel: `rows <= MR` output rows, row `r` reading its inputs from `a[r]` on
+/// (see the module docs), against one panel; written at `c + r ldc`, channels `0..cols`.
+struct Block<'a> {
     rows: usize,
-    a: &[*const f32; MR],
-    taps: &[usize],
+    a: [*const f32; MR],
+    taps: &'a [usize],
+    /// Input channels per tap.
     c1: usize,
+    /// `taps c1` rows.
     panel: *const Row,
+    /// Null or one row: the panel's bias.
     bias: *const Row,
     c: *mut f32,
     ldc: usize,
     cols: usize,
-);
+}
+
+/// One instruction set's kernel.
+type BlockFn = unsafe fn(&Block);
 
 /// The kernel for the level [`crate::util::simd::level`] allows. AVX-512 CPUs run the AVX2 one:
 /// they take these kernels only where a caller asks for them (tests and benchmarks), since oneDNN
@@ -173,8 +180,17 @@ pub(super) unsafe fn sweep(
                 (Some(b), true) => &b[j] as *const Row,
                 _ => std::ptr::null(),
             };
-            let cols = NR.min(u.c2 - j * NR);
-            (kernel.0)(n, &a, taps, c1, panel, bias, c.add(r * ldc + j * NR), ldc, cols);
+            (kernel.0)(&Block {
+                rows: n,
+                a,
+                taps,
+                c1,
+                panel,
+                bias,
+                c: c.add(r * ldc + j * NR),
+                ldc,
+                cols: NR.min(u.c2 - j * NR),
+            });
         }
         r += n;
     }
@@ -182,7 +198,7 @@ pub(super) unsafe fn sweep(
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{Row, MR, NR};
+    use super::{Block, MR, NR};
     use std::arch::x86_64::*;
 
     /// [`super::BlockFn`] on AVX2 + FMA.
@@ -190,40 +206,30 @@ mod avx2 {
     /// # Safety
     /// The CPU has AVX2 and FMA; the pointers as [`super::sweep`] requires.
     #[target_feature(enable = "avx2,fma")]
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn block(
-        rows: usize,
-        a: &[*const f32; MR],
-        taps: &[usize],
-        c1: usize,
-        panel: *const Row,
-        bias: *const Row,
-        c: *mut f32,
-        ldc: usize,
-        cols: usize,
-    ) {
-        match rows {
-            1 => rows_of::<1>(a, taps, c1, panel, bias, c, ldc, cols),
-            2 => rows_of::<2>(a, taps, c1, panel, bias, c, ldc, cols),
-            3 => rows_of::<3>(a, taps, c1, panel, bias, c, ldc, cols),
-            4 => rows_of::<4>(a, taps, c1, panel, bias, c, ldc, cols),
-            5 => rows_of::<5>(a, taps, c1, panel, bias, c, ldc, cols),
-            _ => rows_of::<MR>(a, taps, c1, panel, bias, c, ldc, cols),
+    pub(super) unsafe fn block(b: &Block) {
+        match b.rows {
+            1 => rows_of::<1>(b),
+            2 => rows_of::<2>(b),
+            3 => rows_of::<3>(b),
+            4 => rows_of::<4>(b),
+            5 => rows_of::<5>(b),
+            _ => rows_of::<MR>(b),
         }
     }
 
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn rows_of<const R: usize>(
-        a: &[*const f32; MR],
-        taps: &[usize],
-        c1: usize,
-        panel: *const Row,
-        bias: *const Row,
-        c: *mut f32,
-        ldc: usize,
-        cols: usize,
-    ) {
+    unsafe fn rows_of<const R: usize>(b: &Block) {
+        let &Block {
+            ref a,
+            taps,
+            c1,
+            panel,
+            bias,
+            c,
+            ldc,
+            cols,
+            ..
+        } = b;
         let init = if bias.is_null() {
             [_mm256_setzero_ps(); 2]
         } else {
@@ -260,33 +266,22 @@ mod avx2 {
 }
 
 mod portable {
-    use super::{Row, MR, NR};
+    use super::{Block, MR, NR};
 
     /// [`super::BlockFn`] one lane at a time: the same steps as the AVX2 kernel, `mul_add`
     /// rounding once as the fused instruction does.
     ///
     /// # Safety
     /// The pointers as [`super::sweep`] requires.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn block(
-        rows: usize,
-        a: &[*const f32; MR],
-        taps: &[usize],
-        c1: usize,
-        panel: *const Row,
-        bias: *const Row,
-        c: *mut f32,
-        ldc: usize,
-        cols: usize,
-    ) {
-        let init = if bias.is_null() { [0f32; NR] } else { (*bias).0 };
+    pub(super) unsafe fn block(b: &Block) {
+        let init = if b.bias.is_null() { [0f32; NR] } else { (*b.bias).0 };
         let mut acc = [init; MR];
-        let acc = &mut acc[..rows];
-        for (t, &off) in taps.iter().enumerate() {
-            for i in 0..c1 {
-                let w = &(*panel.add(t * c1 + i)).0;
+        let acc = &mut acc[..b.rows];
+        for (t, &off) in b.taps.iter().enumerate() {
+            for i in 0..b.c1 {
+                let w = &(*b.panel.add(t * b.c1 + i)).0;
                 for (r, acc) in acc.iter_mut().enumerate() {
-                    let x = *a[r].add(off + i);
+                    let x = *b.a[r].add(off + i);
                     for (s, w) in acc.iter_mut().zip(w) {
                         *s = x.mul_add(*w, *s);
                     }
@@ -294,7 +289,7 @@ mod portable {
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            std::ptr::copy_nonoverlapping(acc.as_ptr(), c.add(r * ldc), cols);
+            std::ptr::copy_nonoverlapping(acc.as_ptr(), b.c.add(r * b.ldc), b.cols);
         }
     }
 }
