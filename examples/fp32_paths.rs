@@ -2,7 +2,8 @@
 //! in one process so that a drifting machine moves them all alike: rounds of six forwards per path,
 //! medians over all rounds. Paths: the default (`InferLayout::channels_last`), without our NHWC
 //! kernels (session 32's path), without Winograd, and oneDNN's kept primitives everywhere (the
-//! reference the others are divided by). Batch 1, `SZ` px square (default 224), `THREADS` intra-op
+//! reference the others are divided by); where the default runs the SRG graph branch on the host
+//! (`src/seg/srg/host.rs`), also the default with that branch in libtorch (`USVIEW_SRG_HOST=0`). Batch 1, `SZ` px square (default 224), `THREADS` intra-op
 //! threads (default 1), `ROUNDS` rounds (default 12).
 //! `scripts/avx2_standin.sh cargo run --release --example fp32_paths -- weights/srg-yolo11n-seg.safetensors`
 use tch::{Device, Kind, Tensor};
@@ -37,10 +38,17 @@ fn main() -> anyhow::Result<()> {
             paths.push((name, l));
         }
     }
-    let segs = paths
+    let mut segs = paths
         .iter()
         .map(|(_, l)| Segmenter::load_in_layout(&w, Device::Cpu, Some(*l)))
         .collect::<Result<Vec<_>, _>>()?;
+    // the default with the SRG graph branch left to libtorch (read when the model is prepared)
+    if default.nhwc && std::env::var_os("USVIEW_SRG_HOST").is_none() {
+        std::env::set_var("USVIEW_SRG_HOST", "0");
+        segs.insert(1, Segmenter::load_in_layout(&w, Device::Cpu, Some(default))?);
+        std::env::remove_var("USVIEW_SRG_HOST");
+        paths.insert(1, ("SRG in libtorch", default));
+    }
     let x = default.apply(&Tensor::rand([1, 3, sz, sz], (Kind::Float, Device::Cpu)));
     for s in &segs {
         for _ in 0..3 {

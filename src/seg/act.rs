@@ -1,4 +1,5 @@
-//! SiLU for inference, in place on the host: `silu(x) = x / (1 + exp(-x))`.
+//! SiLU and softmax for inference, in place on the host: `silu(x) = x / (1 + exp(-x))`, and the
+//! row softmax of the SRG modules' attention (`src/seg/srg/host.rs`).
 //!
 //! libtorch's CPU SiLU calls Sleef's 1-ulp `expf` and writes a new tensor: on one AVX2 core that is
 //! about 1 ns per element (measured: 95 us for a 64 x 40 x 40 map, 6x a ReLU of the same map), and
@@ -10,7 +11,8 @@
 //! Only IEEE-exact operations (add, multiply, divide, integer shifts) and no fused multiply-adds, so
 //! the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in how
 //! many lanes the compiler packs. Inputs below `-88` give `-0` (the true value is below 5e-37 in
-//! size), NaN stays NaN.
+//! size), NaN stays NaN. The softmax takes the same `exp` and sums in a fixed lane order, so it too
+//! gives the same bits on every path.
 use tch::{Device, Kind, Tensor};
 
 /// `log2(e)`.
@@ -35,18 +37,16 @@ const P: [f32; 6] = [
 /// Zen 3 core 16, 32 and 64 ran at 0.90, 0.65 and 0.59 ns per element (libtorch: 0.93-1.05).
 const BLOCK: usize = 64;
 
-/// `silu(x)` for one block, written step by step over the whole block: each step compiles to a few
-/// independent vector operations, so the ~30-deep dependency chain of one element's `exp` and divide
-/// overlaps with the others' (element by element, the loop waited on that chain: 0.9 ns per element
-/// on one Zen 3 core, no faster than libtorch). The arrays stay in L1.
+/// `exp(t)` for one block with `t` in `[-87, 88]` (so `2^n` stays a normal float), written step
+/// by step over the whole block: each step compiles to a few independent vector operations, so the
+/// ~30-deep dependency chain of one element's `exp` overlaps with the others' (element by element,
+/// the SiLU loop waited on that chain: 0.9 ns per element on one Zen 3 core, no faster than
+/// libtorch). The arrays stay in L1.
 #[inline(always)]
-fn silu_block(x: &mut [f32; BLOCK]) {
-    // exp(t) for t = -x clamped so 2^n stays a normal float (n in -126..=127); plain loops, not
-    // `array::from_fn`, whose closures are not compiled for the caller's target features
-    let (mut t, mut y, mut r) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
-    for i in 0..BLOCK {
-        t[i] = (-x[i]).clamp(-87.0, 88.0);
-    }
+fn exp_block(t: &[f32; BLOCK], e: &mut [f32; BLOCK]) {
+    // plain loops, not `array::from_fn`, whose closures are not compiled for the caller's target
+    // features
+    let (mut y, mut r) = ([0f32; BLOCK], [0f32; BLOCK]);
     for i in 0..BLOCK {
         y[i] = t[i] * LOG2E + ROUND_MAGIC;
     }
@@ -62,11 +62,23 @@ fn silu_block(x: &mut [f32; BLOCK]) {
     }
     for i in 0..BLOCK {
         let scale = f32::from_bits(((y[i].to_bits() as i32 - ROUND_MAGIC.to_bits() as i32 + 127) << 23) as u32);
-        let e = (p[i] * (r[i] * r[i]) + r[i] + 1.0) * scale;
+        e[i] = (p[i] * (r[i] * r[i]) + r[i] + 1.0) * scale;
+    }
+}
+
+/// `silu(x)` for one block: `x / (1 + exp(-x))` through [`exp_block`].
+#[inline(always)]
+fn silu_block(x: &mut [f32; BLOCK]) {
+    let (mut t, mut e) = ([0f32; BLOCK], [0f32; BLOCK]);
+    for i in 0..BLOCK {
+        t[i] = (-x[i]).clamp(-87.0, 88.0);
+    }
+    exp_block(&t, &mut e);
+    for i in 0..BLOCK {
         // -x clamped to 88 keeps `e` finite; below -88 the true value is under 5e-37 in size, and
         // x / (1 + e(88)) would not be (-2 for f32::MIN), so those give -0 (libtorch: -0 to -1e-36).
         // NaN stays NaN.
-        x[i] = if x[i] < -88.0 { -0.0 } else { x[i] / (1.0 + e) };
+        x[i] = if x[i] < -88.0 { -0.0 } else { x[i] / (1.0 + e[i]) };
     }
 }
 
@@ -115,6 +127,81 @@ pub(crate) fn silu_slice(xs: &mut [f32]) {
     }
 }
 
+/// Lanes of the row sums and maxima of [`softmax_loop`]: one AVX2 register. Fixed, so every
+/// instruction set sums in the same order and gives the same bits.
+const SUM_LANES: usize = 8;
+
+/// `softmax` over each row of `n` elements of `xs`, in place: `exp(x - max)` through
+/// [`exp_block`] (arguments below `-87` are taken as `-87`: their share of a row's sum is below
+/// `1e-37`), summed in [`SUM_LANES`] lanes, then scaled by one reciprocal.
+#[inline(always)]
+fn softmax_loop(xs: &mut [f32], n: usize) {
+    for row in xs.chunks_exact_mut(n) {
+        let mut lanes = [f32::NEG_INFINITY; SUM_LANES];
+        let mut chunks = row.chunks_exact(SUM_LANES);
+        for c in &mut chunks {
+            for l in 0..SUM_LANES {
+                lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
+            }
+        }
+        for (l, &x) in chunks.remainder().iter().enumerate() {
+            lanes[l] = if x > lanes[l] { x } else { lanes[l] };
+        }
+        let max = lanes.iter().fold(f32::NEG_INFINITY, |m, &x| if x > m { x } else { m });
+        let mut sums = [0f32; SUM_LANES];
+        for b in row.chunks_mut(BLOCK) {
+            let (mut t, mut e) = ([-87f32; BLOCK], [0f32; BLOCK]);
+            for (t, &x) in t.iter_mut().zip(b.iter()) {
+                *t = (x - max).max(-87.0);
+            }
+            exp_block(&t, &mut e);
+            e[b.len()..].fill(0.0);
+            for c in e.chunks_exact(SUM_LANES) {
+                for l in 0..SUM_LANES {
+                    sums[l] += c[l];
+                }
+            }
+            b.copy_from_slice(&e[..b.len()]);
+        }
+        let inv = 1.0 / sums.iter().sum::<f32>();
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_avx512(xs: &mut [f32], n: usize) {
+    softmax_loop(xs, n)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn softmax_avx2(xs: &mut [f32], n: usize) {
+    softmax_loop(xs, n)
+}
+
+fn softmax_portable(xs: &mut [f32], n: usize) {
+    softmax_loop(xs, n)
+}
+
+/// Softmax over each row of `n` elements of `xs` (`xs.len()` a multiple of `n`), in place, on
+/// the widest vector unit [`crate::util::simd::level`] allows; every path gives the same bits.
+pub(crate) fn softmax_rows(xs: &mut [f32], n: usize) {
+    use crate::util::simd::{level, Simd};
+    assert!(n > 0 && xs.len().is_multiple_of(n), "rows of {n} elements");
+    match level() {
+        // SAFETY: `level` reports only instruction sets this CPU has.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { softmax_avx512(xs, n) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { softmax_avx2(xs, n) },
+        _ => softmax_portable(xs, n),
+    }
+}
+
 /// Whether `t`'s elements fill its storage span exactly once (contiguous in some dimension order,
 /// as NCHW and channels-last tensors are), so it can be walked as one flat slice.
 fn dense(t: &Tensor) -> bool {
@@ -151,6 +238,7 @@ pub(super) fn silu_owned(t: Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::RngExt;
 
     fn reference(x: f32) -> f64 {
         let x = x as f64;
@@ -207,6 +295,47 @@ mod tests {
         }
         let dispatched = check("dispatched", silu_slice);
         assert_eq!(dispatched, portable);
+    }
+
+    /// Rows of 1 to 300 elements (every remainder of a block and of the lanes), scores spread
+    /// over a wide range, against an f64 softmax; every path bit for bit against the portable one.
+    #[test]
+    fn softmax_rows_match_the_f64_softmax_on_every_path() {
+        let mut rng = crate::util::rng(11, 0);
+        for n in [1usize, 7, 8, 49, 64, 65, 196, 256, 300] {
+            let xs: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-40f32..40.0)).collect();
+            let mut portable = xs.clone();
+            softmax_portable(&mut portable, n);
+            for (row, got) in xs.chunks(n).zip(portable.chunks(n)) {
+                let max = row.iter().fold(f64::NEG_INFINITY, |m, &x| m.max(x as f64));
+                let sum: f64 = row.iter().map(|&x| (x as f64 - max).exp()).sum();
+                for (&x, &y) in row.iter().zip(got) {
+                    let t = x as f64 - max;
+                    let want = t.exp() / sum;
+                    // `x - max` rounds to f32 first: a relative error of up to |t| 2^-24 in exp
+                    let tol = (1e-6 + 1.2e-7 * t.abs()) * want + 1e-37;
+                    assert!((y as f64 - want).abs() <= tol, "n {n}: {y} vs {want}");
+                }
+            }
+            let mut dispatched = xs.clone();
+            softmax_rows(&mut dispatched, n);
+            assert_eq!(dispatched, portable, "n {n}: dispatched path");
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut avx2 = xs.clone();
+                    // SAFETY: AVX2 present (checked).
+                    unsafe { softmax_avx2(&mut avx2, n) };
+                    assert_eq!(avx2, portable, "n {n}: avx2 bits");
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    let mut avx512 = xs.clone();
+                    // SAFETY: AVX-512F present (checked).
+                    unsafe { softmax_avx512(&mut avx512, n) };
+                    assert_eq!(avx512, portable, "n {n}: avx512 bits");
+                }
+            }
+        }
     }
 
     #[test]

@@ -196,6 +196,61 @@ pub(super) unsafe fn sweep(
     }
 }
 
+/// A plain product on the kernel: `c[r][o] = bias[o] + sum_i a[r][i] w[i][o]` (the bias where
+/// `with_bias`) for `rows` rows of `a` and `c` given as `(data, row stride)`, group 0 of `u`, in
+/// blocks of [`block_rows`] rows split over `threads` threads (libtorch's OpenMP team). Each row
+/// is computed alone, so any split gives the same bits.
+///
+/// # Panics
+/// If a row stride is below `u.k()` (for `a`) or `u.c2()` (for `c`), or a buffer is too short
+/// for `rows` rows.
+pub(super) fn matmul(
+    kernel: Kernel,
+    u: &Packed,
+    (a, lda): (&[f32], usize),
+    rows: usize,
+    (c, ldc): (&mut [f32], usize),
+    with_bias: bool,
+    threads: usize,
+) {
+    if rows == 0 {
+        return;
+    }
+    assert!(
+        lda >= u.k && a.len() >= (rows - 1) * lda + u.k,
+        "a: {rows} rows of {} inputs",
+        u.k
+    );
+    assert!(
+        ldc >= u.c2 && c.len() >= (rows - 1) * ldc + u.c2,
+        "c: {rows} rows of {} outputs",
+        u.c2
+    );
+    let tb = block_rows(u.k);
+    let out = super::omp::SharedMut(c.as_mut_ptr());
+    super::omp::parallel_for(rows.div_ceil(tb), threads, &|blocks| {
+        for b in blocks {
+            let (r0, r1) = (b * tb, ((b + 1) * tb).min(rows));
+            let a0 = a[r0 * lda..].as_ptr();
+            // SAFETY: rows r0..r1 of `a` and `c` lie in the buffers (lengths checked above); the
+            // blocks are disjoint; `kernel` runs on this CPU (`Kernel` only hands out those).
+            unsafe {
+                sweep(
+                    kernel,
+                    u,
+                    0,
+                    |r| a0.add(r * lda),
+                    &[0],
+                    r1 - r0,
+                    out.get().add(r0 * ldc),
+                    ldc,
+                    with_bias,
+                )
+            };
+        }
+    });
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Block, MR, NR};

@@ -33,6 +33,7 @@ mod config;
 #[cfg(test)]
 mod cost;
 mod geometry;
+mod host;
 mod pairs;
 
 pub use config::{GlobalEncoding, LocalRelation, OffsetBias, SrgConfig, SrgConfigError};
@@ -41,6 +42,7 @@ use bias::OffsetBiasModule;
 #[cfg(test)]
 use cost::{srg_cost, srg_params};
 use geometry::{lattice_hw, node_polar, pair_offsets, table_index};
+use host::{HostStage, ScorerInputs, StageInputs};
 
 use super::conv::TORCH_CONV_WEIGHT_INIT;
 use super::conv::{host_f32, Conv1x1, InferLayout};
@@ -248,6 +250,10 @@ pub struct Srg {
     /// products are cached per geometry ([`FrozenStage`]).
     frozen: bool,
     frozen_pairs: Mutex<Vec<(GeometryKey, FrozenStage)>>,
+    /// Set by [`NeckOp::prepare_inference`] for layouts that run the convolutions on our product
+    /// kernel (`InferLayout::nhwc`): fp32 host inputs take the graph branch of [`host`].
+    host: bool,
+    host_stages: Mutex<Vec<((i64, i64), HostStage)>>,
 }
 
 fn linear_no_bias(p: nn::Path, c_in: i64, c_out: i64) -> nn::Linear {
@@ -316,6 +322,8 @@ impl Srg {
             geometry: Mutex::new(Vec::new()),
             frozen: false,
             frozen_pairs: Mutex::new(Vec::new()),
+            host: false,
+            host_stages: Mutex::new(Vec::new()),
         }
     }
 
@@ -471,6 +479,111 @@ impl Srg {
     }
 }
 
+impl Srg {
+    /// The forward pass with the graph branch on the host ([`host`]): for a module prepared for
+    /// such a layout, an fp32 CPU input outside autograd with a non-empty batch; else `None`.
+    fn host_forward(&self, xs: &Tensor) -> Option<Tensor> {
+        if !(self.host && xs.kind() == Kind::Float && xs.device() == Device::Cpu && !xs.requires_grad()) {
+            return None;
+        }
+        let (b, c, h, w) = xs.size4().ok()?;
+        let (hn, wn) = lattice_hw((h, w), self.cfg.nodes_hw);
+        let x_down = if (hn, wn) == (h, w) {
+            xs.shallow_clone()
+        } else {
+            xs.adaptive_avg_pool2d([hn, wn])
+        };
+        let g = x_down.permute([0, 2, 3, 1]).contiguous(); // [B, H', W', C]: a view when channels-last
+        let n = (hn * wn) as usize;
+        let mut stages = self.host_stages.lock().unwrap_or_else(|p| p.into_inner());
+        if !stages.iter().any(|(k, _)| *k == (h, w)) {
+            let stage = self.host_stage((h, w));
+            debug_assert_eq!((stage.nodes(), stage.whole()), (n, (hn, wn) == (h, w)));
+            if stages.len() >= GEOMETRY_CACHE_SIZE {
+                stages.remove(0);
+            }
+            stages.push(((h, w), stage));
+        }
+        let stage = &stages.iter().find(|(k, _)| *k == (h, w)).expect("just cached").1;
+        let len = b as usize * n * c as usize;
+        // SAFETY: `g` is a contiguous fp32 CPU tensor of B N C elements, alive to the end.
+        let g_host = unsafe { std::slice::from_raw_parts(g.data_ptr() as *const f32, len) };
+        let out = Tensor::empty([b, hn, wn, c], (Kind::Float, Device::Cpu));
+        // SAFETY: `out` was just allocated, contiguous, B N C floats; nothing else sees it.
+        let out_host = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, len) };
+        stage.forward(g_host, b as usize, tch::get_num_threads().max(1) as usize, out_host);
+        let out = out.permute([0, 3, 1, 2]); // channels-last
+        if stage.whole() {
+            return Some(out); // the residual conv is in the stage
+        }
+        let z_up = out.upsample_bilinear2d([h, w], false, None, None);
+        Some(xs.apply(&self.res) + z_up)
+    }
+
+    /// The host stage of an `(H, W)` map: the frozen weights and the geometry, in fp32.
+    fn host_stage(&self, feat_hw: (i64, i64)) -> HostStage {
+        let _guard = tch::no_grad_guard();
+        let geo = self.node_geometry(feat_hw, Kind::Float, Device::Cpu);
+        let c = self.channels;
+        let n = geo.polar.size()[0];
+        let fuse_b = self
+            .fuse
+            .conv
+            .bs
+            .as_ref()
+            .map_or_else(|| vec![0f32; c as usize], host_f32);
+        let (w_g, polar, w_v, w_o) = (
+            host_f32(&self.w_g.ws),
+            host_f32(&geo.polar),
+            host_f32(&self.w_v.ws),
+            host_f32(&self.w_o.ws),
+        );
+        let fuse_w = host_f32(&self.fuse.conv.ws);
+        // the residual conv joins the stage where the nodes are the pixels (no pooling)
+        let residual = (lattice_hw(feat_hw, self.cfg.nodes_hw) == feat_hw).then(|| {
+            let b = self
+                .res
+                .conv
+                .bs
+                .as_ref()
+                .map_or_else(|| vec![0f32; c as usize], host_f32);
+            (host_f32(&self.res.conv.ws), b)
+        });
+        let scorer = self.scorer.as_ref().map(|s| {
+            let bias = s
+                .bias
+                .forward(&geo.offsets, geo.table_index.as_ref())
+                .map_or_else(|| vec![0f32; (n * n) as usize], |b| host_f32(&b));
+            (
+                host_f32(&s.w_a),
+                host_f32(&s.w_b),
+                host_f32(&geo.offsets.select(2, 0)),
+                host_f32(&geo.offsets.select(2, 1)),
+                bias,
+            )
+        });
+        HostStage::new(&StageInputs {
+            n: n as usize,
+            c: c as usize,
+            heads: self.cfg.heads,
+            w_g: &w_g,
+            polar: &polar,
+            scorer: scorer.as_ref().map(|(w_a, w_b, dtheta, dr, bias)| ScorerInputs {
+                w_a,
+                w_b,
+                dtheta,
+                dr,
+                bias,
+            }),
+            w_v: &w_v,
+            w_o: &w_o,
+            fuse_w: &fuse_w,
+            fuse_b: &fuse_b,
+            residual: residual.as_ref().map(|(w, b)| (&w[..], &b[..])),
+        })
+    }
+}
+
 impl ModuleT for Srg {
     /// # Shapes
     /// `(B, C, H, W)` → `(B, C, H, W)`, any `B`, `H`, `W`; nodes `N = min(nodes_hw, H) min(nodes_hw, W)`.
@@ -480,6 +593,9 @@ impl ModuleT for Srg {
         assert_eq!(c, self.channels, "SRG built for {} channels got {c}", self.channels);
         if b == 0 || h == 0 || w == 0 {
             return xs.apply(&self.res);
+        }
+        if let Some(out) = self.host_forward(xs) {
+            return out;
         }
         let geo = self.node_geometry((h, w), xs.kind(), xs.device());
         let (x_down, xt) = self.encode(xs, &geo); // [B, C, H', W'], [B, N, C]
@@ -513,6 +629,8 @@ impl NeckOp for Srg {
         self.res.prepare_inference(layout);
         self.frozen = true;
         self.frozen_pairs.lock().unwrap_or_else(|p| p.into_inner()).clear();
+        self.host = layout.nhwc && layout.kind == Kind::Float && host::enabled();
+        self.host_stages.lock().unwrap_or_else(|p| p.into_inner()).clear();
     }
 }
 

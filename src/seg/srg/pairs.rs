@@ -272,6 +272,204 @@ fn column_block<const BLOCKS: usize, const FMA: bool>(
     }
 }
 
+/// The pair stage when the offset term separates: where no offset wraps around, `dtheta_pq =
+/// theta_p - theta_q` and `dr_pq = r_p - r_q`, so `a_theta dtheta_pq + a_r dr_pq` splits into a
+/// term of `p` and one of `q`, which join `u_p` and `v_q` (`src/seg/srg/host.rs`). The scores are
+/// then `sum_k w_b[k] LeakyReLU_0.2(u_p[k] + v_q[k]) + b_pq`: an add, a max and a multiply-add per
+/// element instead of [`fused_scores`]' five operations.
+#[derive(Debug, Clone)]
+pub(super) struct SeparablePairs {
+    /// Nodes `N`.
+    pub n: usize,
+    /// Scorer width `d`.
+    pub d: usize,
+    /// `(d,)`: `w_b`.
+    pub w_b: Vec<f32>,
+    /// `(N, N)`: the offset bias `b_pq` (zeros without a bias).
+    pub bias: Vec<f32>,
+}
+
+/// `out[b, p, q] = s_pq + b_pq` of [`SeparablePairs`] for `u` `(B, N, d)` and `v_t` `(B, d, N)`
+/// (the shifted `u` and `v`, `v` transposed), row-major, on `threads` threads of libtorch's team.
+/// Each row is computed alone, so the split gives the same bits as one thread.
+///
+/// # Panics
+/// If the slice lengths do not match `batch`, `n` and `d`.
+pub(super) fn separable_scores(
+    u: &[f32],
+    v_t: &[f32],
+    w: &SeparablePairs,
+    batch: usize,
+    out: &mut [f32],
+    threads: usize,
+) {
+    let (n, d) = (w.n, w.d);
+    assert_eq!(u.len(), batch * n * d, "u must be (B, N, d)");
+    assert_eq!(v_t.len(), batch * n * d, "v_t must be (B, d, N)");
+    assert_eq!(out.len(), batch * n * n, "out must be (B, N, N)");
+    assert!(w.w_b.len() == d && w.bias.len() == n * n);
+    // the linear part of the LeakyReLU, a (w_b.u_p + w_b.v_q), once per row and column
+    let a = LEAKY_SLOPE as f32;
+    // (separate multiply and add: this function is not compiled for FMA, and a software `fma` is slow)
+    let dot = |x: &[f32], stride: usize| {
+        w.w_b
+            .iter()
+            .enumerate()
+            .fold(0f32, |s, (k, &wk)| wk * x[k * stride] + s)
+    };
+    let lin_u: Vec<f32> = (0..batch * n).map(|row| a * dot(&u[row * d..], 1)).collect();
+    let lin_v: Vec<f32> = (0..batch * n)
+        .map(|col| a * dot(&v_t[(col / n) * d * n + col % n..], n))
+        .collect();
+    let relu_w: Vec<f32> = w.w_b.iter().map(|&x| (1.0 - a) * x).collect();
+    let job = SeparableJob {
+        u,
+        v_t,
+        w,
+        relu_w: &relu_w,
+        lin_u: &lin_u,
+        lin_v: &lin_v,
+    };
+    let rows = batch * n;
+    let shared = super::super::omp::SharedMut(out.as_mut_ptr());
+    super::super::omp::parallel_for(rows, threads, &|part| {
+        // SAFETY: the parts' row ranges are disjoint, inside `out` (length checked above).
+        let out = unsafe { std::slice::from_raw_parts_mut(shared.get().add(part.start * n), part.len() * n) };
+        job.rows_dispatch(part.start, out);
+    });
+}
+
+/// What one row of [`separable_scores`] reads (see [`SeparableJob::row`]).
+struct RowInputs<'a> {
+    u_p: &'a [f32],
+    v_b: &'a [f32],
+    lin_u: f32,
+    lin_v: &'a [f32],
+    bias: &'a [f32],
+}
+
+impl RowInputs<'_> {
+    fn constant(&self, q: usize) -> f32 {
+        self.lin_u + self.lin_v[q] + self.bias[q]
+    }
+}
+
+/// What every row of [`separable_scores`] reads.
+struct SeparableJob<'a> {
+    u: &'a [f32],
+    v_t: &'a [f32],
+    w: &'a SeparablePairs,
+    /// `(1 - 0.2) w_b`.
+    relu_w: &'a [f32],
+    /// `(B N)` each: `0.2 w_b.u_p` and `0.2 w_b.v_q`.
+    lin_u: &'a [f32],
+    lin_v: &'a [f32],
+}
+
+impl SeparableJob<'_> {
+    /// Rows `first..first + out.len() / N` of the flattened `(B N)` row index, in AVX2 where the
+    /// CPU has it (AVX-512 CPUs too: this path serves the fp32 layouts of CPUs below AVX-512).
+    fn rows_dispatch(&self, first: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::util::simd::level() >= crate::util::simd::Simd::Avx2 {
+            // SAFETY: the CPU has AVX2 and FMA (`level` reports only what it has).
+            return unsafe { self.rows_avx2(first, out) };
+        }
+        self.rows_portable(first, out)
+    }
+
+    /// Row `row`'s inputs: `u_p`, the batch's `v_t`, and the scores' constant part `lin_u + lin_v[q]
+    /// + bias[q]` as `lin_u`, `lin_v` and `bias`.
+    fn row(&self, row: usize) -> RowInputs<'_> {
+        let (n, d) = (self.w.n, self.w.d);
+        let (b, p) = (row / n, row % n);
+        RowInputs {
+            u_p: &self.u[row * d..(row + 1) * d],
+            v_b: &self.v_t[b * d * n..(b + 1) * d * n],
+            lin_u: self.lin_u[row],
+            lin_v: &self.lin_v[b * n..(b + 1) * n],
+            bias: &self.w.bias[p * n..(p + 1) * n],
+        }
+    }
+
+    /// One lane at a time, separate multiply and add (a software `fma` would be far slower).
+    fn rows_portable(&self, first: usize, out: &mut [f32]) {
+        let n = self.w.n;
+        for (i, out_row) in out.chunks_exact_mut(n).enumerate() {
+            let row = self.row(first + i);
+            for (q, o) in out_row.iter_mut().enumerate() {
+                let mut acc = 0f32;
+                for (k, (&uk, &wk)) in row.u_p.iter().zip(self.relu_w).enumerate() {
+                    acc += wk * (uk + row.v_b[k * n + q]).max(0.0);
+                }
+                *o = acc + row.constant(q);
+            }
+        }
+    }
+
+    /// 32, then 8 columns at a time in AVX2 registers, each lane summing over `k` in order (four
+    /// accumulators hide the multiply-add latency); the last `N mod 8` one at a time.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_avx2(&self, first: usize, out: &mut [f32]) {
+        use std::arch::x86_64::*;
+        const L: usize = 8;
+        #[inline(always)]
+        unsafe fn columns<const B: usize>(
+            u_p: &[f32],
+            v_b: &[f32],
+            relu_w: &[f32],
+            n: usize,
+            q0: usize,
+        ) -> [__m256; B] {
+            let zero = _mm256_setzero_ps();
+            let mut acc = [zero; B];
+            for (k, (&uk, &wk)) in u_p.iter().zip(relu_w).enumerate() {
+                let (uk, wk) = (_mm256_set1_ps(uk), _mm256_set1_ps(wk));
+                // SAFETY: q0 + B L <= n (the callers' loops), so the loads stay in row k of v_b
+                let vk = v_b.as_ptr().add(k * n + q0);
+                for (j, acc) in acc.iter_mut().enumerate() {
+                    let z = _mm256_add_ps(_mm256_loadu_ps(vk.add(j * L)), uk);
+                    *acc = _mm256_fmadd_ps(wk, _mm256_max_ps(z, zero), *acc);
+                }
+            }
+            acc
+        }
+        /// `out_row[q0..]` = the accumulators plus the constant part, eight columns at a time.
+        #[inline(always)]
+        unsafe fn store(row: &RowInputs, out_row: &mut [f32], q0: usize, acc: &[__m256]) {
+            let lin_u = _mm256_set1_ps(row.lin_u);
+            for (j, acc) in acc.iter().enumerate() {
+                let q = q0 + j * L;
+                // SAFETY: q + L <= n, the length of every slice here
+                let lin_v = _mm256_loadu_ps(row.lin_v.as_ptr().add(q));
+                let constant = _mm256_add_ps(_mm256_add_ps(lin_u, lin_v), _mm256_loadu_ps(row.bias.as_ptr().add(q)));
+                _mm256_storeu_ps(out_row.as_mut_ptr().add(q), _mm256_add_ps(*acc, constant));
+            }
+        }
+        let n = self.w.n;
+        for (i, out_row) in out.chunks_exact_mut(n).enumerate() {
+            let row = self.row(first + i);
+            let mut q0 = 0;
+            while q0 + 4 * L <= n {
+                store(&row, out_row, q0, &columns::<4>(row.u_p, row.v_b, self.relu_w, n, q0));
+                q0 += 4 * L;
+            }
+            while q0 + L <= n {
+                store(&row, out_row, q0, &columns::<1>(row.u_p, row.v_b, self.relu_w, n, q0));
+                q0 += L;
+            }
+            for (q, o) in out_row.iter_mut().enumerate().skip(q0) {
+                let mut acc = 0f32;
+                for (k, (&uk, &wk)) in row.u_p.iter().zip(self.relu_w).enumerate() {
+                    acc = wk.mul_add((uk + row.v_b[k * n + q]).max(0.0), acc);
+                }
+                *o = acc + row.constant(q);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -302,6 +500,84 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The separable form against the general one on offsets that are differences of node
+    /// coordinates: every path, a team of three, row counts with every column remainder.
+    #[test]
+    fn separable_scores_equal_the_fused_form_where_offsets_are_differences() {
+        let mut seed = 11u64;
+        for (batch, n, d) in [(1usize, 5usize, 3usize), (2, 49, 16), (1, 196, 64), (2, 256, 32)] {
+            let mut r = |len: usize| (0..len).map(|_| lcg(&mut seed)).collect::<Vec<f32>>();
+            let (theta, radius) = (r(n), r(n));
+            let diff = |c: &[f32]| (0..n * n).map(|i| c[i / n] - c[i % n]).collect::<Vec<f32>>();
+            let w = PairWeights {
+                n,
+                d,
+                w_theta: r(d),
+                w_r: r(d),
+                w_b: r(d),
+                dtheta: diff(&theta),
+                dr: diff(&radius),
+                bias: r(n * n),
+            };
+            let (u, v_t) = (r(batch * n * d), r(batch * n * d));
+            let mut want = vec![0f32; batch * n * n];
+            fused_scores_on(&u, &v_t, &w, batch, &mut want, 1);
+            // u_p + a_theta theta_p + a_r r_p, v_q - a_theta theta_q - a_r r_q
+            let shift = |k: usize, node: usize| w.w_theta[k] * theta[node] + w.w_r[k] * radius[node];
+            let u2: Vec<f32> = (0..batch * n * d).map(|i| u[i] + shift(i % d, (i / d) % n)).collect();
+            let v2: Vec<f32> = (0..batch * n * d).map(|i| v_t[i] - shift((i / n) % d, i % n)).collect();
+            let sep = SeparablePairs {
+                n,
+                d,
+                w_b: w.w_b.clone(),
+                bias: w.bias.clone(),
+            };
+            let scale = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let check = |name: &str, got: &[f32]| {
+                let err = got.iter().zip(&want).fold(0f32, |m, (g, w)| m.max((g - w).abs())) / scale;
+                assert!(err < 1e-5, "{name}, B {batch} N {n} d {d}: relative error {err}");
+            };
+            let mut one = vec![0f32; batch * n * n];
+            separable_scores(&u2, &v2, &sep, batch, &mut one, 1);
+            check("dispatched", &one);
+            let mut three = vec![0f32; batch * n * n];
+            separable_scores(&u2, &v2, &sep, batch, &mut three, 3);
+            assert_eq!(three, one, "three threads differ from one");
+            let a = LEAKY_SLOPE as f32;
+            let dot = |x: &[f32], stride: usize| {
+                sep.w_b
+                    .iter()
+                    .enumerate()
+                    .fold(0f32, |s, (k, &wk)| wk * x[k * stride] + s)
+            };
+            let (lin_u, lin_v): (Vec<f32>, Vec<f32>) = (
+                (0..batch * n).map(|row| a * dot(&u2[row * d..], 1)).collect(),
+                (0..batch * n)
+                    .map(|c| a * dot(&v2[(c / n) * d * n + c % n..], n))
+                    .collect(),
+            );
+            let relu_w: Vec<f32> = sep.w_b.iter().map(|&x| (1.0 - a) * x).collect();
+            let job = SeparableJob {
+                u: &u2,
+                v_t: &v2,
+                w: &sep,
+                relu_w: &relu_w,
+                lin_u: &lin_u,
+                lin_v: &lin_v,
+            };
+            let mut portable = vec![0f32; batch * n * n];
+            job.rows_portable(0, &mut portable);
+            check("portable", &portable);
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                let mut avx2 = vec![0f32; batch * n * n];
+                // SAFETY: the CPU has AVX2 and FMA (checked).
+                unsafe { job.rows_avx2(0, &mut avx2) };
+                check("avx2", &avx2);
+            }
+        }
     }
 
     #[test]

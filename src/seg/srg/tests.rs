@@ -401,3 +401,134 @@ fn a_frozen_module_gives_the_same_output_with_a_learned_table() {
         );
     }
 }
+
+/// The layout that sends a frozen module's graph branch to the host (`host.rs`).
+fn host_layout() -> crate::seg::InferLayout {
+    crate::seg::InferLayout {
+        channels_last: true,
+        nhwc: true,
+        ..crate::seg::InferLayout::FP32
+    }
+}
+
+#[test]
+fn the_host_branch_equals_the_tensor_form_for_every_switch() {
+    tch::manual_seed(5);
+    let configs = [
+        SrgConfig::default(),
+        SrgConfig::with_switches(GlobalEncoding::Off, LocalRelation::Full),
+        SrgConfig::with_switches(GlobalEncoding::On, LocalRelation::Identity),
+        SrgConfig {
+            bias: OffsetBias::Mlp { hidden: 8 },
+            ..SrgConfig::default()
+        },
+        SrgConfig {
+            bias: OffsetBias::None,
+            ..SrgConfig::default()
+        },
+    ];
+    for cfg in configs {
+        let (vs, mut m) = build(&cfg, 16, 8);
+        tch::no_grad(|| {
+            for (_, mut v) in vs.variables() {
+                let r = Tensor::randn_like(&v) * 0.3;
+                v.copy_(&r);
+            }
+        });
+        // pooled (24 x 32 -> 16 x 16 nodes) and not pooled, batch 1 and 2
+        let inputs: Vec<Tensor> = [(2, 24, 32), (1, 8, 8), (2, 5, 7)]
+            .iter()
+            .map(|&(b, h, w)| Tensor::randn([b, 16, h, w], (Kind::Float, Device::Cpu)))
+            .collect();
+        let wants: Vec<Tensor> = inputs.iter().map(|x| tch::no_grad(|| m.forward_t(x, false))).collect();
+        m.prepare_inference(&host_layout());
+        for (x, want) in inputs.iter().zip(&wants) {
+            for input in [x.shallow_clone(), crate::seg::to_channels_last(x)] {
+                let got = tch::no_grad(|| m.forward_t(&input, false));
+                let err = rel_err(&got, want);
+                assert!(err < 1e-5, "{cfg:?} {:?}: host vs tensor form {err}", x.size());
+            }
+        }
+        assert_eq!(m.host_stages.lock().unwrap().len(), 3, "{cfg:?}: the host branch ran");
+    }
+}
+
+#[test]
+fn separable_and_general_scores_give_the_same_host_branch() {
+    tch::manual_seed(6);
+    let (vs, m) = build(&SrgConfig::default(), 16, 8);
+    tch::no_grad(|| {
+        for (_, mut v) in vs.variables() {
+            let r = Tensor::randn_like(&v) * 0.3;
+            v.copy_(&r);
+        }
+    });
+    let stage = m.host_stage((24, 32));
+    assert_eq!(stage.separable(), Some(true), "the default sector's offsets separate");
+    let geo = m.node_geometry((24, 32), Kind::Float, Device::Cpu);
+    let c = 16;
+    let scorer = m.scorer.as_ref().unwrap();
+    let n = geo.polar.size()[0];
+    let bias = scorer.bias.forward(&geo.offsets, geo.table_index.as_ref()).unwrap();
+    let (w_g, polar, w_v, w_o) = (
+        host_f32(&m.w_g.ws),
+        host_f32(&geo.polar),
+        host_f32(&m.w_v.ws),
+        host_f32(&m.w_o.ws),
+    );
+    let (w_a, w_b, dtheta, dr, bias) = (
+        host_f32(&scorer.w_a),
+        host_f32(&scorer.w_b),
+        host_f32(&geo.offsets.select(2, 0)),
+        host_f32(&geo.offsets.select(2, 1)),
+        host_f32(&bias),
+    );
+    let (fuse_w, fuse_b) = (host_f32(&m.fuse.conv.ws), host_f32(m.fuse.conv.bs.as_ref().unwrap()));
+    let inputs = StageInputs {
+        n: n as usize,
+        c,
+        heads: m.cfg.heads,
+        w_g: &w_g,
+        polar: &polar,
+        scorer: Some(ScorerInputs {
+            w_a: &w_a,
+            w_b: &w_b,
+            dtheta: &dtheta,
+            dr: &dr,
+            bias: &bias,
+        }),
+        w_v: &w_v,
+        w_o: &w_o,
+        fuse_w: &fuse_w,
+        fuse_b: &fuse_b,
+        residual: None,
+    };
+    let general = HostStage::new_general(&inputs);
+    assert_eq!(general.separable(), Some(false));
+    let g: Vec<f32> = host_f32(&Tensor::randn([2 * n * c as i64], (Kind::Float, Device::Cpu)));
+    let run = |stage: &HostStage, threads| {
+        let mut out = vec![0f32; g.len()];
+        stage.forward(&g, 2, threads, &mut out);
+        out
+    };
+    let (a, b) = (run(&HostStage::new(&inputs), 1), run(&general, 2));
+    let scale = b.iter().fold(0f32, |m, x| m.max(x.abs()));
+    let err = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale;
+    assert!(err < 1e-5, "separable vs general: {err}");
+}
+
+#[test]
+fn the_shipped_lattices_take_the_separable_scores() {
+    // SRG-YOLO11n-seg at 224 and 256 px: levels at strides 8, 16, 32
+    for size in [224, 256] {
+        for stride in [8, 16, 32] {
+            let (_vs, m) = build(&SrgConfig::default(), 16, stride);
+            let hw = size / stride;
+            assert_eq!(
+                m.host_stage((hw, hw)).separable(),
+                Some(true),
+                "{size} px, stride {stride}"
+            );
+        }
+    }
+}
