@@ -11,6 +11,7 @@
 use super::head::{SegOutput, REG_MAX};
 use super::postprocess::{nms_indices, NmsConfig, PostprocessError};
 use super::NUM_MASKS;
+use std::ops::Range;
 use tch::Device;
 
 /// One detection in network-input pixels.
@@ -66,6 +67,48 @@ fn taps(dst: usize, in_size: usize, out_size: usize) -> (usize, usize, f32, f32)
     let i1 = i0 + usize::from(i0 + 1 < in_size);
     let l1 = src - i0 as f32;
     (i0, i1, 1.0 - l1, l1)
+}
+
+/// The indices `0..len` where `pred` holds, as one range from the first to the last (empty if
+/// none): `pred` must hold on an interval, as the crop and tap tests below do (taps are monotone).
+fn inside(len: usize, pred: impl Fn(usize) -> bool) -> Range<usize> {
+    match (0..len).position(&pred) {
+        Some(first) => first..len - (0..len).rev().position(&pred).expect("one index holds"),
+        None => 0..0,
+    }
+}
+
+/// Taps of every input row and column ([`taps`]).
+type Taps = [(usize, usize, f32, f32)];
+
+/// `mask = bilinear(logits) > 0` over the input for `logits` `(mh, mw)` that are zero outside
+/// the crop `[x1, y1, x2, y2)` (prototype pixels): an input pixel whose four taps all lie outside
+/// it interpolates zero and stays 0 (`v > 0` fails), so only the pixels whose rows and columns of
+/// taps reach the crop are computed, with the same values as over the whole input. `mask` starts
+/// zeroed.
+fn upsample_cropped(
+    logits: &[f32],
+    (mh, mw): (usize, usize),
+    crop: [f32; 4],
+    (ys, xs): (&Taps, &Taps),
+    mask: &mut [u8],
+) {
+    let [bx1, by1, bx2, by2] = crop;
+    let rows_in = inside(mh, |r| r as f32 >= by1 && (r as f32) < by2);
+    let cols_in = inside(mw, |c| c as f32 >= bx1 && (c as f32) < bx2);
+    let reach = |t: &(usize, usize, f32, f32), span: &Range<usize>| span.contains(&t.0) || span.contains(&t.1);
+    let y_span = inside(ys.len(), |y| reach(&ys[y], &rows_in));
+    let x_span = inside(xs.len(), |x| reach(&xs[x], &cols_in));
+    let iw = xs.len();
+    for y in y_span {
+        let (y0, y1, wy0, wy1) = ys[y];
+        let (r0, r1) = (&logits[y0 * mw..(y0 + 1) * mw], &logits[y1 * mw..(y1 + 1) * mw]);
+        for x in x_span.clone() {
+            let (x0, x1, wx0, wx1) = xs[x];
+            let v = (r0[x0] * wx0 + r0[x1] * wx1) * wy0 + (r1[x0] * wx0 + r1[x1] * wx1) * wy1;
+            mask[y * iw + x] = u8::from(v > 0.0);
+        }
+    }
 }
 
 /// Decode, NMS and masks of image 0 of `out` (call when [`applies`] holds).
@@ -173,13 +216,7 @@ pub(super) fn postprocess_host(out: &SegOutput, cfg: &NmsConfig) -> Result<HostD
             }
         }
         let mask = &mut masks[k * ih * iw..(k + 1) * ih * iw];
-        for (y, &(y0, y1, wy0, wy1)) in ys.iter().enumerate() {
-            let (r0, r1) = (&logits[y0 * mw..(y0 + 1) * mw], &logits[y1 * mw..(y1 + 1) * mw]);
-            for (x, &(x0, x1, wx0, wx1)) in xs.iter().enumerate() {
-                let v = (r0[x0] * wx0 + r0[x1] * wx1) * wy0 + (r1[x0] * wx0 + r1[x1] * wx1) * wy1;
-                mask[y * iw + x] = u8::from(v > 0.0);
-            }
-        }
+        upsample_cropped(&logits, (mh, mw), [bx1, by1, bx2, by2], (&ys, &xs), mask);
         detections.push(HostDetection {
             box_xyxy: b,
             score,
@@ -272,6 +309,47 @@ mod tests {
             );
         }
         assert!(total > 50, "the cases exercise detections ({total})");
+    }
+
+    /// The cropped upsampling against the same bilinear maths over the whole input: the same
+    /// bytes, for crops inside, across the edges of and outside the prototype.
+    #[test]
+    fn cropped_upsampling_equals_the_whole_image() {
+        let (mh, mw, ih, iw) = (14, 10, 56, 40);
+        let ys: Vec<_> = (0..ih).map(|y| taps(y, mh, ih)).collect();
+        let xs: Vec<_> = (0..iw).map(|x| taps(x, mw, iw)).collect();
+        let mut rng = crate::util::rng(21, 0);
+        for crop in [
+            [2.3, 1.5, 7.9, 9.2],
+            [-3.0, -1.0, 4.0, 20.0],
+            [0.0, 0.0, 10.0, 14.0],
+            [11.0, 3.0, 12.0, 5.0],
+            [5.0, 5.0, 5.0, 5.0],
+        ] {
+            let [bx1, by1, bx2, by2] = crop;
+            let logits: Vec<f32> = (0..mh * mw)
+                .map(|i| {
+                    let (r, c) = ((i / mw) as f32, (i % mw) as f32);
+                    let v: f32 = rand::RngExt::random_range(&mut rng, -1.0..1.0);
+                    if r >= by1 && r < by2 && c >= bx1 && c < bx2 {
+                        v
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let mut got = vec![0u8; ih * iw];
+            upsample_cropped(&logits, (mh, mw), crop, (&ys, &xs), &mut got);
+            let want: Vec<u8> = (0..ih * iw)
+                .map(|i| {
+                    let ((y0, y1, wy0, wy1), (x0, x1, wx0, wx1)) = (ys[i / iw], xs[i % iw]);
+                    let l = |y: usize, x: usize| logits[y * mw + x];
+                    let v = (l(y0, x0) * wx0 + l(y0, x1) * wx1) * wy0 + (l(y1, x0) * wx0 + l(y1, x1) * wx1) * wy1;
+                    u8::from(v > 0.0)
+                })
+                .collect();
+            assert_eq!(got, want, "crop {crop:?}");
+        }
     }
 
     #[test]
