@@ -2,6 +2,7 @@
 use super::conv::{
     torch_conv2d_1x1, torch_conv_bias_init, Conv, Conv1x1, DwConv, FoldBn, InferLayout, TORCH_CONV_WEIGHT_INIT,
 };
+use super::nhwc::NhwcUpsample2x2;
 use tch::nn::Init;
 use tch::nn::{self, Module, ModuleT};
 use tch::{Kind, Tensor};
@@ -55,6 +56,9 @@ impl Module for Dfl {
 pub(super) struct Proto {
     cv1: Conv,
     upsample: nn::ConvTranspose2D,
+    /// The upsampling on our product kernel, for layouts that run the convolutions there
+    /// (`InferLayout::nhwc`).
+    upsample_nhwc: Option<NhwcUpsample2x2>,
     cv2: Conv,
     cv3: Conv,
 }
@@ -70,6 +74,7 @@ impl Proto {
         Self {
             cv1: Conv::new(&(p / "cv1"), c1, c_, 3, 1),
             upsample: nn::conv_transpose2d(p / "upsample", c_, c_, 2, up_cfg),
+            upsample_nhwc: None,
             cv2: Conv::new(&(p / "cv2"), c_, c_, 3, 1),
             cv3: Conv::new(&(p / "cv3"), c_, c2, 1, 1),
         }
@@ -81,16 +86,24 @@ impl FoldBn for Proto {
         for c in [&mut self.cv1, &mut self.cv2, &mut self.cv3] {
             c.fold_bn(l);
         }
+        self.upsample_nhwc = if l.nhwc && l.channels_last && l.kind == Kind::Float {
+            let _guard = tch::no_grad_guard();
+            NhwcUpsample2x2::new(&self.upsample.ws, self.upsample.bs.as_ref())
+        } else {
+            None
+        };
     }
 }
 
 impl ModuleT for Proto {
     /// `(B, c1, H, W) → (B, c2, 2H, 2W)`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        xs.apply_t(&self.cv1, train)
-            .apply(&self.upsample)
-            .apply_t(&self.cv2, train)
-            .apply_t(&self.cv3, train)
+        let x = xs.apply_t(&self.cv1, train);
+        let fast = self.upsample_nhwc.as_ref().filter(|_| !train && !x.requires_grad());
+        let up = fast
+            .and_then(|u| u.forward(&x))
+            .unwrap_or_else(|| x.apply(&self.upsample));
+        up.apply_t(&self.cv2, train).apply_t(&self.cv3, train)
     }
 }
 

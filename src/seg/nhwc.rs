@@ -194,6 +194,92 @@ impl NhwcConv {
     }
 }
 
+/// A 2x2 stride-2 transposed convolution (the mask prototypes' upsampling, `Proto`) on the
+/// product kernel: each input pixel gives its own 2x2 block of output pixels, one product per
+/// position `(dy, dx)` of the block, written straight into the interleaved NHWC output (rows of
+/// one image row at an output stride of two pixels). For 64 channels at 28x28 it took 0.34-0.40 ms
+/// against libtorch's 0.47-0.51 ms (one thread, an AMD EPYC Zen 5 held to AVX2, session 34).
+#[derive(Debug)]
+pub(super) struct NhwcUpsample2x2 {
+    /// Four groups (`dy 2 + dx`) of `(c1, c2)`.
+    u: Packed,
+    c1: usize,
+}
+
+impl NhwcUpsample2x2 {
+    /// From a transposed convolution's weight `[c1, c2, 2, 2]` (PyTorch's layout: input channels
+    /// first) and bias, fp32 on the CPU, with at least [`MIN_OUT_CHANNELS`] out; `None` otherwise.
+    /// The caller checks stride 2, no padding, no groups.
+    pub(super) fn new(weight: &Tensor, bias: Option<&Tensor>) -> Option<Self> {
+        let size = weight.size();
+        let [c1, c2, 2, 2] = size[..] else {
+            return None;
+        };
+        if c2 < MIN_OUT_CHANNELS || weight.device() != Device::Cpu || weight.kind() != Kind::Float {
+            return None;
+        }
+        let (c1, c2) = (c1 as usize, c2 as usize);
+        // [c1, c2, dy, dx] -> [dy, dx, c1, c2]
+        let w = super::conv::host_f32(&weight.permute([2, 3, 0, 1]));
+        let bias = bias.map(super::conv::host_f32);
+        if bias.as_ref().is_some_and(|b| b.len() != c2) {
+            return None;
+        }
+        Some(Self {
+            u: Packed::new(&w, 4, c1, c2, bias.as_deref()),
+            c1,
+        })
+    }
+
+    /// The transposed convolution of an fp32 CPU input `(B, c1, H, W)` in any memory format:
+    /// `(B, c2, 2H, 2W)` channels-last, on libtorch's intra-op threads; `None` for another dtype,
+    /// device or channel count.
+    pub(super) fn forward(&self, x: &Tensor) -> Option<Tensor> {
+        self.forward_on(x, tch::get_num_threads().max(1) as usize)
+    }
+
+    fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
+        let (nhwc, [n, h, w]) = nhwc_input(x, self.c1)?;
+        let (c1, c2) = (self.c1, self.u.c2());
+        // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
+        let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * c1) };
+        let out = Tensor::empty(
+            [n as i64, 2 * h as i64, 2 * w as i64, c2 as i64],
+            (Kind::Float, Device::Cpu),
+        );
+        let out_ptr = super::omp::SharedMut(out.data_ptr() as *mut f32);
+        let kernel = gemm::Kernel::for_this_cpu();
+        // one input row (b, y) per item: it writes output rows 2y and 2y + 1 of image b
+        super::omp::parallel_for(n * h, threads, &|rows| {
+            for row in rows {
+                let a = input[row * w * c1..].as_ptr();
+                for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                    let (b, y) = (row / h, row % h);
+                    let start = ((b * 2 * h + 2 * y + dy) * 2 * w + dx) * c2;
+                    // SAFETY: input row `row` holds w c1 floats; output pixel (2y + dy, 2x + dx)
+                    // of image b is at start + x 2 c2, inside the freshly allocated `out`; the
+                    // items write disjoint output rows; `kernel` runs on this CPU.
+                    unsafe {
+                        let c = out_ptr.get().add(start);
+                        gemm::sweep(
+                            kernel,
+                            &self.u,
+                            dy * 2 + dx,
+                            |r| a.add(r * c1),
+                            &[0],
+                            w,
+                            c,
+                            2 * c2,
+                            true,
+                        );
+                    }
+                }
+            }
+        });
+        Some(out.permute([0, 3, 1, 2]))
+    }
+}
+
 /// `x` `(B, c1, H, W)` as a contiguous NHWC fp32 CPU tensor (a view where it is channels-last
 /// already) and its `[B, H, W]`; `None` for another device, dtype, rank or channel count, and for
 /// an empty tensor (nothing to compute: the caller's convolution gives the empty result). The one
@@ -274,6 +360,30 @@ mod tests {
                 assert!(conv.forward_on(&empty, 1).is_none(), "an empty batch goes to ATen");
             }
         }
+    }
+
+    /// Against ATen's transposed convolution: odd sizes, batch 2, channel counts that leave a
+    /// partial panel and partial register blocks, NCHW and channels-last inputs, one thread and
+    /// a team of three.
+    #[test]
+    fn upsampling_matches_atens_transposed_convolution() {
+        let _g = tch::no_grad_guard();
+        tch::manual_seed(9);
+        for &(c1, c2, h, w) in &[(64, 64, 7, 9), (5, 20, 3, 13), (16, 33, 1, 1)] {
+            let x = Tensor::randn([2, c1, h, w], (Kind::Float, Device::Cpu));
+            let wt = Tensor::randn([c1, c2, 2, 2], (Kind::Float, Device::Cpu)) * 0.2;
+            let b = Tensor::randn([c2], (Kind::Float, Device::Cpu));
+            let want = x.conv_transpose2d(&wt, Some(&b), [2, 2], [0, 0], [0, 0], 1, [1, 1]);
+            let up = NhwcUpsample2x2::new(&wt, Some(&b)).expect("a 2x2 fp32 weight");
+            for (input, threads) in [(x.shallow_clone(), 1), (super::super::conv::to_channels_last(&x), 3)] {
+                let got = up.forward_on(&input, threads).expect("fp32 CPU input");
+                assert_eq!(got.size(), want.size());
+                let err = (&got - &want).abs().max().double_value(&[]);
+                assert!(err < 1e-4, "{c1}->{c2} {h}x{w}: max error {err}");
+            }
+        }
+        let narrow = Tensor::zeros([8, 8, 2, 2], (Kind::Float, Device::Cpu));
+        assert!(NhwcUpsample2x2::new(&narrow, None).is_none(), "under one panel out");
     }
 
     #[test]
