@@ -400,17 +400,25 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         Some(ms)
     };
     let before = run_baseline("before ours");
-    let mut timed = Vec::new();
-    for (w, cfg) in &configs {
-        let size = cfg.imgsz;
-        let (frames, _) = &frames_at[&size];
-        let mut per = Vec::new();
+    // every (model, variant) loaded first, then timed in rounds of a few frames each, round-robin:
+    // a VM whose speed drifts for tens of seconds at a time moves them all alike, and all of them
+    // span the window the two baseline runs bracket (session 34: one-after-the-other runs of the
+    // same binary moved the default path's ratio by 0.2 on the AVX2 stand-in)
+    struct Variant {
+        model: usize,
+        name: String,
+        seg: Segmenter,
+        times: Vec<f64>,
+        instances: usize,
+    }
+    let mut variants: Vec<Variant> = Vec::new();
+    for (model, (w, _)) in configs.iter().enumerate() {
         // each precision as `--precision` runs it, and with the other convolution path where this
         // libtorch has both: "-aten" (ATen's conv2d) where it picks oneDNN's prepacked path,
         // "-prepacked" where it does not, "-direct" (no Winograd) where it runs the 3x3
         // convolutions in Winograd form, and "-kept" (oneDNN's kept primitives where our NHWC
         // kernels run): the choice checked in every run
-        let mut variants: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
+        let mut layouts: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
             let layout = p.layout(tch::Device::Cpu);
             if let Some(l) = layout {
@@ -421,54 +429,92 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 };
                 if other != l {
                     let suffix = if l.prepacked { "aten" } else { "prepacked" };
-                    variants.push((format!("{}-{suffix}", p.name()), Some(other)));
+                    layouts.push((format!("{}-{suffix}", p.name()), Some(other)));
                 }
                 if l.winograd {
-                    variants.push((format!("{}-direct", p.name()), Some(l.without_winograd())));
+                    layouts.push((format!("{}-direct", p.name()), Some(l.without_winograd())));
                 }
                 if l.nhwc {
-                    variants.push((format!("{}-kept", p.name()), Some(l.without_nhwc())));
+                    layouts.push((format!("{}-kept", p.name()), Some(l.without_nhwc())));
                 }
             }
-            variants.push((p.name().to_string(), layout));
+            layouts.push((p.name().to_string(), layout));
         }
-        for (name, layout) in variants {
-            let seg = Segmenter::load_in_layout(w, tch::Device::Cpu, layout)?;
-            let frame = |k: usize| &frames[k * size * size..(k + 1) * size * size];
-            let mut instances = 0usize;
-            for k in 0..5.min(n) {
-                seg.predict(frame(k), size, size)?;
-            }
-            let ts: Vec<f64> = (0..n)
-                .map(|k| {
-                    let t = Instant::now();
-                    let s = seg.predict(frame(k), size, size)?;
-                    let ms = t.elapsed().as_secs_f64() * 1e3;
-                    instances += s.instances.len();
-                    Ok(ms)
-                })
-                .collect::<Result<_>>()?;
-            let ms = crate::util::median(ts);
-            // stage split, in a separate pass so the timer calls do not touch the median above
-            let mut stages = crate::seg::StageTimes::default();
-            for k in 0..n {
-                seg.predict_timed(frame(k), size, size, Some(&mut stages))?;
-            }
-            let stages = stages.per_call(n);
-            println!(
-                "seg {} {name:>14}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
-                w.display(),
-                a.threads.threads,
-                seg.layout_description(),
-                instances as f64 / n as f64,
-            );
-            println!(
-                "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
-                stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
-            );
-            per.push((name, seg.layout_description(), ms, instances as f64 / n as f64, stages));
+        for (name, layout) in layouts {
+            variants.push(Variant {
+                model,
+                name,
+                seg: Segmenter::load_in_layout(w, tch::Device::Cpu, layout)?,
+                times: Vec::with_capacity(n),
+                instances: 0,
+            });
         }
-        timed.push((w, cfg, per));
+    }
+    const ROUND_FRAMES: usize = 5;
+    println!(
+        "seg: {} variants of {} model(s), {n} frames each, interleaved in rounds of {ROUND_FRAMES} frames",
+        variants.len(),
+        configs.len()
+    );
+    let frames_of = |v: &Variant| {
+        let size = configs[v.model].1.imgsz;
+        (&frames_at[&size].0, size)
+    };
+    for v in &variants {
+        let (frames, size) = frames_of(v);
+        for k in 0..5.min(n) {
+            v.seg
+                .predict(&frames[k * size * size..(k + 1) * size * size], size, size)?;
+        }
+    }
+    for round in 0..n.div_ceil(ROUND_FRAMES) {
+        for v in variants.iter_mut() {
+            let (frames, size) = frames_of(v);
+            for k in round * ROUND_FRAMES..((round + 1) * ROUND_FRAMES).min(n) {
+                let t = Instant::now();
+                let s = v
+                    .seg
+                    .predict(&frames[k * size * size..(k + 1) * size * size], size, size)?;
+                v.times.push(t.elapsed().as_secs_f64() * 1e3);
+                v.instances += s.instances.len();
+            }
+        }
+    }
+    let mut timed: Vec<(&PathBuf, _, Vec<_>)> = configs.iter().map(|(w, c)| (*w, c, Vec::new())).collect();
+    for v in variants {
+        let (frames, size) = frames_of(&v);
+        let w = configs[v.model].0;
+        let ms = crate::util::median(v.times);
+        // stage split, in a separate pass so the timer calls do not touch the median above
+        let mut stages = crate::seg::StageTimes::default();
+        for k in 0..n {
+            v.seg.predict_timed(
+                &frames[k * size * size..(k + 1) * size * size],
+                size,
+                size,
+                Some(&mut stages),
+            )?;
+        }
+        let stages = stages.per_call(n);
+        let name = v.name;
+        println!(
+            "seg {} {name:>14}: {ms:7.2} ms/frame median over {n} frames ({size} px, {} thread(s); {}; {:.1} instances/frame)",
+            w.display(),
+            a.threads.threads,
+            v.seg.layout_description(),
+            v.instances as f64 / n as f64,
+        );
+        println!(
+            "    mean split: letterbox {:.2} ms, forward {:.2} ms, NMS + masks {:.2} ms, to source + class map {:.2} ms",
+            stages.letterbox_ms, stages.forward_ms, stages.nms_masks_ms, stages.to_source_ms
+        );
+        timed[v.model].2.push((
+            name,
+            v.seg.layout_description(),
+            ms,
+            v.instances as f64 / n as f64,
+            stages,
+        ));
     }
     let after = run_baseline("after ours");
     let baseline = match (before, after) {
