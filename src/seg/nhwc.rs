@@ -297,16 +297,21 @@ pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<(Tensor, [usize; 3])> 
 }
 
 /// The NHWC `input` `(n, h, w, c)` with a border of one zero pixel: `(n, h + 2, w + 2, c)`.
+/// Each float is written once (the zero border only, not the whole buffer first).
 fn pad1(input: &[f32], n: usize, h: usize, w: usize, c: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2, w + 2);
-    let mut out = vec![0f32; n * hp * wp * c];
-    for b in 0..n {
-        for y in 0..h {
-            let from = ((b * h + y) * w) * c;
-            let to = ((b * hp + y + 1) * wp + 1) * c;
-            out[to..to + w * c].copy_from_slice(&input[from..from + w * c]);
+    let mut out = Vec::with_capacity(n * hp * wp * c);
+    let zeros = |out: &mut Vec<f32>, k: usize| out.extend(std::iter::repeat_n(0f32, k));
+    for image in input.chunks_exact(h * w * c).take(n) {
+        zeros(&mut out, wp * c);
+        for row in image.chunks_exact(w * c) {
+            zeros(&mut out, c);
+            out.extend_from_slice(row);
+            zeros(&mut out, c);
         }
+        zeros(&mut out, wp * c);
     }
+    debug_assert_eq!(out.len(), n * hp * wp * c);
     out
 }
 
