@@ -111,7 +111,7 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
     match layout {
         None => "fp32 exact (batch norm unfolded, NCHW)".into(),
         Some(l) => format!(
-            "{}, batch norm folded, {}{}{}{}",
+            "{}, batch norm folded, {}{}{}{}{}",
             if l.kind == Kind::BFloat16 { "bf16" } else { "fp32" },
             if l.channels_last { "channels-last" } else { "NCHW" },
             match (l.prepacked, super::onednn::primitives(l.kind)) {
@@ -128,7 +128,12 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
                 String::new()
             },
             if l.nhwc {
-                ", our NHWC kernels for the other dense 1x1 and 3x3 convs"
+                ", our NHWC kernels for the other dense 1x1 and 3x3 convs and the mask prototypes' upsampling"
+            } else {
+                ""
+            },
+            if l.nhwc && l.kind == Kind::Float && super::srg::host_enabled() {
+                ", the SRG graph branch on our kernel"
             } else {
                 ""
             }

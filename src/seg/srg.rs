@@ -634,6 +634,12 @@ impl NeckOp for Srg {
     }
 }
 
+/// Whether prepared layouts that run our product kernel (`InferLayout::nhwc`) send the SRG
+/// graph branch to the host ([`host`]; `USVIEW_SRG_HOST=0` says no).
+pub(super) fn host_enabled() -> bool {
+    host::enabled()
+}
+
 /// Builder of the per-level SRG modules for `YoloSeg::with_neck_modules` (all three levels).
 pub(super) fn srg_neck_modules(cfg: &SrgConfig) -> impl FnMut(&nn::Path, &NeckLevel) -> Option<NeckModule> + '_ {
     move |root, level| Some(Box::new(Srg::for_level(root, cfg, level)) as NeckModule)
