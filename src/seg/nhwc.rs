@@ -93,10 +93,9 @@ impl NhwcConv {
 
     /// [`Self::forward`] on `threads` threads.
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
-        let (nhwc, [n, h, w]) = nhwc_input(x, self.c1)?;
+        let nhwc = nhwc_input(x, self.c1)?;
+        let ([n, h, w], input) = (nhwc.dims, nhwc.data());
         let (c1, c2) = (self.c1, self.u.c2());
-        // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
-        let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * c1) };
         let (ho, wo) = if self.k == 1 {
             (h, w)
         } else {
@@ -239,10 +238,9 @@ impl NhwcUpsample2x2 {
     }
 
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
-        let (nhwc, [n, h, w]) = nhwc_input(x, self.c1)?;
+        let nhwc = nhwc_input(x, self.c1)?;
+        let ([n, h, w], input) = (nhwc.dims, nhwc.data());
         let (c1, c2) = (self.c1, self.u.c2());
-        // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
-        let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * c1) };
         let out = Tensor::empty(
             [n as i64, 2 * h as i64, 2 * w as i64, c2 as i64],
             (Kind::Float, Device::Cpu),
@@ -280,11 +278,29 @@ impl NhwcUpsample2x2 {
     }
 }
 
+/// An input our kernels accept ([`nhwc_input`]): a contiguous NHWC fp32 CPU tensor and its
+/// `[B, H, W]`.
+pub(super) struct NhwcInput {
+    tensor: Tensor,
+    pub(super) dims: [usize; 3],
+    c: usize,
+}
+
+impl NhwcInput {
+    /// The `B H W c` floats.
+    pub(super) fn data(&self) -> &[f32] {
+        let [n, h, w] = self.dims;
+        // SAFETY: `tensor` is a contiguous fp32 CPU tensor of n h w c elements (`nhwc_input`),
+        // alive as long as `self`, and no one writes it meanwhile.
+        unsafe { std::slice::from_raw_parts(self.tensor.data_ptr() as *const f32, n * h * w * self.c) }
+    }
+}
+
 /// `x` `(B, c1, H, W)` as a contiguous NHWC fp32 CPU tensor (a view where it is channels-last
 /// already) and its `[B, H, W]`; `None` for another device, dtype, rank or channel count, and for
 /// an empty tensor (nothing to compute: the caller's convolution gives the empty result). The one
 /// check of what our kernels accept, here and in the Winograd layers.
-pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<(Tensor, [usize; 3])> {
+pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<NhwcInput> {
     let size = x.size();
     if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != c1 {
         return None;
@@ -293,7 +309,11 @@ pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<(Tensor, [usize; 3])> 
     if n == 0 || h == 0 || w == 0 {
         return None;
     }
-    Some((x.permute([0, 2, 3, 1]).contiguous(), [n, h, w]))
+    Some(NhwcInput {
+        tensor: x.permute([0, 2, 3, 1]).contiguous(),
+        dims: [n, h, w],
+        c: c1,
+    })
 }
 
 /// The NHWC `input` `(n, h, w, c)` with a border of one zero pixel: `(n, h + 2, w + 2, c)`.

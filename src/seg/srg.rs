@@ -526,12 +526,8 @@ impl Srg {
         let geo = self.node_geometry(feat_hw, Kind::Float, Device::Cpu);
         let c = self.channels;
         let n = geo.polar.size()[0];
-        let fuse_b = self
-            .fuse
-            .conv
-            .bs
-            .as_ref()
-            .map_or_else(|| vec![0f32; c as usize], host_f32);
+        let bias_of = |conv: &nn::Conv2D| conv.bs.as_ref().map_or_else(|| vec![0f32; c as usize], host_f32);
+        let fuse_b = bias_of(&self.fuse.conv);
         let (w_g, polar, w_v, w_o) = (
             host_f32(&self.w_g.ws),
             host_f32(&geo.polar),
@@ -540,15 +536,8 @@ impl Srg {
         );
         let fuse_w = host_f32(&self.fuse.conv.ws);
         // the residual conv joins the stage where the nodes are the pixels (no pooling)
-        let residual = (lattice_hw(feat_hw, self.cfg.nodes_hw) == feat_hw).then(|| {
-            let b = self
-                .res
-                .conv
-                .bs
-                .as_ref()
-                .map_or_else(|| vec![0f32; c as usize], host_f32);
-            (host_f32(&self.res.conv.ws), b)
-        });
+        let residual = (lattice_hw(feat_hw, self.cfg.nodes_hw) == feat_hw)
+            .then(|| (host_f32(&self.res.conv.ws), bias_of(&self.res.conv)));
         let scorer = self.scorer.as_ref().map(|s| {
             let bias = s
                 .bias

@@ -162,10 +162,9 @@ impl Winograd {
                 return None; // the caller's direct convolution is faster here (see the constant)
             }
         }
-        let (nhwc, [n, h, w]) = super::nhwc::nhwc_input(x, self.c1)?;
+        let nhwc = super::nhwc::nhwc_input(x, self.c1)?;
+        let ([n, h, w], input) = (nhwc.dims, nhwc.data());
         let geom = Geometry { n, h, w };
-        // SAFETY: `nhwc` is a contiguous fp32 CPU tensor of n h w c1 elements, alive to the end.
-        let input = unsafe { std::slice::from_raw_parts(nhwc.data_ptr() as *const f32, n * h * w * self.c1) };
         let tiles = geom.tiles();
         let v = Tensor::empty([P as i64, tiles as i64, self.c1 as i64], (Kind::Float, Device::Cpu));
         // SAFETY: `v` was just allocated, contiguous, 36 tiles c1 floats; nothing else sees it.
