@@ -186,10 +186,18 @@ impl Winograd {
         // exists yet.
         let out_host = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, n * h * w * self.c2) };
         // SAFETY: as above.
-        unsafe { run_output(output_kernel, m_host, geom, self.c2, &self.bias, out_host, threads) };
-        if self.silu {
-            super::act::silu_slice(out_host);
-        }
+        unsafe {
+            run_output(
+                output_kernel,
+                m_host,
+                geom,
+                self.c2,
+                &self.bias,
+                out_host,
+                self.silu,
+                threads,
+            )
+        };
         Some(out.permute([0, 3, 1, 2]))
     }
 }
@@ -254,10 +262,13 @@ unsafe fn run_input(kernel: InputFn, input: &[f32], g: Geometry, c: usize, v: &m
     });
 }
 
-/// The output transform of every tile, split over `threads` of libtorch's OpenMP team.
+/// The output transform of every tile (+ SiLU where `silu`), split over `threads` of libtorch's
+/// OpenMP team by band of tiles: a band (one row of tiles) writes four whole rows of pixels, which
+/// the SiLU then runs over while they are in cache, on the same thread.
 ///
 /// # Safety
 /// As [`run_input`].
+#[allow(clippy::too_many_arguments)]
 unsafe fn run_output(
     kernel: OutputFn,
     m: &[f32],
@@ -265,16 +276,30 @@ unsafe fn run_output(
     c: usize,
     bias: &[f32],
     out: &mut [f32],
+    silu: bool,
     threads: usize,
 ) {
     assert!(
         m.len() == P * g.tiles() * c && bias.len() == c && out.len() == g.n * g.h * g.w * c,
         "buffer sizes"
     );
+    let (ty, tx) = (g.tiles_y(), g.tiles_x());
     let out = super::omp::SharedMut(out.as_mut_ptr());
-    // SAFETY: sizes checked above; the parts write the pixels of disjoint tiles of `out`.
-    super::omp::parallel_for(g.tiles(), threads, &|part| unsafe {
-        kernel(m, g, c, bias, out.get(), part)
+    // SAFETY: sizes checked above; each band writes the pixels of its own tiles, rows
+    // y0..y1 of its image, and nothing else touches them.
+    super::omp::parallel_for(g.n * ty, threads, &|bands| unsafe {
+        for band in bands {
+            kernel(m, g, c, bias, out.get(), band * tx..(band + 1) * tx);
+            if silu {
+                let (b, y0) = (band / ty, M * (band % ty));
+                let y1 = (y0 + M).min(g.h);
+                let start = (b * g.h + y0) * g.w * c;
+                super::act::silu_slice(std::slice::from_raw_parts_mut(
+                    out.get().add(start),
+                    (y1 - y0) * g.w * c,
+                ));
+            }
+        }
     });
 }
 

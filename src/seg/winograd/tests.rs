@@ -76,7 +76,7 @@ unsafe fn check_path(name: &str, input: InputFn, output: OutputFn, threads: usiz
         let mut m = vec![0f32; P * g.tiles() * c2];
         run_products(gemm::Kernel::for_this_cpu(), &v, &win.u, &mut m, g.tiles(), threads);
         let mut out = vec![0f32; n * h * w * c2];
-        run_output(output, &m, g, c2, &win.bias, &mut out, threads);
+        run_output(output, &m, g, c2, &win.bias, &mut out, false, threads);
         let scale = want.iter().fold(0f64, |a, v| a.max(v.abs()));
         for b_ in 0..n {
             for o in 0..c2 {
