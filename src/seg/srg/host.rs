@@ -18,12 +18,13 @@
 //! `W_f,Y (W_o m) = (W_f,Y W_o) m`, which saves one `(N, C) (C, C)` product per level. Where the
 //! lattice is the feature map itself (no pooling, so no upsampling: SRG-YOLO11n-seg's two coarser
 //! levels), `X_down = X` and the residual conv `W_r X + b_r` joins the fusion conv too, which
-//! saves another such product and the residual's sum. Where no
-//! node offset wraps around (every lattice of the shipped sector), the offset term of the scorer
-//! separates into a term of `p` and one of `q` ([`pairs::SeparablePairs`]).
+//! saves another such product and the residual's sum. Where no node offset wraps around (every
+//! lattice of the shipped sector), the offset term of the scorer separates into a term of `p` and
+//! one of `q` ([`pairs::SeparablePairs`]).
 //!
 //! Why: libtorch ran these small products through MKL, which packs both operands on every call,
-//! plus about fifteen operator calls per level; see docs/seg.md for the measured gain.
+//! plus about fifteen operator calls per level: the modules went from 3.4-3.7 to 2.2-2.5 ms of a
+//! 224-px fp32 frame on an AMD EPYC Zen 5 held to AVX2 (session 34; docs/srg.md, "Fast inference").
 use super::super::act::softmax_rows;
 use super::super::gemm::{matmul, Kernel, Packed};
 use super::pairs::{self, PairWeights, SeparablePairs};
