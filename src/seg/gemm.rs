@@ -197,20 +197,21 @@ pub(super) unsafe fn sweep(
 }
 
 /// A plain product on the kernel: `c[r][o] = bias[o] + sum_i a[r][i] w[i][o]` (the bias where
-/// `with_bias`) for `rows` rows of `a` and `c` given as `(data, row stride)`, group 0 of `u`, in
-/// blocks of [`block_rows`] rows split over `threads` threads (libtorch's OpenMP team). Each row
-/// is computed alone, so any split gives the same bits.
+/// `u` has one), then `silu` in place where asked, for `rows` rows of `a` and `c` given as
+/// `(data, row stride)`, group 0 of `u`, in blocks of [`block_rows`] rows split over `threads`
+/// threads (libtorch's OpenMP team); the SiLU runs on each block while it is in cache. Each row is
+/// computed alone, so any split gives the same bits.
 ///
 /// # Panics
-/// If a row stride is below `u.k()` (for `a`) or `u.c2()` (for `c`), or a buffer is too short
-/// for `rows` rows.
+/// If a row stride is below `u.k()` (for `a`) or `u.c2()` (for `c`), a buffer is too short for
+/// `rows` rows, or `silu` is asked of rows wider than `u.c2()` (it would run over other columns).
 pub(super) fn matmul(
     kernel: Kernel,
     u: &Packed,
     (a, lda): (&[f32], usize),
     rows: usize,
     (c, ldc): (&mut [f32], usize),
-    with_bias: bool,
+    silu: bool,
     threads: usize,
 ) {
     if rows == 0 {
@@ -226,6 +227,7 @@ pub(super) fn matmul(
         "c: {rows} rows of {} outputs",
         u.c2
     );
+    assert!(!silu || ldc == u.c2, "SiLU over dense rows only");
     let tb = block_rows(u.k);
     let out = super::omp::SharedMut(c.as_mut_ptr());
     super::omp::parallel_for(rows.div_ceil(tb), threads, &|blocks| {
@@ -235,6 +237,7 @@ pub(super) fn matmul(
             // SAFETY: rows r0..r1 of `a` and `c` lie in the buffers (lengths checked above); the
             // blocks are disjoint; `kernel` runs on this CPU (`Kernel` only hands out those).
             unsafe {
+                let c0 = out.get().add(r0 * ldc);
                 sweep(
                     kernel,
                     u,
@@ -242,11 +245,14 @@ pub(super) fn matmul(
                     |r| a0.add(r * lda),
                     &[0],
                     r1 - r0,
-                    out.get().add(r0 * ldc),
+                    c0,
                     ldc,
-                    with_bias,
-                )
-            };
+                    u.bias.is_some(),
+                );
+                if silu {
+                    super::act::silu_slice(std::slice::from_raw_parts_mut(c0, (r1 - r0) * ldc));
+                }
+            }
         }
     });
 }

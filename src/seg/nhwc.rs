@@ -106,40 +106,15 @@ impl NhwcConv {
         let out_host = unsafe { std::slice::from_raw_parts_mut(out.data_ptr() as *mut f32, n * ho * wo * c2) };
         let kernel = gemm::Kernel::for_this_cpu();
         if self.k == 1 {
-            // SAFETY: the kernel runs on this CPU; the buffers are as `pointwise` asserts.
-            unsafe { self.pointwise(kernel, input, out_host, threads) };
+            // one product over all pixels, in blocks that fit L1
+            let pixels = n * h * w;
+            gemm::matmul(kernel, &self.u, (input, c1), pixels, (out_host, c2), self.silu, threads);
         } else {
             let padded = pad1(input, n, h, w, c1);
             // SAFETY: as above, for `spatial`.
             unsafe { self.spatial(kernel, &padded, [n, h + 2, w + 2], [ho, wo], out_host, threads) };
         }
         Some(out.permute([0, 3, 1, 2]))
-    }
-
-    /// The 1x1 convolution: one product over all pixels, in blocks that fit L1.
-    ///
-    /// # Safety
-    /// `kernel` runs on this CPU.
-    unsafe fn pointwise(&self, kernel: gemm::Kernel, input: &[f32], out: &mut [f32], threads: usize) {
-        let (c1, c2) = (self.c1, self.u.c2());
-        let pixels = input.len() / c1;
-        assert!(input.len() == pixels * c1 && out.len() == pixels * c2, "buffer sizes");
-        let tb = gemm::block_rows(c1);
-        let out_ptr = super::omp::SharedMut(out.as_mut_ptr());
-        super::omp::parallel_for(pixels.div_ceil(tb), threads, &|blocks| {
-            for b in blocks {
-                let (r0, r1) = (b * tb, ((b + 1) * tb).min(pixels));
-                // SAFETY: rows r0..r1 of `input` and `out` (sizes checked above); blocks are disjoint.
-                unsafe {
-                    let c = out_ptr.get().add(r0 * c2);
-                    let a = input.as_ptr().add(r0 * c1);
-                    gemm::sweep(kernel, &self.u, 0, |r| a.add(r * c1), &[0], r1 - r0, c, c2, true);
-                    if self.silu {
-                        super::act::silu_slice(std::slice::from_raw_parts_mut(c, (r1 - r0) * c2));
-                    }
-                }
-            }
-        });
     }
 
     /// The 3x3 convolution over the zero-padded input `(n, hp, wp, c1)`: nine taps, in blocks of

@@ -381,15 +381,23 @@ impl Srg {
         self.node_geometry(feat_hw, Kind::Float, Device::Cpu).polar
     }
 
-    /// Pooled nodes and global encoding: `(B, C, H, W)` → `(X_down (B, C, H', W'), X~ (B, N, C))`.
-    fn encode(&self, xs: &Tensor, geo: &NodeGeometry) -> (Tensor, Tensor) {
-        let (b, _, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
+    /// `X_down` `(B, C, H', W')`: the map average-pooled to its node lattice (the map itself where
+    /// the lattice is the map).
+    fn pooled(&self, xs: &Tensor) -> Tensor {
+        let (_, _, h, w) = xs.size4().expect("SRG expects (B, C, H, W)");
         let (hn, wn) = lattice_hw((h, w), self.cfg.nodes_hw);
-        let x_down = if (hn, wn) == (h, w) {
+        if (hn, wn) == (h, w) {
             xs.shallow_clone()
         } else {
             xs.adaptive_avg_pool2d([hn, wn])
-        }; // [B, C, H', W']
+        }
+    }
+
+    /// Pooled nodes and global encoding: `(B, C, H, W)` → `(X_down (B, C, H', W'), X~ (B, N, C))`.
+    fn encode(&self, xs: &Tensor, geo: &NodeGeometry) -> (Tensor, Tensor) {
+        let b = xs.size()[0];
+        let x_down = self.pooled(xs); // [B, C, H', W']
+        let (hn, wn) = (x_down.size()[2], x_down.size()[3]);
         let g = x_down.flatten(2, 3).transpose(1, 2); // [B, N, C]
         let gp = match self.cfg.global {
             GlobalEncoding::On => Tensor::cat(&[g, geo.polar.expand([b, hn * wn, 2], false)], 2), // [B, N, C + 2]
@@ -488,12 +496,7 @@ impl Srg {
         }
         let (b, c, h, w) = xs.size4().ok()?;
         let (hn, wn) = lattice_hw((h, w), self.cfg.nodes_hw);
-        let x_down = if (hn, wn) == (h, w) {
-            xs.shallow_clone()
-        } else {
-            xs.adaptive_avg_pool2d([hn, wn])
-        };
-        let g = x_down.permute([0, 2, 3, 1]).contiguous(); // [B, H', W', C]: a view when channels-last
+        let g = self.pooled(xs).permute([0, 2, 3, 1]).contiguous(); // [B, H', W', C]: a view when channels-last
         let n = (hn * wn) as usize;
         let mut stages = self.host_stages.lock().unwrap_or_else(|p| p.into_inner());
         if !stages.iter().any(|(k, _)| *k == (h, w)) {

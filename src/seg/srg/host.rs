@@ -257,7 +257,7 @@ impl HostStage {
                 }
             }
         }
-        matmul(kernel, &self.fuse, (&zin, 2 * c), rows, (out, c), true, threads);
+        matmul(kernel, &self.fuse, (&zin, 2 * c), rows, (out, c), false, threads);
     }
 }
 
