@@ -403,7 +403,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     // every (model, variant) loaded first, then timed in rounds of a few frames each, round-robin:
     // a VM whose speed drifts for tens of seconds at a time moves them all alike, and all of them
     // span the window the two baseline runs bracket (session 34: one-after-the-other runs of the
-    // same binary moved the default path's ratio by 0.2 on the AVX2 stand-in)
+    // same binary moved the default path's ratio by 0.2 on an AMD EPYC Zen 5 held to AVX2)
     struct Variant {
         model: usize,
         name: String,
