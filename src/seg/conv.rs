@@ -11,8 +11,8 @@ use tch::{Kind, Tensor};
 /// activation, whether 4-d tensors use the channels-last (NHWC) memory format, which oneDNN
 /// convolutions run faster in (bf16 especially), whether the convolutions take oneDNN's
 /// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only),
-/// whether the 3x3 stride-1 ones run in Winograd form instead (`src/seg/winograd/`; fp32 on the
-/// CPU, channels-last only), and whether the other dense 1x1 and 3x3 ones run on our own NHWC
+/// whether the 3x3 stride-1 ones (and the stride-2 ones on large maps) run in Winograd form
+/// instead (`src/seg/winograd/`; fp32 on the CPU, channels-last only), and whether the other dense 1x1 and 3x3 ones run on our own NHWC
 /// kernels (`src/seg/nhwc.rs`; the same conditions). Where more than one applies to a layer,
 /// Winograd comes first, then our kernels, then oneDNN's prepacked path, then ATen's `conv2d`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -232,8 +232,8 @@ pub(super) struct Conv {
     /// The folded convolution (+ SiLU) through oneDNN with packed weights
     /// ([`InferLayout::prepacked`]).
     packed: Option<PackedConv>,
-    /// The folded fp32 3x3 stride-1 convolution (+ SiLU) in Winograd form, which takes precedence
-    /// over `nhwc` and `packed` (`src/seg/winograd/`).
+    /// The folded fp32 3x3 convolution (+ SiLU) in Winograd form, stride 1 or 2, which takes
+    /// precedence over `nhwc` and `packed` where it runs (`src/seg/winograd/`).
     winograd: Option<Winograd>,
     /// The folded fp32 convolution (+ SiLU) on our NHWC kernels, which takes precedence over
     /// `packed` (`src/seg/nhwc.rs`).
@@ -319,8 +319,10 @@ impl FoldBn for Conv {
         self.conv.ws = layout.apply(&w);
         self.conv.bs = Some(b.to_kind(layout.kind));
         self.folded = true;
-        if layout.winograd && layout.channels_last && super::winograd::applies(&self.conv.ws, &self.spec) {
-            self.winograd = Winograd::new(&self.conv.ws, self.conv.bs.as_ref(), self.spec.silu);
+        if layout.winograd && layout.channels_last {
+            if let Some(form) = super::winograd::applies(&self.conv.ws, &self.spec) {
+                self.winograd = Winograd::new(form, &self.conv.ws, self.conv.bs.as_ref(), self.spec.silu);
+            }
         }
         if layout.nhwc && layout.channels_last {
             self.nhwc = NhwcConv::new(&self.conv.ws, self.conv.bs.as_ref(), &self.spec);

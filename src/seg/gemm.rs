@@ -86,6 +86,11 @@ impl Packed {
         self.c2
     }
 
+    /// Groups (taps or positions), each its own `(k, c2)` matrix.
+    pub(super) fn groups(&self) -> usize {
+        self.rows.len() / (self.panels() * self.k).max(1)
+    }
+
     fn panels(&self) -> usize {
         self.c2.div_ceil(NR)
     }

@@ -121,7 +121,15 @@ pub fn describe_layout(layout: Option<InferLayout>) -> String {
             },
             if l.winograd {
                 format!(
-                    ", Winograd F(4x4,3x3) for 3x3 stride-1 convs ({} transforms)",
+                    ", Winograd F(4x4,3x3) for 3x3 stride-1 convs{} ({} transforms)",
+                    if super::winograd::stride2_enabled() {
+                        format!(
+                            " and polyphase F(4x4,2x2) for stride-2 ones with outputs of {} px or more",
+                            super::winograd::STRIDE2_MIN_OUTPUT
+                        )
+                    } else {
+                        String::new()
+                    },
                     crate::util::simd::level().name()
                 )
             } else {

@@ -2,7 +2,7 @@
 //! `A^T m A + bias` for every 4x4 output tile, over the channels of the NHWC layout, one module per
 //! vector width (one lane, AVX2, AVX-512) built by one macro so that all three run the same
 //! operations.
-use super::{tiles_of, Geometry, TileAt, M, P, T};
+use super::{tiles_of, Geometry, Slots, TileAt, M, P, T};
 use std::ops::Range;
 
 /// The two transforms for one vector type `$v` of `$l` channels, built from its load, store,
@@ -15,7 +15,7 @@ macro_rules! transforms {
         #[allow(clippy::modulo_one)]
         pub(super) mod $name {
             #[allow(unused_imports)]
-            use super::{tiles_of, Geometry, TileAt, M, P, T};
+            use super::{tiles_of, Geometry, Slots, TileAt, M, P, T};
             use std::ops::Range;
             #[cfg(target_arch = "x86_64")]
             #[allow(unused_imports)]
@@ -50,12 +50,14 @@ macro_rules! transforms {
                 ]
             }
 
-            /// `V[p][t][c0..] = (B^T d B)[p]` for one tile of the NHWC `image` (zero padding 1).
+            /// `V[p][slot][c0..] = (B^T d B)[p]` for one tile of the NHWC `image` (zero padding 1),
+            /// position `p` at `p stride` floats into `v`.
             ///
             /// # Safety
-            /// `image` holds `g.h g.w c` floats, `v` `36 tiles c`, and `c0 + $l <= c`.
+            /// `image` holds `g.h g.w c` floats, `v` `36 stride` with `stride >= (slot + 1) c`,
+            /// and `c0 + $l <= c`.
             #[inline(always)]
-            pub(super) unsafe fn block_in(image: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, tiles: usize, v: *mut f32) {
+            pub(super) unsafe fn block_in(image: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, stride: usize, v: *mut f32) {
                 let z = $zero();
                 let mut r = [[z; T]; T];
                 for j in 0..T {
@@ -75,7 +77,7 @@ macro_rules! transforms {
                 }
                 for (k, row) in r.into_iter().enumerate() {
                     for (l, o) in bt(row).into_iter().enumerate() {
-                        $store(v.add(((k * T + l) * tiles + at_.t) * c + c0), o);
+                        $store(v.add((k * T + l) * stride + at_.slot * c + c0), o);
                     }
                 }
             }
@@ -83,72 +85,76 @@ macro_rules! transforms {
             /// `image = A^T M_t A + bias` for channels `c0..` of one tile, cropped to the image.
             ///
             /// # Safety
-            /// `m` holds `36 tiles c` floats, `bias` `c`, `image` `g.h g.w c`, and `c0 + $l <= c`.
+            /// `m` holds `36 stride` floats (position `p` at `p stride`, `stride >= (slot + 1) c`),
+            /// `bias` `c`, `image` `g.h g.w c`, and `c0 + $l <= c`.
             #[inline(always)]
             #[allow(clippy::too_many_arguments)]
-            pub(super) unsafe fn block_out(m: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, tiles: usize, bias: *const f32, image: *mut f32) {
+            pub(super) unsafe fn block_out(m: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, stride: usize, bias: *const f32, image: *mut f32) {
                 let z = $zero();
                 let mut r = [[z; T]; M];
                 for j in 0..T {
-                    let s: [$v; T] = std::array::from_fn(|i| $load(m.add(((i * T + j) * tiles + at_.t) * c + c0)));
+                    let s: [$v; T] = std::array::from_fn(|i| $load(m.add((i * T + j) * stride + at_.slot * c + c0)));
                     for (k, o) in at(s).into_iter().enumerate() {
                         r[k][j] = o;
                     }
                 }
                 let b = $load(bias.add(c0));
+                let (ho, wo) = (g.ho(), g.wo());
                 for (k, row) in r.into_iter().enumerate() {
                     let y = at_.y0 + k;
-                    if y >= g.h {
+                    if y >= ho {
                         break;
                     }
                     for (l, o) in at(row).into_iter().enumerate() {
                         let x = at_.x0 + l;
-                        if x < g.w {
-                            $store(image.add((y * g.w + x) * c + c0), $add(o, b));
+                        if x < wo {
+                            $store(image.add((y * wo + x) * c + c0), $add(o, b));
                         }
                     }
                 }
             }
 
-            /// `V[p][t][c] = (B^T d_t B)[p]` for the tiles `part` of the NHWC `input`.
+            /// `V[p][slot][c] = (B^T d_t B)[p]` for the tiles `part` of the NHWC `input`, each in
+            /// its slot of `v` (`slots`).
             ///
             /// # Safety
             /// The CPU runs this module's instruction set; `input` holds `g.n g.h g.w c` floats
-            /// and `v` `36 g.tiles() c`, of which this call writes only the tiles `part`.
+            /// and `v` `36 slots.stride`, of which this call writes only the slots of `part`.
             $(#[$attr])*
-            pub(in crate::seg::winograd) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: *mut f32, part: Range<usize>) {
-                let (tiles, plane) = (g.tiles(), g.h * g.w * c);
-                for (b, at_) in tiles_of(g, part) {
+            pub(in crate::seg::winograd) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: *mut f32, slots: Slots, part: Range<usize>) {
+                let (stride, plane) = (slots.stride, g.h * g.w * c);
+                for (b, at_) in tiles_of(g, slots.first, part) {
                     let image = input.as_ptr().add(b * plane);
                     let (mut c0, full) = (0, c - c % $l);
                     while c0 < full {
-                        block_in(image, g, c, c0, at_, tiles, v);
+                        block_in(image, g, c, c0, at_, stride, v);
                         c0 += $l;
                     }
                     for c0 in c0..c {
-                        super::portable::block_in(image, g, c, c0, at_, tiles, v);
+                        super::portable::block_in(image, g, c, c0, at_, stride, v);
                     }
                 }
             }
 
-            /// `out = A^T M_t A + bias` for the tiles `part`, cropped to the image (NHWC).
+            /// `out = A^T M_t A + bias` for the tiles `part` (each read from its slot of `m`),
+            /// cropped to the image (NHWC).
             ///
             /// # Safety
-            /// The CPU runs this module's instruction set; `m` holds `36 g.tiles() c` floats,
+            /// The CPU runs this module's instruction set; `m` holds `36 slots.stride` floats,
             /// `bias` `c` and `out` `g.n g.h g.w c`, of which this call writes only the pixels of
             /// the tiles `part`.
             $(#[$attr])*
-            pub(in crate::seg::winograd) unsafe fn output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: *mut f32, part: Range<usize>) {
-                let (tiles, plane) = (g.tiles(), g.h * g.w * c);
-                for (b, at_) in tiles_of(g, part) {
+            pub(in crate::seg::winograd) unsafe fn output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: *mut f32, slots: Slots, part: Range<usize>) {
+                let (stride, plane) = (slots.stride, g.ho() * g.wo() * c);
+                for (b, at_) in tiles_of(g, slots.first, part) {
                     let image = out.add(b * plane);
                     let (mut c0, full) = (0, c - c % $l);
                     while c0 < full {
-                        block_out(m.as_ptr(), g, c, c0, at_, tiles, bias.as_ptr(), image);
+                        block_out(m.as_ptr(), g, c, c0, at_, stride, bias.as_ptr(), image);
                         c0 += $l;
                     }
                     for c0 in c0..c {
-                        super::portable::block_out(m.as_ptr(), g, c, c0, at_, tiles, bias.as_ptr(), image);
+                        super::portable::block_out(m.as_ptr(), g, c, c0, at_, stride, bias.as_ptr(), image);
                     }
                 }
             }
@@ -156,34 +162,35 @@ macro_rules! transforms {
     };
 }
 
-/// One-lane operations for the portable path (and every path's leftover channels).
-mod scalar {
+/// One-lane operations for the portable path (and every path's leftover channels), here and in
+/// [`super::polyphase`].
+pub(super) mod scalar {
     #[inline(always)]
-    pub(super) unsafe fn load(p: *const f32) -> f32 {
+    pub(in crate::seg::winograd) unsafe fn load(p: *const f32) -> f32 {
         *p
     }
     #[inline(always)]
-    pub(super) unsafe fn store(p: *mut f32, v: f32) {
+    pub(in crate::seg::winograd) unsafe fn store(p: *mut f32, v: f32) {
         *p = v
     }
     #[inline(always)]
-    pub(super) unsafe fn add(a: f32, b: f32) -> f32 {
+    pub(in crate::seg::winograd) unsafe fn add(a: f32, b: f32) -> f32 {
         a + b
     }
     #[inline(always)]
-    pub(super) unsafe fn sub(a: f32, b: f32) -> f32 {
+    pub(in crate::seg::winograd) unsafe fn sub(a: f32, b: f32) -> f32 {
         a - b
     }
     #[inline(always)]
-    pub(super) unsafe fn mul(a: f32, b: f32) -> f32 {
+    pub(in crate::seg::winograd) unsafe fn mul(a: f32, b: f32) -> f32 {
         a * b
     }
     #[inline(always)]
-    pub(super) unsafe fn splat(a: f32) -> f32 {
+    pub(in crate::seg::winograd) unsafe fn splat(a: f32) -> f32 {
         a
     }
     #[inline(always)]
-    pub(super) unsafe fn zero() -> f32 {
+    pub(in crate::seg::winograd) unsafe fn zero() -> f32 {
         0.0
     }
 }
@@ -195,9 +202,9 @@ transforms!(avx2, #[target_feature(enable = "avx2,fma")], __m256, 8, _mm256_load
 transforms!(avx512, #[target_feature(enable = "avx512f")], __m512, 16, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps);
 
 /// One instruction set's input transform over a part of the tiles.
-pub(super) type InputFn = unsafe fn(&[f32], Geometry, usize, *mut f32, Range<usize>);
+pub(super) type InputFn = unsafe fn(&[f32], Geometry, usize, *mut f32, Slots, Range<usize>);
 /// One instruction set's output transform over a part of the tiles.
-pub(super) type OutputFn = unsafe fn(&[f32], Geometry, usize, &[f32], *mut f32, Range<usize>);
+pub(super) type OutputFn = unsafe fn(&[f32], Geometry, usize, &[f32], *mut f32, Slots, Range<usize>);
 
 /// The transforms for the level [`crate::util::simd::level`] allows. Calling them is sound only
 /// on that level, which `level` guarantees the CPU has.

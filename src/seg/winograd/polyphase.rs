@@ -1,0 +1,223 @@
+//! The transforms of the stride-2 form ([`super::Form::Stride2`]): a 3x3 stride-2 convolution
+//! split by the parity of its input rows and columns into four stride-1 ones, each in Winograd
+//! form.
+//!
+//! Along one axis an output `y_j = g0 x[2j] + g1 x[2j+1] + g2 x[2j+2]` is a 2-tap correlation of
+//! the even samples `e_i = x[2i]` with `(g0, g2)` plus a 1-tap one of the odd samples
+//! `o_i = x[2i+1]` with `g1`. Four outputs read a 9-sample window: five even samples, whose
+//! correlation F(4, 2) (points 0, 1, -1, 2 and infinity) takes five products, and four odd ones,
+//! which take four. So one axis has nine positions, `B^T` is F(4, 2)'s on the evens and the
+//! identity on the odds, `G` (9 x 3) F(4, 2)'s on `(g0, g2)` and `g1` four times, and `A^T`
+//! (4 x 9) F(4, 2)'s plus the identity. In two dimensions a 4x4 output tile is 81 products per
+//! channel pair against the direct form's 144 (the four phases: 25 + 20 + 20 + 16).
+//!
+//! The matrices, from the Cook-Toom construction (derived exactly and checked symbolically):
+//!
+//! ```text
+//!        [ 2 -1 -2  1  0 ]          [ 1/2    0  ]          [ 1  1  1  1  0 ]
+//!        [ 0 -2 -1  1  0 ]          [ -1/2 -1/2 ]          [ 0  1 -1  2  0 ]
+//! B^T =  [ 0  2 -3  1  0 ]     G =  [ -1/6  1/6 ]   A^T =  [ 0  1  1  4  0 ]
+//!        [ 0 -1  0  1  0 ]          [ 1/6   1/3 ]          [ 0  1 -1  8  1 ]
+//!        [ 0  2 -1 -2  1 ]          [ 0     1   ]
+//! ```
+//!
+//! Built, like the stride-1 transforms, once per vector width by one macro, so every path runs
+//! the same IEEE operations in the same order and gives the same bits.
+use super::{tiles_of, Geometry, Slots, TileAt, M};
+
+/// Input window edge of one 4x4 output tile at stride 2.
+pub(super) const T2: usize = 9;
+/// Transformed positions per tile.
+pub(super) const P2: usize = T2 * T2;
+
+/// The filter transform of one axis (9 x 3): F(4, 2)'s `G` on taps 0 and 2 for the five even
+/// positions, tap 1 for the four odd ones.
+pub(super) const G2: [[f64; 3]; T2] = [
+    [0.5, 0.0, 0.0],
+    [-0.5, 0.0, -0.5],
+    [-1.0 / 6.0, 0.0, 1.0 / 6.0],
+    [1.0 / 6.0, 0.0, 1.0 / 3.0],
+    [0.0, 0.0, 1.0],
+    [0.0, 1.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [0.0, 1.0, 0.0],
+];
+
+macro_rules! polyphase {
+    ($name:ident, $(#[$attr:meta])*, $v:ty, $l:expr, $load:path, $store:path, $add:path, $sub:path, $mul:path, $splat:path, $zero:path) => {
+        // (the one-lane instance divides by 1)
+        #[allow(clippy::modulo_one)]
+        pub(super) mod $name {
+            #[allow(unused_imports)]
+            use super::{tiles_of, Geometry, Slots, TileAt, M, T2};
+            use std::ops::Range;
+            #[cfg(target_arch = "x86_64")]
+            #[allow(unused_imports)]
+            use std::arch::x86_64::*;
+
+            /// One axis of `B^T` for the window `x[0..9]`: F(4, 2)'s on the evens, then the odds.
+            #[inline(always)]
+            unsafe fn bt(d: [$v; T2]) -> [$v; T2] {
+                let (two, three) = ($splat(2.0), $splat(3.0));
+                let [e0, o0, e1, o1, e2, o2, e3, o3, e4] = d;
+                let t = $sub(e3, e1);
+                [
+                    $add($mul(two, $sub(e0, e2)), t),
+                    $sub(t, $add(e1, e2)),
+                    $add(t, $mul(three, $sub(e1, e2))),
+                    t,
+                    $sub($sub(e4, e2), $mul(two, t)),
+                    o0,
+                    o1,
+                    o2,
+                    o3,
+                ]
+            }
+
+            /// One axis of `A^T`: F(4, 2)'s over the five even positions plus the four odd ones.
+            #[inline(always)]
+            unsafe fn at(m: [$v; T2]) -> [$v; M] {
+                let (two, four, eight) = ($splat(2.0), $splat(4.0), $splat(8.0));
+                let [m0, m1, m2, m3, m4, q0, q1, q2, q3] = m;
+                let (s, d) = ($add(m1, m2), $sub(m1, m2));
+                [
+                    $add($add($add(m0, s), m3), q0),
+                    $add($add(d, $mul(two, m3)), q1),
+                    $add($add(s, $mul(four, m3)), q2),
+                    $add($add($add(d, $mul(eight, m3)), m4), q3),
+                ]
+            }
+
+            /// `V[p][slot][c0..] = (B^T d B)[p]` for one tile: the 9x9 window of the NHWC
+            /// `image` at input pixel `(2 y0 - 1, 2 x0 - 1)` (zero padding 1).
+            ///
+            /// # Safety
+            /// `image` holds `g.h g.w c` floats, `v` `81 stride` with `stride >= (slot + 1) c`,
+            /// and `c0 + $l <= c`.
+            #[inline(always)]
+            pub(super) unsafe fn block_in(image: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, stride: usize, v: *mut f32) {
+                let z = $zero();
+                let mut r = [[z; T2]; T2];
+                for j in 0..T2 {
+                    let x = (2 * at_.x0 + j).wrapping_sub(1);
+                    let mut d = [z; T2];
+                    if x < g.w {
+                        for (i, di) in d.iter_mut().enumerate() {
+                            let y = (2 * at_.y0 + i).wrapping_sub(1);
+                            if y < g.h {
+                                *di = $load(image.add((y * g.w + x) * c + c0));
+                            }
+                        }
+                    }
+                    for (k, o) in bt(d).into_iter().enumerate() {
+                        r[k][j] = o;
+                    }
+                }
+                for (k, row) in r.into_iter().enumerate() {
+                    for (l, o) in bt(row).into_iter().enumerate() {
+                        $store(v.add((k * T2 + l) * stride + at_.slot * c + c0), o);
+                    }
+                }
+            }
+
+            /// `image = A^T M_t A + bias` for channels `c0..` of one tile, cropped to the
+            /// output.
+            ///
+            /// # Safety
+            /// `m` holds `81 stride` floats (`stride >= (slot + 1) c`), `bias` `c`, `image`
+            /// `g.ho() g.wo() c`, and `c0 + $l <= c`.
+            #[inline(always)]
+            #[allow(clippy::too_many_arguments)]
+            pub(super) unsafe fn block_out(m: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, stride: usize, bias: *const f32, image: *mut f32) {
+                let z = $zero();
+                let (ho, wo) = (g.ho(), g.wo());
+                let mut r = [[z; T2]; M];
+                for j in 0..T2 {
+                    let mut s = [z; T2];
+                    for (i, si) in s.iter_mut().enumerate() {
+                        *si = $load(m.add((i * T2 + j) * stride + at_.slot * c + c0));
+                    }
+                    for (k, o) in at(s).into_iter().enumerate() {
+                        r[k][j] = o;
+                    }
+                }
+                let b = $load(bias.add(c0));
+                for (k, row) in r.into_iter().enumerate() {
+                    let y = at_.y0 + k;
+                    if y >= ho {
+                        break;
+                    }
+                    for (l, o) in at(row).into_iter().enumerate() {
+                        let x = at_.x0 + l;
+                        if x < wo {
+                            $store(image.add((y * wo + x) * c + c0), $add(o, b));
+                        }
+                    }
+                }
+            }
+
+            /// `V[p][slot][c] = (B^T d_t B)[p]` for the tiles `part` of the NHWC `input`.
+            ///
+            /// # Safety
+            /// The CPU runs this module's instruction set; `input` holds `g.n g.h g.w c` floats
+            /// and `v` `81 slots.stride`, of which this call writes only the slots of `part`.
+            $(#[$attr])*
+            pub(in crate::seg::winograd) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: *mut f32, slots: Slots, part: Range<usize>) {
+                let (stride, plane) = (slots.stride, g.h * g.w * c);
+                for (b, at_) in tiles_of(g, slots.first, part) {
+                    let image = input.as_ptr().add(b * plane);
+                    let (mut c0, full) = (0, c - c % $l);
+                    while c0 < full {
+                        block_in(image, g, c, c0, at_, stride, v);
+                        c0 += $l;
+                    }
+                    for c0 in c0..c {
+                        super::portable::block_in(image, g, c, c0, at_, stride, v);
+                    }
+                }
+            }
+
+            /// `out = A^T M_t A + bias` for the tiles `part`, cropped to the output (NHWC).
+            ///
+            /// # Safety
+            /// The CPU runs this module's instruction set; `m` holds `81 slots.stride` floats,
+            /// `bias` `c` and `out` `g.n g.ho() g.wo() c`, of which this call writes only the
+            /// pixels of the tiles `part`.
+            $(#[$attr])*
+            pub(in crate::seg::winograd) unsafe fn output(m: &[f32], g: Geometry, c: usize, bias: &[f32], out: *mut f32, slots: Slots, part: Range<usize>) {
+                let (stride, plane) = (slots.stride, g.ho() * g.wo() * c);
+                for (b, at_) in tiles_of(g, slots.first, part) {
+                    let image = out.add(b * plane);
+                    let (mut c0, full) = (0, c - c % $l);
+                    while c0 < full {
+                        block_out(m.as_ptr(), g, c, c0, at_, stride, bias.as_ptr(), image);
+                        c0 += $l;
+                    }
+                    for c0 in c0..c {
+                        super::portable::block_out(m.as_ptr(), g, c, c0, at_, stride, bias.as_ptr(), image);
+                    }
+                }
+            }
+        }
+    };
+}
+
+use super::transforms::scalar;
+polyphase!(portable, , f32, 1, super::scalar::load, super::scalar::store, super::scalar::add, super::scalar::sub, super::scalar::mul, super::scalar::splat, super::scalar::zero);
+#[cfg(target_arch = "x86_64")]
+polyphase!(avx2, #[target_feature(enable = "avx2,fma")], __m256, 8, _mm256_loadu_ps, _mm256_storeu_ps, _mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_setzero_ps);
+#[cfg(target_arch = "x86_64")]
+polyphase!(avx512, #[target_feature(enable = "avx512f")], __m512, 16, _mm512_loadu_ps, _mm512_storeu_ps, _mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps);
+
+/// The input and output transforms for the widest vector unit this CPU may use.
+pub(super) fn kernels() -> (super::InputFn, super::OutputFn) {
+    use crate::util::simd::{level, Simd};
+    match level() {
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => (avx512::input, avx512::output),
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => (avx2::input, avx2::output),
+        _ => (portable::input, portable::output),
+    }
+}
