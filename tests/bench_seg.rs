@@ -5,9 +5,8 @@ use common::{root, s, usview};
 
 #[test]
 fn bench_seg_times_every_variant_and_records_it() {
-    let dir = std::env::temp_dir().join(format!("usview-bench-seg-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let json = dir.join("seg.json");
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("seg.json");
     let out = usview()
         .current_dir(root())
         .args(["bench", "seg", "--repeats", "10", "--threads", "1", "--seg-weights"])
@@ -55,5 +54,4 @@ fn bench_seg_times_every_variant_and_records_it() {
             "{name}: {got} instances per frame, exact {exact}"
         );
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }

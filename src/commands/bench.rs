@@ -456,44 +456,37 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         variants.len(),
         configs.len()
     );
-    let frames_of = |v: &Variant| {
+    // frame `k` of a variant's model (`size` x `size` grey pixels) and that size
+    let frame_of = |v: &Variant, k: usize| {
         let size = configs[v.model].1.imgsz;
-        (&frames_at[&size].0, size)
+        (&frames_at[&size].0[k * size * size..(k + 1) * size * size], size)
     };
     for v in &variants {
-        let (frames, size) = frames_of(v);
         for k in 0..5.min(n) {
-            v.seg
-                .predict(&frames[k * size * size..(k + 1) * size * size], size, size)?;
+            let (frame, size) = frame_of(v, k);
+            v.seg.predict(frame, size, size)?;
         }
     }
     for round in 0..n.div_ceil(ROUND_FRAMES) {
         for v in variants.iter_mut() {
-            let (frames, size) = frames_of(v);
             for k in round * ROUND_FRAMES..((round + 1) * ROUND_FRAMES).min(n) {
+                let (frame, size) = frame_of(v, k);
                 let t = Instant::now();
-                let s = v
-                    .seg
-                    .predict(&frames[k * size * size..(k + 1) * size * size], size, size)?;
+                let s = v.seg.predict(frame, size, size)?;
                 v.times.push(t.elapsed().as_secs_f64() * 1e3);
                 v.instances += s.instances.len();
             }
         }
     }
     let mut timed: Vec<(&PathBuf, _, Vec<_>)> = configs.iter().map(|(w, c)| (*w, c, Vec::new())).collect();
-    for v in variants {
-        let (frames, size) = frames_of(&v);
+    for mut v in variants {
+        let size = configs[v.model].1.imgsz;
         let w = configs[v.model].0;
-        let ms = crate::util::median(v.times);
+        let ms = crate::util::median(std::mem::take(&mut v.times));
         // stage split, in a separate pass so the timer calls do not touch the median above
         let mut stages = crate::seg::StageTimes::default();
         for k in 0..n {
-            v.seg.predict_timed(
-                &frames[k * size * size..(k + 1) * size * size],
-                size,
-                size,
-                Some(&mut stages),
-            )?;
+            v.seg.predict_timed(frame_of(&v, k).0, size, size, Some(&mut stages))?;
         }
         let stages = stages.per_call(n);
         let name = v.name;

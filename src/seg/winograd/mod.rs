@@ -47,8 +47,6 @@ mod transforms;
 const M: usize = 4;
 /// Input tile edge, `m + r - 1`.
 const T: usize = 6;
-/// Transformed positions per tile.
-const P: usize = T * T;
 
 /// `G` (6 x 3): the filter transform.
 const G: [[f64; 3]; T] = [
@@ -240,7 +238,7 @@ impl Winograd {
                 n: size[0] as usize,
                 h: size[2] as usize,
                 w: size[3] as usize,
-                s: self.form.stride(),
+                form: self.form,
             };
             if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
                 return None; // the caller's direct convolution is faster here (see the constant)
@@ -261,7 +259,7 @@ impl Winograd {
             n,
             h,
             w,
-            s: self.form.stride(),
+            form: self.form,
         };
         let (ho, wo, positions) = (geom.ho(), geom.wo(), self.form.positions());
         let (bands, tx) = (n * geom.tiles_y(), geom.tiles_x());
@@ -324,31 +322,23 @@ impl Winograd {
     }
 }
 
-/// Batch, input size and stride of one call (3x3, padding 1).
+/// Batch, input size and form (so the stride) of one call (3x3, padding 1).
 #[derive(Debug, Clone, Copy)]
 struct Geometry {
     n: usize,
     h: usize,
     w: usize,
-    s: usize,
+    form: Form,
 }
 
 impl Geometry {
     /// Output rows.
     fn ho(&self) -> usize {
-        (self.h - 1) / self.s + 1
+        (self.h - 1) / self.form.stride() + 1
     }
     /// Output columns.
     fn wo(&self) -> usize {
-        (self.w - 1) / self.s + 1
-    }
-    /// Transformed positions per tile at this stride.
-    fn positions(&self) -> usize {
-        if self.s == 1 {
-            P
-        } else {
-            polyphase::P2
-        }
+        (self.w - 1) / self.form.stride() + 1
     }
     fn tiles_y(&self) -> usize {
         self.ho().div_ceil(M)
@@ -451,7 +441,7 @@ unsafe fn run_input(
             && tiles.start >= slots.first
             && tiles.end <= g.tiles()
             && slots.stride >= (tiles.end - slots.first) * c
-            && v.len() >= g.positions() * slots.stride,
+            && v.len() >= g.form.positions() * slots.stride,
         "buffer sizes"
     );
     let v = super::omp::SharedMut(v.as_mut_ptr());
@@ -486,7 +476,7 @@ unsafe fn run_output(
         bands.end <= g.n * ty
             && bands.start * tx >= slots.first
             && slots.stride >= (bands.end * tx - slots.first) * c
-            && m.len() >= g.positions() * slots.stride
+            && m.len() >= g.form.positions() * slots.stride
             && bias.len() == c
             && out.len() == g.n * g.ho() * g.wo() * c,
         "buffer sizes"

@@ -27,8 +27,6 @@ use super::{tiles_of, Geometry, Slots, TileAt, M};
 
 /// Input window edge of one 4x4 output tile at stride 2.
 pub(super) const T2: usize = 9;
-/// Transformed positions per tile.
-pub(super) const P2: usize = T2 * T2;
 
 /// The filter transform of one axis (9 x 3): F(4, 2)'s `G` on taps 0 and 2 for the five even
 /// positions, tap 1 for the four odd ones.

@@ -77,7 +77,7 @@ unsafe fn check_path(form: Form, name: &str, input: InputFn, output: OutputFn, t
         let want = reference(&xh, &wh, &bh, [n, c1, c2, h, w], st);
         // the same steps as `forward`, with this path's transforms
         let nhwc = super::super::conv::host_f32(&x.permute([0, 2, 3, 1]).contiguous());
-        let g = Geometry { n, h, w, s: st };
+        let g = Geometry { n, h, w, form };
         let (ho, wo, positions) = (g.ho(), g.wo(), form.positions());
         let tiles = g.tiles();
         let (sv, sm) = (position_stride(tiles, c1), position_stride(tiles, c2));
@@ -136,7 +136,7 @@ fn passes_of_one_band_give_the_bits_of_one_pass() {
     for threads in [1, 3] {
         let whole = win.in_passes(&x, threads, usize::MAX).expect("fp32 CPU input");
         // the fewest bands per pass (MIN_PASS_TILES, 3 tiles a band): 8, 8, 8, 2 of 2 x 11 bands
-        assert_eq!(bands_per_pass(1, 3, P, 19 + 24), 8);
+        assert_eq!(bands_per_pass(1, 3, Form::Stride1.positions(), 19 + 24), 8);
         let banded = win.in_passes(&x, threads, 1).expect("fp32 CPU input");
         let (a, b) = (
             super::super::conv::host_f32(&whole.contiguous()),

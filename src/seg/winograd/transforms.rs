@@ -2,7 +2,7 @@
 //! `A^T m A + bias` for every 4x4 output tile, over the channels of the NHWC layout, one module per
 //! vector width (one lane, AVX2, AVX-512) built by one macro so that all three run the same
 //! operations.
-use super::{tiles_of, Geometry, Slots, TileAt, M, P, T};
+use super::{tiles_of, Geometry, Slots, TileAt, M, T};
 use std::ops::Range;
 
 /// The two transforms for one vector type `$v` of `$l` channels, built from its load, store,
@@ -15,7 +15,7 @@ macro_rules! transforms {
         #[allow(clippy::modulo_one)]
         pub(super) mod $name {
             #[allow(unused_imports)]
-            use super::{tiles_of, Geometry, Slots, TileAt, M, P, T};
+            use super::{tiles_of, Geometry, Slots, TileAt, M, T};
             use std::ops::Range;
             #[cfg(target_arch = "x86_64")]
             #[allow(unused_imports)]
