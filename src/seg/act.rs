@@ -8,9 +8,12 @@
 //! `|r| <= ln 2 / 2`, with a degree-7 Taylor/Cephes polynomial (relative error below 2e-7 over the
 //! range used), and the loop runs in place over the conv output, which no one else holds.
 //!
-//! Only IEEE-exact operations (add, multiply, divide, integer shifts) and no fused multiply-adds, so
-//! the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in how
-//! many lanes the compiler packs. Inputs below `-88` give `-0` (the true value is below 5e-37 in
+//! Only correctly rounded operations (add, multiply, divide, fused multiply-add, integer shifts),
+//! so the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in
+//! how many lanes the compiler packs. The multiply-adds are fused (`f32::mul_add`: one instruction
+//! on every AVX2 and AVX-512 CPU and on aarch64; a library call on the portable path of an x86 CPU
+//! without FMA, as in the product kernel): on one Zen 3 core that made the loop 18 % faster than
+//! with separate multiplies and adds (session 36, docs/benchmarks.md). Inputs below `-88` give `-0` (the true value is below 5e-37 in
 //! size), NaN stays NaN. The softmax takes the same `exp` and sums in a fixed lane order, so it too
 //! gives the same bits on every path.
 use tch::{Device, Kind, Tensor};
@@ -48,21 +51,21 @@ fn exp_block(t: &[f32; BLOCK], e: &mut [f32; BLOCK]) {
     // features
     let (mut y, mut r) = ([0f32; BLOCK], [0f32; BLOCK]);
     for i in 0..BLOCK {
-        y[i] = t[i] * LOG2E + ROUND_MAGIC;
+        y[i] = t[i].mul_add(LOG2E, ROUND_MAGIC);
     }
     for i in 0..BLOCK {
         let n = y[i] - ROUND_MAGIC;
-        r[i] = (t[i] - n * LN2_HI) - n * LN2_LO;
+        r[i] = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, t[i]));
     }
     let mut p = [P[5]; BLOCK];
     for c in [P[4], P[3], P[2], P[1], P[0]] {
         for i in 0..BLOCK {
-            p[i] = p[i] * r[i] + c;
+            p[i] = p[i].mul_add(r[i], c);
         }
     }
     for i in 0..BLOCK {
         let scale = f32::from_bits(((y[i].to_bits() as i32 - ROUND_MAGIC.to_bits() as i32 + 127) << 23) as u32);
-        e[i] = (p[i] * (r[i] * r[i]) + r[i] + 1.0) * scale;
+        e[i] = (p[i].mul_add(r[i] * r[i], r[i]) + 1.0) * scale;
     }
 }
 
@@ -98,13 +101,13 @@ fn silu_loop(xs: &mut [f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn silu_avx512(xs: &mut [f32]) {
     silu_loop(xs)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn silu_avx2(xs: &mut [f32]) {
     silu_loop(xs)
 }
@@ -171,13 +174,13 @@ fn softmax_loop(xs: &mut [f32], n: usize) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn softmax_avx512(xs: &mut [f32], n: usize) {
     softmax_loop(xs, n)
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,fma")]
 unsafe fn softmax_avx2(xs: &mut [f32], n: usize) {
     softmax_loop(xs, n)
 }
