@@ -13,8 +13,8 @@
 //! how many lanes the compiler packs. The multiply-adds are fused (`f32::mul_add`: one instruction
 //! on every AVX2 and AVX-512 CPU and on aarch64; a library call on the portable path of an x86 CPU
 //! without FMA, as in the product kernel): on one Zen 3 core that made the loop 18 % faster than
-//! with separate multiplies and adds (session 36, docs/benchmarks.md). Inputs below `-88` give `-0` (the true value is below 5e-37 in
-//! size), NaN stays NaN. The softmax takes the same `exp` and sums in a fixed lane order, so it too
+//! with separate multiplies and adds (session 36, docs/benchmarks.md). Inputs below `-88` give
+//! `-0` (the true value is below 5e-37 in size), NaN stays NaN. The softmax takes the same `exp` and sums in a fixed lane order, so it too
 //! gives the same bits on every path.
 use tch::{Device, Kind, Tensor};
 
