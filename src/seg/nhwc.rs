@@ -94,7 +94,7 @@ impl NhwcConv {
     /// [`Self::forward`] on `threads` threads.
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
         let nhwc = nhwc_input(x, self.c1)?;
-        let ([n, h, w], input) = (nhwc.dims, nhwc.data());
+        let ([n, h, w], input, px) = (nhwc.dims, nhwc.data(), nhwc.px());
         let (c1, c2) = (self.c1, self.u.c2());
         let (ho, wo) = if self.k == 1 {
             (h, w)
@@ -108,9 +108,9 @@ impl NhwcConv {
         if self.k == 1 {
             // one product over all pixels, in blocks that fit L1
             let pixels = n * h * w;
-            gemm::matmul(kernel, &self.u, (input, c1), pixels, (out_host, c2), self.silu, threads);
+            gemm::matmul(kernel, &self.u, (input, px), pixels, (out_host, c2), self.silu, threads);
         } else {
-            let padded = pad1(input, n, h, w, c1);
+            let padded = pad1(input, px, [n, h, w], c1);
             // SAFETY: as above, for `spatial`.
             unsafe { self.spatial(kernel, &padded, [n, h + 2, w + 2], [ho, wo], out_host, threads) };
         }
@@ -214,8 +214,8 @@ impl NhwcUpsample2x2 {
 
     fn forward_on(&self, x: &Tensor, threads: usize) -> Option<Tensor> {
         let nhwc = nhwc_input(x, self.c1)?;
-        let ([n, h, w], input) = (nhwc.dims, nhwc.data());
-        let (c1, c2) = (self.c1, self.u.c2());
+        let ([n, h, w], input, px) = (nhwc.dims, nhwc.data(), nhwc.px());
+        let c2 = self.u.c2();
         let out = Tensor::empty(
             [n as i64, 2 * h as i64, 2 * w as i64, c2 as i64],
             (Kind::Float, Device::Cpu),
@@ -225,11 +225,11 @@ impl NhwcUpsample2x2 {
         // one input row (b, y) per item: it writes output rows 2y and 2y + 1 of image b
         super::omp::parallel_for(n * h, threads, &|rows| {
             for row in rows {
-                let a = input[row * w * c1..].as_ptr();
+                let a = input[row * w * px..].as_ptr();
                 for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
                     let (b, y) = (row / h, row % h);
                     let start = ((b * 2 * h + 2 * y + dy) * 2 * w + dx) * c2;
-                    // SAFETY: input row `row` holds w c1 floats; output pixel (2y + dy, 2x + dx)
+                    // SAFETY: input row `row` holds w pixels `px` apart; output pixel (2y + dy, 2x + dx)
                     // of image b is at start + x 2 c2, inside the freshly allocated `out`; the
                     // items write disjoint output rows; `kernel` runs on this CPU.
                     unsafe {
@@ -238,7 +238,7 @@ impl NhwcUpsample2x2 {
                             kernel,
                             &self.u,
                             dy * 2 + dx,
-                            |r| a.add(r * c1),
+                            |r| a.add(r * px),
                             &[0],
                             w,
                             c,
@@ -253,28 +253,41 @@ impl NhwcUpsample2x2 {
     }
 }
 
-/// An input our kernels accept ([`nhwc_input`]): a contiguous NHWC fp32 CPU tensor and its
-/// `[B, H, W]`.
+/// An input our kernels accept ([`nhwc_input`]): an NHWC fp32 CPU tensor whose `B H W` pixels
+/// start [`NhwcInput::px`] floats apart, each its `c` channels in a row, and its `[B, H, W]`.
 pub(super) struct NhwcInput {
     tensor: Tensor,
     pub(super) dims: [usize; 3],
     c: usize,
+    px: usize,
 }
 
 impl NhwcInput {
-    /// The `B H W c` floats.
+    /// From the first pixel's first channel to the last one's last: pixel `p`, channel `i` at
+    /// `p px + i`. Between pixels lie other tensors' channels where `px > c`: read only those
+    /// of each pixel.
     pub(super) fn data(&self) -> &[f32] {
         let [n, h, w] = self.dims;
-        // SAFETY: `tensor` is a contiguous fp32 CPU tensor of n h w c elements (`nhwc_input`),
-        // alive as long as `self`, and no one writes it meanwhile.
-        unsafe { std::slice::from_raw_parts(self.tensor.data_ptr() as *const f32, n * h * w * self.c) }
+        // SAFETY: the `B H W` pixels of `tensor`, an fp32 CPU tensor, start `px` floats apart
+        // from its data pointer and hold `c` adjacent floats each (`nhwc_input`), so the span is
+        // inside its storage; it lives as long as `self`, and no one writes it meanwhile (the
+        // floats of other tensors between pixels are only never read through this slice).
+        unsafe { std::slice::from_raw_parts(self.tensor.data_ptr() as *const f32, (n * h * w - 1) * self.px + self.c) }
+    }
+
+    /// Floats from one pixel to the next: the channels where the input was contiguous NHWC.
+    pub(super) fn px(&self) -> usize {
+        self.px
     }
 }
 
-/// `x` `(B, c1, H, W)` as a contiguous NHWC fp32 CPU tensor (a view where it is channels-last
-/// already) and its `[B, H, W]`; `None` for another device, dtype, rank or channel count, and for
-/// an empty tensor (nothing to compute: the caller's convolution gives the empty result). The one
-/// check of what our kernels accept, here and in the Winograd layers.
+/// `x` `(B, c1, H, W)` as NHWC fp32 on the CPU with its pixels evenly spaced and its `[B, H, W]`:
+/// a view where `x` is channels-last already, also where it is a slice of a wider channels-last
+/// map's channels (a `chunk` or `split`, as the C3k2 blocks take), else a contiguous NHWC copy;
+/// `None` for another device, dtype, rank or channel count, and for an empty tensor (nothing to
+/// compute: the caller's convolution gives the empty result). The one check of what our kernels
+/// accept, here and in the Winograd layers. The slices saved 11 copies (0.53 MB) a frame of
+/// SRG-YOLO11n-seg at 224 px.
 pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<NhwcInput> {
     let size = x.size();
     if x.device() != Device::Cpu || x.kind() != Kind::Float || size.len() != 4 || size[1] as usize != c1 {
@@ -284,24 +297,60 @@ pub(super) fn nhwc_input(x: &Tensor, c1: usize) -> Option<NhwcInput> {
     if n == 0 || h == 0 || w == 0 {
         return None;
     }
+    let view = x.permute([0, 2, 3, 1]);
+    let px = evenly_spaced_pixels(&view.size(), &view.stride());
+    let (tensor, px) = match px {
+        Some(px) => (view, px),
+        None => (view.contiguous(), c1),
+    };
     Some(NhwcInput {
-        tensor: x.permute([0, 2, 3, 1]).contiguous(),
+        tensor,
         dims: [n, h, w],
         c: c1,
+        px,
     })
 }
 
-/// The NHWC `input` `(n, h, w, c)` with a border of one zero pixel: `(n, h + 2, w + 2, c)`.
-/// Each float is written once (the zero border only, not the whole buffer first).
-fn pad1(input: &[f32], n: usize, h: usize, w: usize, c: usize) -> Vec<f32> {
+/// The pixel stride (floats) of an NHWC view of `size` and `stride` whose channels are adjacent
+/// and whose pixels lie at one stride of at least the channels, so that pixel `p` of the flattened
+/// `B H W` starts at `p stride`; `None` for any other layout. Size-one dimensions take any stride.
+fn evenly_spaced_pixels(size: &[i64], stride: &[i64]) -> Option<usize> {
+    let [n, h, w, c] = size[..] else { return None };
+    let [sn, sh, sw, sc] = stride[..] else { return None };
+    let px = if w > 1 {
+        sw
+    } else if h > 1 {
+        sh
+    } else {
+        sn.max(c)
+    };
+    let ok = (sc == 1 || c == 1)
+        && px >= c
+        && (w == 1 || sw == px)
+        && (h == 1 || sh == w * px)
+        && (n == 1 || sn == h * w * px);
+    ok.then_some(px as usize)
+}
+
+/// The NHWC `input` `(n, h, w, c)`, its pixels `px` floats apart ([`NhwcInput::data`]), with a
+/// border of one zero pixel, contiguous: `(n, h + 2, w + 2, c)`. Each float is written once (the
+/// zero border only, not the whole buffer first).
+fn pad1(input: &[f32], px: usize, [n, h, w]: [usize; 3], c: usize) -> Vec<f32> {
     let (hp, wp) = (h + 2, w + 2);
     let mut out = Vec::with_capacity(n * hp * wp * c);
     let zeros = |out: &mut Vec<f32>, k: usize| out.extend(std::iter::repeat_n(0f32, k));
-    for image in input.chunks_exact(h * w * c).take(n) {
+    for b in 0..n {
         zeros(&mut out, wp * c);
-        for row in image.chunks_exact(w * c) {
+        for y in 0..h {
             zeros(&mut out, c);
-            out.extend_from_slice(row);
+            let row = (b * h + y) * w;
+            if px == c {
+                out.extend_from_slice(&input[row * c..(row + w) * c]);
+            } else {
+                for p in row..row + w {
+                    out.extend_from_slice(&input[p * px..p * px + c]);
+                }
+            }
             zeros(&mut out, c);
         }
         zeros(&mut out, wp * c);
@@ -310,9 +359,52 @@ fn pad1(input: &[f32], n: usize, h: usize, w: usize, c: usize) -> Vec<f32> {
     out
 }
 
+/// `x` `(B, c, H, W)` as the channels `5..5 + c` of a channels-last map of `c + 10` (other
+/// values around it): the layout of a `chunk` of a wider map, which [`nhwc_input`] takes as it is.
+#[cfg(test)]
+pub(super) fn channels_of_a_wider_map(x: &Tensor) -> Tensor {
+    let size = x.size();
+    let around = Tensor::randn([size[0], 5, size[2], size[3]], (Kind::Float, Device::Cpu));
+    let wide = super::conv::to_channels_last(&Tensor::cat(&[&around, x, &around], 1));
+    wide.narrow(1, 5, size[1])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Channel slices of channels-last maps are taken as they are (pixels `c + 10` apart), other
+    /// layouts copied to contiguous NHWC; the pixel spacing rule on its own, size-one dimensions
+    /// included.
+    #[test]
+    fn inputs_are_views_where_the_pixels_are_evenly_spaced() {
+        let x = Tensor::randn([2, 6, 3, 4], (Kind::Float, Device::Cpu));
+        let slice = channels_of_a_wider_map(&x);
+        let input = nhwc_input(&slice, 6).expect("fp32 CPU input");
+        assert_eq!((input.px(), input.data().len()), (16, (2 * 3 * 4 - 1) * 16 + 6));
+        assert_eq!(
+            input.data()[16 * 5 + 2],
+            x.double_value(&[0, 2, 1, 1]) as f32,
+            "pixel (0, 1, 1)"
+        );
+        for copied in [x.shallow_clone(), x.narrow(3, 1, 3)] {
+            let input = nhwc_input(&copied, 6).expect("fp32 CPU input");
+            assert_eq!(input.px(), 6, "{:?} is copied", copied.stride());
+        }
+        assert_eq!(evenly_spaced_pixels(&[2, 3, 4, 6], &[192, 64, 16, 1]), Some(16));
+        assert_eq!(evenly_spaced_pixels(&[1, 1, 1, 6], &[7, 7, 7, 1]), Some(7));
+        assert_eq!(
+            evenly_spaced_pixels(&[2, 3, 4, 6], &[192, 60, 16, 1]),
+            None,
+            "rows padded"
+        );
+        assert_eq!(evenly_spaced_pixels(&[2, 3, 4, 6], &[72, 1, 18, 3]), None, "NCHW");
+        assert_eq!(
+            evenly_spaced_pixels(&[1, 3, 4, 6], &[72, 16, 4, 1]),
+            None,
+            "pixels overlap"
+        );
+    }
 
     fn spec(stride: i64, padding: i64, silu: bool) -> ConvSpec {
         ConvSpec {
@@ -349,7 +441,11 @@ mod tests {
                 if silu {
                     want = want.silu();
                 }
-                for (input, threads) in [(x.shallow_clone(), 1), (super::super::conv::to_channels_last(&x), 3)] {
+                for (input, threads) in [
+                    (x.shallow_clone(), 1),
+                    (super::super::conv::to_channels_last(&x), 3),
+                    (channels_of_a_wider_map(&x), 1),
+                ] {
                     let got = conv.forward_on(&input, threads).expect("fp32 CPU input");
                     assert_eq!(got.size(), want.size(), "{c1}->{c2} k{k} s{s}");
                     assert_eq!(got.stride()[1], 1, "channels-last out");
@@ -375,7 +471,11 @@ mod tests {
             let b = Tensor::randn([c2], (Kind::Float, Device::Cpu));
             let want = x.conv_transpose2d(&wt, Some(&b), [2, 2], [0, 0], [0, 0], 1, [1, 1]);
             let up = NhwcUpsample2x2::new(&wt, Some(&b)).expect("a 2x2 fp32 weight");
-            for (input, threads) in [(x.shallow_clone(), 1), (super::super::conv::to_channels_last(&x), 3)] {
+            for (input, threads) in [
+                (x.shallow_clone(), 1),
+                (super::super::conv::to_channels_last(&x), 3),
+                (channels_of_a_wider_map(&x), 1),
+            ] {
                 let got = up.forward_on(&input, threads).expect("fp32 CPU input");
                 assert_eq!(got.size(), want.size());
                 let err = (&got - &want).abs().max().double_value(&[]);
@@ -409,7 +509,7 @@ mod tests {
             stride: 2,
             silu: true,
         };
-        let padded = pad1(&x, 1, 7, 9, 5);
+        let padded = pad1(&x, 5, [1, 7, 9], 5);
         let run = |kernel| {
             let mut out = vec![0f32; 4 * 5 * 20];
             // SAFETY: `Kernel::avx2` checked the CPU.

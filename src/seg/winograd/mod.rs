@@ -238,6 +238,7 @@ impl Winograd {
                 n: size[0] as usize,
                 h: size[2] as usize,
                 w: size[3] as usize,
+                px: self.c1,
                 form: self.form,
             };
             if threads > 1 && geom.tiles() * self.c1 * self.c2 < PARALLEL_MIN_WORK {
@@ -259,6 +260,7 @@ impl Winograd {
             n,
             h,
             w,
+            px: nhwc.px(),
             form: self.form,
         };
         let (ho, wo, positions) = (geom.ho(), geom.wo(), self.form.positions());
@@ -322,12 +324,15 @@ impl Winograd {
     }
 }
 
-/// Batch, input size and form (so the stride) of one call (3x3, padding 1).
+/// Batch, input size, input layout and form (so the stride) of one call (3x3, padding 1).
 #[derive(Debug, Clone, Copy)]
 struct Geometry {
     n: usize,
     h: usize,
     w: usize,
+    /// Floats from one input pixel to the next (NHWC; more than the channels where the input is
+    /// a slice of a wider map's channels, `nhwc::nhwc_input`).
+    px: usize,
     form: Form,
 }
 
@@ -437,7 +442,8 @@ unsafe fn run_input(
     threads: usize,
 ) {
     assert!(
-        input.len() == g.n * g.h * g.w * c
+        g.px >= c
+            && input.len() == (g.n * g.h * g.w - 1) * g.px + c
             && tiles.start >= slots.first
             && tiles.end <= g.tiles()
             && slots.stride >= (tiles.end - slots.first) * c

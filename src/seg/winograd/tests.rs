@@ -77,7 +77,7 @@ unsafe fn check_path(form: Form, name: &str, input: InputFn, output: OutputFn, t
         let want = reference(&xh, &wh, &bh, [n, c1, c2, h, w], st);
         // the same steps as `forward`, with this path's transforms
         let nhwc = super::super::conv::host_f32(&x.permute([0, 2, 3, 1]).contiguous());
-        let g = Geometry { n, h, w, form };
+        let g = Geometry { n, h, w, px: c1, form };
         let (ho, wo, positions) = (g.ho(), g.wo(), form.positions());
         let tiles = g.tiles();
         let (sv, sm) = (position_stride(tiles, c1), position_stride(tiles, c2));
@@ -211,7 +211,11 @@ fn stride2_forward_matches_aten_with_silu_and_declines_small_outputs() {
     for (h, w) in [(57, 64), (64, 66)] {
         let x = Tensor::randn([2, 24, h, w], (Kind::Float, Device::Cpu));
         let want = x.conv2d(&wt, Some(&b), [2, 2], [1, 1], [1, 1], 1).silu();
-        for input in [x.shallow_clone(), super::super::conv::to_channels_last(&x)] {
+        for input in [
+            x.shallow_clone(),
+            super::super::conv::to_channels_last(&x),
+            super::super::nhwc::channels_of_a_wider_map(&x),
+        ] {
             let got = win.forward_on(&input, 1).expect("an output of 28 or more");
             assert_eq!(got.size(), want.size());
             let err = (&got - &want).abs().max().double_value(&[]);
@@ -238,6 +242,7 @@ fn forward_matches_aten_in_every_memory_format_with_silu() {
         x.shallow_clone(),
         super::super::conv::to_channels_last(&x),
         x.slice(1, 0, 24, 1),
+        super::super::nhwc::channels_of_a_wider_map(&x),
     ] {
         let got = win.forward_on(&input, 1).expect("fp32 CPU input");
         assert_eq!(got.size(), want.size());

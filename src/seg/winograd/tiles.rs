@@ -14,8 +14,8 @@ macro_rules! tile_drivers {
         /// position `p` at `p stride` floats into `v`.
         ///
         /// # Safety
-        /// `image` holds `g.h g.w c` floats, `v` `$edge^2 stride` with `stride >= (slot + 1) c`,
-        /// and `c0 + $l <= c`.
+        /// `image` holds `g.h g.w` pixels `g.px` floats apart, `v` `$edge^2 stride` with
+        /// `stride >= (slot + 1) c`, and `c0 + $l <= c <= g.px`.
         #[inline(always)]
         pub(super) unsafe fn block_in(image: *const f32, g: Geometry, c: usize, c0: usize, at_: TileAt, stride: usize, v: *mut f32) {
             let z = $zero();
@@ -27,7 +27,7 @@ macro_rules! tile_drivers {
                     for (i, di) in d.iter_mut().enumerate() {
                         let y = ($s * at_.y0 + i).wrapping_sub(1);
                         if y < g.h {
-                            *di = $load(image.add((y * g.w + x) * c + c0));
+                            *di = $load(image.add((y * g.w + x) * g.px + c0));
                         }
                     }
                 }
@@ -81,12 +81,12 @@ macro_rules! tile_drivers {
         /// NHWC `input`, each in its slot of `v` (`slots`).
         ///
         /// # Safety
-        /// The CPU runs this module's instruction set; `input` holds `g.n g.h g.w c` floats and
-        /// `v` a stride of `slots.stride` per position, of which this call writes only the slots
-        /// of `part`.
+        /// The CPU runs this module's instruction set; `input` holds `g.n g.h g.w` pixels of `c`
+        /// channels `g.px` floats apart and `v` a stride of `slots.stride` per position, of
+        /// which this call writes only the slots of `part`.
         $(#[$attr])*
         pub(in crate::seg::winograd) unsafe fn input(input: &[f32], g: Geometry, c: usize, v: *mut f32, slots: Slots, part: Range<usize>) {
-            let (stride, plane) = (slots.stride, g.h * g.w * c);
+            let (stride, plane) = (slots.stride, g.h * g.w * g.px);
             for (b, at_) in tiles_of(g, slots.first, part) {
                 let image = input.as_ptr().add(b * plane);
                 let (mut c0, full) = (0, c - c % $l);
