@@ -16,7 +16,10 @@
 //! The weights are packed once per layer ([`Packed`]): per group (a Winograd position, or the one
 //! group of a convolution), panels of [`NR`] output channels, each panel `k = taps c1` rows of
 //! [`NR`] floats on their own 64-byte cache line, zero past `c2`. Callers sweep one panel over a
-//! block of rows that fits L1 ([`sweep`], [`block_rows`]) so the panel stays there too.
+//! block of rows that fits L1 ([`sweep`], [`block_rows`]) so the panel stays there too; products
+//! of few rows, whose inputs fit in L2, go the other way round, panel by panel over all rows
+//! ([`sweep_panels`]), so that each panel is fetched once rather than once per [`MR`] rows (the
+//! fp32 frame about 1 % faster on a Zen 3, session 36).
 //!
 //! Why our own: libtorch's `bmm` (MKL) packs both operands on every call although the weights
 //! never change, and its small-matrix paths are slow: on the Winograd product shapes it ran at
@@ -26,6 +29,8 @@
 //! Every path sums in the same order (taps, then input channels) with one rounding per step (a
 //! fused multiply-add: in hardware on AVX2, `f32::mul_add` on the portable path), starting from the
 //! bias, so every path gives the same bits.
+
+use std::ops::Range;
 
 /// Output channels per panel: two AVX2 vectors.
 pub(super) const NR: usize = 16;
@@ -174,31 +179,92 @@ pub(super) unsafe fn sweep(
     with_bias: bool,
 ) {
     debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
-    let c1 = u.k / taps.len();
     let mut r = 0;
     while r < rows {
         let n = MR.min(rows - r);
         let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
         for j in 0..u.panels() {
-            let panel = u.rows.as_ptr().add((group * u.panels() + j) * u.k);
-            let bias = match (&u.bias, with_bias) {
-                (Some(b), true) => &b[j] as *const Row,
-                _ => std::ptr::null(),
-            };
-            (kernel.0)(&Block {
-                rows: n,
-                a,
-                taps,
-                c1,
-                panel,
-                bias,
-                c: c.add(r * ldc + j * NR),
-                ldc,
-                cols: NR.min(u.c2 - j * NR),
-            });
+            block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
         }
         r += n;
     }
+}
+
+/// [`sweep`] the other way round, for products of few rows against many weights: panel by panel
+/// (only the panels `panels`), each over all `rows` rows, so that each panel is read from L2 or
+/// L3 once and then from L1, where [`sweep`] would read all the weights again for every [`MR`]
+/// rows. Keep the rows' inputs within L2 ([`PANEL_OUTER_INPUT_BYTES`]). Every output gets the
+/// same sums in the same order as through [`sweep`], so the same bits.
+///
+/// # Safety
+/// As [`sweep`]; `panels` within the weights' panels.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn sweep_panels(
+    kernel: Kernel,
+    u: &Packed,
+    group: usize,
+    a_of: impl Fn(usize) -> *const f32,
+    taps: &[usize],
+    rows: usize,
+    c: *mut f32,
+    ldc: usize,
+    with_bias: bool,
+    panels: Range<usize>,
+) {
+    debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
+    debug_assert!(panels.end <= u.panels(), "panels of the weights");
+    for j in panels {
+        let mut r = 0;
+        while r < rows {
+            let n = MR.min(rows - r);
+            let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
+            block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
+            r += n;
+        }
+    }
+}
+
+/// Bytes of a product's input rows (all taps' spans) up to which it runs panel by panel
+/// ([`sweep_panels`]): half the L2 of a Zen 3 core, so the rows stay there while every panel
+/// passes over them. Larger inputs run block by block ([`sweep`]), whose weights then stay in
+/// cache instead.
+pub(super) const PANEL_OUTER_INPUT_BYTES: usize = 256 * 1024;
+
+/// One kernel call: `n` rows from `a` against panel `j` of group `group`, written at `c`
+/// (the block's first row), channels of that panel.
+///
+/// # Safety
+/// As [`sweep`].
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+unsafe fn block_at(
+    kernel: Kernel,
+    u: &Packed,
+    group: usize,
+    a: [*const f32; MR],
+    n: usize,
+    taps: &[usize],
+    j: usize,
+    c: *mut f32,
+    ldc: usize,
+    with_bias: bool,
+) {
+    let panel = u.rows.as_ptr().add((group * u.panels() + j) * u.k);
+    let bias = match (&u.bias, with_bias) {
+        (Some(b), true) => &b[j] as *const Row,
+        _ => std::ptr::null(),
+    };
+    (kernel.0)(&Block {
+        rows: n,
+        a,
+        taps,
+        c1: u.k / taps.len(),
+        panel,
+        bias,
+        c: c.add(j * NR),
+        ldc,
+        cols: NR.min(u.c2 - j * NR),
+    });
 }
 
 /// A plain product on the kernel: `c[r][o] = bias[o] + sum_i a[r][i] w[i][o]` (the bias where
@@ -233,8 +299,34 @@ pub(super) fn matmul(
         u.c2
     );
     assert!(!silu || ldc == u.c2, "SiLU over dense rows only");
-    let tb = block_rows(u.k);
     let out = super::omp::SharedMut(c.as_mut_ptr());
+    if rows > block_rows(u.k) && ((rows - 1) * lda + u.k) * 4 <= PANEL_OUTER_INPUT_BYTES {
+        // few rows: panel by panel over all of them, the panels split over the threads
+        super::omp::parallel_for(u.panels(), threads, &|panels| {
+            // SAFETY: all rows of `a` and `c` lie in the buffers (checked above); the parts
+            // write disjoint panels' columns; `kernel` runs on this CPU.
+            unsafe {
+                let a0 = a.as_ptr();
+                sweep_panels(
+                    kernel,
+                    u,
+                    0,
+                    |r| a0.add(r * lda),
+                    &[0],
+                    rows,
+                    out.get(),
+                    ldc,
+                    u.bias.is_some(),
+                    panels,
+                );
+            }
+        });
+        if silu {
+            super::act::silu_slice(&mut c[..rows * ldc]);
+        }
+        return;
+    }
+    let tb = block_rows(u.k);
     super::omp::parallel_for(rows.div_ceil(tb), threads, &|blocks| {
         for b in blocks {
             let (r0, r1) = (b * tb, ((b + 1) * tb).min(rows));
@@ -420,6 +512,47 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Few rows: `matmul` runs panel by panel ([`sweep_panels`]) and gives the bits of the block
+    /// order ([`sweep`] over all rows), with the SiLU, on one thread and a team of three.
+    #[test]
+    fn panel_order_gives_the_block_orders_bits() {
+        let (rows, k, c2) = (97, 70, 40);
+        assert!(
+            rows > block_rows(k) && rows * k * 4 <= PANEL_OUTER_INPUT_BYTES,
+            "the panel order"
+        );
+        let mut rng = crate::util::rng(5, 6);
+        let a: Vec<f32> = (0..rows * k).map(|_| rng.random_range(-1f32..1.0)).collect();
+        let w: Vec<f32> = (0..k * c2).map(|_| rng.random_range(-1f32..1.0)).collect();
+        let bias: Vec<f32> = (0..c2).map(|_| rng.random_range(-1f32..1.0)).collect();
+        let u = Packed::new(&w, 1, k, c2, Some(&bias));
+        let kernel = Kernel::for_this_cpu();
+        let mut want = vec![0f32; rows * c2];
+        // SAFETY: `a` holds rows x k inputs and `want` rows x c2 outputs; the kernel is this CPU's.
+        unsafe {
+            sweep(
+                kernel,
+                &u,
+                0,
+                |r| a.as_ptr().add(r * k),
+                &[0],
+                rows,
+                want.as_mut_ptr(),
+                c2,
+                true,
+            )
+        };
+        crate::seg::act::silu_slice(&mut want);
+        for threads in [1, 3] {
+            let mut got = vec![f32::NAN; rows * c2];
+            matmul(kernel, &u, (&a, k), rows, (&mut got, c2), true, threads);
+            assert!(
+                got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()),
+                "{threads} threads"
+            );
         }
     }
 }

@@ -145,15 +145,28 @@ impl NhwcConv {
         let pixels = n * ho * wo;
         let tb = gemm::block_rows(c1);
         let out_ptr = super::omp::SharedMut(out.as_mut_ptr());
+        // the top-left input of output pixel p: padded (b, y s, x s)
+        let a_at = |p: usize| {
+            let (b, y, x) = (p / (ho * wo), (p / wo) % ho, p % wo);
+            padded.as_ptr().wrapping_add(((b * hp + y * s) * wp + x * s) * c1)
+        };
+        if pixels > tb && padded.len() * 4 <= gemm::PANEL_OUTER_INPUT_BYTES {
+            // a small map: panel by panel over all output pixels, the panels over the threads
+            super::omp::parallel_for(self.u.c2().div_ceil(gemm::NR), threads, &|panels| {
+                // SAFETY: as below; the parts write disjoint panels' columns.
+                unsafe {
+                    gemm::sweep_panels(kernel, &self.u, 0, a_at, &taps, pixels, out_ptr.get(), c2, true, panels);
+                }
+            });
+            if self.silu {
+                super::act::silu_slice(out);
+            }
+            return;
+        }
         super::omp::parallel_for(pixels.div_ceil(tb), threads, &|blocks| {
             for blk in blocks {
                 let (p0, p1) = (blk * tb, ((blk + 1) * tb).min(pixels));
-                // the top-left input of output pixel p0 + r: padded (b, y s, x s)
-                let a_of = |r: usize| {
-                    let p = p0 + r;
-                    let (b, y, x) = (p / (ho * wo), (p / wo) % ho, p % wo);
-                    padded.as_ptr().wrapping_add(((b * hp + y * s) * wp + x * s) * c1)
-                };
+                let a_of = |r: usize| a_at(p0 + r);
                 // SAFETY: the taps of every output pixel stay inside its padded image (checked
                 // above); each part writes its own block of output pixels.
                 unsafe {
@@ -429,6 +442,7 @@ mod tests {
             (16, 24, 3, 1, 9, 11),
             (19, 33, 3, 2, 10, 9),
             (64, 32, 1, 1, 14, 14),
+            (64, 40, 3, 2, 14, 14),
         ] {
             let p = k / 2;
             let x = Tensor::randn([2, c1, h, w], (Kind::Float, Device::Cpu));
