@@ -18,7 +18,7 @@
 //! [`NR`] floats on their own 64-byte cache line, zero past `c2`. Callers sweep one panel over a
 //! block of rows that fits L1 ([`sweep`], [`block_rows`]) so the panel stays there too; products
 //! of few rows, whose inputs fit in L2, go the other way round, panel by panel over all rows
-//! ([`sweep_panels`]), so that each panel is fetched once rather than once per [`MR`] rows (the
+//! ([`Order::Panels`]), so that each panel is fetched once rather than once per [`MR`] rows (the
 //! fp32 frame about 1 % faster on a Zen 3, session 36).
 //!
 //! Why our own: libtorch's `bmm` (MKL) packs both operands on every call although the weights
@@ -159,13 +159,28 @@ impl Kernel {
     }
 }
 
+/// The loop order of [`sweep`].
+#[derive(Clone, Debug)]
+pub(super) enum Order {
+    /// Register block by register block ([`MR`] rows), each against every panel, so the block's
+    /// inputs stay in L1: keep `rows` to about [`block_rows`].
+    RowBlocks,
+    /// Panel by panel (only these panels), each over all the rows, so that each panel is fetched
+    /// from L2 or L3 once and then read from L1, where [`Order::RowBlocks`] fetches all the
+    /// weights again for every [`MR`] rows: for products of few rows against many weights, with
+    /// the rows' inputs within L2 ([`PANEL_OUTER_INPUT_BYTES`]).
+    Panels(Range<usize>),
+}
+
 /// `rows` output rows of group `group` of `u`: row `r` reads its inputs at `a_of(r) + taps[t]`
-/// and is written at `c + r ldc`, channels `0..c2`, plus the bias where `with_bias`. Panel by
-/// panel, so keep `rows` to about [`block_rows`].
+/// and is written at `c + r ldc`, channels `0..c2` (those of the panels in [`Order::Panels`]),
+/// plus the bias where `with_bias`, in the loop order `order`. Both orders give every output
+/// the same sums in the same order, so the same bits.
 ///
 /// # Safety
 /// Every input read (`a_of(r) + taps[t] + i` for `i < k / taps.len()`) and output written lies
-/// in live buffers the caller owns for the call; `taps.len()` divides `u.k()`.
+/// in live buffers the caller owns for the call; `taps.len()` divides `u.k()`; the panels of
+/// [`Order::Panels`] are the weights'.
 #[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn sweep(
     kernel: Kernel,
@@ -174,58 +189,37 @@ pub(super) unsafe fn sweep(
     a_of: impl Fn(usize) -> *const f32,
     taps: &[usize],
     rows: usize,
-    c: *mut f32,
-    ldc: usize,
+    (c, ldc): (*mut f32, usize),
     with_bias: bool,
+    order: Order,
 ) {
     debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
-    let mut r = 0;
-    while r < rows {
-        let n = MR.min(rows - r);
+    let blocks = || (0..rows).step_by(MR).map(|r| (r, MR.min(rows - r)));
+    let block = |r: usize, n: usize, j: usize| {
         let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
-        for j in 0..u.panels() {
-            block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
+        block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
+    };
+    match order {
+        Order::RowBlocks => {
+            for (r, n) in blocks() {
+                for j in 0..u.panels() {
+                    block(r, n, j);
+                }
+            }
         }
-        r += n;
-    }
-}
-
-/// [`sweep`] the other way round, for products of few rows against many weights: panel by panel
-/// (only the panels `panels`), each over all `rows` rows, so that each panel is read from L2 or
-/// L3 once and then from L1, where [`sweep`] would read all the weights again for every [`MR`]
-/// rows. Keep the rows' inputs within L2 ([`PANEL_OUTER_INPUT_BYTES`]). Every output gets the
-/// same sums in the same order as through [`sweep`], so the same bits.
-///
-/// # Safety
-/// As [`sweep`]; `panels` within the weights' panels.
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn sweep_panels(
-    kernel: Kernel,
-    u: &Packed,
-    group: usize,
-    a_of: impl Fn(usize) -> *const f32,
-    taps: &[usize],
-    rows: usize,
-    c: *mut f32,
-    ldc: usize,
-    with_bias: bool,
-    panels: Range<usize>,
-) {
-    debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
-    debug_assert!(panels.end <= u.panels(), "panels of the weights");
-    for j in panels {
-        let mut r = 0;
-        while r < rows {
-            let n = MR.min(rows - r);
-            let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
-            block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
-            r += n;
+        Order::Panels(panels) => {
+            debug_assert!(panels.end <= u.panels(), "panels of the weights");
+            for j in panels {
+                for (r, n) in blocks() {
+                    block(r, n, j);
+                }
+            }
         }
     }
 }
 
 /// Bytes of a product's input rows (all taps' spans) up to which it runs panel by panel
-/// ([`sweep_panels`]): half the L2 of a Zen 3 core, so the rows stay there while every panel
+/// ([`Order::Panels`]): half the L2 of a Zen 3 core, so the rows stay there while every panel
 /// passes over them. Larger inputs run block by block ([`sweep`]), whose weights then stay in
 /// cache instead.
 pub(super) const PANEL_OUTER_INPUT_BYTES: usize = 256 * 1024;
@@ -307,17 +301,16 @@ pub(super) fn matmul(
             // write disjoint panels' columns; `kernel` runs on this CPU.
             unsafe {
                 let a0 = a.as_ptr();
-                sweep_panels(
+                sweep(
                     kernel,
                     u,
                     0,
                     |r| a0.add(r * lda),
                     &[0],
                     rows,
-                    out.get(),
-                    ldc,
+                    (out.get(), ldc),
                     u.bias.is_some(),
-                    panels,
+                    Order::Panels(panels),
                 );
             }
         });
@@ -342,9 +335,9 @@ pub(super) fn matmul(
                     |r| a0.add(r * lda),
                     &[0],
                     r1 - r0,
-                    c0,
-                    ldc,
+                    (c0, ldc),
                     u.bias.is_some(),
+                    Order::RowBlocks,
                 );
                 if silu {
                     super::act::silu_slice(std::slice::from_raw_parts_mut(c0, (r1 - r0) * ldc));
@@ -459,7 +452,8 @@ mod tests {
 
     /// Every kernel against an f64 sum, and bit for bit against the portable one: row counts
     /// that leave every remainder of a register block, a partial panel, one and three taps, a
-    /// row stride wider than the channels, with and without the bias.
+    /// row stride wider than the channels, with and without the bias (the second in the panel
+    /// order).
     #[test]
     fn kernels_match_an_f64_sum_and_each_other() {
         let mut kernels = vec![("portable", Kernel::portable())];
@@ -484,7 +478,20 @@ mod tests {
                     let mut c = vec![f32::NAN; rows * c2];
                     // SAFETY: the CPU has the level (`Kernel::avx2`); `a` spans every read.
                     let a_of = |r: usize| a.as_ptr().wrapping_add(r * lda);
-                    unsafe { sweep(kernel, &u, group, a_of, taps, rows, c.as_mut_ptr(), c2, with_bias) };
+                    let order = [Order::RowBlocks, Order::Panels(0..c2.div_ceil(NR))][group].clone();
+                    unsafe {
+                        sweep(
+                            kernel,
+                            &u,
+                            group,
+                            a_of,
+                            taps,
+                            rows,
+                            (c.as_mut_ptr(), c2),
+                            with_bias,
+                            order,
+                        )
+                    };
                     for r in 0..rows {
                         for o in 0..c2 {
                             let mut want = if with_bias { bias[o] as f64 } else { 0.0 };
@@ -515,7 +522,7 @@ mod tests {
         }
     }
 
-    /// Few rows: `matmul` runs panel by panel ([`sweep_panels`]) and gives the bits of the block
+    /// Few rows: `matmul` runs panel by panel ([`Order::Panels`]) and gives the bits of the block
     /// order ([`sweep`] over all rows), with the SiLU, on one thread and a team of three.
     #[test]
     fn panel_order_gives_the_block_orders_bits() {
@@ -540,9 +547,9 @@ mod tests {
                 |r| a.as_ptr().add(r * k),
                 &[0],
                 rows,
-                want.as_mut_ptr(),
-                c2,
+                (want.as_mut_ptr(), c2),
                 true,
+                Order::RowBlocks,
             )
         };
         crate::seg::act::silu_slice(&mut want);

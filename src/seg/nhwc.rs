@@ -155,7 +155,18 @@ impl NhwcConv {
             super::omp::parallel_for(self.u.c2().div_ceil(gemm::NR), threads, &|panels| {
                 // SAFETY: as below; the parts write disjoint panels' columns.
                 unsafe {
-                    gemm::sweep_panels(kernel, &self.u, 0, a_at, &taps, pixels, out_ptr.get(), c2, true, panels);
+                    let order = gemm::Order::Panels(panels);
+                    gemm::sweep(
+                        kernel,
+                        &self.u,
+                        0,
+                        a_at,
+                        &taps,
+                        pixels,
+                        (out_ptr.get(), c2),
+                        true,
+                        order,
+                    );
                 }
             });
             if self.silu {
@@ -171,7 +182,17 @@ impl NhwcConv {
                 // above); each part writes its own block of output pixels.
                 unsafe {
                     let c = out_ptr.get().add(p0 * c2);
-                    gemm::sweep(kernel, &self.u, 0, a_of, &taps, p1 - p0, c, c2, true);
+                    gemm::sweep(
+                        kernel,
+                        &self.u,
+                        0,
+                        a_of,
+                        &taps,
+                        p1 - p0,
+                        (c, c2),
+                        true,
+                        gemm::Order::RowBlocks,
+                    );
                     if self.silu {
                         super::act::silu_slice(std::slice::from_raw_parts_mut(c, (p1 - p0) * c2));
                     }
@@ -254,9 +275,9 @@ impl NhwcUpsample2x2 {
                             |r| a.add(r * px),
                             &[0],
                             w,
-                            c,
-                            2 * c2,
+                            (c, 2 * c2),
                             true,
+                            gemm::Order::RowBlocks,
                         );
                     }
                 }

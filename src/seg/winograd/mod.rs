@@ -535,7 +535,17 @@ unsafe fn run_products(
             unsafe {
                 let a = (v as *const f32).add(p * sv + t0 * c1);
                 let c = m.get().add(p * sm + t0 * c2);
-                gemm::sweep(kernel, u, p, |r| a.add(r * c1), &[0], t1 - t0, c, c2, false);
+                gemm::sweep(
+                    kernel,
+                    u,
+                    p,
+                    |r| a.add(r * c1),
+                    &[0],
+                    t1 - t0,
+                    (c, c2),
+                    false,
+                    gemm::Order::RowBlocks,
+                );
             }
         }
     });
