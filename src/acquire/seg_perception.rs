@@ -35,8 +35,13 @@ pub struct SegPerception {
 impl SegPerception {
     /// Timed frames per block of [`calibrate_threads`](Self::calibrate_threads).
     pub const BLOCK: usize = 3;
-    /// Rounds of [`calibrate_threads`](Self::calibrate_threads) (a block per count each; ~0.7 s in all).
-    pub const ROUNDS: usize = 3;
+    /// Rounds of [`calibrate_threads`](Self::calibrate_threads) (a block per count each; ~1.4 s in
+    /// all on a Zen 3). Six, not three, for twice the samples against a noisy minute: on an idle
+    /// Zen 3 three rounds kept one thread in 2 of 8 runs (16.3 against 17.3 ms, 18.2 against 18.2)
+    /// where two threads measured 15-22 % faster in the others and ran the loop at 42-52 Hz
+    /// against 37-38; six kept one in 1 of 8 (18.2 against 18.9), in a noisier half hour: too few
+    /// runs to tell the two apart (docs/acquire.md, session 36).
+    pub const ROUNDS: usize = 6;
 
     /// Load `weights` (a file with its config beside it, or a run folder) onto `device`, prepared
     /// for inference at `precision`.
