@@ -194,28 +194,105 @@ pub(super) unsafe fn sweep(
     order: Order,
 ) {
     debug_assert!(!taps.is_empty() && u.k.is_multiple_of(taps.len()), "taps x c1 = k");
-    let blocks = || (0..rows).step_by(MR).map(|r| (r, MR.min(rows - r)));
-    let block = |r: usize, n: usize, j: usize| {
+    // a register block's first row, its row count and its rows' inputs (found once per block)
+    let block_of = |r: usize| {
+        let n = MR.min(rows - r);
         let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
-        block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias);
+        (r, n, a)
+    };
+    let call = |(r, n, a): (usize, usize, [*const f32; MR]), j: usize| {
+        block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias)
     };
     match order {
         Order::RowBlocks => {
-            for (r, n) in blocks() {
+            for block in (0..rows).step_by(MR).map(block_of) {
                 for j in 0..u.panels() {
-                    block(r, n, j);
+                    call(block, j);
                 }
             }
         }
         Order::Panels(panels) => {
             debug_assert!(panels.end <= u.panels(), "panels of the weights");
+            let blocks: Vec<_> = (0..rows).step_by(MR).map(block_of).collect();
             for j in panels {
-                for (r, n) in blocks() {
-                    block(r, n, j);
+                for &block in &blocks {
+                    call(block, j);
                 }
             }
         }
     }
+}
+
+/// `rows` output rows of `u` (group 0, with its bias) written densely at `c` (`u.c2()` floats a
+/// row), row `r` reading its inputs at `a_of(r) + taps[t]`, then the SiLU where `silu`, on
+/// `threads` threads of libtorch's team. Where the rows' inputs span at most
+/// [`PANEL_OUTER_INPUT_BYTES`] (`input_bytes`) and more than one block of `block` rows, panel by
+/// panel over all rows ([`Order::Panels`], the panels split over the threads), else in blocks of
+/// `block` rows ([`Order::RowBlocks`], the blocks split over the threads, each block's SiLU run
+/// while it is in cache). Each row is computed alone, so any split gives the same bits.
+///
+/// # Safety
+/// As [`sweep`] for every row; `c` holds `rows u.c2()` floats that nothing else touches meanwhile.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn product(
+    kernel: Kernel,
+    u: &Packed,
+    a_of: &(dyn Fn(usize) -> *const f32 + Sync),
+    taps: &[usize],
+    rows: usize,
+    (input_bytes, block): (usize, usize),
+    c: *mut f32,
+    silu: bool,
+    threads: usize,
+) {
+    let (c2, out) = (u.c2, super::omp::SharedMut(c));
+    let with_bias = u.bias.is_some();
+    if rows > block && input_bytes <= PANEL_OUTER_INPUT_BYTES {
+        super::omp::parallel_for(u.panels(), threads, &|panels| {
+            // SAFETY: the caller's contract; the parts write disjoint panels' columns.
+            unsafe {
+                sweep(
+                    kernel,
+                    u,
+                    0,
+                    a_of,
+                    taps,
+                    rows,
+                    (out.get(), c2),
+                    with_bias,
+                    Order::Panels(panels),
+                )
+            };
+        });
+        if silu {
+            super::act::silu_slice(std::slice::from_raw_parts_mut(c, rows * c2));
+        }
+        return;
+    }
+    super::omp::parallel_for(rows.div_ceil(block), threads, &|blocks| {
+        for b in blocks {
+            let (r0, r1) = (b * block, ((b + 1) * block).min(rows));
+            // SAFETY: the caller's contract; the parts write disjoint blocks of rows.
+            unsafe {
+                let c0 = out.get().add(r0 * c2);
+                let order = Order::RowBlocks;
+                sweep(
+                    kernel,
+                    u,
+                    0,
+                    |r| a_of(r0 + r),
+                    taps,
+                    r1 - r0,
+                    (c0, c2),
+                    with_bias,
+                    order,
+                );
+                if silu {
+                    super::act::silu_slice(std::slice::from_raw_parts_mut(c0, (r1 - r0) * c2));
+                }
+            }
+        }
+    });
 }
 
 /// Bytes of a product's input rows (all taps' spans) up to which it runs panel by panel
@@ -262,89 +339,48 @@ unsafe fn block_at(
 }
 
 /// A plain product on the kernel: `c[r][o] = bias[o] + sum_i a[r][i] w[i][o]` (the bias where
-/// `u` has one), then `silu` in place where asked, for `rows` rows of `a` and `c` given as
-/// `(data, row stride)`, group 0 of `u`, in blocks of [`block_rows`] rows split over `threads`
-/// threads (libtorch's OpenMP team); the SiLU runs on each block while it is in cache. Each row is
-/// computed alone, so any split gives the same bits.
+/// `u` has one), then `silu` in place where asked, for `rows` rows of `a` given as `(data, row
+/// stride)` into the dense rows of `c` (`u.c2()` floats each), group 0 of `u`, on `threads`
+/// threads (libtorch's OpenMP team), in the loop order [`product`] picks. Each row is computed
+/// alone, so any split gives the same bits.
 ///
 /// # Panics
-/// If a row stride is below `u.k()` (for `a`) or `u.c2()` (for `c`), a buffer is too short for
-/// `rows` rows, or `silu` is asked of rows wider than `u.c2()` (it would run over other columns).
+/// If `a`'s row stride is below `u.k()` or a buffer is too short for `rows` rows.
 pub(super) fn matmul(
     kernel: Kernel,
     u: &Packed,
     (a, lda): (&[f32], usize),
     rows: usize,
-    (c, ldc): (&mut [f32], usize),
+    c: &mut [f32],
     silu: bool,
     threads: usize,
 ) {
     if rows == 0 {
         return;
     }
+    let input_bytes = ((rows - 1) * lda + u.k) * 4;
     assert!(
-        lda >= u.k && a.len() >= (rows - 1) * lda + u.k,
+        lda >= u.k && a.len() * 4 >= input_bytes,
         "a: {rows} rows of {} inputs",
         u.k
     );
-    assert!(
-        ldc >= u.c2 && c.len() >= (rows - 1) * ldc + u.c2,
-        "c: {rows} rows of {} outputs",
-        u.c2
-    );
-    assert!(!silu || ldc == u.c2, "SiLU over dense rows only");
-    let out = super::omp::SharedMut(c.as_mut_ptr());
-    if rows > block_rows(u.k) && ((rows - 1) * lda + u.k) * 4 <= PANEL_OUTER_INPUT_BYTES {
-        // few rows: panel by panel over all of them, the panels split over the threads
-        super::omp::parallel_for(u.panels(), threads, &|panels| {
-            // SAFETY: all rows of `a` and `c` lie in the buffers (checked above); the parts
-            // write disjoint panels' columns; `kernel` runs on this CPU.
-            unsafe {
-                let a0 = a.as_ptr();
-                sweep(
-                    kernel,
-                    u,
-                    0,
-                    |r| a0.add(r * lda),
-                    &[0],
-                    rows,
-                    (out.get(), ldc),
-                    u.bias.is_some(),
-                    Order::Panels(panels),
-                );
-            }
-        });
-        if silu {
-            super::act::silu_slice(&mut c[..rows * ldc]);
-        }
-        return;
+    assert!(c.len() >= rows * u.c2, "c: {rows} rows of {} outputs", u.c2);
+    let a_of = |r: usize| a.as_ptr().wrapping_add(r * lda);
+    // SAFETY: rows of `a` and `c` lie in the buffers (lengths checked above), and `c` is borrowed
+    // mutably; `kernel` runs on this CPU (`Kernel` only hands out those).
+    unsafe {
+        product(
+            kernel,
+            u,
+            &a_of,
+            &[0],
+            rows,
+            (input_bytes, block_rows(u.k)),
+            c.as_mut_ptr(),
+            silu,
+            threads,
+        );
     }
-    let tb = block_rows(u.k);
-    super::omp::parallel_for(rows.div_ceil(tb), threads, &|blocks| {
-        for b in blocks {
-            let (r0, r1) = (b * tb, ((b + 1) * tb).min(rows));
-            let a0 = a[r0 * lda..].as_ptr();
-            // SAFETY: rows r0..r1 of `a` and `c` lie in the buffers (lengths checked above); the
-            // blocks are disjoint; `kernel` runs on this CPU (`Kernel` only hands out those).
-            unsafe {
-                let c0 = out.get().add(r0 * ldc);
-                sweep(
-                    kernel,
-                    u,
-                    0,
-                    |r| a0.add(r * lda),
-                    &[0],
-                    r1 - r0,
-                    (c0, ldc),
-                    u.bias.is_some(),
-                    Order::RowBlocks,
-                );
-                if silu {
-                    super::act::silu_slice(std::slice::from_raw_parts_mut(c0, (r1 - r0) * ldc));
-                }
-            }
-        }
-    });
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -555,7 +591,7 @@ mod tests {
         crate::seg::act::silu_slice(&mut want);
         for threads in [1, 3] {
             let mut got = vec![f32::NAN; rows * c2];
-            matmul(kernel, &u, (&a, k), rows, (&mut got, c2), true, threads);
+            matmul(kernel, &u, (&a, k), rows, &mut got, true, threads);
             assert!(
                 got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()),
                 "{threads} threads"

@@ -108,7 +108,7 @@ impl NhwcConv {
         if self.k == 1 {
             // one product over all pixels, in blocks that fit L1
             let pixels = n * h * w;
-            gemm::matmul(kernel, &self.u, (input, px), pixels, (out_host, c2), self.silu, threads);
+            gemm::matmul(kernel, &self.u, (input, px), pixels, out_host, self.silu, threads);
         } else {
             let padded = pad1(input, px, [n, h, w], c1);
             // SAFETY: as above, for `spatial`.
@@ -117,8 +117,8 @@ impl NhwcConv {
         Some(out.permute([0, 3, 1, 2]))
     }
 
-    /// The 3x3 convolution over the zero-padded input `(n, hp, wp, c1)`: nine taps, in blocks of
-    /// output pixels that fit L1.
+    /// The 3x3 convolution over the zero-padded input `(n, hp, wp, c1)`: nine taps, one product
+    /// over the output pixels in the loop order [`gemm::product`] picks.
     ///
     /// # Safety
     /// `kernel` runs on this CPU.
@@ -141,64 +141,28 @@ impl NhwcConv {
             "the taps stay inside the padding"
         );
         let taps: [usize; 9] = std::array::from_fn(|t| ((t / 3) * wp + t % 3) * c1);
-        // blocks of output pixels, in order over images, rows and columns (blocks span rows)
-        let pixels = n * ho * wo;
-        let tb = gemm::block_rows(c1);
-        let out_ptr = super::omp::SharedMut(out.as_mut_ptr());
-        // the top-left input of output pixel p: padded (b, y s, x s)
-        let a_at = |p: usize| {
+        // output pixels in order over images, rows and columns; the top-left input of pixel p is
+        // padded (b, y s, x s)
+        let a_of = |p: usize| {
             let (b, y, x) = (p / (ho * wo), (p / wo) % ho, p % wo);
             padded.as_ptr().wrapping_add(((b * hp + y * s) * wp + x * s) * c1)
         };
-        if pixels > tb && padded.len() * 4 <= gemm::PANEL_OUTER_INPUT_BYTES {
-            // a small map: panel by panel over all output pixels, the panels over the threads
-            super::omp::parallel_for(self.u.c2().div_ceil(gemm::NR), threads, &|panels| {
-                // SAFETY: as below; the parts write disjoint panels' columns.
-                unsafe {
-                    let order = gemm::Order::Panels(panels);
-                    gemm::sweep(
-                        kernel,
-                        &self.u,
-                        0,
-                        a_at,
-                        &taps,
-                        pixels,
-                        (out_ptr.get(), c2),
-                        true,
-                        order,
-                    );
-                }
-            });
-            if self.silu {
-                super::act::silu_slice(out);
-            }
-            return;
+        let sizes = (padded.len() * 4, gemm::block_rows(c1));
+        // SAFETY: the taps of every output pixel stay inside its padded image (checked above);
+        // `out` holds every output pixel's c2 floats and is borrowed mutably.
+        unsafe {
+            gemm::product(
+                kernel,
+                &self.u,
+                &a_of,
+                &taps,
+                n * ho * wo,
+                sizes,
+                out.as_mut_ptr(),
+                self.silu,
+                threads,
+            );
         }
-        super::omp::parallel_for(pixels.div_ceil(tb), threads, &|blocks| {
-            for blk in blocks {
-                let (p0, p1) = (blk * tb, ((blk + 1) * tb).min(pixels));
-                let a_of = |r: usize| a_at(p0 + r);
-                // SAFETY: the taps of every output pixel stay inside its padded image (checked
-                // above); each part writes its own block of output pixels.
-                unsafe {
-                    let c = out_ptr.get().add(p0 * c2);
-                    gemm::sweep(
-                        kernel,
-                        &self.u,
-                        0,
-                        a_of,
-                        &taps,
-                        p1 - p0,
-                        (c, c2),
-                        true,
-                        gemm::Order::RowBlocks,
-                    );
-                    if self.silu {
-                        super::act::silu_slice(std::slice::from_raw_parts_mut(c, (p1 - p0) * c2));
-                    }
-                }
-            }
-        });
     }
 }
 

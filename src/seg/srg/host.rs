@@ -228,7 +228,7 @@ impl HostStage {
         assert!(g.len() == rows * c && out.len() == rows * c, "G and Z are (B N, C)");
         let kernel = Kernel::for_this_cpu();
         let mut xt = vec![0f32; rows * c];
-        matmul(kernel, &self.w_g, (g, c), rows, (&mut xt, c), false, threads);
+        matmul(kernel, &self.w_g, (g, c), rows, &mut xt, false, threads);
         for (row, x) in xt.chunks_exact_mut(c).enumerate() {
             let polar = &self.polar_term[(row % n) * c..(row % n + 1) * c];
             for (x, p) in x.iter_mut().zip(polar) {
@@ -242,7 +242,7 @@ impl HostStage {
         // M = sum_h ReLU(A X~ W_h), written beside X_down as the fusion conv's input
         let hc = self.heads * c;
         let mut av = vec![0f32; rows * hc];
-        matmul(kernel, &self.w_v, (&ax, c), rows, (&mut av, hc), false, threads);
+        matmul(kernel, &self.w_v, (&ax, c), rows, &mut av, false, threads);
         let mut zin = vec![0f32; rows * 2 * c];
         for ((z, g), av) in zin
             .chunks_exact_mut(2 * c)
@@ -257,7 +257,7 @@ impl HostStage {
                 }
             }
         }
-        matmul(kernel, &self.fuse, (&zin, 2 * c), rows, (out, c), false, threads);
+        matmul(kernel, &self.fuse, (&zin, 2 * c), rows, out, false, threads);
     }
 }
 
@@ -320,7 +320,7 @@ impl Scorer {
     fn attend(&self, kernel: Kernel, xt: &[f32], batch: usize, n: usize, c: usize, threads: usize) -> Vec<f32> {
         let (rows, d) = (batch * n, self.d);
         let mut uv = vec![0f32; rows * 2 * d];
-        matmul(kernel, &self.uv, (xt, c), rows, (&mut uv, 2 * d), false, threads);
+        matmul(kernel, &self.uv, (xt, c), rows, &mut uv, false, threads);
         // u (B, N, d) and v transposed (B, d, N), shifted where the offsets separate
         let shift = match &self.scores {
             Scores::Separable { shift, .. } => Some(shift),
@@ -351,7 +351,7 @@ impl Scorer {
                 &x_b,
                 (a_b, n),
                 n,
-                (&mut ax[b * n * c..(b + 1) * n * c], c),
+                &mut ax[b * n * c..(b + 1) * n * c],
                 false,
                 threads,
             );
