@@ -12,8 +12,8 @@ use tch::{Kind, Tensor};
 /// convolutions run faster in (bf16 especially), whether the convolutions take oneDNN's
 /// prepacked path with the SiLU fused (`src/seg/onednn.rs`; CPU only, channels-last only),
 /// whether the 3x3 stride-1 ones (and the stride-2 ones on large maps) run in Winograd form
-/// instead (`src/seg/winograd/`; fp32 on the CPU, channels-last only), and whether the other dense 1x1 and 3x3 ones run on our own NHWC
-/// kernels (`src/seg/nhwc.rs`; the same conditions). Where more than one applies to a layer,
+/// instead (`src/seg/winograd/`; fp32 on the CPU, channels-last only), and whether the other
+/// dense 1x1 and 3x3 ones run on our own NHWC kernels (`src/seg/nhwc.rs`; the same conditions). Where more than one applies to a layer,
 /// Winograd comes first, then our kernels, then oneDNN's prepacked path, then ATen's `conv2d`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct InferLayout {
