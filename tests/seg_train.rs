@@ -2,77 +2,20 @@
 //! synthetic 64x64 images whose loss falls, a checkpoint that resumes to the same state as an
 //! uninterrupted run, a weights file whose tensor shapes do not fit its config (the error names
 //! the tensor), and `train-seg` / `eval-seg` at the process boundary on a tiny YOLO folder.
-use rand::RngExt;
 use std::path::Path;
 use std::process::Command;
 use std::sync::Mutex;
 use tch::nn::VarStore;
 use tch::{Device, Tensor};
 use usview::seg::{
-    save_atomic, train, AugmentConfig, InstanceImage, LoadedModel, OptimizerChoice, SegDataset, SegModelConfig,
-    SegTrainConfig, TrainOptions, TrainPrecision, WeightsError, YoloSeg,
+    save_atomic, train, LoadedModel, SegModelConfig, TrainOptions, TrainPrecision, WeightsError, YoloSeg,
 };
+
+mod common;
+use common::{synthetic, tiny_config, tiny_dataset as dataset};
 
 /// `tch::manual_seed` is process-global: runs that must be reproducible do not overlap.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-/// `n` grey 64x64 frames with 1-3 bright rectangles of classes 0-2 (codes 1-3) on speckle.
-fn synthetic(n: usize, seed: u64) -> Vec<(Vec<u8>, Vec<u8>)> {
-    let s = 64usize;
-    (0..n)
-        .map(|i| {
-            let mut rng = usview::util::rng(seed, i as u64);
-            let mut map = vec![0u8; s * s];
-            let mut img: Vec<u8> = (0..s * s).map(|_| rng.random_range(10u8..50)).collect();
-            for k in 0..rng.random_range(1..4usize) {
-                let (w, h) = (rng.random_range(10..24usize), rng.random_range(10..24usize));
-                let (x0, y0) = (rng.random_range(0..s - w), rng.random_range(0..s - h));
-                let class = (i + k) % 3;
-                for r in y0..y0 + h {
-                    for c in x0..x0 + w {
-                        map[r * s + c] = class as u8 + 1;
-                        img[r * s + c] = 120 + 50 * class as u8 + rng.random_range(0u8..20);
-                    }
-                }
-            }
-            (img, map)
-        })
-        .collect()
-}
-
-fn dataset(n: usize, seed: u64) -> SegDataset {
-    let items = synthetic(n, seed)
-        .into_iter()
-        .map(|(img, map)| InstanceImage::from_class_map(img, &map, 64, 64, 7, 4).unwrap())
-        .collect();
-    SegDataset {
-        source: "synthetic".into(),
-        artifact_tags: vec![vec![]; n],
-        items,
-    }
-}
-
-/// A fast config: YOLO11n at 64 px, explicit AdamW, no warmup, no accumulation, light augmentation.
-fn tiny_config(epochs: usize) -> SegTrainConfig {
-    let mut cfg = SegTrainConfig::new(SegModelConfig::n(7).with_imgsz(64));
-    cfg.seed = 3;
-    cfg.train.epochs = epochs;
-    cfg.train.batch = 4;
-    cfg.train.nominal_batch = 4;
-    cfg.train.optimizer = OptimizerChoice::Adamw;
-    cfg.train.lr0 = 0.002;
-    cfg.train.momentum = 0.9;
-    cfg.train.warmup_epochs = 0.0;
-    cfg.augment = AugmentConfig {
-        translate: 0.05,
-        scale: 0.1,
-        close_mosaic: 0,
-        mosaic: 0.5,
-        ..AugmentConfig::default()
-    };
-    cfg.data.min_area_px = 4;
-    cfg
-}
 
 fn opts(out: &Path, resume: bool, stop_after_epochs: Option<usize>) -> TrainOptions {
     TrainOptions {

@@ -95,8 +95,19 @@ impl TorchThreads {
 #[derive(clap::Args, Debug, Clone, serde::Serialize)]
 pub struct DeviceArg {
     /// libtorch device: cpu, cuda or cuda:N.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value = "cpu", value_parser = device_name)]
     pub device: String,
+}
+
+/// The `--device` value as given; a CUDA one loads libtorch's CUDA backend right here, while the
+/// arguments are read and before any command calls libtorch (libtorch looks up its CUDA hooks at
+/// the first CUDA query, seeding included, and keeps what it found for the process's life). The
+/// value is checked in [`DeviceArg::resolve`], which reports a failed load.
+fn device_name(s: &str) -> Result<String, String> {
+    if s.starts_with("cuda") {
+        let _ = crate::seg::load_cuda_backend();
+    }
+    Ok(s.to_string())
 }
 
 impl DeviceArg {

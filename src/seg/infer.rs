@@ -16,13 +16,16 @@ use tch::{Device, Kind, Tensor};
 pub enum DeviceError {
     #[error("--device {0}: expected cpu, cuda or cuda:N")]
     Syntax(String),
+    #[error("--device {0}: {1}")]
+    NoCudaBackend(String, String),
     #[error("--device {0}: no CUDA device is available (libtorch sees none)")]
     NoCuda(String),
     #[error("--device {device}: only {count} CUDA devices")]
     NoSuchCuda { device: String, count: i64 },
 }
 
-/// `--device cpu|cuda|cuda:N` → a libtorch device (CUDA only where one is present).
+/// `--device cpu|cuda|cuda:N` → a libtorch device (CUDA only where one is present; the first
+/// CUDA request loads libtorch's CUDA backend, [`super::load_cuda_backend`]).
 pub fn parse_device(s: &str) -> Result<Device, DeviceError> {
     match s {
         "cpu" => Ok(Device::Cpu),
@@ -36,6 +39,7 @@ pub fn parse_device(s: &str) -> Result<Device, DeviceError> {
                     .ok_or_else(syntax)?,
                 None => return Err(syntax()),
             };
+            super::cuda::load().map_err(|why| DeviceError::NoCudaBackend(s.into(), why))?;
             if !tch::Cuda::is_available() {
                 return Err(DeviceError::NoCuda(s.into()));
             }

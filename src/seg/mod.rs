@@ -8,6 +8,7 @@ mod augment;
 mod blocks;
 mod config;
 mod conv;
+mod cuda;
 mod data;
 mod decode;
 mod dnnl;
@@ -48,6 +49,7 @@ pub use model::{count_parameters, NeckLevel, NeckOp, YoloSeg};
 pub use srg::{GlobalEncoding, LocalRelation, OffsetBias, Srg, SrgConfig, SrgConfigError};
 
 // Inference: the segmenter, post-processing (NMS, masks, class maps) and the weights files.
+pub use cuda::load as load_cuda_backend;
 pub use infer::{
     describe_layout, parse_device, DeviceError, InferError, Precision, SegInstance, Segmentation, Segmenter, StageTimes,
 };

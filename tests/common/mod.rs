@@ -2,9 +2,11 @@
 //! Every file uses a different subset, so unused ones are not dead code.
 #![allow(dead_code)]
 
+use rand::RngExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use tch::{Kind, Tensor};
+use usview::seg::{AugmentConfig, InstanceImage, OptimizerChoice, SegDataset, SegModelConfig, SegTrainConfig};
 
 /// The repository root.
 pub fn root() -> &'static Path {
@@ -47,4 +49,62 @@ pub fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
     let err = rel_err(got, want);
     eprintln!("{what}: relative error {err:.2e}");
     assert!(err < TOL, "{what}: relative error {err:e} >= {TOL:e}");
+}
+
+/// `n` grey 64x64 frames with 1-3 bright rectangles of classes 0-2 (codes 1-3) on speckle.
+pub fn synthetic(n: usize, seed: u64) -> Vec<(Vec<u8>, Vec<u8>)> {
+    let s = 64usize;
+    (0..n)
+        .map(|i| {
+            let mut rng = usview::util::rng(seed, i as u64);
+            let mut map = vec![0u8; s * s];
+            let mut img: Vec<u8> = (0..s * s).map(|_| rng.random_range(10u8..50)).collect();
+            for k in 0..rng.random_range(1..4usize) {
+                let (w, h) = (rng.random_range(10..24usize), rng.random_range(10..24usize));
+                let (x0, y0) = (rng.random_range(0..s - w), rng.random_range(0..s - h));
+                let class = (i + k) % 3;
+                for r in y0..y0 + h {
+                    for c in x0..x0 + w {
+                        map[r * s + c] = class as u8 + 1;
+                        img[r * s + c] = 120 + 50 * class as u8 + rng.random_range(0u8..20);
+                    }
+                }
+            }
+            (img, map)
+        })
+        .collect()
+}
+
+pub fn tiny_dataset(n: usize, seed: u64) -> SegDataset {
+    let items = synthetic(n, seed)
+        .into_iter()
+        .map(|(img, map)| InstanceImage::from_class_map(img, &map, 64, 64, 7, 4).unwrap())
+        .collect();
+    SegDataset {
+        source: "synthetic".into(),
+        artifact_tags: vec![vec![]; n],
+        items,
+    }
+}
+
+/// A fast training config: YOLO11n at 64 px, explicit AdamW, no warmup, no accumulation, light augmentation.
+pub fn tiny_config(epochs: usize) -> SegTrainConfig {
+    let mut cfg = SegTrainConfig::new(SegModelConfig::n(7).with_imgsz(64));
+    cfg.seed = 3;
+    cfg.train.epochs = epochs;
+    cfg.train.batch = 4;
+    cfg.train.nominal_batch = 4;
+    cfg.train.optimizer = OptimizerChoice::Adamw;
+    cfg.train.lr0 = 0.002;
+    cfg.train.momentum = 0.9;
+    cfg.train.warmup_epochs = 0.0;
+    cfg.augment = AugmentConfig {
+        translate: 0.05,
+        scale: 0.1,
+        close_mosaic: 0,
+        mosaic: 0.5,
+        ..AugmentConfig::default()
+    };
+    cfg.data.min_area_px = 4;
+    cfg
 }
