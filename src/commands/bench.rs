@@ -27,6 +27,10 @@ pub struct Args {
     pub seg_weights: Vec<PathBuf>,
     #[command(flatten)]
     pub threads: super::args::Threads,
+    /// `seg`: where the segmenters run (cuda: the three precisions on the GPU, against
+    /// Ultralytics `predict` on the same GPU).
+    #[command(flatten)]
+    pub device: super::args::DeviceArg,
     /// `seg`: Python of an Ultralytics environment for the baseline (default
     /// $USVIEW_ULTRALYTICS_PYTHON, else ~/.cache/usview/ultralytics/bin/python; skipped if absent).
     #[arg(long)]
@@ -279,15 +283,24 @@ fn ultralytics_python(a: &Args) -> PathBuf {
 /// warning when that environment is missing or fails.
 fn ultralytics_predict_ms(
     a: &Args,
+    device: tch::Device,
     weights: &std::path::Path,
     frames: &std::path::Path,
     scale: &str,
     nc: usize,
 ) -> Option<f64> {
     let py = ultralytics_python(a);
-    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/seg_parity.py");
+    // the checkout it was built in, else ./scripts (a binary built elsewhere, run from a copy of
+    // the repository: scripts/device_check.sh)
+    let built = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/seg_parity.py"));
+    let script = if built.is_file() {
+        built
+    } else {
+        std::path::Path::new("scripts/seg_parity.py")
+    };
     let o = std::process::Command::new(&py)
-        .args([script, "predict-bench", "--weights"])
+        .arg(script)
+        .args(["predict-bench", "--weights"])
         .arg(weights)
         .arg("--frames")
         .arg(frames)
@@ -298,6 +311,11 @@ fn ultralytics_predict_ms(
             scale,
             "--nc",
             &nc.to_string(),
+            "--device",
+            &match device {
+                tch::Device::Cuda(i) => format!("cuda:{i}"),
+                _ => "cpu".into(),
+            },
         ])
         .output();
     match o {
@@ -331,6 +349,7 @@ fn ultralytics_predict_ms(
 
 fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     use crate::seg::{Precision, Segmenter};
+    let device = a.device.resolve()?;
     a.threads.apply()?;
     let weights: Vec<PathBuf> = if a.seg_weights.is_empty() {
         crate::acquire::DEFAULT_SEG_WEIGHTS
@@ -352,10 +371,13 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     // the machine's facts, read once: printed here and recorded in every row
     let (cpu, auto) = (
         crate::util::cpu_summary(),
-        crate::seg::describe_layout(Precision::Auto.layout(tch::Device::Cpu)),
+        crate::seg::describe_layout(Precision::Auto.layout(device)),
     );
     let (simd, allocator) = (crate::util::simd::level().name(), crate::util::libtorch_allocator());
     let purge_ms = crate::util::alloc::purge_delay_ms();
+    if device != tch::Device::Cpu {
+        println!("seg: on {device:?} ({} CUDA device(s) seen)", tch::Cuda::device_count());
+    }
     println!(
         "seg: CPU {cpu}; --precision auto runs {auto} here; our kernels (SiLU, SRG pair loop, Winograd, NHWC convolutions): {simd}; libtorch's allocator: {allocator} (purge delay {purge_ms} ms)"
     );
@@ -391,7 +413,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         let (w, c) = plain?;
         let (_, path) = &frames_at[&c.imgsz];
         let scale = format!("{:?}", c.scale).to_lowercase();
-        let ms = ultralytics_predict_ms(a, w, path, &scale, c.num_classes)?;
+        let ms = ultralytics_predict_ms(a, device, w, path, &scale, c.num_classes)?;
         println!(
             "seg: Ultralytics predict of {} ({} px frames, {when}): {ms:.2} ms/frame",
             w.display(),
@@ -417,11 +439,12 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         // libtorch has both: "-aten" (ATen's conv2d) where it picks oneDNN's prepacked path,
         // "-prepacked" where it does not, "-direct" (no Winograd) where it runs the 3x3
         // convolutions in Winograd form, and "-kept" (oneDNN's kept primitives where our NHWC
-        // kernels run): the choice checked in every run
+        // kernels run): the choice checked in every run. Those are CPU paths: on a GPU the three
+        // precisions alone.
         let mut layouts: Vec<(String, Option<crate::seg::InferLayout>)> = Vec::new();
         for p in [Precision::Exact, Precision::Fp32, Precision::Bf16] {
-            let layout = p.layout(tch::Device::Cpu);
-            if let Some(l) = layout {
+            let layout = p.layout(device);
+            if let Some(l) = layout.filter(|_| device == tch::Device::Cpu) {
                 let other = if l.prepacked {
                     l.without_prepacking()
                 } else {
@@ -444,7 +467,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             variants.push(Variant {
                 model,
                 name,
-                seg: Segmenter::load_in_layout(w, tch::Device::Cpu, layout)?,
+                seg: Segmenter::load_in_layout(w, device, layout)?,
                 times: Vec::with_capacity(n),
                 instances: 0,
             });
@@ -531,6 +554,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         }
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
+                         "device": a.device.device,
                          "frames": n, "cpu": cpu, "simd": simd, "allocator": allocator, "auto": auto,
                          "allocator_purge_delay_ms": purge_ms,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
