@@ -8,9 +8,6 @@ use std::ffi::CString;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 use usview::seg::{parse_device, train, DeviceError, Precision, Segmenter, TrainOptions, TrainPrecision};
-use usview::sim::{RenderConfig, Renderer, SectorGeometry};
-use usview::volume::phantom::{generate, PhantomConfig};
-use usview::volume::reference::{reference_a4c, ReferenceConfig};
 
 mod common;
 
@@ -56,29 +53,19 @@ fn cuda_backend_loads_and_gpu_runs_agree_with_the_cpu() {
 /// The shipped SRG-YOLO on a reference A4C frame: the class map on the GPU, as trained and at
 /// `auto` (bf16 there), against the CPU's exact one.
 fn inference_agrees_with_the_cpu(device: Device) {
-    let vol = generate(106, &PhantomConfig::default());
-    let pose = reference_a4c(&vol, &ReferenceConfig::default()).unwrap().pose;
-    let g = SectorGeometry::default();
-    let mut r = Renderer::new(g, RenderConfig::default()).unwrap();
-    let mut img = vec![0u8; g.height * g.width];
-    r.render(&vol, &pose, 7, &mut img);
+    let img = common::reference_a4c_frame();
+    let (w, h) = (256, 256);
     // relative: cargo runs tests from the package root, and scripts/device_check.sh from the
     // repository root of the copy on a GPU machine
     let path = Path::new("weights/srg-yolo11n-seg.safetensors");
     let cpu = Segmenter::load_with(path, Device::Cpu, Precision::Exact).unwrap();
-    let want = cpu.predict(&img, g.width, g.height).unwrap();
+    let want = cpu.predict(&img, w, h).unwrap();
     for (p, floor) in [(Precision::Exact, 0.99), (Precision::Auto, 0.97)] {
         let got = Segmenter::load_with(path, device, p)
             .unwrap()
-            .predict(&img, g.width, g.height)
+            .predict(&img, w, h)
             .unwrap();
-        let same = got
-            .class_map
-            .iter()
-            .zip(&want.class_map)
-            .filter(|(a, b)| a == b)
-            .count();
-        let frac = same as f64 / want.class_map.len() as f64;
+        let frac = common::agreement(&got.class_map, &want.class_map);
         eprintln!("cuda {}: class map agreement with the CPU's exact {frac:.4}", p.name());
         assert!(frac > floor, "cuda {}: class maps agree on only {frac:.4}", p.name());
     }

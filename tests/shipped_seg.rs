@@ -3,24 +3,13 @@
 //! the class map of the model exactly as trained.
 use std::path::Path;
 use usview::seg::{Precision, Segmenter};
-use usview::sim::{RenderConfig, Renderer, SectorGeometry};
-use usview::volume::phantom::{generate, PhantomConfig};
-use usview::volume::reference::{reference_a4c, ReferenceConfig};
 
-fn frame() -> Vec<u8> {
-    let vol = generate(106, &PhantomConfig::default());
-    let pose = reference_a4c(&vol, &ReferenceConfig::default()).unwrap().pose;
-    let g = SectorGeometry::default();
-    let mut r = Renderer::new(g, RenderConfig::default()).unwrap();
-    let mut out = vec![0u8; g.height * g.width];
-    r.render(&vol, &pose, 7, &mut out);
-    out
-}
+mod common;
 
 #[test]
 fn shipped_segmenters_agree_across_precisions() {
     tch::set_num_threads(1);
-    let img = frame();
+    let img = common::reference_a4c_frame();
     let (w, h) = (256, 256);
     for weights in usview::acquire::DEFAULT_SEG_WEIGHTS {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(weights);
@@ -40,13 +29,7 @@ fn shipped_segmenters_agree_across_precisions() {
                 .unwrap()
                 .predict(&img, w, h)
                 .unwrap();
-            let same = got
-                .class_map
-                .iter()
-                .zip(&want.class_map)
-                .filter(|(a, b)| a == b)
-                .count();
-            let frac = same as f64 / (w * h) as f64;
+            let frac = common::agreement(&got.class_map, &want.class_map);
             eprintln!("{weights} {}: class map agreement with exact {frac:.4}", p.name());
             assert!(
                 frac > 0.97,

@@ -71,19 +71,8 @@ fn candidates() -> Vec<String> {
 
 /// The directory `libtorch_cpu.so` was loaded from, if the dynamic linker can say.
 fn cpu_library_dir() -> Option<std::path::PathBuf> {
-    // SAFETY: dlsym/dladdr read the dynamic linker's tables; `info` is written by dladdr
-    let file = unsafe {
-        let addr = libc::dlsym(libc::RTLD_DEFAULT, CPU_ANCHOR.as_ptr());
-        if addr.is_null() {
-            return None;
-        }
-        let mut info: libc::Dl_info = std::mem::zeroed();
-        if libc::dladdr(addr, &mut info) == 0 || info.dli_fname.is_null() {
-            return None;
-        }
-        CStr::from_ptr(info.dli_fname).to_string_lossy().into_owned()
-    };
-    std::path::Path::new(&file).parent().map(|p| p.to_path_buf())
+    let (_, file) = super::dnnl::elf::library_of(CPU_ANCHOR)?;
+    file.parent().map(|p| p.to_path_buf())
 }
 
 /// The dynamic linker's last error, as text.

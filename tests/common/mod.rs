@@ -108,3 +108,24 @@ pub fn tiny_config(epochs: usize) -> SegTrainConfig {
     cfg.data.min_area_px = 4;
     cfg
 }
+
+/// A rendered reference A4C frame of test phantom 106 (256 x 256, speckle seed 7): the frame the
+/// shipped segmenters' class maps are compared on.
+pub fn reference_a4c_frame() -> Vec<u8> {
+    use usview::sim::{RenderConfig, Renderer, SectorGeometry};
+    use usview::volume::phantom::{generate, PhantomConfig};
+    use usview::volume::reference::{reference_a4c, ReferenceConfig};
+    let vol = generate(106, &PhantomConfig::default());
+    let pose = reference_a4c(&vol, &ReferenceConfig::default()).unwrap().pose;
+    let g = SectorGeometry::default();
+    let mut r = Renderer::new(g, RenderConfig::default()).unwrap();
+    let mut out = vec![0u8; g.height * g.width];
+    r.render(&vol, &pose, 7, &mut out);
+    out
+}
+
+/// The fraction of pixels where two class maps agree.
+pub fn agreement(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len(), "class maps of one size");
+    a.iter().zip(b).filter(|(x, y)| x == y).count() as f64 / a.len() as f64
+}

@@ -1,13 +1,13 @@
-//! Reading a loaded library's full ELF symbol table (`.symtab`), where libtorch keeps the oneDNN
-//! functions it does not export.
+//! Which loaded library exports a symbol, and reading that library's full ELF symbol table
+//! (`.symtab`), where libtorch keeps the oneDNN functions it does not export.
 use std::ffi::CStr;
 
-/// The load addresses of `names` (each a function in the library that exports `anchor`), or
-/// `None` if any is missing or the library has no readable symbol table.
-pub(super) fn resolve(anchor: &CStr, names: &[&str]) -> Option<Vec<usize>> {
+/// The load address of `symbol` and the file of the loaded library that exports it, if the
+/// dynamic linker knows both.
+pub(in crate::seg) fn library_of(symbol: &CStr) -> Option<(usize, std::path::PathBuf)> {
     // SAFETY: dlsym/dladdr read the dynamic linker's tables; `info` is written by dladdr
-    let (addr, path) = unsafe {
-        let addr = libc::dlsym(libc::RTLD_DEFAULT, anchor.as_ptr());
+    unsafe {
+        let addr = libc::dlsym(libc::RTLD_DEFAULT, symbol.as_ptr());
         if addr.is_null() {
             return None;
         }
@@ -15,9 +15,16 @@ pub(super) fn resolve(anchor: &CStr, names: &[&str]) -> Option<Vec<usize>> {
         if libc::dladdr(addr, &mut info) == 0 || info.dli_fname.is_null() {
             return None;
         }
-        (addr as usize, CStr::from_ptr(info.dli_fname).to_owned())
-    };
-    let path = <std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(path.to_bytes());
+        let file =
+            <std::ffi::OsStr as std::os::unix::ffi::OsStrExt>::from_bytes(CStr::from_ptr(info.dli_fname).to_bytes());
+        Some((addr as usize, file.into()))
+    }
+}
+
+/// The load addresses of `names` (each a function in the library that exports `anchor`), or
+/// `None` if any is missing or the library has no readable symbol table.
+pub(super) fn resolve(anchor: &CStr, names: &[&str]) -> Option<Vec<usize>> {
+    let (addr, path) = library_of(anchor)?;
     let file = std::fs::File::open(path).ok()?;
     let map = Mapped::new(&file)?;
     let mut want: Vec<&[u8]> = names.iter().map(|n| n.as_bytes()).collect();

@@ -24,7 +24,7 @@ use super::onednn::ConvSpec;
 use api::*;
 
 mod api;
-mod elf;
+pub(super) mod elf;
 
 pub(super) use api::found;
 
