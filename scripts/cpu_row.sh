@@ -59,9 +59,10 @@ for name in ["seg-t1-1", "seg-t1-2", "seg-t1-3", "seg-t2"]:
             auto = next(k for k in ("fp32", "bf16") if row["auto"].startswith(k))
             u = row["usview"][auto]
             ratio = u["ratio_to_ultralytics"]
+            before, after = row["ultralytics_predict_ms_before"], row["ultralytics_predict_ms_after"]
             print(f"  bench seg {name}: SRG-YOLO auto ({auto}) {u['ms']:.2f} ms, Ultralytics "
-                  f"{row['ultralytics_predict_ms_before']:.2f} / {row['ultralytics_predict_ms_after']:.2f} ms, "
-                  f"ratio {ratio:.2f}x" + (" (target <= 0.5)" if "t1" in name else ""))
+                  f"{before:.2f} / {after:.2f} ms, ratio {ratio:.2f}x ({u['ms'] / min(before, after):.2f}x "
+                  "to the faster run)" + (" (target <= 0.5)" if "t1" in name else ""))
 for d in ["near", "special"]:
     a, e = (load(f"eval-{d}-{p}")["mask.mAP50"] for p in ("auto", "exact"))
     print(f"  mask mAP50 {d}: auto {a:.3f}, exact {e:.3f} (target: within 0.01)")

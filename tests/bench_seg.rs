@@ -39,6 +39,7 @@ fn bench_seg_times_every_variant_and_records_it() {
         assert!(ms > 0.0 && ms.is_finite(), "{name}: {ms} ms");
         assert!(!r["layout"].as_str().unwrap().is_empty(), "{name}: a layout");
         assert!(r["ratio_to_ultralytics"].is_null());
+        assert!(r["ratio_to_faster_ultralytics_run"].is_null() && r.get("ratio_to_faster_ultralytics_run").is_some());
         assert!(
             r["mean_stage_ms"]["forward_ms"].as_f64().unwrap() > 0.0,
             "{name}: the stage split"

@@ -537,19 +537,34 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         (Some(b), Some(a)) => Some(0.5 * (b + a)),
         (b, a) => b.or(a),
     };
-    if let Some(b) = baseline {
-        println!("seg: ratios to Ultralytics predict ({b:.2} ms/frame, the mean of the two runs):");
+    // the stricter reading: against the faster of the two runs (Ultralytics' own run-to-run spread
+    // on a VM is often larger than the margin to a target; docs/benchmarks.md, session 37)
+    let fastest = match (before, after) {
+        (Some(b), Some(a)) => Some(b.min(a)),
+        (b, a) => b.or(a),
+    };
+    if let (Some(b), Some(f)) = (baseline, fastest) {
+        println!(
+            "seg: ratios to Ultralytics predict ({b:.2} ms/frame, the mean of the two runs; in brackets to the faster run, {f:.2} ms):"
+        );
     }
     for (w, cfg, per) in timed {
         let mut by_precision = serde_json::Map::new();
         for (name, layout, ms, instances, stages) in per {
-            if let Some(b) = baseline {
-                println!("    {} {name:>14} ({} px): {:.2}x", w.display(), cfg.imgsz, ms / b);
+            if let (Some(b), Some(f)) = (baseline, fastest) {
+                println!(
+                    "    {} {name:>14} ({} px): {:.2}x ({:.2}x)",
+                    w.display(),
+                    cfg.imgsz,
+                    ms / b,
+                    ms / f
+                );
             }
             by_precision.insert(
                 name,
                 json!({"ms": ms, "layout": layout, "instances_per_frame": instances,
-                       "ratio_to_ultralytics": baseline.map(|b| ms / b), "mean_stage_ms": stages}),
+                       "ratio_to_ultralytics": baseline.map(|b| ms / b),
+                       "ratio_to_faster_ultralytics_run": fastest.map(|f| ms / f), "mean_stage_ms": stages}),
             );
         }
         rows.push(
