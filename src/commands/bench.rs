@@ -475,7 +475,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     const ROUND_FRAMES: usize = 5;
     println!(
-        "seg: {} variants of {} model(s), {n} frames each, interleaved in rounds of {ROUND_FRAMES} frames",
+        "seg: {} variants of {} model(s), {n} frames each, interleaved in rounds of {ROUND_FRAMES} timed frames after an untimed one",
         variants.len(),
         configs.len()
     );
@@ -492,6 +492,12 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     for round in 0..n.div_ceil(ROUND_FRAMES) {
         for v in variants.iter_mut() {
+            // one untimed frame first: the variant before left the caches holding its own
+            // weights, where in the loop a frame follows a frame of the same model (a round's
+            // first frame ran 0.8-1.0 ms slower than the other four on a Zen 3, session 37;
+            // Ultralytics' frames likewise follow each other after its warm-up)
+            let (frame, size) = frame_of(v, round * ROUND_FRAMES);
+            v.seg.predict(frame, size, size)?;
             for k in round * ROUND_FRAMES..((round + 1) * ROUND_FRAMES).min(n) {
                 let (frame, size) = frame_of(v, k);
                 let t = Instant::now();
