@@ -90,5 +90,7 @@ strip -o "$out/cuda-test" "$test_bin"
 xz -T1 -6 "$out/usview" "$out/cuda-test"
 python3 -m pip download --quiet --no-deps --only-binary=:all: "ultralytics==$ultralytics" -d "$out"
 echo "$ver" > "$out/torch-version"
+# what was built, so the check on the GPU machine can say which code it ran
+(cd "$here" && echo "$(git rev-parse --short HEAD)$(git diff --quiet HEAD || echo ' with uncommitted changes')") > "$out/built-from"
 du -b "$out"/* >&2
 echo "device_build: .device/ is ready; on the GPU machine run scripts/device_check.sh (carry .device)" >&2

@@ -30,7 +30,8 @@ xz -dc "$dev/usview.xz" > "$bin/usview" && xz -dc "$dev/cuda-test.xz" > "$bin/cu
 export LD_LIBRARY_PATH=$lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site "$dev"/ultralytics-*.whl || exit 1
 export PYTHONPATH=/tmp/site USVIEW_ULTRALYTICS_PYTHON=$(command -v python3) USVIEW_BIN=$bin/usview PYTHONUNBUFFERED=1
-{ nvidia-smi -L; grep -m1 "model name" /proc/cpuinfo; nproc; echo "torch $have at $lib"; } > "$out/machine.txt" 2>&1
+{ nvidia-smi -L; grep -m1 "model name" /proc/cpuinfo; nproc; echo "torch $have at $lib";
+  echo "usview built from $(cat "$dev/built-from" 2>/dev/null || echo 'an unknown commit')"; } > "$out/machine.txt" 2>&1
 cat "$out/machine.txt"
 device=${USVIEW_CHECK_DEVICE:-cuda}
 repeats=${USVIEW_CHECK_REPEATS:-60}
