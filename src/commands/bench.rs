@@ -539,17 +539,13 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         ));
     }
     let after = run_baseline("after ours");
-    let baseline = match (before, after) {
-        (Some(b), Some(a)) => Some(0.5 * (b + a)),
-        (b, a) => b.or(a),
-    };
-    // the stricter reading: against the faster of the two runs (Ultralytics' own run-to-run spread
-    // on a VM is often larger than the margin to a target; docs/benchmarks.md, session 37)
-    let fastest = match (before, after) {
-        (Some(b), Some(a)) => Some(b.min(a)),
-        (b, a) => b.or(a),
-    };
-    if let (Some(b), Some(f)) = (baseline, fastest) {
+    // the mean of the two runs, and the stricter reading: the faster of them (Ultralytics' own
+    // run-to-run spread on a VM is often larger than the margin to a target; docs/benchmarks.md,
+    // session 37)
+    let runs: Vec<f64> = [before, after].into_iter().flatten().collect();
+    let baseline = (!runs.is_empty()).then(|| runs.iter().sum::<f64>() / runs.len() as f64);
+    let fastest = runs.iter().copied().reduce(f64::min);
+    if let Some((b, f)) = baseline.zip(fastest) {
         println!(
             "seg: ratios to Ultralytics predict ({b:.2} ms/frame, the mean of the two runs; in brackets to the faster run, {f:.2} ms):"
         );
@@ -557,7 +553,7 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     for (w, cfg, per) in timed {
         let mut by_precision = serde_json::Map::new();
         for (name, layout, ms, instances, stages) in per {
-            if let (Some(b), Some(f)) = (baseline, fastest) {
+            if let Some((b, f)) = baseline.zip(fastest) {
                 println!(
                     "    {} {name:>14} ({} px): {:.2}x ({:.2}x)",
                     w.display(),

@@ -20,9 +20,6 @@ use std::sync::OnceLock;
 /// The CUDA library's file name, beside `libtorch_cpu.so`.
 const LIBRARY: &str = "libtorch_cuda.so";
 
-/// A function `libtorch_cpu.so` exports, to find the directory it was loaded from.
-const CPU_ANCHOR: &CStr = c"aoti_torch_cpu_mkldnn__convolution_pointwise";
-
 /// Loads libtorch's CUDA backend once per process; `Err` with the loader's reason (the same
 /// every later call) when this libtorch has none or it cannot be loaded.
 ///
@@ -69,9 +66,10 @@ fn candidates() -> Vec<String> {
     out
 }
 
-/// The directory `libtorch_cpu.so` was loaded from, if the dynamic linker can say.
+/// The directory `libtorch_cpu.so` was loaded from, if the dynamic linker can say (found through
+/// the oneDNN shim it exports, [`super::onednn::SYMBOL`]).
 fn cpu_library_dir() -> Option<std::path::PathBuf> {
-    let (_, file) = super::dnnl::elf::library_of(CPU_ANCHOR)?;
+    let (_, file) = super::dnnl::elf::library_of(super::onednn::SYMBOL)?;
     file.parent().map(|p| p.to_path_buf())
 }
 
