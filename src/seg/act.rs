@@ -5,8 +5,12 @@
 //! about 1 ns per element (measured: 95 us for a 64 x 40 x 40 map, 6x a ReLU of the same map), and
 //! at 160 px the activations after YOLO11n-seg's convolutions are 6 % of SRG-YOLO's forward pass
 //! (`perf`, docs/benchmarks.md, session 27). This loop: 0.6 ns per element there. Here `exp` is a range reduction to `2^n exp(r)`,
-//! `|r| <= ln 2 / 2`, with a degree-7 Taylor/Cephes polynomial (relative error below 2e-7 over the
-//! range used), and the loop runs in place over the conv output, which no one else holds.
+//! `|r| <= ln 2 / 2`, with a degree-5 polynomial fitted minimax to the relative error on that range
+//! (1.05e-7 before rounding: single-precision rounding of the result is 6e-8, so Cephes' degree 7,
+//! used until session 38, bought nothing visible in f32; the SiLU stays within 2.2e-7 of the f64
+//! value; two fused multiply-adds fewer made the frame's 463 SiLU calls 12-15 % faster on one Zen 3
+//! core, 1.85 against 2.15 us a call in the network), and the loop runs in place over the conv
+//! output, which no one else holds.
 //!
 //! Only correctly rounded operations (add, multiply, divide, fused multiply-add, integer shifts),
 //! so the AVX-512, AVX2 and portable builds of the loop return the same bits; they differ only in
@@ -26,15 +30,10 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 /// `1.5 * 2^23`: adding and subtracting it rounds an f32 of magnitude below `2^22` to an integer
 /// (to nearest, ties to even), and the sum's low mantissa bits hold that integer.
 const ROUND_MAGIC: f32 = 12_582_912.0;
-/// Cephes' `expf` polynomial: `exp(r) ~ 1 + r + r^2 (P0 + P1 r + ... + P5 r^5)`.
-const P: [f32; 6] = [
-    0.5, // 5.0000001201e-1 rounds to 0.5 in f32
-    1.666_666_5e-1,
-    4.166_579_6e-2,
-    8.333_452e-3,
-    1.398_2e-3,
-    1.987_569_1e-4,
-];
+/// `exp(r) ~ 1 + r + r^2 (P0 + P1 r + P2 r^2 + P3 r^3)` on `|r| <= ln 2 / 2`: the coefficients
+/// minimise the largest relative error of `exp` there (Lawson's iteration on 4000 Chebyshev nodes,
+/// in f64, then rounded to f32; session 38).
+const P: [f32; 4] = [0.499_992_3, 0.166_671_14, 0.041_890_114, 0.008_312_525];
 
 /// Elements per block of [`silu_block`]: eight AVX2 (four AVX-512) registers side by side; on one
 /// Zen 3 core 16, 32 and 64 ran at 0.90, 0.65 and 0.59 ns per element (libtorch: 0.93-1.05).
@@ -57,8 +56,8 @@ fn exp_block(t: &[f32; BLOCK], e: &mut [f32; BLOCK]) {
         let n = y[i] - ROUND_MAGIC;
         r[i] = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, t[i]));
     }
-    let mut p = [P[5]; BLOCK];
-    for c in [P[4], P[3], P[2], P[1], P[0]] {
+    let mut p = [P[3]; BLOCK];
+    for c in [P[2], P[1], P[0]] {
         for i in 0..BLOCK {
             p[i] = p[i].mul_add(r[i], c);
         }

@@ -279,7 +279,8 @@ pub struct SegOutput {
     pub cls_logits: Tensor,
     /// `(B, NUM_MASKS, A)` mask coefficients.
     pub mask_coeffs: Tensor,
-    /// `(B, NUM_MASKS, H/4, W/4)` mask prototypes.
+    /// `(B, NUM_MASKS, H/4, W/4)` mask prototypes, in the memory format the network left them in
+    /// (channels-last on the fast inference paths: read them with `reshape`, not `view`).
     pub proto: Tensor,
     /// `(h, w)` of the P3, P4, P5 feature maps; `A = sum h*w`.
     pub feature_sizes: [(i64, i64); 3],
@@ -306,7 +307,14 @@ impl SegOutput {
             box_dist: f(self.box_dist),
             cls_logits: f(self.cls_logits),
             mask_coeffs: f(self.mask_coeffs),
-            proto: f(self.proto),
+            // the prototypes keep their memory format (channels-last on the fast paths): making
+            // them NCHW-contiguous here was a transposing libtorch copy of 0.13 ms a frame at 224 px
+            // on one Zen 3 core, and the host post-processing reads either layout
+            proto: if self.proto.kind() == tch::Kind::Float {
+                self.proto
+            } else {
+                self.proto.to_kind(tch::Kind::Float)
+            },
             ..self
         }
     }

@@ -41,6 +41,49 @@ fn host(t: &tch::Tensor) -> Vec<f32> {
     super::conv::host_f32(t)
 }
 
+/// The prototypes of image 0 of `proto` `(B, nm, mh, mw)`, in any memory format, as `nm` planes of
+/// `mh mw` floats. Channels-last prototypes (the fast paths' layout) are read where they lie and
+/// transposed here in tiles of 8 pixels by 8 channels: on one Zen 3 core 100-110 us a frame at
+/// 224 px in the network, where libtorch's transposing copy (in `SegOutput::into_fp32`, until
+/// session 38) and the copy to the host took 165-190 us. The values are the same.
+fn proto_planes(proto: &tch::Tensor, (nm, mh, mw): (usize, usize, usize)) -> Vec<f32> {
+    let image = proto.narrow(0, 0, 1);
+    let hw = mh * mw;
+    let channels_last = image.stride()[1..] == [1, (mw * nm) as i64, nm as i64];
+    let input = if channels_last {
+        super::nhwc::nhwc_input(&image, nm)
+    } else {
+        None
+    };
+    let Some(input) = input.filter(|i| i.px() == nm && nm.is_multiple_of(8)) else {
+        return host(&image.get(0));
+    };
+    let pixels = input.data(); // pixel q's prototypes at pixels[q nm..(q + 1) nm]
+    let mut planes = vec![0f32; nm * hw];
+    let full = hw / 8 * 8;
+    for q0 in (0..full).step_by(8) {
+        for m0 in (0..nm).step_by(8) {
+            let mut tile = [[0f32; 8]; 8];
+            for j in 0..8 {
+                let at = (q0 + j) * nm + m0;
+                let px: &[f32; 8] = pixels[at..at + 8].try_into().expect("8 channels");
+                for (row, &v) in tile.iter_mut().zip(px) {
+                    row[j] = v;
+                }
+            }
+            for (i, row) in tile.iter().enumerate() {
+                planes[(m0 + i) * hw + q0..(m0 + i) * hw + q0 + 8].copy_from_slice(row);
+            }
+        }
+    }
+    for q in full..hw {
+        for m in 0..nm {
+            planes[m * hw + q] = pixels[q * nm + m];
+        }
+    }
+    planes
+}
+
 /// `1 / (1 + exp(-x))` in f32, as libtorch's sigmoid to rounding.
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
@@ -187,7 +230,7 @@ pub(super) fn postprocess_host(out: &SegOutput, cfg: &NmsConfig) -> Result<HostD
     let keep = nms_indices(&shifted, &scores, cfg.iou_threshold, cfg.max_det);
 
     // masks: coeffs . proto at prototype resolution, cropped to the box there, bilinear to the input
-    let proto = host(&out.proto.get(0)); // [nm, mh mw]
+    let proto = proto_planes(&out.proto, (nm, mh, mw)); // [nm, mh mw]
     let (rw, rh) = (mw as f32 / iw as f32, mh as f32 / ih as f32);
     let xs: Vec<_> = (0..iw).map(|x| taps(x, mw, iw)).collect();
     let ys: Vec<_> = (0..ih).map(|y| taps(y, mh, ih)).collect();
@@ -309,6 +352,28 @@ mod tests {
             );
         }
         assert!(total > 50, "the cases exercise detections ({total})");
+    }
+
+    /// Channels-last prototypes (what the fast inference paths hand over) give the same bytes as
+    /// NCHW ones, and the transpose covers a pixel count that is not a multiple of its block.
+    #[test]
+    fn channels_last_prototypes_give_the_same_masks() {
+        let mut total = 0;
+        // (60 x 44: 15 x 11 prototype pixels, not a whole number of tiles)
+        for (seed, h, w) in [(4, 224, 224), (5, 60, 44)] {
+            let out = output(seed, 7, h, w);
+            let cfg = NmsConfig {
+                conf_threshold: 0.05,
+                ..NmsConfig::predict()
+            };
+            let nchw = postprocess_host(&out, &cfg).unwrap();
+            let proto = super::super::conv::to_channels_last(&out.proto);
+            assert_eq!(proto.stride()[1], 1, "the prototypes are channels-last");
+            let nhwc = postprocess_host(&SegOutput { proto, ..out }, &cfg).unwrap();
+            assert_eq!(nhwc, nchw);
+            total += nchw.detections.len();
+        }
+        assert!(total > 5, "the cases have detections ({total})");
     }
 
     /// The cropped upsampling against the same bilinear maths over the whole input: the same

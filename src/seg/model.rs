@@ -516,7 +516,13 @@ mod tests {
                     ("proto", &got.proto, &exact.proto),
                 ] {
                     assert_eq!(a.kind(), Kind::Float);
-                    assert!(a.is_contiguous(), "{name} must come out contiguous");
+                    // (the prototypes keep the network's layout: NCHW or dense channels-last)
+                    let channels_last = || a.stride() == crate::seg::to_channels_last(a).stride();
+                    assert!(
+                        a.is_contiguous() || (name == "proto" && channels_last()),
+                        "{name} must come out contiguous ({:?})",
+                        a.stride()
+                    );
                     let e = rel_err(a, b);
                     assert!(
                         e < tol,

@@ -275,7 +275,7 @@ pub(super) fn decode_masks(
     let coeffs = dets.narrow(1, 6, nm);
     let boxes = dets.narrow(1, 0, 4);
     let logits = coeffs
-        .matmul(&proto.to_kind(Kind::Float).view([nm, -1]))
+        .matmul(&proto.to_kind(Kind::Float).reshape([nm, -1]))
         .view([n, mh, mw]);
     let up = |m: &Tensor| {
         m.unsqueeze(0)
