@@ -293,8 +293,9 @@ impl SegOutput {
         self.feature_sizes.iter().map(|(h, w)| h * w).sum()
     }
 
-    /// Every output as contiguous fp32 (a no-op for outputs that already are): what decoding, NMS,
-    /// masks and the loss take from a bf16 or channels-last model.
+    /// Every output as fp32, contiguous but for the prototypes, which keep their memory format (a
+    /// no-op for outputs that already are): what decoding, NMS, masks and the loss take from a
+    /// bf16 or channels-last model.
     pub fn into_fp32(self) -> Self {
         let f = |t: Tensor| {
             if t.kind() == tch::Kind::Float && t.is_contiguous() {
