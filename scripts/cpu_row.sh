@@ -56,7 +56,8 @@ print(f"{tag}:")
 for name in ["seg-t1-1", "seg-t1-2", "seg-t1-3", "seg-t2"]:
     for row in load(name)["seg"]:
         if row["srg"]:
-            auto = next(k for k in ("fp32", "bf16") if row["auto"].startswith(k))
+            # the variant `auto` ran as (session 39: recorded; before, read off its layout)
+            auto = row.get("auto_variant") or next(k for k in ("fp32", "bf16") if row["auto"].startswith(k))
             u = row["usview"][auto]
             ratio = u["ratio_to_ultralytics"]
             before, after = row["ultralytics_predict_ms_before"], row["ultralytics_predict_ms_after"]

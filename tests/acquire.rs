@@ -294,6 +294,18 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
     };
     let perception = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
     assert_eq!(perception.kind(), PerceptionKind::Seg);
+    // `auto` names the path it took, one of this machine's candidates, and the run logs it
+    let auto_path = perception.auto_path().expect("loaded at auto");
+    assert!(
+        usview::seg::auto::candidates(tch::Device::Cpu)
+            .iter()
+            .any(|p| p.name == auto_path),
+        "{auto_path}"
+    );
+    let err = SegPerception::load_auto_path(&seg_weights, tch::Device::Cpu, "fp16")
+        .err()
+        .expect("no such path");
+    assert!(err.to_string().contains("does not run on this machine"), "{err}");
     let path = dir.path().join("run.mcap");
     let config =
         serde_json::json!({"weights": weights, "perception": "seg", "seg_weights": seg_weights, "agent": &cfg});
@@ -314,7 +326,8 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
         frames += lp.run_episode(&spec).unwrap().unwrap().frames;
     }
     lp.finish_log().unwrap();
-    let mut again = SegPerception::load(&seg_weights, tch::Device::Cpu, usview::seg::Precision::Auto).unwrap();
+    // as `replay --check` reloads an `auto` run: in the path it logged
+    let mut again = SegPerception::load_auto_path(&seg_weights, tch::Device::Cpu, auto_path).unwrap();
     let (log, report) = check_run(&path, &agent, &settings, &mut again).unwrap();
     assert_eq!(log.perception(), Some(PerceptionKind::Seg));
     assert_eq!(report.frames, frames);

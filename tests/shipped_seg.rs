@@ -24,7 +24,8 @@ fn shipped_segmenters_agree_across_precisions() {
                 "{weights}: class code {code} has {px} px in a reference A4C frame"
             );
         }
-        for p in [Precision::Fp32, Precision::Bf16] {
+        // `auto` as well: on a CPU with more than one fast path, whichever it timed fastest
+        for p in [Precision::Fp32, Precision::Bf16, Precision::Auto] {
             let got = Segmenter::load_with(&path, tch::Device::Cpu, p)
                 .unwrap()
                 .predict(&img, w, h)

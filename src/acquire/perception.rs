@@ -74,6 +74,11 @@ pub trait Perception {
     fn input_size(&self) -> Option<usize> {
         None
     }
+    /// The path `--precision auto` picked for a segmenter (`src/seg/auto.rs`), logged so that a
+    /// replay runs the same one.
+    fn auto_path(&self) -> Option<&'static str> {
+        None
+    }
     /// The re-checks of `--threads auto` during the run.
     fn thread_rechecks(&self) -> &[super::seg_perception::ThreadRecheck] {
         &[]

@@ -94,6 +94,12 @@ impl RunLog {
         crate::seg::Precision::from_str(s, true).ok()
     }
 
+    /// The path `--precision auto` ran the segmenter in (`seg_auto_path`; absent before session
+    /// 39 and at other precisions).
+    pub fn seg_auto_path(&self) -> Option<String> {
+        self.config("seg_auto_path")?.as_str().map(String::from)
+    }
+
     /// The segmenter confidence threshold the run used (`args.seg_conf`; 0.25 before it existed).
     pub fn seg_conf(&self) -> f64 {
         self.config("args")

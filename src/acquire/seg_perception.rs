@@ -4,7 +4,7 @@
 use super::perception::{PerceivedInstance, Percept, Perception, PerceptionKind};
 use super::source::Frame;
 use crate::seg::{Precision, Segmenter};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
 /// The shipped segmenter weights, best first: SRG-YOLO, then the plain YOLO baseline.
@@ -48,14 +48,30 @@ impl SegPerception {
     pub fn load(weights: &Path, device: tch::Device, precision: Precision) -> Result<Self> {
         let segmenter = Segmenter::load_with(weights, device, precision)
             .with_context(|| format!("loading the segmentation model {}", weights.display()))?;
-        Ok(Self {
+        Ok(Self::with_segmenter(segmenter, weights))
+    }
+
+    /// Load `weights` in the `--precision auto` path called `name` (`src/seg/auto.rs`), as a run
+    /// logged it: a replay re-decides on the numbers the run saw, whatever this machine would
+    /// pick now. A path that does not run here is an error.
+    pub fn load_auto_path(weights: &Path, device: tch::Device, name: &str) -> Result<Self> {
+        let Some(path) = crate::seg::auto::FastPath::named(name, device) else {
+            bail!("the run's segmenter path {name:?} does not run on this machine: pass --precision");
+        };
+        let segmenter = Segmenter::load_in_layout(weights, device, Some(path.layout))
+            .with_context(|| format!("loading the segmentation model {}", weights.display()))?;
+        Ok(Self::with_segmenter(segmenter, weights))
+    }
+
+    fn with_segmenter(segmenter: Segmenter, weights: &Path) -> Self {
+        Self {
             segmenter,
             weights: weights.to_path_buf(),
             guard: None,
             many: 0,
             frames: 0,
             rechecks: Vec::new(),
-        })
+        }
     }
 
     pub fn segmenter(&self) -> &Segmenter {
@@ -241,7 +257,14 @@ impl Perception for SegPerception {
             c.num_classes,
             c.imgsz,
             self.segmenter.layout_description()
-        )
+        ) + &self
+            .segmenter
+            .auto_choice()
+            .map_or(String::new(), |c| format!("; --precision auto: {}", c.summary()))
+    }
+
+    fn auto_path(&self) -> Option<&'static str> {
+        self.segmenter.auto_choice().map(|c| c.path.name)
     }
 
     fn input_size(&self) -> Option<usize> {

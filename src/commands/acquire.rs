@@ -656,6 +656,7 @@ pub fn run(mut a: Args) -> Result<()> {
         "weights": a.weights,
         "perception": perception.kind(),
         "perception_detail": perception.describe(),
+        "seg_auto_path": perception.auto_path(),
         "threads": threads,
         "threads_auto": threads_auto,
         "seg_weights": a.seg_weights.clone().or_else(find_default_seg_weights),

@@ -369,17 +369,14 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
     }
     let n = a.repeats.clamp(10, 100);
     // the machine's facts, read once: printed here and recorded in every row
-    let (cpu, auto) = (
-        crate::util::cpu_summary(),
-        crate::seg::describe_layout(Precision::Auto.layout(device)),
-    );
+    let cpu = crate::util::cpu_summary();
     let (simd, allocator) = (crate::util::simd::level().name(), crate::util::libtorch_allocator());
     let purge_ms = crate::util::alloc::purge_delay_ms();
     if device != tch::Device::Cpu {
         println!("seg: on {device:?} ({} CUDA device(s) seen)", tch::Cuda::device_count());
     }
     println!(
-        "seg: CPU {cpu}; --precision auto runs {auto} here; our kernels (SiLU, SRG pair loop, Winograd, NHWC convolutions): {simd}; libtorch's allocator: {allocator} (purge delay {purge_ms} ms)"
+        "seg: CPU {cpu}; our kernels (SiLU, SRG pair loop, Winograd, NHWC convolutions): {simd}; libtorch's allocator: {allocator} (purge delay {purge_ms} ms)"
     );
     let dir = tempfile_dir()?;
     let mut rows = Vec::new();
@@ -398,6 +395,23 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             ))
         })
         .collect::<Result<_, crate::seg::WeightsError>>()?;
+    // what `--precision auto` runs each model in here (timed once per machine and cached)
+    let autos: Vec<crate::seg::auto::AutoChoice> = configs
+        .iter()
+        .map(|(w, _)| crate::seg::auto::choose(w, device))
+        .collect::<Result<_, _>>()?;
+    for ((w, _), c) in configs.iter().zip(&autos) {
+        println!(
+            "seg: --precision auto runs {} in {} here: {}",
+            w.display(),
+            c.path.name,
+            crate::seg::describe_layout(Some(c.path.layout))
+        );
+        if c.source != crate::seg::auto::Source::Measured {
+            // a timing done now has printed its own line
+            println!("    {}", c.summary());
+        }
+    }
     // each input size's frames rendered once (and written for the Ultralytics baseline)
     let mut frames_at: std::collections::BTreeMap<usize, (Vec<u8>, PathBuf)> = Default::default();
     for (_, c) in &configs {
@@ -459,6 +473,10 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
                 }
                 if l.nhwc {
                     layouts.push((format!("{}-kept", p.name()), Some(l.without_nhwc())));
+                }
+                // where oneDNN's AVX-512 path is fp32's, our kernels beside it (what `auto` times)
+                if let Some(k) = crate::seg::InferLayout::our_kernels().filter(|k| k.kind == l.kind && *k != l) {
+                    layouts.push((format!("{}-kernels", p.name()), Some(k)));
                 }
             }
             layouts.push((p.name().to_string(), layout));
@@ -550,7 +568,15 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
             "seg: ratios to Ultralytics predict ({b:.2} ms/frame, the mean of the two runs; in brackets to the faster run, {f:.2} ms):"
         );
     }
-    for (w, cfg, per) in timed {
+    for ((w, cfg, per), auto) in timed.into_iter().zip(&autos) {
+        // the variant `auto` runs as: the one in the same layout
+        let auto_variant = per
+            .iter()
+            .find(|(_, layout, ..)| *layout == crate::seg::describe_layout(Some(auto.path.layout)))
+            .map(|(name, ..)| name.clone());
+        if let Some(v) = &auto_variant {
+            println!("    {} auto = {v}", w.display());
+        }
         let mut by_precision = serde_json::Map::new();
         for (name, layout, ms, instances, stages) in per {
             if let Some((b, f)) = baseline.zip(fastest) {
@@ -572,7 +598,10 @@ fn bench_seg(a: &Args) -> Result<serde_json::Value> {
         rows.push(
             json!({"weights": w, "srg": cfg.srg.is_some(), "imgsz": cfg.imgsz, "threads": a.threads.threads,
                          "device": a.device.device,
-                         "frames": n, "cpu": cpu, "simd": simd, "allocator": allocator, "auto": auto,
+                         "frames": n, "cpu": cpu, "simd": simd, "allocator": allocator,
+                         "auto": crate::seg::describe_layout(Some(auto.path.layout)),
+                         "auto_path": auto.path.name, "auto_variant": auto_variant,
+                         "auto_source": auto.source, "auto_timings_ms": auto.timings,
                          "allocator_purge_delay_ms": purge_ms,
                          "ultralytics_predict_ms": baseline, "ultralytics_predict_ms_before": before,
                          "ultralytics_predict_ms_after": after,

@@ -128,8 +128,9 @@ pub fn run(a: Args) -> Result<()> {
     if a.batch == 0 {
         bail!("--batch must be >= 1");
     }
+    let layout = a.precision.resolve(&a.weights, device)?;
     let mut loaded = LoadedModel::load(&a.weights, device)?;
-    if let Some(layout) = a.precision.layout(device) {
+    if let Some(layout) = layout {
         loaded.model.prepare_inference(&loaded.vs, layout);
     }
     let cfg = loaded.config.clone();

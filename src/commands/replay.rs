@@ -206,7 +206,18 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, CheckJson)> {
                 .precision
                 .or_else(|| probe.seg_precision())
                 .unwrap_or(crate::seg::Precision::Exact);
-            Box::new(SegPerception::load(&w, device, precision)?.with_conf(probe.seg_conf()))
+            // at `auto`, the path the run took, where it runs here (a replay on the machine of
+            // the run re-decides on the same numbers even after `auto` timed again)
+            let seg = match probe.seg_auto_path() {
+                Some(name)
+                    if precision == crate::seg::Precision::Auto
+                        && crate::seg::auto::FastPath::named(&name, device).is_some() =>
+                {
+                    SegPerception::load_auto_path(&w, device, &name)?
+                }
+                _ => SegPerception::load(&w, device, precision)?,
+            };
+            Box::new(seg.with_conf(probe.seg_conf()))
         }
         None => bail!("{}: the run did not log its perception", probe.path),
     };

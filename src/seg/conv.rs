@@ -61,6 +61,22 @@ impl InferLayout {
         }
     }
 
+    /// fp32 channels-last on our own kernels wherever the CPU has AVX2 + FMA, whatever oneDNN
+    /// runs: the 3x3 convolutions in Winograd form, the other dense ones on our NHWC kernels, the
+    /// rest through the kept oneDNN primitives where they passed their check. What
+    /// [`InferLayout::channels_last`] gives fp32 on an AVX2-only CPU; on an AVX-512 one, a path
+    /// `--precision auto` times against oneDNN's (`src/seg/auto.rs`). `None` without AVX2 + FMA
+    /// or with `USVIEW_WINOGRAD=0`.
+    pub fn our_kernels() -> Option<InferLayout> {
+        super::winograd::available(Kind::Float).then(|| InferLayout {
+            kind: Kind::Float,
+            channels_last: true,
+            prepacked: super::onednn::primitives(Kind::Float),
+            winograd: true,
+            nhwc: super::nhwc::enabled(),
+        })
+    }
+
     /// The same layout with the prepacked path on where this libtorch offers it, faster or not,
     /// and neither Winograd nor our NHWC kernels (benchmarks compare the paths on every CPU).
     pub fn with_prepacking(self) -> InferLayout {

@@ -58,7 +58,9 @@ pub fn parse_device(s: &str) -> Result<Device, DeviceError> {
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
-    /// bf16 where the hardware runs it natively (x86 AVX-512 BF16 / AMX, or CUDA), else fp32.
+    /// The fastest of this machine's fast paths (bf16 where native, fp32 through oneDNN, fp32
+    /// on our kernels), timed once per CPU, binary and model shape and cached
+    /// (`src/seg/auto.rs`); bf16 on CUDA.
     #[default]
     Auto,
     /// The model exactly as trained: fp32, batch norms unfolded, NCHW.
@@ -71,7 +73,20 @@ pub enum Precision {
 }
 
 impl Precision {
-    /// The layout to prepare a model in on `device` (`None`: leave it exactly as trained).
+    /// The layout `weights` run in on `device` at this precision (`None`: exactly as trained):
+    /// [`layout`](Self::layout)'s, except that `auto` picks among the paths that apply here by
+    /// timing them ([`super::auto::choose`]).
+    pub fn resolve(self, weights: &Path, device: Device) -> Result<Option<InferLayout>, WeightsError> {
+        match self {
+            Precision::Auto => Ok(Some(super::auto::choose(weights, device)?.path.layout)),
+            p => Ok(p.layout(device)),
+        }
+    }
+
+    /// The layout to prepare a model in on `device` (`None`: leave it exactly as trained), by the
+    /// CPU-flag rule: for `auto`, bf16 where it is native (or on CUDA), else fp32 as
+    /// [`InferLayout::channels_last`] gives it. What `auto` runs where one path applies, or with
+    /// `USVIEW_AUTO=flags`; [`resolve`](Self::resolve) is what loading a model uses.
     pub fn layout(self, device: Device) -> Option<InferLayout> {
         // only the chosen dtype's layout is built: each checks its dtype's prepacked path once
         let kind = match self {
@@ -214,6 +229,8 @@ impl StageTimes {
 pub struct Segmenter {
     loaded: LoadedModel,
     device: Device,
+    /// What `--precision auto` picked, and why, where the model was loaded at `auto`.
+    auto: Option<super::auto::AutoChoice>,
     /// NMS settings (Ultralytics' predict defaults: conf 0.25, IoU 0.7).
     pub nms: NmsConfig,
     /// Mask decoding (Ultralytics 8.3.0 predict: crop at prototype resolution, then upsample).
@@ -237,8 +254,15 @@ impl Segmenter {
     }
 
     /// Loads weights and prepares the model for fast inference at `precision`.
+    /// At `auto`, the path timed fastest on this machine ([`Segmenter::auto_choice`]).
     pub fn load_with(weights: &Path, device: Device, precision: Precision) -> Result<Self, WeightsError> {
-        Self::load_in_layout(weights, device, precision.layout(device))
+        if precision != Precision::Auto {
+            return Self::load_in_layout(weights, device, precision.layout(device));
+        }
+        let choice = super::auto::choose(weights, device)?;
+        let mut seg = Self::load_in_layout(weights, device, Some(choice.path.layout))?;
+        seg.auto = Some(choice);
+        Ok(seg)
     }
 
     /// Loads weights and prepares the model in `layout` (`None`: exactly as trained); what
@@ -252,6 +276,7 @@ impl Segmenter {
         Ok(Self {
             loaded,
             device,
+            auto: None,
             nms: NmsConfig::predict(),
             mask_mode: MaskMode::default(),
         })
@@ -271,6 +296,12 @@ impl Segmenter {
 
     pub fn device(&self) -> Device {
         self.device
+    }
+
+    /// What `--precision auto` picked for this model and on what evidence (`None`: loaded at
+    /// another precision or in a given layout).
+    pub fn auto_choice(&self) -> Option<&super::auto::AutoChoice> {
+        self.auto.as_ref()
     }
 
     /// What the model runs in (dtype, batch-norm folding, memory format).

@@ -5,6 +5,7 @@ mod act;
 mod assigner;
 mod attention;
 mod augment;
+pub mod auto;
 mod blocks;
 mod config;
 mod conv;

@@ -476,7 +476,10 @@ mod tests {
             let (vs, model) = build(&cfg);
             randomise_batch_norms(&vs);
             let exact = model.infer(&x);
-            for (layout, tol) in [
+            // our kernels wherever they run (on an AVX-512 CPU beside oneDNN's path, a candidate of
+            // `--precision auto`: src/seg/auto.rs)
+            let ours = InferLayout::our_kernels().map(|l| (l, 1e-4));
+            for (layout, tol) in ours.into_iter().chain([
                 (InferLayout::FP32, 1e-4),
                 // ATen's convolutions and the prepacked oneDNN path, whichever this CPU defaults to
                 (
@@ -504,7 +507,7 @@ mod tests {
                     InferLayout::channels_last(Kind::BFloat16, Device::Cpu).without_prepacking(),
                     0.1,
                 ),
-            ] {
+            ]) {
                 let (mut vs2, mut m2) = build(&cfg);
                 vs2.copy(&vs).unwrap();
                 m2.prepare_inference(&vs2, layout);

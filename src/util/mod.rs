@@ -265,6 +265,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     written
 }
 
+/// The folder for what usview keeps between runs on this machine (`--precision auto`'s timings):
+/// `$USVIEW_CACHE_DIR`, else `$XDG_CACHE_HOME/usview`, else `~/.cache/usview` (where
+/// scripts/env.sh puts libtorch), else `usview-cache` in the temporary folder.
+pub fn cache_dir() -> PathBuf {
+    let var = |v: &str| std::env::var_os(v).filter(|x| !x.is_empty()).map(PathBuf::from);
+    var("USVIEW_CACHE_DIR")
+        .or_else(|| var("XDG_CACHE_HOME").map(|d| d.join("usview")))
+        .or_else(|| var("HOME").map(|h| h.join(".cache/usview")))
+        .unwrap_or_else(|| std::env::temp_dir().join("usview-cache"))
+}
+
 /// The Python of the project's environment (scipy, nibabel, mcap readers): `$USVIEW_PYTHON`, else
 /// the default environment of scripts/env.sh when it exists, else `python3`.
 pub fn python() -> String {
