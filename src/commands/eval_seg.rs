@@ -123,6 +123,8 @@ pub fn run(a: Args) -> Result<()> {
         &[("--json", a.json.as_deref())],
         &[crate::util::with_sidecars(&a.weights), vec![a.data.clone()]].concat(),
     )?;
+    // steps of about a second: keep their pages (src/util/alloc.rs)
+    crate::util::alloc::keep_freed_pages_for_batches();
     let device = a.device.resolve()?;
     a.threads.apply()?;
     if a.batch == 0 {

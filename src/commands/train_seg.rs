@@ -148,6 +148,8 @@ pub fn run(a: Args) -> Result<()> {
             .flatten()
             .collect::<Vec<_>>(),
     )?;
+    // steps of about a second: keep their pages (src/util/alloc.rs)
+    crate::util::alloc::keep_freed_pages_for_batches();
     let device = a.device.resolve()?;
     a.threads.apply()?;
     let mut cfg = if a.resume {

@@ -25,6 +25,21 @@ pub fn keep_freed_pages() {
     }
 }
 
+/// Never returns freed pages to the OS in this process, unless the user set
+/// `MIMALLOC_PURGE_DELAY` (which wins): for batch work (`train-seg`, `eval-seg`), whose steps
+/// take about a second, so that a second's delay still let the pages of one step's activations
+/// go back and fault in again, zeroed by the kernel, in the next. A one-epoch `train-seg` of
+/// YOLO11n-seg at batch 8 made 391-445 thousand page faults with the 1000 ms delay and 21
+/// thousand without purging, at a peak resident size within 4 % (805 against 833 MB), and ran
+/// 3-11 % more images a second in three alternated pairs (AMD EPYC Zen 3, one thread, session
+/// 39, docs/benchmarks.md). The pages return to the OS when the process ends.
+pub fn keep_freed_pages_for_batches() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets one of mimalloc's options; -1 (never) is a valid value for this one.
+        unsafe { mi::mi_option_set(PURGE_DELAY, -1) };
+    }
+}
+
 /// The purge delay mimalloc uses now, in milliseconds (-1: never).
 pub fn purge_delay_ms() -> std::os::raw::c_long {
     // SAFETY: reads one of mimalloc's options.
@@ -45,10 +60,14 @@ mod tests {
             Ok("user") => {
                 keep_freed_pages();
                 assert_eq!(purge_delay_ms(), 1234, "the user's MIMALLOC_PURGE_DELAY wins");
+                keep_freed_pages_for_batches();
+                assert_eq!(purge_delay_ms(), 1234, "for batch work too");
             }
             Ok("unset") => {
                 keep_freed_pages();
                 assert_eq!(purge_delay_ms(), DELAY_MS);
+                keep_freed_pages_for_batches();
+                assert_eq!(purge_delay_ms(), -1, "batch work never purges");
             }
             _ => {}
         }
