@@ -262,12 +262,19 @@ pub fn choose_among(
                     source: Source::Measured,
                     timings: paths.iter().map(|p| p.name).zip(ms.iter().copied()).collect(),
                 };
-                eprintln!("usview: --precision auto on this machine: {}", c.summary());
-                if let Err(e) = write_entry(cache, Entry::new(key.clone(), path.name, ms)) {
-                    warn_once(&format!(
-                        "--precision auto: cannot cache the choice in {} ({e:#}): it is timed again next time",
+                match write_entry(cache, Entry::new(key.clone(), path.name, ms)) {
+                    Ok(()) => eprintln!(
+                        "usview: --precision auto on this machine: {} (cached in {})",
+                        c.summary(),
                         cache.display()
-                    ));
+                    ),
+                    Err(e) => {
+                        eprintln!("usview: --precision auto on this machine: {}", c.summary());
+                        warn_once(&format!(
+                            "--precision auto: cannot cache the choice in {} ({e:#}): it is timed again next time",
+                            cache.display()
+                        ))
+                    }
                 }
                 c
             }
