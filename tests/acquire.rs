@@ -302,10 +302,7 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
             .any(|p| p.name == auto_path),
         "{auto_path}"
     );
-    let err = SegPerception::load_auto_path(&seg_weights, tch::Device::Cpu, "fp16")
-        .err()
-        .expect("no such path");
-    assert!(err.to_string().contains("does not run on this machine"), "{err}");
+
     let path = dir.path().join("run.mcap");
     let config =
         serde_json::json!({"weights": weights, "perception": "seg", "seg_weights": seg_weights, "agent": &cfg});
@@ -327,7 +324,8 @@ fn seg_perception_runs_the_model_in_the_loop_and_rechecks() {
     }
     lp.finish_log().unwrap();
     // as `replay --check` reloads an `auto` run: in the path it logged
-    let mut again = SegPerception::load_auto_path(&seg_weights, tch::Device::Cpu, auto_path).unwrap();
+    let logged = usview::seg::auto::FastPath::named(auto_path, tch::Device::Cpu).unwrap();
+    let mut again = SegPerception::load_in_path(&seg_weights, tch::Device::Cpu, logged).unwrap();
     let (log, report) = check_run(&path, &agent, &settings, &mut again).unwrap();
     assert_eq!(log.perception(), Some(PerceptionKind::Seg));
     assert_eq!(report.frames, frames);

@@ -4,7 +4,7 @@
 use super::perception::{PerceivedInstance, Percept, Perception, PerceptionKind};
 use super::source::Frame;
 use crate::seg::{Precision, Segmenter};
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
 
 /// The shipped segmenter weights, best first: SRG-YOLO, then the plain YOLO baseline.
@@ -51,13 +51,9 @@ impl SegPerception {
         Ok(Self::with_segmenter(segmenter, weights))
     }
 
-    /// Load `weights` in the `--precision auto` path called `name` (`src/seg/auto.rs`), as a run
-    /// logged it: a replay re-decides on the numbers the run saw, whatever this machine would
-    /// pick now. A path that does not run here is an error.
-    pub fn load_auto_path(weights: &Path, device: tch::Device, name: &str) -> Result<Self> {
-        let Some(path) = crate::seg::auto::FastPath::named(name, device) else {
-            bail!("the run's segmenter path {name:?} does not run on this machine: pass --precision");
-        };
+    /// Load `weights` in one `--precision auto` path (`src/seg/auto.rs`), as a run logged it: a
+    /// replay re-decides on the numbers the run saw, whatever this machine would pick now.
+    pub fn load_in_path(weights: &Path, device: tch::Device, path: crate::seg::auto::FastPath) -> Result<Self> {
         let segmenter = Segmenter::load_in_layout(weights, device, Some(path.layout))
             .with_context(|| format!("loading the segmentation model {}", weights.display()))?;
         Ok(Self::with_segmenter(segmenter, weights))

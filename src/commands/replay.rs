@@ -208,14 +208,13 @@ fn run_check(a: &Args, probe: &RunLog) -> Result<(RunLog, CheckJson)> {
                 .unwrap_or(crate::seg::Precision::Exact);
             // at `auto`, the path the run took, where it runs here (a replay on the machine of
             // the run re-decides on the same numbers even after `auto` timed again)
-            let seg = match probe.seg_auto_path() {
-                Some(name)
-                    if precision == crate::seg::Precision::Auto
-                        && crate::seg::auto::FastPath::named(&name, device).is_some() =>
-                {
-                    SegPerception::load_auto_path(&w, device, &name)?
-                }
-                _ => SegPerception::load(&w, device, precision)?,
+            let logged = (precision == crate::seg::Precision::Auto)
+                .then(|| probe.seg_auto_path())
+                .flatten()
+                .and_then(|name| crate::seg::auto::FastPath::named(&name, device));
+            let seg = match logged {
+                Some(path) => SegPerception::load_in_path(&w, device, path)?,
+                None => SegPerception::load(&w, device, precision)?,
             };
             Box::new(seg.with_conf(probe.seg_conf()))
         }

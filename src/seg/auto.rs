@@ -47,14 +47,8 @@ impl FastPath {
             "fp32" => InferLayout::channels_last(Kind::Float, device),
             _ if device != Device::Cpu => return None,
             "fp32-kernels" => InferLayout::our_kernels()?,
-            _ => {
-                let l = InferLayout::channels_last(Kind::Float, device);
-                if l.winograd || l.nhwc {
-                    l.with_prepacking()
-                } else {
-                    l
-                }
-            }
+            // where oneDNN runs AVX-512 this is fp32's flag path; below, forced, oneDNN's AVX2
+            _ => InferLayout::channels_last(Kind::Float, device).with_prepacking(),
         };
         Some(FastPath { name, layout })
     }
