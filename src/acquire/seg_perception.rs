@@ -125,6 +125,18 @@ impl SegPerception {
     }
 }
 
+impl SegPerception {
+    /// After `--threads auto` settled on a count: `--precision auto` timed the paths at the count
+    /// of the load (one thread), and their order can change with the count, so ask again at this
+    /// one (cached per machine, else about a second of timing) and reload the model where another
+    /// path wins. Returns the path it ran in before where that changed.
+    pub fn follow_thread_count(&mut self) -> Result<Option<&'static str>> {
+        self.segmenter
+            .follow_thread_count()
+            .with_context(|| format!("--precision auto at the new thread count: {}", self.weights.display()))
+    }
+}
+
 /// What `--threads auto` measured and chose.
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 pub struct ThreadCalibration {

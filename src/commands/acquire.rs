@@ -286,10 +286,27 @@ fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Optio
             let mut seg = SegPerception::load(&w, device, a.precision)?.with_conf(a.seg_conf);
             let auto = a.threads.threads == ThreadChoice::Auto && device == tch::Device::Cpu;
             let many = cores.clamp(1, AUTO_MAX_THREADS);
-            let calibration = (auto && many > 1)
-                .then(|| seg.calibrate_threads(many, a.image_size.unwrap_or(seg.segmenter().config().imgsz)))
+            let size = a.image_size.unwrap_or(seg.segmenter().config().imgsz);
+            let mut calibration = (auto && many > 1)
+                .then(|| seg.calibrate_threads(many, size))
                 .transpose()
                 .context("--threads auto: timing the segmenter")?;
+            // `--precision auto` chose at one thread; at another count the paths' order may change.
+            // Where it does, the count is timed again once with the new path (kept whatever it
+            // says: one more round could only go back to the choice made at its count).
+            if calibration.is_some_and(|c| c.chosen > 1) {
+                if let Some(before) = seg.follow_thread_count()? {
+                    let now = seg.auto_path().unwrap_or("?");
+                    println!(
+                        "acquire: --precision auto: {now} at {} threads instead of {before} at one",
+                        calibration.map_or(1, |c| c.chosen)
+                    );
+                    calibration = Some(
+                        seg.calibrate_threads(many, size)
+                            .context("--threads auto: timing the segmenter")?,
+                    );
+                }
+            }
             Ok((Box::new(seg), calibration))
         }
         (Some(PerceptionKind::Seg), None) => bail!(

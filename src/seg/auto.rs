@@ -102,11 +102,18 @@ pub struct AutoChoice {
     pub source: Source,
     /// Median ms a frame of each candidate, in candidate order (empty where nothing was timed).
     pub timings: Vec<(&'static str, f64)>,
+    /// libtorch's thread count the choice holds for (the count when it was made: the paths'
+    /// order can change with it, so a caller that changes the count asks again).
+    pub threads: usize,
 }
 
 impl AutoChoice {
-    /// One line for logs: `fp32-kernels (measured: bf16 12.1 ms, fp32-kernels 9.8 ms)`.
+    /// One line for logs: `fp32-kernels (timed now at 1 thread: bf16 12.10 ms, fp32-kernels 9.80 ms a frame)`.
     pub fn summary(&self) -> String {
+        let at = match self.threads {
+            1 => "1 thread".to_string(),
+            n => format!("{n} threads"),
+        };
         let times = self
             .timings
             .iter()
@@ -117,8 +124,8 @@ impl AutoChoice {
             Source::Only => format!("{} (the one fast path here)", self.path.name),
             Source::Flags => format!("{} (USVIEW_AUTO=flags: the CPU-flag rule)", self.path.name),
             Source::Fallback => format!("{} (timing failed: the CPU-flag rule)", self.path.name),
-            Source::Measured => format!("{} (timed now: {times} a frame)", self.path.name),
-            Source::Cached => format!("{} (timed earlier, cached: {times} a frame)", self.path.name),
+            Source::Measured => format!("{} (timed now at {at}: {times} a frame)", self.path.name),
+            Source::Cached => format!("{} (timed earlier at {at}, cached: {times} a frame)", self.path.name),
         }
     }
 }
@@ -207,6 +214,7 @@ pub fn choose_among(
     cache: &Path,
     mode: Mode,
 ) -> Result<AutoChoice, WeightsError> {
+    let threads = usize::try_from(tch::get_num_threads()).unwrap_or(1);
     let Some(&first) = paths.first() else {
         // no candidate at all cannot come from `candidates`; the flag rule's fp32 then
         let path = FastPath::named("fp32", device).expect("fp32 runs everywhere");
@@ -214,12 +222,14 @@ pub fn choose_among(
             path,
             source: Source::Only,
             timings: Vec::new(),
+            threads,
         });
     };
     let fixed = |source| AutoChoice {
         path: first,
         source,
         timings: Vec::new(),
+        threads,
     };
     if paths.len() == 1 {
         return Ok(fixed(Source::Only));
@@ -244,6 +254,7 @@ pub fn choose_among(
                 path,
                 source: Source::Cached,
                 timings,
+                threads,
             })
         });
     let choice = match cached {
@@ -255,6 +266,7 @@ pub fn choose_among(
                     path,
                     source: Source::Measured,
                     timings: paths.iter().map(|p| p.name).zip(ms.iter().copied()).collect(),
+                    threads,
                 };
                 match write_entry(cache, Entry::new(key.clone(), path.name, ms)) {
                     Ok(()) => eprintln!(

@@ -265,6 +265,47 @@ impl Segmenter {
         Ok(seg)
     }
 
+    /// A model loaded at `auto` whose paths were timed at another thread count than libtorch's
+    /// now: the choice for this count (cached, else timed now), and the model prepared again where
+    /// another path wins at it, with the same post-processing settings. Returns the path it ran
+    /// in before where that changed. Nothing happens to a model loaded otherwise, one with a single
+    /// path, or one timed at this count.
+    pub fn follow_thread_count(&mut self) -> Result<Option<&'static str>, WeightsError> {
+        self.follow_thread_count_with(super::auto::choose)
+    }
+
+    /// [`Self::follow_thread_count`] with the chooser given (tests: another cache file).
+    pub(crate) fn follow_thread_count_with(
+        &mut self,
+        choose: impl FnOnce(&Path, Device) -> Result<super::auto::AutoChoice, WeightsError>,
+    ) -> Result<Option<&'static str>, WeightsError> {
+        let Some(old) = &self.auto else { return Ok(None) };
+        let now = usize::try_from(tch::get_num_threads()).unwrap_or(1);
+        let timed = matches!(old.source, super::auto::Source::Measured | super::auto::Source::Cached);
+        if !timed || old.threads == now {
+            return Ok(None);
+        }
+        let before = old.path;
+        let choice = choose(&self.loaded.paths.weights, self.device)?;
+        if choice.path == before {
+            self.auto = Some(choice);
+            return Ok(None);
+        }
+        let mut seg = Self::load_in_layout(&self.loaded.paths.weights, self.device, Some(choice.path.layout))?;
+        seg.auto = Some(choice);
+        seg.nms = self.nms;
+        seg.mask_mode = self.mask_mode;
+        *self = seg;
+        Ok(Some(before.name))
+    }
+
+    /// The model with `choice` as its `auto` choice (tests: a choice made at another count).
+    #[cfg(test)]
+    pub(crate) fn with_auto_choice(mut self, choice: super::auto::AutoChoice) -> Self {
+        self.auto = Some(choice);
+        self
+    }
+
     /// Loads weights and prepares the model in `layout` (`None`: exactly as trained); what
     /// [`Segmenter::load_with`] does with the layout a precision picks, open for benchmarks that
     /// compare layouts (the prepacked convolutions against ATen's, say).

@@ -137,6 +137,57 @@ fn two_paths_are_timed_once_cached_and_read_back() {
 }
 
 #[test]
+fn a_choice_made_at_another_thread_count_is_asked_again_and_followed() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = tiny_model(dir.path());
+    let paths = [
+        FastPath::named("fp32-onednn", Device::Cpu).unwrap(),
+        FastPath::named("bf16", Device::Cpu).unwrap(),
+    ];
+    let cache = dir.path().join("auto.toml");
+    let ask = |w: &Path, d: Device| choose_among(w, d, &paths, &cache, Mode::Cached);
+    // the choice at this count, cached; the count is libtorch's, which this test leaves alone
+    let here = ask(&w, Device::Cpu).unwrap();
+    assert_eq!(here.source, Source::Measured);
+    let now = here.threads;
+    let other = *paths.iter().find(|p| **p != here.path).unwrap();
+    let stale = |path: FastPath| AutoChoice {
+        path,
+        threads: now + 1,
+        ..here.clone()
+    };
+    let load = |path: FastPath| {
+        let mut seg = Segmenter::load_in_layout(&w, Device::Cpu, Some(path.layout)).unwrap();
+        seg.nms.conf_threshold = 0.125;
+        seg
+    };
+
+    // made at another count for the other path: reloaded in this count's winner, settings kept
+    let mut seg = load(other).with_auto_choice(stale(other));
+    assert_eq!(seg.follow_thread_count_with(ask).unwrap(), Some(other.name));
+    let c = seg.auto_choice().unwrap();
+    // (the process's memo answers the second ask: the evidence is the first one's)
+    assert_eq!((c.path, c.threads, &c.timings), (here.path, now, &here.timings));
+    assert_eq!(seg.model().inference_layout(), Some(here.path.layout));
+    assert_eq!(seg.nms.conf_threshold, 0.125);
+    // at its own count now: nothing to ask (a chooser that fails shows it is not called)
+    let never = |_: &Path, _: Device| -> Result<AutoChoice, WeightsError> { panic!("asked again") };
+    assert_eq!(seg.follow_thread_count_with(never).unwrap(), None);
+
+    // the same winner at both counts: the model stays, the evidence is this count's
+    let mut seg = load(here.path).with_auto_choice(stale(here.path));
+    assert_eq!(seg.follow_thread_count_with(ask).unwrap(), None);
+    assert_eq!(seg.auto_choice().unwrap().threads, now);
+
+    // one path, or the flag rule: nothing was timed, so nothing is asked
+    for source in [Source::Only, Source::Flags, Source::Fallback] {
+        let mut seg = load(other).with_auto_choice(AutoChoice { source, ..stale(other) });
+        assert_eq!(seg.follow_thread_count_with(never).unwrap(), None);
+        assert_eq!(seg.model().inference_layout(), Some(other.layout));
+    }
+}
+
+#[test]
 fn the_timing_frame_is_fixed() {
     let a = timing_frame(64);
     assert_eq!(a.len(), 64 * 64);
