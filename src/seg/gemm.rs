@@ -7,7 +7,8 @@
 //! c[r][o] = bias[o] + sum over taps t, input channels i of a[r][tap[t] + i] * w[t c1 + i][o]
 //! ```
 //!
-//! with the twelve accumulators in AVX2 registers and one rank-one update per tap and input
+//! with the accumulators in vector registers (twelve AVX2 registers for one panel of six rows;
+//! 24 AVX-512 registers for four panels of six rows) and one rank-one update per tap and input
 //! channel. A "row" is a tile of a Winograd layer, or an output pixel of a convolution, whose
 //! inputs for tap `t` start `tap[t]` floats after its own start `a[r]`. So a 1x1 convolution is
 //! one tap and a padded 3x3 convolution nine, with no im2col copy, and a block of rows may span
@@ -108,7 +109,9 @@ pub(super) fn block_rows(c1: usize) -> usize {
 }
 
 /// One call of the kernel: `rows <= MR` output rows, row `r` reading its inputs from `a[r]` on
-/// (see the module docs), against one panel; written at `c + r ldc`, channels `0..cols`.
+/// (see the module docs), against `panels` adjacent panels (1, or up to the kernel's
+/// [`Kernel::panels`]: each panel's `taps c1` rows after the previous one's, its bias the row after
+/// the previous one's); written at `c + r ldc`, channels `0..cols` (`cols <= panels NR`).
 struct Block<'a> {
     rows: usize,
     a: [*const f32; MR],
@@ -117,8 +120,9 @@ struct Block<'a> {
     c1: usize,
     /// `taps c1` rows.
     panel: *const Row,
-    /// Null or one row: the panel's bias.
+    /// Null or one row a panel: the panels' bias.
     bias: *const Row,
+    panels: usize,
     c: *mut f32,
     ldc: usize,
     cols: usize,
@@ -127,35 +131,66 @@ struct Block<'a> {
 /// One instruction set's kernel.
 type BlockFn = unsafe fn(&Block);
 
-/// The kernel for the level [`crate::util::simd::level`] allows. AVX-512 CPUs run the AVX2 one:
-/// they take these kernels only where a caller asks for them (tests and benchmarks), since oneDNN
-/// runs their convolutions in AVX-512 (`InferLayout::channels_last`).
+/// The kernel for the level [`crate::util::simd::level`] allows (`USVIEW_MAX_SIMD` caps it), and
+/// how many panels one call of it computes. AVX-512 CPUs run these kernels where `--precision
+/// auto` times them fastest (`fp32-kernels`, `src/seg/auto.rs`), and in tests and benchmarks.
 #[derive(Clone, Copy)]
-pub(super) struct Kernel(BlockFn);
+pub(super) struct Kernel {
+    block: BlockFn,
+    /// Panels per call: 1, or up to 4 for the AVX-512 kernel (24 of its 32 registers hold the
+    /// sums of six rows by four panels; one panel or two a call were 4-5 % slower in the
+    /// SRG-YOLO frame on a Zen 5, session 40).
+    panels: usize,
+}
 
 impl Kernel {
     pub(super) fn for_this_cpu() -> Self {
         use crate::util::simd::{level, Simd};
         match level() {
             #[cfg(target_arch = "x86_64")]
-            Simd::Avx2 | Simd::Avx512 => Self(avx2::block),
+            Simd::Avx512 => Self::AVX512,
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 => Self::AVX2,
             _ => Self::portable(),
         }
     }
 
+    #[cfg(target_arch = "x86_64")]
+    const AVX2: Self = Self {
+        block: avx2::block,
+        panels: 1,
+    };
+    #[cfg(target_arch = "x86_64")]
+    const AVX512: Self = Self {
+        block: avx512::block,
+        panels: 4,
+    };
+
     /// The one-lane kernel (every path's reference).
     pub(super) fn portable() -> Self {
-        Self(portable::block)
+        Self {
+            block: portable::block,
+            panels: 1,
+        }
     }
 
-    /// The AVX2 kernel, where the CPU has AVX2 and FMA.
+    /// Every kernel that runs on this CPU, whatever `USVIEW_MAX_SIMD` says, named: the portable
+    /// one first (tests hold every other to its bits).
     #[cfg(test)]
-    pub(super) fn avx2() -> Option<Self> {
+    pub(super) fn all_here() -> Vec<(&'static str, Self)> {
+        #[allow(unused_mut)]
+        let mut all = vec![("portable", Self::portable())];
         #[cfg(target_arch = "x86_64")]
-        if crate::util::simd::detected() >= crate::util::simd::Simd::Avx2 {
-            return Some(Self(avx2::block));
+        {
+            use crate::util::simd::{detected, Simd};
+            if detected() >= Simd::Avx2 {
+                all.push(("avx2", Self::AVX2));
+            }
+            if detected() >= Simd::Avx512 {
+                all.push(("avx512", Self::AVX512));
+            }
         }
-        None
+        all
     }
 }
 
@@ -200,23 +235,35 @@ pub(super) unsafe fn sweep(
         let a: [*const f32; MR] = std::array::from_fn(|i| a_of(r + i.min(n - 1)));
         (r, n, a)
     };
-    let call = |(r, n, a): (usize, usize, [*const f32; MR]), j: usize| {
-        block_at(kernel, u, group, a, n, taps, j, c.add(r * ldc), ldc, with_bias)
+    let call = |(r, n, a): (usize, usize, [*const f32; MR]), j: usize, panels: usize| {
+        block_at(
+            kernel,
+            u,
+            group,
+            a,
+            n,
+            taps,
+            (j, panels),
+            c.add(r * ldc),
+            ldc,
+            with_bias,
+        )
     };
     match order {
         Order::RowBlocks => {
             for block in (0..rows).step_by(MR).map(block_of) {
-                for j in 0..u.panels() {
-                    call(block, j);
+                for j in (0..u.panels()).step_by(kernel.panels) {
+                    call(block, j, kernel.panels.min(u.panels() - j));
                 }
             }
         }
         Order::Panels(panels) => {
             debug_assert!(panels.end <= u.panels(), "panels of the weights");
             let blocks: Vec<_> = (0..rows).step_by(MR).map(block_of).collect();
-            for j in panels {
+            let end = panels.end;
+            for j in panels.step_by(kernel.panels) {
                 for &block in &blocks {
-                    call(block, j);
+                    call(block, j, kernel.panels.min(end - j));
                 }
             }
         }
@@ -301,8 +348,9 @@ pub(super) unsafe fn product(
 /// cache instead.
 pub(super) const PANEL_OUTER_INPUT_BYTES: usize = 256 * 1024;
 
-/// One kernel call: `n` rows from `a` against panel `j` of group `group`, written at `c`
-/// (the block's first row), channels of that panel.
+/// One kernel call: `n` rows from `a` against `panels` panels from panel `j` of group `group`
+/// (at most the kernel's [`Kernel::panels`]), written at `c` (the block's first row), channels of
+/// those panels.
 ///
 /// # Safety
 /// As [`sweep`].
@@ -315,26 +363,28 @@ unsafe fn block_at(
     a: [*const f32; MR],
     n: usize,
     taps: &[usize],
-    j: usize,
+    (j, panels): (usize, usize),
     c: *mut f32,
     ldc: usize,
     with_bias: bool,
 ) {
+    debug_assert!((1..=kernel.panels).contains(&panels) && j + panels <= u.panels());
     let panel = u.rows.as_ptr().add((group * u.panels() + j) * u.k);
     let bias = match (&u.bias, with_bias) {
         (Some(b), true) => &b[j] as *const Row,
         _ => std::ptr::null(),
     };
-    (kernel.0)(&Block {
+    (kernel.block)(&Block {
         rows: n,
         a,
         taps,
         c1: u.k / taps.len(),
         panel,
         bias,
+        panels,
         c: c.add(j * NR),
         ldc,
-        cols: NR.min(u.c2 - j * NR),
+        cols: (panels * NR).min(u.c2 - j * NR),
     });
 }
 
@@ -452,6 +502,97 @@ mod avx2 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Block, MR, NR};
+    use std::arch::x86_64::*;
+
+    /// [`super::BlockFn`] on AVX-512F: one 16-lane register a panel and row, up to four panels a
+    /// call.
+    /// The same fused multiply-adds in the same order as the other kernels, so the same bits.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; the pointers as [`super::sweep`] requires.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn block(b: &Block) {
+        match (b.rows, b.panels) {
+            (1, 1) => rows_of::<1, 1>(b),
+            (2, 1) => rows_of::<2, 1>(b),
+            (3, 1) => rows_of::<3, 1>(b),
+            (4, 1) => rows_of::<4, 1>(b),
+            (5, 1) => rows_of::<5, 1>(b),
+            (_, 1) => rows_of::<MR, 1>(b),
+            (1, 2) => rows_of::<1, 2>(b),
+            (2, 2) => rows_of::<2, 2>(b),
+            (3, 2) => rows_of::<3, 2>(b),
+            (4, 2) => rows_of::<4, 2>(b),
+            (5, 2) => rows_of::<5, 2>(b),
+            (_, 2) => rows_of::<MR, 2>(b),
+            (1, 3) => rows_of::<1, 3>(b),
+            (2, 3) => rows_of::<2, 3>(b),
+            (3, 3) => rows_of::<3, 3>(b),
+            (4, 3) => rows_of::<4, 3>(b),
+            (5, 3) => rows_of::<5, 3>(b),
+            (_, 3) => rows_of::<MR, 3>(b),
+            (1, _) => rows_of::<1, 4>(b),
+            (2, _) => rows_of::<2, 4>(b),
+            (3, _) => rows_of::<3, 4>(b),
+            (4, _) => rows_of::<4, 4>(b),
+            (5, _) => rows_of::<5, 4>(b),
+            _ => rows_of::<MR, 4>(b),
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn rows_of<const R: usize, const P: usize>(b: &Block) {
+        let &Block {
+            ref a,
+            taps,
+            c1,
+            panel,
+            bias,
+            c,
+            ldc,
+            cols,
+            ..
+        } = b;
+        // the second panel's rows follow the first's `taps c1` rows
+        let k = taps.len() * c1;
+        let init: [__m512; P] = std::array::from_fn(|p| {
+            if bias.is_null() {
+                _mm512_setzero_ps()
+            } else {
+                _mm512_load_ps(bias.add(p) as *const f32)
+            }
+        });
+        let mut acc = [init; R];
+        for (t, &off) in taps.iter().enumerate() {
+            let at: [*const f32; R] = std::array::from_fn(|r| a[r].add(off));
+            let panel = panel.add(t * c1);
+            for i in 0..c1 {
+                let w: [__m512; P] = std::array::from_fn(|p| _mm512_load_ps(panel.add(p * k + i) as *const f32));
+                for (r, acc) in acc.iter_mut().enumerate() {
+                    let x = _mm512_set1_ps(*at[r].add(i));
+                    for p in 0..P {
+                        acc[p] = _mm512_fmadd_ps(x, w[p], acc[p]);
+                    }
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            let out = c.add(r * ldc);
+            for (p, v) in acc.iter().enumerate() {
+                let n = cols.saturating_sub(p * NR).min(NR);
+                if n == NR {
+                    _mm512_storeu_ps(out.add(p * NR), *v);
+                } else if n > 0 {
+                    _mm512_mask_storeu_ps(out.add(p * NR), ((1u32 << n) - 1) as u16, *v);
+                }
+            }
+        }
+    }
+}
+
 mod portable {
     use super::{Block, MR, NR};
 
@@ -487,18 +628,21 @@ mod tests {
     use rand::RngExt;
 
     /// Every kernel against an f64 sum, and bit for bit against the portable one: row counts
-    /// that leave every remainder of a register block, a partial panel, one and three taps, a
+    /// that leave every remainder of a register block, a partial panel (alone, and last of a call
+    /// of two, three or four panels for the AVX-512 kernel), four panels then one, one to three taps, a
     /// row stride wider than the channels, with and without the bias (the second in the panel
     /// order).
     #[test]
     fn kernels_match_an_f64_sum_and_each_other() {
-        let mut kernels = vec![("portable", Kernel::portable())];
-        kernels.extend(Kernel::avx2().map(|k| ("avx2", k)));
+        let kernels = Kernel::all_here();
         for &(rows, c1, c2, taps, lda) in &[
             (1, 16, 16, &[0usize][..], 16),
             (7, 19, 33, &[0, 40, 97][..], 38),
             (13, 300, 5, &[0][..], 300),
             (200, 3, 48, &[0, 3, 6][..], 6),
+            (9, 8, 20, &[0, 11][..], 11),
+            (6, 5, 60, &[0, 5][..], 5),
+            (8, 4, 80, &[0][..], 4),
         ] {
             let mut rng = crate::util::rng(rows as u64, c1 as u64);
             let span = (rows - 1) * lda + taps.iter().max().unwrap() + c1;
@@ -512,7 +656,7 @@ mod tests {
             for &(name, kernel) in &kernels {
                 for (group, with_bias) in [(0, true), (1, false)] {
                     let mut c = vec![f32::NAN; rows * c2];
-                    // SAFETY: the CPU has the level (`Kernel::avx2`); `a` spans every read.
+                    // SAFETY: the CPU has the level (`Kernel::all_here`); `a` spans every read.
                     let a_of = |r: usize| a.as_ptr().wrapping_add(r * lda);
                     let order = [Order::RowBlocks, Order::Panels(0..c2.div_ceil(NR))][group].clone();
                     unsafe {

@@ -415,7 +415,7 @@ mod tests {
 
     /// Against ATen's convolution (+ SiLU) for every geometry taken, odd sizes and channel counts
     /// (partial panels, remainders of a register block), batch 2, NCHW and channels-last inputs,
-    /// on one thread and a team of three; and the portable kernel's bits against the AVX2 one's.
+    /// on one thread and a team of three; and the portable kernel's bits against every other's.
     #[test]
     fn matches_aten_for_1x1_and_3x3_stride_1_and_2() {
         let _g = tch::no_grad_guard();
@@ -486,10 +486,7 @@ mod tests {
     }
 
     #[test]
-    fn portable_and_avx2_kernels_give_the_same_bits() {
-        let Some(avx2) = gemm::Kernel::avx2() else {
-            return;
-        };
+    fn every_kernel_gives_the_portable_bits() {
         let _g = tch::no_grad_guard();
         tch::manual_seed(8);
         let x = super::super::conv::host_f32(&Tensor::randn([1, 7, 9, 5], (Kind::Float, Device::Cpu)));
@@ -511,11 +508,15 @@ mod tests {
         let padded = pad1(&x, 5, [1, 7, 9], 5);
         let run = |kernel| {
             let mut out = vec![0f32; 4 * 5 * 20];
-            // SAFETY: `Kernel::avx2` checked the CPU.
+            // SAFETY: `Kernel::all_here` lists the kernels this CPU runs.
             unsafe { conv.spatial(kernel, &padded, [1, 9, 11], [4, 5], &mut out, 2) };
             out.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
         };
-        assert_eq!(run(gemm::Kernel::portable()), run(avx2));
+        let kernels = gemm::Kernel::all_here();
+        let want = run(kernels[0].1);
+        for (name, kernel) in &kernels[1..] {
+            assert_eq!(run(*kernel), want, "{name}");
+        }
     }
 
     #[test]
