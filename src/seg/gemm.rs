@@ -138,7 +138,7 @@ type BlockFn = unsafe fn(&Block);
 pub(super) struct Kernel {
     block: BlockFn,
     /// Panels per call: 1, or up to 4 for the AVX-512 kernel (24 of its 32 registers hold the
-    /// sums of six rows by four panels; one panel or two a call were 4-5 % slower in the
+    /// sums of six rows by four panels; up to two or three a call were 3-4 % slower in the
     /// SRG-YOLO frame on a Zen 5, session 40).
     panels: usize,
 }
