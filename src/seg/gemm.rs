@@ -508,38 +508,30 @@ mod avx512 {
     use std::arch::x86_64::*;
 
     /// [`super::BlockFn`] on AVX-512F: one 16-lane register a panel and row, up to four panels a
-    /// call.
-    /// The same fused multiply-adds in the same order as the other kernels, so the same bits.
+    /// call, the same fused multiply-adds in the same order as the other kernels (so the same bits).
     ///
     /// # Safety
     /// The CPU has AVX-512F; the pointers as [`super::sweep`] requires.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn block(b: &Block) {
-        match (b.rows, b.panels) {
-            (1, 1) => rows_of::<1, 1>(b),
-            (2, 1) => rows_of::<2, 1>(b),
-            (3, 1) => rows_of::<3, 1>(b),
-            (4, 1) => rows_of::<4, 1>(b),
-            (5, 1) => rows_of::<5, 1>(b),
-            (_, 1) => rows_of::<MR, 1>(b),
-            (1, 2) => rows_of::<1, 2>(b),
-            (2, 2) => rows_of::<2, 2>(b),
-            (3, 2) => rows_of::<3, 2>(b),
-            (4, 2) => rows_of::<4, 2>(b),
-            (5, 2) => rows_of::<5, 2>(b),
-            (_, 2) => rows_of::<MR, 2>(b),
-            (1, 3) => rows_of::<1, 3>(b),
-            (2, 3) => rows_of::<2, 3>(b),
-            (3, 3) => rows_of::<3, 3>(b),
-            (4, 3) => rows_of::<4, 3>(b),
-            (5, 3) => rows_of::<5, 3>(b),
-            (_, 3) => rows_of::<MR, 3>(b),
-            (1, _) => rows_of::<1, 4>(b),
-            (2, _) => rows_of::<2, 4>(b),
-            (3, _) => rows_of::<3, 4>(b),
-            (4, _) => rows_of::<4, 4>(b),
-            (5, _) => rows_of::<5, 4>(b),
-            _ => rows_of::<MR, 4>(b),
+        match b.panels {
+            1 => by_rows::<1>(b),
+            2 => by_rows::<2>(b),
+            3 => by_rows::<3>(b),
+            _ => by_rows::<4>(b),
+        }
+    }
+
+    /// [`rows_of`] for the block's row count (inlined into [`block`], so in AVX-512).
+    #[inline(always)]
+    unsafe fn by_rows<const P: usize>(b: &Block) {
+        match b.rows {
+            1 => rows_of::<1, P>(b),
+            2 => rows_of::<2, P>(b),
+            3 => rows_of::<3, P>(b),
+            4 => rows_of::<4, P>(b),
+            5 => rows_of::<5, P>(b),
+            _ => rows_of::<MR, P>(b),
         }
     }
 
