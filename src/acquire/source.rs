@@ -46,6 +46,8 @@ pub struct RenderSource {
     /// The beating heart's rate (volumes with a cine), and the phase of the next grab.
     heart: Option<crate::volume::cycle::HeartRate>,
     phase: Option<f64>,
+    /// Render on libtorch's current thread count ([`RenderSource::on_libtorch_threads`]).
+    libtorch_threads: bool,
 }
 
 impl RenderSource {
@@ -62,7 +64,16 @@ impl RenderSource {
             render_seed: 0,
             heart: None,
             phase: None,
+            libtorch_threads: false,
         })
+    }
+
+    /// Render each frame on as many threads as libtorch runs now (its OpenMP team, which the
+    /// segmenter of the frame before has just left spinning; `Renderer::set_threads`): the closed
+    /// loop, whose perception and rendering take turns on the same cores. Same bytes either way.
+    pub fn on_libtorch_threads(mut self) -> Self {
+        self.libtorch_threads = true;
+        self
     }
 
     /// Let the heart beat at `heart` (the volumes need their cines; without one a volume is still).
@@ -102,6 +113,10 @@ impl ImageSource for RenderSource {
         let phase = self.phase.filter(|_| v.cine.is_some());
         let vol = v.at_phase(phase);
         let mut image = vec![0u8; g.height * g.width];
+        if self.libtorch_threads {
+            self.renderer
+                .set_threads(usize::try_from(tch::get_num_threads()).unwrap_or(1));
+        }
         let artifacts = self
             .renderer
             .render_with_artifacts(vol, pose, self.render_seed, &mut image);

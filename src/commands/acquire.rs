@@ -686,7 +686,9 @@ pub fn run(mut a: Args) -> Result<()> {
     let meta = UsviewMetadata::new("acquire", geom, config);
     let logger = RunLogger::spawn_live(LogWriter::create(&out, &meta)?, live)?;
     let robot = SimRobot::new(robot_cfg, util::rng(a.seed, 1 << 40))?;
-    let source = RenderSource::new(geom, render, volumes.clone())?.with_heart_rate(heart);
+    let source = RenderSource::new(geom, render, volumes.clone())?
+        .with_heart_rate(heart)
+        .on_libtorch_threads();
     let detail = perception.describe();
     let mut lp = ClosedLoop::new(robot, source, perception, &agent, settings, Some(logger))?;
     print_plan(

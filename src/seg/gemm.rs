@@ -292,10 +292,10 @@ pub(super) unsafe fn product(
     silu: bool,
     threads: usize,
 ) {
-    let (c2, out) = (u.c2, super::omp::SharedMut(c));
+    let (c2, out) = (u.c2, crate::util::omp::SharedMut(c));
     let with_bias = u.bias.is_some();
     if rows > block && input_bytes <= PANEL_OUTER_INPUT_BYTES {
-        super::omp::parallel_for(u.panels(), threads, &|panels| {
+        crate::util::omp::parallel_for(u.panels(), threads, &|panels| {
             // SAFETY: the caller's contract; the parts write disjoint panels' columns.
             unsafe {
                 sweep(
@@ -316,7 +316,7 @@ pub(super) unsafe fn product(
         }
         return;
     }
-    super::omp::parallel_for(rows.div_ceil(block), threads, &|blocks| {
+    crate::util::omp::parallel_for(rows.div_ceil(block), threads, &|blocks| {
         for b in blocks {
             let (r0, r1) = (b * block, ((b + 1) * block).min(rows));
             // SAFETY: the caller's contract; the parts write disjoint blocks of rows.

@@ -26,7 +26,6 @@ mod mixed;
 mod model;
 mod neck;
 mod nhwc;
-mod omp;
 mod onednn;
 mod optim;
 mod postprocess;

@@ -218,10 +218,10 @@ impl NhwcUpsample2x2 {
             [n as i64, 2 * h as i64, 2 * w as i64, c2 as i64],
             (Kind::Float, Device::Cpu),
         );
-        let out_ptr = super::omp::SharedMut(out.data_ptr() as *mut f32);
+        let out_ptr = crate::util::omp::SharedMut(out.data_ptr() as *mut f32);
         let kernel = gemm::Kernel::for_this_cpu();
         // one input row (b, y) per item: it writes output rows 2y and 2y + 1 of image b
-        super::omp::parallel_for(n * h, threads, &|rows| {
+        crate::util::omp::parallel_for(n * h, threads, &|rows| {
             for row in rows {
                 let a = input[row * w * px..].as_ptr();
                 for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {

@@ -158,6 +158,9 @@ pub struct Renderer {
     /// Per row: dropout patch factor in [0, 1].
     row_patch: Vec<f32>,
     lut: Box<TissueLut>,
+    /// Threads of libtorch's OpenMP team the per-sample stages (label lookup, scatterers) run on
+    /// ([`Renderer::set_threads`]; 1 by default).
+    threads: usize,
 }
 
 impl Renderer {
@@ -234,7 +237,17 @@ impl Renderer {
             row_patch: vec![1.0; samples],
             lut,
             cfg,
+            threads: 1,
         })
+    }
+
+    /// Run the label lookup and the scatterer field, about 70 % of a frame, on `threads` threads
+    /// of libtorch's OpenMP team (`crate::util::omp`; the calling thread is one of them): for the
+    /// closed loop, whose segmenter has just used that team and left its workers spinning. Every
+    /// sample is computed alone, so any count gives the same bytes. Leave it at 1 (the default)
+    /// where renderers already run in parallel (data generation, RL training).
+    pub fn set_threads(&mut self, threads: usize) {
+        self.threads = threads.max(1);
     }
 
     pub fn geometry(&self) -> &SectorGeometry {
@@ -324,23 +337,32 @@ impl Renderer {
         let [nx, ny, nz] = vol.dims.map(|d| d as i64);
         let (sy, sz) = (vol.dims[0], vol.dims[0] * vol.dims[1]);
         let data = &vol.data[..];
-        let b_n = self.beams;
+        let (b_n, s_n) = (self.beams, self.samples);
+        assert_eq!(self.labels.len(), b_n * s_n, "polar label buffer");
+        let (dirs, r_mm) = (&self.beam_dir_vox, &self.r_mm);
+        let labels = crate::util::omp::SharedMut(self.labels.as_mut_ptr());
         // Beam by beam: consecutive samples read neighbouring voxels (cache friendly); the writes
-        // stride through the small polar label buffer.
-        for (b, d) in self.beam_dir_vox.iter().enumerate() {
-            for (s, &r) in self.r_mm.iter().enumerate() {
-                let (a, bb, c) = (
-                    fast_floor(o.x + r * d[0]) as i64,
-                    fast_floor(o.y + r * d[1]) as i64,
-                    fast_floor(o.z + r * d[2]) as i64,
-                );
-                self.labels[s * b_n + b] = if (0..nx).contains(&a) && (0..ny).contains(&bb) && (0..nz).contains(&c) {
-                    data[a as usize + sy * bb as usize + sz * c as usize]
-                } else {
-                    code::BACKGROUND
-                };
+        // stride through the small polar label buffer. Parts of the team take beams of their own.
+        crate::util::omp::parallel_for(b_n, self.threads, &|beams| {
+            for b in beams {
+                let d = &dirs[b];
+                for (s, &r) in r_mm.iter().enumerate() {
+                    let (a, bb, c) = (
+                        fast_floor(o.x + r * d[0]) as i64,
+                        fast_floor(o.y + r * d[1]) as i64,
+                        fast_floor(o.z + r * d[2]) as i64,
+                    );
+                    let v = if (0..nx).contains(&a) && (0..ny).contains(&bb) && (0..nz).contains(&c) {
+                        data[a as usize + sy * bb as usize + sz * c as usize]
+                    } else {
+                        code::BACKGROUND
+                    };
+                    // SAFETY: s < s_n and b < b_n index the buffer checked above; each part writes
+                    // only its own beams' samples, and the loop joins before the buffer is read.
+                    unsafe { *labels.get().add(s * b_n + b) = v };
+                }
             }
-        }
+        });
     }
 
     /// Lung shadow: overwrite the wedge behind the pleura on the left with lung.
@@ -382,42 +404,65 @@ impl Renderer {
         let tex_scale = (self.cfg.speckle_cell_mm / self.cfg.texture_cell_mm) as f32;
         let speckle_seed = mix64(seed ^ 0x5BEC_C1E0_0000_0001);
         let texture_seed = mix64(seed ^ 0x7E87_0DE0_0000_0002);
-        let b_n = self.beams;
+        let (b_n, s_n) = (self.beams, self.samples);
+        let dr_mm = self.dr_mm as f32;
+        let dirs = &self.beam_dir_cell;
         // Coarse texture on every TEXTURE_ROW_STEP-th row (plus one past the end).
-        for (k, row) in self.texture.chunks_exact_mut(b_n).enumerate() {
-            let r = (k * TEXTURE_ROW_STEP) as f32 * self.dr_mm as f32;
-            for (v, d) in row.iter_mut().zip(&self.beam_dir_cell) {
-                let p = [
-                    (t.x + r * d[0]) * tex_scale,
-                    (t.y + r * d[1]) * tex_scale,
-                    (t.z + r * d[2]) * tex_scale,
-                ];
-                *v = smooth_value_noise(p, texture_seed);
+        let rows = self.texture.len() / b_n;
+        let texture = crate::util::omp::SharedMut(self.texture.as_mut_ptr());
+        crate::util::omp::parallel_for(rows, self.threads, &|ks| {
+            for k in ks {
+                let r = (k * TEXTURE_ROW_STEP) as f32 * dr_mm;
+                // SAFETY: row k < rows of the texture buffer; each part writes its own rows.
+                let row = unsafe { std::slice::from_raw_parts_mut(texture.get().add(k * b_n), b_n) };
+                for (v, d) in row.iter_mut().zip(dirs) {
+                    let p = [
+                        (t.x + r * d[0]) * tex_scale,
+                        (t.y + r * d[1]) * tex_scale,
+                        (t.z + r * d[2]) * tex_scale,
+                    ];
+                    *v = smooth_value_noise(p, texture_seed);
+                }
             }
-        }
-        let lut = &*self.lut;
-        for s in 0..self.samples {
-            let r = self.r_mm[s];
-            let (k, frac) = (
-                s / TEXTURE_ROW_STEP,
-                (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32,
-            );
-            let tex0 = &self.texture[k * b_n..(k + 1) * b_n];
-            let tex1 = &self.texture[(k + 1) * b_n..(k + 2) * b_n];
-            let range = s * b_n..(s + 1) * b_n;
-            let labels = &self.labels[range.clone()];
-            let (re, im) = (&mut self.re[range.clone()], &mut self.im[range]);
-            for b in 0..b_n {
-                let c = labels[b] as usize;
-                let d = &self.beam_dir_cell[b];
-                let (nr, ni) = complex_value_noise([t.x + r * d[0], t.y + r * d[1], t.z + r * d[2]], speckle_seed);
-                // exp(x) for |x| <= texture depth (a few dB): cubic Taylor, < 1 % off at 6 dB.
-                let x = lut.texture_np[c] * (tex0[b] + (tex1[b] - tex0[b]) * frac);
-                let a = lut.amp[c] * (1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0))));
-                re[b] = a * nr;
-                im[b] = a * ni;
+        });
+        let (lut, texture, labels, r_mm) = (&*self.lut, &self.texture, &self.labels, &self.r_mm);
+        assert!(
+            self.re.len() == s_n * b_n && self.im.len() == s_n * b_n,
+            "polar field buffers"
+        );
+        let (re_all, im_all) = (
+            crate::util::omp::SharedMut(self.re.as_mut_ptr()),
+            crate::util::omp::SharedMut(self.im.as_mut_ptr()),
+        );
+        crate::util::omp::parallel_for(s_n, self.threads, &|samples| {
+            for s in samples {
+                let r = r_mm[s];
+                let (k, frac) = (
+                    s / TEXTURE_ROW_STEP,
+                    (s % TEXTURE_ROW_STEP) as f32 / TEXTURE_ROW_STEP as f32,
+                );
+                let tex0 = &texture[k * b_n..(k + 1) * b_n];
+                let tex1 = &texture[(k + 1) * b_n..(k + 2) * b_n];
+                let labels = &labels[s * b_n..(s + 1) * b_n];
+                // SAFETY: row s < s_n of the buffers checked above; each part writes its own rows.
+                let (re, im) = unsafe {
+                    (
+                        std::slice::from_raw_parts_mut(re_all.get().add(s * b_n), b_n),
+                        std::slice::from_raw_parts_mut(im_all.get().add(s * b_n), b_n),
+                    )
+                };
+                for b in 0..b_n {
+                    let c = labels[b] as usize;
+                    let d = &dirs[b];
+                    let (nr, ni) = complex_value_noise([t.x + r * d[0], t.y + r * d[1], t.z + r * d[2]], speckle_seed);
+                    // exp(x) for |x| <= texture depth (a few dB): cubic Taylor, < 1 % off at 6 dB.
+                    let x = lut.texture_np[c] * (tex0[b] + (tex1[b] - tex0[b]) * frac);
+                    let a = lut.amp[c] * (1.0 + x * (1.0 + x * (0.5 + x * (1.0 / 6.0))));
+                    re[b] = a * nr;
+                    im[b] = a * ni;
+                }
             }
-        }
+        });
     }
 
     /// Specular boundary echoes: `gain * |r| * cos^n` at every sample where the impedance changes

@@ -2,6 +2,7 @@
 pub mod alloc;
 pub mod checkpoint;
 pub mod imaging;
+pub(crate) mod omp;
 pub mod plot;
 pub mod simd;
 pub mod toml_file;

@@ -60,8 +60,8 @@ fn fused_scores_on(u: &[f32], v_t: &[f32], w: &PairWeights, batch: usize, out: &
     assert!(w.dtheta.len() == n * n && w.dr.len() == n * n && w.bias.len() == n * n);
     let rows = batch * n;
     if threads > 1 && rows >= 2 {
-        let shared = super::super::omp::SharedMut(out.as_mut_ptr());
-        super::super::omp::parallel_for(rows, threads, &|part| {
+        let shared = crate::util::omp::SharedMut(out.as_mut_ptr());
+        crate::util::omp::parallel_for(rows, threads, &|part| {
             // SAFETY: the parts' row ranges are disjoint, inside `out` (length checked above).
             let out = unsafe { std::slice::from_raw_parts_mut(shared.get().add(part.start * n), part.len() * n) };
             rows_dispatch(u, v_t, w, part.start, out);
@@ -331,8 +331,8 @@ pub(super) fn separable_scores(
         lin_v: &lin_v,
     };
     let rows = batch * n;
-    let shared = super::super::omp::SharedMut(out.as_mut_ptr());
-    super::super::omp::parallel_for(rows, threads, &|part| {
+    let shared = crate::util::omp::SharedMut(out.as_mut_ptr());
+    crate::util::omp::parallel_for(rows, threads, &|part| {
         // SAFETY: the parts' row ranges are disjoint, inside `out` (length checked above).
         let out = unsafe { std::slice::from_raw_parts_mut(shared.get().add(part.start * n), part.len() * n) };
         job.rows_dispatch(part.start, out);

@@ -450,10 +450,10 @@ unsafe fn run_input(
             && v.len() >= g.form.positions() * slots.stride,
         "buffer sizes"
     );
-    let v = super::omp::SharedMut(v.as_mut_ptr());
+    let v = crate::util::omp::SharedMut(v.as_mut_ptr());
     let start = tiles.start;
     // SAFETY: sizes checked above; the parts write disjoint slots of `v`.
-    super::omp::parallel_for(tiles.len(), threads, &|part| unsafe {
+    crate::util::omp::parallel_for(tiles.len(), threads, &|part| unsafe {
         kernel(input, g, c, v.get(), slots, start + part.start..start + part.end)
     });
 }
@@ -487,11 +487,11 @@ unsafe fn run_output(
             && out.len() == g.n * g.ho() * g.wo() * c,
         "buffer sizes"
     );
-    let out = super::omp::SharedMut(out.as_mut_ptr());
+    let out = crate::util::omp::SharedMut(out.as_mut_ptr());
     let start = bands.start;
     // SAFETY: sizes checked above; each band writes the pixels of its own tiles, rows
     // y0..y1 of its image, and nothing else touches them.
-    super::omp::parallel_for(bands.len(), threads, &|part| unsafe {
+    crate::util::omp::parallel_for(bands.len(), threads, &|part| unsafe {
         for band in start + part.start..start + part.end {
             kernel(m, g, c, bias, out.get(), slots, band * tx..(band + 1) * tx);
             if silu {
@@ -525,10 +525,10 @@ unsafe fn run_products(
     );
     let tb = gemm::block_rows(c1);
     let blocks = tiles.div_ceil(tb);
-    let (v, m) = (v.as_ptr() as usize, super::omp::SharedMut(m.as_mut_ptr()));
+    let (v, m) = (v.as_ptr() as usize, crate::util::omp::SharedMut(m.as_mut_ptr()));
     // SAFETY: sizes checked above; each item reads its position's rows of `v` and writes its own
     // position's rows of its own block of `m`.
-    super::omp::parallel_for(positions * blocks, threads, &|items| {
+    crate::util::omp::parallel_for(positions * blocks, threads, &|items| {
         for item in items {
             let (p, b) = (item / blocks, item % blocks);
             let (t0, t1) = (b * tb, ((b + 1) * tb).min(tiles));

@@ -116,6 +116,26 @@ fn deterministic_and_seed_selects_realisation() {
 }
 
 #[test]
+fn any_thread_count_gives_the_same_bytes() {
+    let g = SectorGeometry::default();
+    let vol = heart_volume();
+    for cfg in [RenderConfig::default(), RenderConfig::special_case()] {
+        let mut one = Renderer::new(g, cfg.clone()).expect("valid config");
+        let mut want = vec![0u8; g.height * g.width];
+        let art = one.render_with_artifacts(&vol, &pose_at(1.5), 21, &mut want);
+        for threads in [2, 3] {
+            let mut r = Renderer::new(g, cfg.clone()).expect("valid config");
+            r.set_threads(threads);
+            let mut got = vec![0u8; g.height * g.width];
+            // twice: the second frame runs on buffers the first left behind
+            r.render(&vol, &pose_at(-2.0), 5, &mut got);
+            assert_eq!(r.render_with_artifacts(&vol, &pose_at(1.5), 21, &mut got), art);
+            assert!(got == want, "{threads} threads");
+        }
+    }
+}
+
+#[test]
 fn sector_mask_is_respected() {
     let g = SectorGeometry::default();
     let (img, _) = render(RenderConfig::default(), 1);

@@ -51,17 +51,22 @@ fn gomp() -> Option<&'static Gomp> {
 
 /// A buffer's raw pointer that the parts of a [`parallel_for`] share; each part must write a
 /// region of its own, and the buffer is read only after the loop has joined.
-#[derive(Clone, Copy)]
-pub(super) struct SharedMut(pub(super) *mut f32);
+pub(crate) struct SharedMut<T = f32>(pub(crate) *mut T);
+impl<T> Clone for SharedMut<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SharedMut<T> {}
 // SAFETY: the parts write disjoint regions (the contract above) and `parallel_for` joins them all
 // before it returns.
-unsafe impl Send for SharedMut {}
+unsafe impl<T> Send for SharedMut<T> {}
 // SAFETY: as above.
-unsafe impl Sync for SharedMut {}
+unsafe impl<T> Sync for SharedMut<T> {}
 
-impl SharedMut {
+impl<T> SharedMut<T> {
     /// The pointer (a method, so that closures capture the whole `Sync` wrapper).
-    pub(super) fn get(self) -> *mut f32 {
+    pub(crate) fn get(self) -> *mut T {
         self.0
     }
 }
@@ -78,7 +83,7 @@ fn available() -> bool {
 ///
 /// # Panics
 /// If `f` panicked in any part (after all parts have finished).
-pub(super) fn parallel_for(n: usize, threads: usize, f: &(dyn Fn(Range<usize>) + Sync)) {
+pub(crate) fn parallel_for(n: usize, threads: usize, f: &(dyn Fn(Range<usize>) + Sync)) {
     let team = threads.min(n);
     let Some(g) = gomp().filter(|_| team > 1) else {
         f(0..n);
