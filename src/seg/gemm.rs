@@ -433,6 +433,22 @@ pub(super) fn matmul(
     }
 }
 
+/// `$f::<R>(b)` (or `$f::<R, P>(b)`) for the block's row count `R` in `1..=MR`: each count its own
+/// monomorphised kernel, with the row loop unrolled.
+#[cfg(target_arch = "x86_64")]
+macro_rules! by_rows {
+    ($b:expr, $f:ident $(, $p:ident)?) => {
+        match $b.rows {
+            1 => $f::<1 $(, $p)?>($b),
+            2 => $f::<2 $(, $p)?>($b),
+            3 => $f::<3 $(, $p)?>($b),
+            4 => $f::<4 $(, $p)?>($b),
+            5 => $f::<5 $(, $p)?>($b),
+            _ => $f::<MR $(, $p)?>($b),
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use super::{Block, MR, NR};
@@ -444,14 +460,7 @@ mod avx2 {
     /// The CPU has AVX2 and FMA; the pointers as [`super::sweep`] requires.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn block(b: &Block) {
-        match b.rows {
-            1 => rows_of::<1>(b),
-            2 => rows_of::<2>(b),
-            3 => rows_of::<3>(b),
-            4 => rows_of::<4>(b),
-            5 => rows_of::<5>(b),
-            _ => rows_of::<MR>(b),
-        }
+        by_rows!(b, rows_of)
     }
 
     #[inline(always)]
@@ -525,14 +534,7 @@ mod avx512 {
     /// [`rows_of`] for the block's row count (inlined into [`block`], so in AVX-512).
     #[inline(always)]
     unsafe fn by_rows<const P: usize>(b: &Block) {
-        match b.rows {
-            1 => rows_of::<1, P>(b),
-            2 => rows_of::<2, P>(b),
-            3 => rows_of::<3, P>(b),
-            4 => rows_of::<4, P>(b),
-            5 => rows_of::<5, P>(b),
-            _ => rows_of::<MR, P>(b),
-        }
+        by_rows!(b, rows_of, P)
     }
 
     #[inline(always)]
@@ -548,7 +550,7 @@ mod avx512 {
             cols,
             ..
         } = b;
-        // the second panel's rows follow the first's `taps c1` rows
+        // each panel's `taps c1` rows follow the previous panel's
         let k = taps.len() * c1;
         let init: [__m512; P] = std::array::from_fn(|p| {
             if bias.is_null() {
