@@ -59,6 +59,16 @@ impl SegPerception {
         Ok(Self::with_segmenter(segmenter, weights))
     }
 
+    /// After `--threads auto` settled on a count: `--precision auto` timed the paths at the count
+    /// of the load (one thread), and their order can change with the count, so ask again at this
+    /// one (cached per machine, else about a second of timing) and reload the model where another
+    /// path wins. Returns the path it ran in before where that changed.
+    pub fn follow_thread_count(&mut self) -> Result<Option<&'static str>> {
+        self.segmenter
+            .follow_thread_count()
+            .with_context(|| format!("--precision auto at the new thread count: {}", self.weights.display()))
+    }
+
     fn with_segmenter(segmenter: Segmenter, weights: &Path) -> Self {
         Self {
             segmenter,
@@ -122,18 +132,6 @@ impl SegPerception {
             many,
             many_ms,
         })
-    }
-}
-
-impl SegPerception {
-    /// After `--threads auto` settled on a count: `--precision auto` timed the paths at the count
-    /// of the load (one thread), and their order can change with the count, so ask again at this
-    /// one (cached per machine, else about a second of timing) and reload the model where another
-    /// path wins. Returns the path it ran in before where that changed.
-    pub fn follow_thread_count(&mut self) -> Result<Option<&'static str>> {
-        self.segmenter
-            .follow_thread_count()
-            .with_context(|| format!("--precision auto at the new thread count: {}", self.weights.display()))
     }
 }
 

@@ -114,8 +114,7 @@ impl ImageSource for RenderSource {
         let vol = v.at_phase(phase);
         let mut image = vec![0u8; g.height * g.width];
         if self.libtorch_threads {
-            self.renderer
-                .set_threads(usize::try_from(tch::get_num_threads()).unwrap_or(1));
+            self.renderer.set_threads(crate::util::threads());
         }
         let artifacts = self
             .renderer

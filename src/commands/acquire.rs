@@ -294,13 +294,10 @@ fn make_perception(a: &Args, cores: usize) -> Result<(Box<dyn Perception>, Optio
             // `--precision auto` chose at one thread; at another count the paths' order may change.
             // Where it does, the count is timed again once with the new path (kept whatever it
             // says: one more round could only go back to the choice made at its count).
-            if calibration.is_some_and(|c| c.chosen > 1) {
+            if let Some(kept) = calibration.map(|c| c.chosen).filter(|&n| n > 1) {
                 if let Some(before) = seg.follow_thread_count()? {
                     let now = seg.auto_path().unwrap_or("?");
-                    println!(
-                        "acquire: --precision auto: {now} at {} threads instead of {before} at one",
-                        calibration.map_or(1, |c| c.chosen)
-                    );
+                    println!("acquire: --precision auto: {now} at {kept} threads instead of {before} at one");
                     calibration = Some(
                         seg.calibrate_threads(many, size)
                             .context("--threads auto: timing the segmenter")?,

@@ -214,7 +214,7 @@ pub fn choose_among(
     cache: &Path,
     mode: Mode,
 ) -> Result<AutoChoice, WeightsError> {
-    let threads = usize::try_from(tch::get_num_threads()).unwrap_or(1);
+    let threads = crate::util::threads();
     let Some(&first) = paths.first() else {
         // no candidate at all cannot come from `candidates`; the flag rule's fp32 then
         let path = FastPath::named("fp32", device).expect("fp32 runs everywhere");
@@ -237,7 +237,7 @@ pub fn choose_among(
     if mode == Mode::Flags {
         return Ok(fixed(Source::Flags));
     }
-    let key = Key::new(weights, paths)?;
+    let key = Key::new(weights, paths, threads)?;
     // one process asks once per key: `bench seg` and `acquire` load a model more than once
     static SEEN: Mutex<Vec<(Key, PathBuf, AutoChoice)>> = Mutex::new(Vec::new());
     let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
@@ -388,7 +388,7 @@ const SWITCHES: [&str; 6] = [
 ];
 
 impl Key {
-    fn new(weights: &Path, paths: &[FastPath]) -> Result<Key, WeightsError> {
+    fn new(weights: &Path, paths: &[FastPath], threads: usize) -> Result<Key, WeightsError> {
         let config = load_model_config(&WeightsPath::resolve(weights)?.config)?;
         let shape = serde_json::to_string(&config).unwrap_or_default();
         let model = format!(
@@ -409,7 +409,7 @@ impl Key {
             cpu: crate::util::cpu_summary(),
             binary: binary_id(),
             model,
-            threads: tch::get_num_threads() as i64,
+            threads: threads as i64,
             switches,
             candidates: paths.iter().map(|p| p.name.to_string()).collect(),
         })

@@ -109,9 +109,9 @@ pub(super) fn block_rows(c1: usize) -> usize {
 }
 
 /// One call of the kernel: `rows <= MR` output rows, row `r` reading its inputs from `a[r]` on
-/// (see the module docs), against `panels` adjacent panels (1, or up to the kernel's
+/// (see the module docs), against `cols.div_ceil(NR)` adjacent panels (1, or up to the kernel's
 /// [`Kernel::panels`]: each panel's `taps c1` rows after the previous one's, its bias the row after
-/// the previous one's); written at `c + r ldc`, channels `0..cols` (`cols <= panels NR`).
+/// the previous one's); written at `c + r ldc`, channels `0..cols`.
 struct Block<'a> {
     rows: usize,
     a: [*const f32; MR],
@@ -122,7 +122,6 @@ struct Block<'a> {
     panel: *const Row,
     /// Null or one row a panel: the panels' bias.
     bias: *const Row,
-    panels: usize,
     c: *mut f32,
     ldc: usize,
     cols: usize,
@@ -381,7 +380,6 @@ unsafe fn block_at(
         c1: u.k / taps.len(),
         panel,
         bias,
-        panels,
         c: c.add(j * NR),
         ldc,
         cols: (panels * NR).min(u.c2 - j * NR),
@@ -523,7 +521,7 @@ mod avx512 {
     /// The CPU has AVX-512F; the pointers as [`super::sweep`] requires.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn block(b: &Block) {
-        match b.panels {
+        match b.cols.div_ceil(NR) {
             1 => by_rows::<1>(b),
             2 => by_rows::<2>(b),
             3 => by_rows::<3>(b),

@@ -280,9 +280,8 @@ impl Segmenter {
         choose: impl FnOnce(&Path, Device) -> Result<super::auto::AutoChoice, WeightsError>,
     ) -> Result<Option<&'static str>, WeightsError> {
         let Some(old) = &self.auto else { return Ok(None) };
-        let now = usize::try_from(tch::get_num_threads()).unwrap_or(1);
         let timed = matches!(old.source, super::auto::Source::Measured | super::auto::Source::Cached);
-        if !timed || old.threads == now {
+        if !timed || old.threads == crate::util::threads() {
             return Ok(None);
         }
         let before = old.path;

@@ -233,6 +233,11 @@ pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
     s.lines().next().unwrap_or(s).to_string()
 }
 
+/// libtorch's intra-op thread count now (at least 1).
+pub fn threads() -> usize {
+    usize::try_from(tch::get_num_threads()).unwrap_or(1).max(1)
+}
+
 /// Validate `--threads` (1..=`MAX_THREADS`) and give libtorch that many intra-op threads.
 pub fn set_threads(n: usize) -> Result<()> {
     if !(1..=MAX_THREADS).contains(&n) {
